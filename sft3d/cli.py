@@ -1,0 +1,224 @@
+"""The ``sft3d`` command line: a few lines per command over the library."""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from .errors import Sft3dError
+from .project import Options, open_pipeline, store_path
+
+
+class Sft3dGroup(click.Group):
+    """Turns library errors into one line on stderr and their exit code, never a traceback."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except Sft3dError as e:
+            click.echo(f"error: {e}", err=True)
+            ctx.exit(e.exit_code)
+        except KeyboardInterrupt:
+            click.echo("interrupted: finished units are kept; run the same command again to resume", err=True)
+            ctx.exit(130)
+
+
+def _global_options(f):
+    """The options every command takes (also accepted before the command name)."""
+    options = [
+        click.option("--store", type=click.Path(file_okay=False), default=None,
+                     help="Artifact store directory [default: ./artifacts]."),
+        click.option("--dataset", default=None, help="Dataset preset / adapter: semantickitti (default), sim."),
+        click.option("--root", type=click.Path(), default=None, help="Dataset root (e.g. the folder holding sequences/)."),
+        click.option("--sequences", default=None, help="Comma-separated sequence ids, e.g. 00,01 [default: all]."),
+        click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
+                     help="TOML file: [dataset] name/root/sequences, store, and one table per stage."),
+        click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE",
+                     help="Override one parameter (repeatable), e.g. --set ground.sensor_height=1.8."),
+    ]
+    for opt in reversed(options):
+        f = opt(f)
+    return f
+
+
+def _options(ctx: click.Context, store, dataset, root, sequences, config_file, sets, on_bad_scan="fail") -> Options:
+    mine = Options(store, dataset, root, sequences, config_file, tuple(sets), on_bad_scan)
+    return mine.merged(ctx.obj or Options())
+
+
+def with_options(f):
+    """Collect the global options of a command into one ``Options`` passed as ``opts``."""
+    @_global_options
+    @click.pass_context
+    @functools.wraps(f)
+    def wrapper(ctx, store, dataset, root, sequences, config_file, sets, **kwargs):
+        on_bad = kwargs.pop("on_bad_scan", "fail")
+        return f(_options(ctx, store, dataset, root, sequences, config_file, sets, on_bad), **kwargs)
+    return wrapper
+
+
+@click.group(cls=Sft3dGroup, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@_global_options
+@click.version_option(package_name="sft3d")
+@click.pass_context
+def main(ctx, store, dataset, root, sequences, config_file, sets):
+    """Turn unlabeled LiDAR sequences into training data for unsupervised online 3D instance segmentation.
+
+    \b
+    Example:
+        sft3d run ground --root ../shared/data/semkitti-seq00-0to5
+    """
+    ctx.obj = Options(store, dataset, root, sequences, config_file, tuple(sets))
+
+
+@main.command()
+@click.argument("stage")
+@click.option("-j", "--jobs", type=int, default=1, show_default=True, help="Worker processes (or cluster workers).")
+@click.option("--executor", type=click.Choice(["serial", "local", "dask", "ray"]), default=None,
+              help="Where units run [default: serial, or local with -j > 1].")
+@click.option("--address", default=None, help="Dask scheduler or Ray cluster address (default: start a local one).")
+@click.option("--shard", default=None, metavar="I/N", help="Run only slice I of N (0-based) of the units, e.g. for a SLURM array.")
+@click.option("--on-bad-scan", type=click.Choice(["fail", "skip"]), default="fail", show_default=True,
+              help="A bad scan stops the run (fail) or is left out and listed in the manifest (skip).")
+@click.option("-q", "--quiet", is_flag=True, help="No progress output.")
+@with_options
+def run(opts, stage, jobs, executor, address, shard, quiet):
+    """Run STAGE and whatever it needs upstream; finished units are kept, so a rerun resumes.
+
+    \b
+    Example:
+        sft3d run ground --root ../shared/data/semkitti-seq00-0to5 -j 2
+    """
+    from .pipeline import ExecutorSpec, Shard
+    from .pipeline.progress import default_progress
+
+    pipe = open_pipeline(opts)
+    spec = ExecutorSpec.from_options(executor, jobs, address)
+    progress = default_progress(quiet)
+    try:
+        outcomes = pipe.run(stage, spec, Shard.parse(shard) if shard else None, progress)
+    finally:
+        getattr(progress, "close", lambda: None)()
+    for name, outcome in outcomes.items():
+        art = pipe.artifact(name)
+        word = {"fresh": "already fresh", "ran": "complete", "partial": "partial"}[outcome]
+        click.echo(f"{name}: {word}  {art.path}")
+
+
+@main.command()
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
+@with_options
+def status(opts, as_json):
+    """Show every stage as FRESH, PARTIAL k/n, STALE (with the cause) or MISSING.
+
+    \b
+    Example:
+        sft3d status --root ../shared/data/semkitti-seq00-0to5 --set ground.sensor_height=1.8
+    """
+    rows = open_pipeline(opts).status()
+    if as_json:
+        click.echo(json.dumps([r.__dict__ | {"label": r.label()} for r in rows], indent=2))
+        return
+    from rich.console import Console
+    from .report import print_status
+
+    print_status(Console(), rows)
+
+
+@main.command()
+@click.argument("stage")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of tables.")
+@click.option("--fp", default=None, help="Fingerprint prefix of the artifact (default: the current configuration's).")
+@with_options
+def inspect(opts, stage, as_json, fp):
+    """Show an artifact: manifest, parameters, arrays, tables, per-unit and per-scan statistics.
+
+    \b
+    Example:
+        sft3d inspect ground --root ../shared/data/semkitti-seq00-0to5 --json
+    """
+    from .inspect_artifact import describe, find_artifact
+    from .pipeline import Store
+
+    pipe = None
+    if fp is None and (opts.root or opts.config):
+        pipe = open_pipeline(opts)
+    store = pipe.store if pipe else Store(store_path(opts))
+    info = describe(find_artifact(store, stage, fp, pipe))
+    if as_json:
+        click.echo(json.dumps(info, indent=2, sort_keys=True))
+        return
+    from rich.console import Console
+    from .report import print_inspect
+
+    print_inspect(Console(), info)
+
+
+@main.command()
+@click.argument("stage")
+@with_options
+def commit(opts, stage):
+    """Complete STAGE once all its units exist (after sharded runs, e.g. a SLURM array).
+
+    \b
+    Example:
+        sft3d commit ground --root /data/kitti
+    """
+    pipe = open_pipeline(opts)
+    manifest = pipe.commit(stage)
+    click.echo(f"{stage}: complete ({manifest['n_units']} units)  {pipe.artifact(stage).path}")
+
+
+@main.command()
+@click.option("--dry-run", is_flag=True, help="Only list what would be removed.")
+@with_options
+def gc(opts, dry_run):
+    """Remove artifacts the current configuration does not use, and abandoned temporary units.
+
+    \b
+    Example:
+        sft3d gc --root ../shared/data/semkitti-seq00-0to5 --dry-run
+    """
+    found = open_pipeline(opts).gc(dry_run=dry_run)
+    total = sum(size for _, size, _ in found)
+    for path, size, why in found:
+        click.echo(f"{'would remove' if dry_run else 'removed'} {path}  ({size / 1e6:.1f} MB, {why})")
+    click.echo(f"{len(found)} item(s), {total / 1e6:.1f} MB{' (dry run)' if dry_run else ' freed'}")
+
+
+@main.command()
+@click.argument("stage")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Output folder.")
+@click.option("--format", "fmt", type=click.Choice(["seg", "label"]), default="seg", show_default=True,
+              help="seg: int32 per point; label: SemanticKITTI uint32, value in the high 16 bits.")
+@with_options
+def export(opts, stage, out_dir, fmt):
+    """Write STAGE's per-point values as one file per scan: OUT/<sequence>/<scan>.seg (or .label).
+
+    \b
+    Example:
+        sft3d export ground --root ../shared/data/semkitti-seq00-0to5 --out exports/ground
+    """
+    from .errors import PipelineError
+    from .io.export import export_scans
+
+    pipe = open_pipeline(opts)
+    art = pipe.artifact(stage)
+    if not art.is_complete():
+        st = pipe.status_of(stage)
+        raise PipelineError(f"{stage} is {st.label()} for the current configuration: run `sft3d run {stage}` first")
+    units = pipe.units(stage)
+    try:
+        items = pipe.stages[stage].scan_values(art, units)
+        n = export_scans(items, Path(out_dir), fmt)
+    except NotImplementedError:
+        raise PipelineError(f"stage {stage!r} has no per-point output to export") from None
+    click.echo(f"{stage}: wrote {n} .{fmt} files under {out_dir}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

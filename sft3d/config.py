@@ -1,0 +1,190 @@
+"""Typed parameters per stage, dataset presets, and how a run's parameters are resolved.
+
+Resolution order (later wins): the stage's defaults → the dataset preset → the ``--config`` TOML file
+→ ``--set stage.param=value`` overrides. Every value is checked against the parameter's type.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError
+
+
+@dataclass(frozen=True)
+class GroundParams:
+    """Patchwork++ parameters (names as in ``pypatchworkpp.Parameters``; defaults = the library's).
+
+    Distances in metres, angles in degrees; the zone model is centred on the sensor.
+    """
+
+    sensor_height: float = 1.723
+    num_iter: int = 3
+    num_lpr: int = 20
+    num_min_pts: int = 10
+    th_seeds: float = 0.125
+    th_dist: float = 0.125
+    th_seeds_v: float = 0.25
+    th_dist_v: float = 0.1
+    max_range: float = 80.0
+    min_range: float = 2.7
+    uprightness_thr: float = 0.707
+    adaptive_seed_selection_margin: float = -1.2
+    RNR_ver_angle_thr: float = -15.0
+    RNR_intensity_thr: float = 0.2
+    # Not initialised by the Python binding (reads garbage if left unset), so set explicitly.
+    intensity_thr: float = 0.0
+    max_flatness_storage: int = 1000
+    max_elevation_storage: int = 1000
+    enable_RNR: bool = True
+    enable_RVPF: bool = True
+    enable_TGR: bool = True
+    num_zones: int = 4
+    num_rings_of_interest: int = 4
+    num_sectors_each_zone: tuple[int, ...] = (16, 32, 54, 32)
+    num_rings_each_zone: tuple[int, ...] = (2, 4, 4, 4)
+    elevation_thr: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
+    flatness_thr: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
+    # True: one Patchwork++ object per sequence, scans in order, so its thresholds adapt from scan to
+    # scan as in the reference. False: a fresh object per scan (every scan independent of the others).
+    stateful: bool = True
+    # SemanticKITTI classes counted as ground when scoring against labels.
+    ground_classes: tuple[int, ...] = (40, 44, 48, 49, 60, 72)
+
+
+STAGE_PARAMS: dict[str, type] = {
+    "ground": GroundParams,
+}
+
+# Per-dataset parameter overrides, from the reference configuration (see DESIGN.md).
+DATASET_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "semantickitti": {},
+    "nuscenes": {
+        "ground": {"sensor_height": 1.84, "th_seeds": 0.5, "th_dist": 0.25, "min_range": 2.0,
+                   "num_sectors_each_zone": (8, 16, 27, 16)},
+    },
+    "pandaset": {},
+    "sim": {},
+}
+
+
+def _coerce(value: Any, typ: Any, where: str) -> Any:
+    """``value`` (from TOML or a ``--set`` string) as ``typ``, or a ConfigError naming ``where``."""
+    origin = typing.get_origin(typ)
+    if origin is tuple:
+        (item_t, _ellipsis) = typing.get_args(typ)
+        if isinstance(value, str):
+            text = value.strip().strip("[]()")
+            value = [v for v in (p.strip() for p in text.split(",")) if v]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        return tuple(_coerce(v, item_t, where) for v in value)
+    if typ is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.strip().lower() in ("true", "1", "yes", "on", "false", "0", "no", "off"):
+            return value.strip().lower() in ("true", "1", "yes", "on")
+        raise ConfigError(f"{where}: expected true or false, got {value!r}")
+    if typ is int:
+        if isinstance(value, bool):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        try:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError
+            return int(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}") from None
+    if typ is float:
+        if isinstance(value, bool):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected a number, got {value!r}") from None
+    if typ is str:
+        return str(value)
+    raise ConfigError(f"{where}: unsupported parameter type {typ!r}")
+
+
+def apply_overrides(params: Any, overrides: dict[str, Any], stage: str, source: str) -> Any:
+    """A copy of the ``params`` dataclass with ``overrides`` applied and type-checked."""
+    hints = typing.get_type_hints(type(params))
+    names = [f.name for f in dataclasses.fields(params)]
+    changes = {}
+    for key, value in overrides.items():
+        if key not in names:
+            raise ConfigError(f"{source}: unknown parameter {stage}.{key} (known: {', '.join(names)})")
+        changes[key] = _coerce(value, hints[key], f"{source}: {stage}.{key}")
+    return dataclasses.replace(params, **changes)
+
+
+def parse_set(items: tuple[str, ...] | list[str]) -> dict[str, dict[str, str]]:
+    """``["ground.sensor_height=1.8"]`` → ``{"ground": {"sensor_height": "1.8"}}``."""
+    out: dict[str, dict[str, str]] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        stage, dot, param = key.strip().partition(".")
+        if not sep or not dot or not stage or not param:
+            raise ConfigError(f"--set {item!r}: expected stage.param=value, e.g. ground.sensor_height=1.8")
+        out.setdefault(stage, {})[param] = value.strip()
+    return out
+
+
+@dataclass
+class FileConfig:
+    """What a ``--config`` TOML file holds: ``[dataset]`` (name, root, sequences), ``store``, stage tables."""
+
+    path: Path | None = None
+    dataset: dict[str, Any] = dataclasses.field(default_factory=dict)
+    store: str | None = None
+    stages: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
+
+
+def load_config_file(path: str | Path | None) -> FileConfig:
+    if path is None:
+        return FileConfig()
+    p = Path(path)
+    try:
+        doc = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: config file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML ({e})") from None
+    cfg = FileConfig(path=p)
+    for key, value in doc.items():
+        if key == "dataset":
+            unknown = set(value) - {"name", "root", "sequences"}
+            if unknown:
+                raise ConfigError(f"{p}: unknown [dataset] keys {sorted(unknown)} (known: name, root, sequences)")
+            cfg.dataset = dict(value)
+        elif key == "store":
+            cfg.store = str(value)
+        elif key in STAGE_PARAMS:
+            if not isinstance(value, dict):
+                raise ConfigError(f"{p}: [{key}] must be a table of parameters")
+            cfg.stages[key] = dict(value)
+        else:
+            raise ConfigError(f"{p}: unknown section [{key}] (known: dataset, store, {', '.join(STAGE_PARAMS)})")
+    return cfg
+
+
+def resolve_params(dataset: str, file_cfg: FileConfig, overrides: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Every stage's parameters for one run."""
+    if dataset not in DATASET_PRESETS:
+        raise ConfigError(f"unknown dataset preset {dataset!r} (known: {', '.join(DATASET_PRESETS)})")
+    for stage in overrides:
+        if stage not in STAGE_PARAMS:
+            raise ConfigError(f"--set: unknown stage {stage!r} (stages: {', '.join(STAGE_PARAMS)})")
+    resolved = {}
+    for stage, cls in STAGE_PARAMS.items():
+        p = cls()
+        p = apply_overrides(p, DATASET_PRESETS[dataset].get(stage, {}), stage, f"preset {dataset}")
+        p = apply_overrides(p, file_cfg.stages.get(stage, {}), stage, str(file_cfg.path))
+        p = apply_overrides(p, overrides.get(stage, {}), stage, "--set")
+        resolved[stage] = p
+    return resolved

@@ -1,0 +1,189 @@
+"""SemanticKITTI / KITTI odometry layout::
+
+    <root>/sequences/<seq>/velodyne/NNNNNN.bin   float32 x, y, z, remission (N x 4), sensor frame
+    <root>/sequences/<seq>/labels/NNNNNN.label   uint32 per point: semantic (low 16 bits), instance (high 16)
+    <root>/sequences/<seq>/calib.txt             P0..P3 and Tr (velodyne → camera 0), 3x4 row-major
+    <root>/sequences/<seq>/poses.txt             one 3x4 row-major camera pose per scan (camera i → camera 0)
+    <root>/sequences/<seq>/times.txt             seconds per scan (optional)
+
+Velodyne-frame pose: ``inv(Tr) · P · Tr`` (scan sensor frame → first scan's sensor frame).
+Cheap checks (file sizes, pose rows, calib) happen when a sequence is opened, so a bad dataset stops
+before any work; the check for non-finite values happens when a scan is read.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from .base import Dataset, Sequence, check_points, check_rigid
+
+POINT_BYTES = 16  # 4 × float32
+
+
+def read_calib_tr(path: Path) -> np.ndarray:
+    """(4, 4) float64 velodyne → camera-0 transform from a KITTI ``calib.txt``."""
+    if not path.is_file():
+        raise InputError(path, "missing calib.txt (needs the Tr velodyne → camera entry)")
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        key, _, rest = line.partition(":")
+        if key.strip() == "Tr":
+            try:
+                vals = [float(v) for v in rest.split()]
+            except ValueError:
+                raise InputError(path, f"line {n}: Tr is not numeric") from None
+            if len(vals) != 12 or not np.isfinite(vals).all():
+                raise InputError(path, f"line {n}: Tr needs 12 finite numbers, got {len(vals)}")
+            T = np.eye(4)
+            T[:3, :4] = np.asarray(vals).reshape(3, 4)
+            return T
+    raise InputError(path, "no Tr entry (velodyne → camera 3x4 transform)")
+
+
+def read_poses(path: Path) -> np.ndarray:
+    """(S, 4, 4) float64 poses from a KITTI ``poses.txt`` (one 3x4 row-major matrix per line)."""
+    if not path.is_file():
+        raise InputError(path, "missing poses.txt (one 3x4 pose per scan)")
+    rows = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            vals = [float(v) for v in line.split()]
+        except ValueError:
+            raise InputError(path, f"line {n}: not numeric") from None
+        if len(vals) != 12 or not np.isfinite(vals).all():
+            raise InputError(path, f"line {n}: expected 12 finite numbers, got {len(vals)}")
+        rows.append(vals)
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    if rows:
+        poses[:, :3, :4] = np.asarray(rows).reshape(-1, 3, 4)
+    for i, T in enumerate(poses):
+        check_rigid(T, path, i)
+    return poses
+
+
+def read_times(path: Path, n: int) -> np.ndarray:
+    """(S,) float64 seconds; 0.1 s steps (10 Hz) when ``times.txt`` is absent."""
+    if not path.is_file():
+        return np.arange(n, dtype=np.float64) * 0.1
+    try:
+        t = np.array([float(v) for v in path.read_text().split()], dtype=np.float64)
+    except ValueError:
+        raise InputError(path, "not numeric") from None
+    if len(t) != n:
+        raise InputError(path, f"{len(t)} time rows for {n} scans")
+    return t
+
+
+class SemanticKittiSequence(Sequence):
+    def __init__(self, root: Path, seq_id: str, on_bad_scan: str = "fail"):
+        super().__init__()
+        self.id = seq_id
+        self.on_bad_scan = on_bad_scan
+        self.dir = root / "sequences" / seq_id
+        velo = self.dir / "velodyne"
+        if not velo.is_dir():
+            raise InputError(velo, "missing velodyne/ folder")
+        bins = sorted(velo.glob("*.bin"))
+        if not bins:
+            raise InputError(velo, "no .bin scans")
+        self._bins = {p.stem: p for p in bins}
+        all_ids = [p.stem for p in bins]
+        self._frame = {s: i for i, s in enumerate(all_ids)}
+
+        tr = read_calib_tr(self.dir / "calib.txt")
+        cam_poses = read_poses(self.dir / "poses.txt")
+        if len(cam_poses) != len(bins):
+            raise InputError(self.dir / "poses.txt", f"{len(cam_poses)} pose rows for {len(bins)} scans in velodyne/")
+        tr_inv = np.linalg.inv(tr)
+        self._poses = tr_inv @ cam_poses @ tr
+        self._times = read_times(self.dir / "times.txt", len(bins))
+
+        self.labels_dir = self.dir / "labels"
+        self.has_labels = self.labels_dir.is_dir()
+        self._n_points: dict[str, int] = {}
+        self.scan_ids = []
+        for s in all_ids:
+            try:
+                self._check_sizes(s)
+            except InputError as err:
+                self.skip_or_raise(err)
+                continue
+            self.scan_ids.append(s)
+
+    def _check_sizes(self, scan: str) -> None:
+        path = self._bins[scan]
+        size = path.stat().st_size
+        if size == 0:
+            raise InputError(path, "empty scan (0 bytes)")
+        if size % POINT_BYTES:
+            raise InputError(path, f"size {size} bytes is not a multiple of {POINT_BYTES} (float32 x, y, z, remission)")
+        n = size // POINT_BYTES
+        self._n_points[scan] = n
+        if self.has_labels:
+            lp = self.label_file(scan)
+            if not lp.is_file():
+                raise InputError(lp, "label file missing for this scan")
+            lsize = lp.stat().st_size
+            if lsize % 4 or lsize // 4 != n:
+                raise InputError(lp, f"label count {lsize / 4:g} ≠ point count {n} of {path.name}")
+
+    def label_file(self, scan: str) -> Path:
+        return self.labels_dir / f"{scan}.label"
+
+    def scan_file(self, scan: str) -> Path:
+        return self._bins[scan]
+
+    def n_points(self, scan: str) -> int:
+        return self._n_points[scan]
+
+    def points(self, scan: str) -> np.ndarray:
+        path = self._bins[scan]
+        pts = np.fromfile(path, dtype=np.float32)
+        if pts.size % 4:
+            raise InputError(path, f"size {pts.nbytes} bytes is not a multiple of {POINT_BYTES}")
+        return check_points(pts.reshape(-1, 4), path)
+
+    def labels(self, scan: str) -> np.ndarray | None:
+        if not self.has_labels:
+            return None
+        lp = self.label_file(scan)
+        lab = np.fromfile(lp, dtype=np.uint32)
+        if len(lab) != self._n_points[scan]:
+            raise InputError(lp, f"label count {len(lab)} ≠ point count {self._n_points[scan]}")
+        return lab
+
+    def pose(self, scan: str) -> np.ndarray:
+        return self._poses[self._frame[scan]]
+
+    def time(self, scan: str) -> float:
+        return float(self._times[self._frame[scan]])
+
+
+class SemanticKitti(Dataset):
+    name = "semantickitti"
+
+    def __init__(self, root: str | Path, sequences: list[str] | None = None, on_bad_scan: str = "fail"):
+        self.root = Path(root)
+        self.on_bad_scan = on_bad_scan
+        seq_root = self.root / "sequences"
+        if not self.root.is_dir():
+            raise InputError(self.root, "dataset root not found")
+        if not seq_root.is_dir():
+            raise InputError(seq_root, "missing sequences/ folder (expected the SemanticKITTI layout)")
+        available = sorted(d.name for d in seq_root.iterdir() if (d / "velodyne").is_dir())
+        if sequences is None:
+            if not available:
+                raise InputError(seq_root, "no sequences with a velodyne/ folder")
+            self.sequence_ids = available
+        else:
+            for s in sequences:
+                if s not in available:
+                    raise InputError(seq_root / s, f"sequence not found (available: {', '.join(available) or 'none'})")
+            self.sequence_ids = list(sequences)
+
+    def sequence(self, seq_id: str) -> SemanticKittiSequence:
+        return SemanticKittiSequence(self.root, seq_id, self.on_bad_scan)

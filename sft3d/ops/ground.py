@@ -1,0 +1,73 @@
+"""Ground segmentation with Patchwork++ and its quality against labelled ground classes."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import sys
+from typing import Iterator
+
+import numpy as np
+
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Silence file descriptor 1: the C++ code prints "INITIALIZATION COMPLETE" to the process stdout."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+def make_patchwork(params) -> object:
+    """A ``pypatchworkpp.patchworkpp`` with every parameter set from ``params`` (a GroundParams)."""
+    import pypatchworkpp
+
+    p = pypatchworkpp.Parameters()
+    skip = {"stateful", "ground_classes"}
+    for f in dataclasses.fields(params):
+        if f.name in skip:
+            continue
+        value = getattr(params, f.name)
+        setattr(p, f.name, list(value) if isinstance(value, tuple) else value)
+    p.verbose = False
+    with _quiet_stdout():
+        return pypatchworkpp.patchworkpp(p)
+
+
+def ground_mask(pp, points: np.ndarray) -> np.ndarray:
+    """(N,) bool ground mask for (N, 4) float32 points in the sensor frame (x forward, y left, z up)."""
+    pp.estimateGround(points)
+    mask = np.zeros(len(points), dtype=bool)
+    mask[pp.getGroundIndices()] = True
+    return mask
+
+
+# SemanticKITTI "unlabeled" and "outlier": no ground truth, so left out of the ground scores.
+UNSCORED_CLASSES = (0, 1)
+
+
+def ground_confusion(mask: np.ndarray, labels: np.ndarray, ground_classes: tuple[int, ...]) -> tuple[int, int, int]:
+    """(tp, fp, fn) of a ground mask against raw uint32 labels (semantic = low 16 bits)."""
+    sem = labels & 0xFFFF
+    scored = ~np.isin(sem, UNSCORED_CLASSES)
+    truth = np.isin(sem, ground_classes)
+    tp = int(np.count_nonzero(mask & truth & scored))
+    fp = int(np.count_nonzero(mask & ~truth & scored))
+    fn = int(np.count_nonzero(~mask & truth & scored))
+    return tp, fp, fn
+
+
+def prf(tp: int, fp: int, fn: int) -> dict[str, float]:
+    """Precision, recall and F1 from confusion counts (0 where undefined)."""
+    p = tp / (tp + fp) if tp + fp else 0.0
+    r = tp / (tp + fn) if tp + fn else 0.0
+    f1 = 2 * p * r / (p + r) if p + r else 0.0
+    return {"precision": round(p, 6), "recall": round(r, 6), "f1": round(f1, 6)}

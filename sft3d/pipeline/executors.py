@@ -1,0 +1,136 @@
+"""Where units run: in this process, in local worker processes, or on a Dask or Ray cluster.
+
+All but ``serial`` go through joblib backends, so the engine sees one interface: an unordered map.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Iterator
+
+from ..errors import ConfigError
+
+KINDS = ("serial", "local", "dask", "ray")
+
+# Numba (fast_hdbscan) and BLAS threads oversubscribe the cores when every worker starts its own
+# pool; one thread per worker process is what the benchmarks measured fastest.
+_WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+@dataclass(frozen=True)
+class ExecutorSpec:
+    kind: str = "serial"
+    jobs: int = 1
+    address: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ConfigError(f"unknown executor {self.kind!r} (choose from {', '.join(KINDS)})")
+        if self.jobs < 1:
+            raise ConfigError(f"-j/--jobs must be at least 1, got {self.jobs}")
+        if self.address and self.kind not in ("dask", "ray"):
+            raise ConfigError(f"--address only applies to the dask and ray executors, not {self.kind!r}")
+
+    @classmethod
+    def from_options(cls, kind: str | None, jobs: int, address: str | None) -> "ExecutorSpec":
+        if kind is None:
+            kind = "local" if jobs > 1 else "serial"
+        return cls(kind=kind, jobs=jobs, address=address)
+
+    def describe(self) -> str:
+        if self.kind == "serial":
+            return "serial"
+        if self.kind == "local":
+            return f"local ({self.jobs} processes)"
+        return f"{self.kind} ({self.address or f'local cluster, {self.jobs} workers'})"
+
+
+def _with_worker_env(fn: Callable[[Any], Any], task: Any) -> Any:
+    for k, v in _WORKER_ENV.items():
+        os.environ.setdefault(k, v)
+    return fn(task)
+
+
+@contextlib.contextmanager
+def _dask_backend(spec: ExecutorSpec) -> Iterator[None]:
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError as e:  # pragma: no cover - depends on the optional extra
+        raise ConfigError("the dask executor needs the 'cluster' extra: pip install 'sft3d[cluster]'") from e
+    import joblib
+
+    cluster = None
+    if spec.address:
+        client = Client(spec.address)
+    else:
+        cluster = LocalCluster(
+            n_workers=spec.jobs, threads_per_worker=1, processes=True, dashboard_address=None,
+            env=dict(_WORKER_ENV),
+        )
+        client = Client(cluster)
+    try:
+        with joblib.parallel_config(backend="dask"):
+            yield
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+@contextlib.contextmanager
+def _ray_backend(spec: ExecutorSpec) -> Iterator[None]:
+    try:
+        import ray
+        from ray.util.joblib import register_ray
+    except ImportError as e:  # pragma: no cover - depends on the optional extra
+        raise ConfigError("the ray executor needs the 'cluster' extra: pip install 'sft3d[cluster]'") from e
+    import joblib
+
+    started = False
+    if not ray.is_initialized():
+        if spec.address:
+            ray.init(address=spec.address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=spec.jobs, include_dashboard=False, log_to_driver=False,
+                     runtime_env={"env_vars": dict(_WORKER_ENV)})
+        started = True
+    register_ray()
+    try:
+        with joblib.parallel_config(backend="ray"):
+            yield
+    finally:
+        if started:
+            ray.shutdown()
+
+
+@contextlib.contextmanager
+def executor(spec: ExecutorSpec) -> Iterator[Callable[[Callable[[Any], Any], Iterable[Any]], Iterator[Any]]]:
+    """Context manager yielding ``map_unordered(fn, tasks)`` that yields results as they finish.
+
+    ``fn`` and the tasks must be picklable for every kind but ``serial``. An exception raised by a
+    task is re-raised in the caller with its original type.
+    """
+    if spec.kind == "serial":
+        yield lambda fn, tasks: (fn(t) for t in tasks)
+        return
+
+    import joblib
+
+    if spec.kind == "local":
+        backend_cm = joblib.parallel_config(backend="loky", inner_max_num_threads=1)
+        n_jobs = spec.jobs
+    elif spec.kind == "dask":
+        backend_cm = _dask_backend(spec)
+        n_jobs = -1
+    else:
+        backend_cm = _ray_backend(spec)
+        n_jobs = -1 if spec.address else spec.jobs
+
+    with backend_cm:
+        def map_unordered(fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[Any]:
+            par = joblib.Parallel(n_jobs=n_jobs, return_as="generator_unordered")
+            return iter(par(joblib.delayed(_with_worker_env)(fn, t) for t in tasks))
+
+        yield map_unordered

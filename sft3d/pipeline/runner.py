@@ -1,0 +1,397 @@
+"""The engine: fingerprints, running units (resumable, lock-protected, on any executor), commit, status, gc."""
+
+from __future__ import annotations
+
+import os
+import resource
+import shutil
+import socket
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..errors import PipelineError
+from .executors import ExecutorSpec, executor
+from .fingerprint import fingerprint, to_jsonable
+from .progress import NullProgress, Progress
+from .stage import DatasetRef, Stage, StageContext
+from .store import LOCKS, TMP, Artifact, Store, check_unit_name, dir_size
+
+LOCK_POLL_S = 0.5
+
+
+@dataclass(frozen=True)
+class Shard:
+    """Slice ``index`` of ``count`` (0-based): units ``index, index+count, ...`` of the sorted unit list."""
+
+    index: int
+    count: int
+
+    @classmethod
+    def parse(cls, text: str) -> "Shard":
+        try:
+            i, n = (int(x) for x in text.split("/"))
+        except ValueError:
+            raise PipelineError(f"--shard {text!r}: expected i/n, e.g. 0/8") from None
+        if n < 1 or not 0 <= i < n:
+            raise PipelineError(f"--shard {text!r}: need 0 <= i < n")
+        return cls(i, n)
+
+    def select(self, units: list[str]) -> list[str]:
+        return sorted(units)[self.index :: self.count]
+
+
+@dataclass
+class UnitTask:
+    stage: Stage
+    ctx: StageContext
+    unit: str
+
+
+def execute_unit(task: UnitTask) -> dict:
+    """Run one unit into a temporary directory and rename it into place (runs in a worker)."""
+    art = task.ctx.artifact
+    if art.is_unit_done(task.unit):
+        return {"unit": task.unit, "record": art.unit_record(task.unit), "computed": False}
+    tmp = art.new_tmp_dir(task.unit)
+    t0, c0 = time.perf_counter(), time.process_time()
+    try:
+        stats = task.stage.run_unit(task.ctx, task.unit, tmp)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    stats = dict(stats or {})
+    stage_timing = stats.pop("timing", {})  # timings a stage measured inside its unit
+    record = {
+        "unit": task.unit,
+        "stats": to_jsonable(stats),
+        "timing": {
+            "wall_s": round(time.perf_counter() - t0, 4),
+            "cpu_s": round(time.process_time() - c0, 4),
+            # ru_maxrss is the worker's peak so far (KiB on Linux), not this unit's alone.
+            "worker_peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+            **to_jsonable(stage_timing),
+        },
+    }
+    computed = art.commit_unit(tmp, task.unit, record)
+    return {"unit": task.unit, "record": art.unit_record(task.unit), "computed": computed}
+
+
+@dataclass
+class StageStatus:
+    stage: str
+    state: str  # FRESH | PARTIAL | STALE | MISSING
+    fingerprint: str
+    done: int | None = None
+    total: int | None = None
+    causes: list[str] = field(default_factory=list)
+    path: str = ""
+
+    def label(self) -> str:
+        if self.state == "PARTIAL":
+            return f"PARTIAL {self.done}/{self.total if self.total is not None else '?'}"
+        return self.state
+
+
+def diff_causes(old: dict, new: dict) -> list[str]:
+    """Why ``old`` fingerprint inputs differ from ``new``, one readable line per difference."""
+    causes = []
+    if old.get("code_version") != new.get("code_version"):
+        causes.append(f"code version {old.get('code_version')} → {new.get('code_version')}")
+    op, np_ = old.get("params", {}), new.get("params", {})
+    for k in sorted(set(op) | set(np_)):
+        if op.get(k, "<unset>") != np_.get(k, "<unset>"):
+            causes.append(f"{new.get('stage')}.{k}: {op.get(k, '<unset>')} → {np_.get(k, '<unset>')}")
+    ou, nu = old.get("upstream", {}), new.get("upstream", {})
+    for k in sorted(set(ou) | set(nu)):
+        if ou.get(k) != nu.get(k):
+            causes.append(f"upstream {k} changed")
+    od, nd = old.get("dataset", {}), new.get("dataset", {})
+    for k in sorted(set(od) | set(nd)):
+        if od.get(k) != nd.get(k):
+            causes.append(f"dataset {k}: {od.get(k)} → {nd.get(k)}")
+    return causes or ["fingerprint differs"]
+
+
+class Pipeline:
+    """A set of stages over one dataset, with resolved parameters, on one store."""
+
+    def __init__(
+        self,
+        store: Store,
+        stages: dict[str, Stage],
+        params: dict[str, Any],
+        dataset: DatasetRef,
+        versions: dict[str, str] | None = None,
+    ):
+        self.store = store
+        self.stages = stages
+        self.params = params
+        self.dataset = dataset
+        self.versions = versions or {}
+        self._fp: dict[str, str] = {}
+        for name, st in stages.items():
+            for up in st.upstream:
+                if up not in stages:
+                    raise PipelineError(f"stage {name!r} needs unknown upstream {up!r}")
+
+    # --- graph and fingerprints ----------------------------------------------------------------
+    def closure(self, target: str) -> list[str]:
+        """``target`` and everything upstream of it, upstream first."""
+        if target not in self.stages:
+            raise PipelineError(f"unknown stage {target!r} (stages: {', '.join(self.order())})")
+        seen: list[str] = []
+
+        def visit(name: str, path: tuple[str, ...]) -> None:
+            if name in path:
+                raise PipelineError(f"stage cycle: {' → '.join(path + (name,))}")
+            for up in self.stages[name].upstream:
+                visit(up, path + (name,))
+            if name not in seen:
+                seen.append(name)
+
+        visit(target, ())
+        return seen
+
+    def order(self) -> list[str]:
+        """Every stage, each after its upstreams."""
+        out: list[str] = []
+        for name in self.stages:
+            out.extend(n for n in self.closure(name) if n not in out)
+        return out
+
+    def fingerprint_inputs(self, name: str) -> dict:
+        st = self.stages[name]
+        return {
+            "stage": name,
+            "code_version": st.code_version,
+            "params": to_jsonable(self.params[name]),
+            "upstream": {up: self.fingerprint(up) for up in st.upstream},
+            "dataset": to_jsonable(self.dataset.identity),
+        }
+
+    def fingerprint(self, name: str) -> str:
+        if name not in self._fp:
+            self._fp[name] = fingerprint(self.fingerprint_inputs(name))
+        return self._fp[name]
+
+    def artifact(self, name: str) -> Artifact:
+        return self.store.artifact(name, self.fingerprint(name))
+
+    def context(self, name: str) -> StageContext:
+        st = self.stages[name]
+        return StageContext(
+            stage=name,
+            params=self.params[name],
+            artifact=self.artifact(name),
+            upstream={up: self.artifact(up) for up in st.upstream},
+            dataset_ref=self.dataset,
+        )
+
+    def units(self, name: str, ctx: StageContext | None = None) -> list[str]:
+        units = self.stages[name].units(ctx or self.context(name))
+        for u in units:
+            check_unit_name(u)
+        if len(set(units)) != len(units):
+            raise PipelineError(f"stage {name!r} declares duplicate units")
+        return units
+
+    # --- running -----------------------------------------------------------------------------
+    def run(
+        self,
+        target: str,
+        spec: ExecutorSpec = ExecutorSpec(),
+        shard: Shard | None = None,
+        progress: Progress | None = None,
+    ) -> dict[str, str]:
+        """Run ``target`` and its missing upstreams. Returns ``{stage: outcome}``."""
+        progress = progress or NullProgress()
+        outcomes: dict[str, str] = {}
+        for name in self.closure(target):
+            art = self.artifact(name)
+            if art.is_complete():
+                outcomes[name] = "fresh"
+                continue
+            if shard is not None and name != target:
+                state = self.status_of(name).label()
+                raise PipelineError(
+                    f"upstream {name!r} of {target!r} is {state}: complete it first "
+                    f"(sft3d run {name}, or its shards and then sft3d commit {name})"
+                )
+            outcomes[name] = self._run_stage(name, spec, shard, progress)
+        return outcomes
+
+    def _run_stage(self, name: str, spec: ExecutorSpec, shard: Shard | None, progress: Progress) -> str:
+        stage = self.stages[name]
+        ctx = self.context(name)
+        art = ctx.artifact
+        units = self.units(name, ctx)
+        art.begin(self.fingerprint_inputs(name))
+        selected = shard.select(units) if shard else units
+        todo = [u for u in selected if not art.is_unit_done(u)]
+        progress.stage_start(name, len(selected), len(selected) - len(todo), spec.describe())
+        if todo:
+            with executor(spec) as map_unordered:
+                self._run_units(stage, ctx, todo, map_unordered, progress)
+        if all(art.is_unit_done(u) for u in units):
+            self.commit(name)
+            progress.stage_end(name, f"complete → {art.path}")
+            return "ran"
+        done = len(art.done_units(units))
+        progress.stage_end(name, f"shard {shard.index}/{shard.count} finished; {done}/{len(units)} units done — "
+                                 f"when every shard has finished: sft3d commit {name}")
+        return "partial"
+
+    def _run_units(self, stage: Stage, ctx: StageContext, todo: list[str], map_unordered, progress: Progress) -> None:
+        art = ctx.artifact
+        remaining = list(todo)
+        while remaining:
+            held: dict[str, Any] = {}
+            busy: list[str] = []
+
+            def tasks():
+                # Locks are taken lazily, as each unit is dispatched, so that concurrent runs share
+                # the work instead of one of them locking everything up front.
+                for u in remaining:
+                    if art.is_unit_done(u):
+                        continue
+                    lk = art.lock(u)
+                    if not lk.try_acquire():
+                        busy.append(u)
+                        continue
+                    if art.is_unit_done(u):  # finished by another run between the check and the lock
+                        lk.release()
+                        continue
+                    held[u] = lk
+                    yield UnitTask(stage, ctx, u)
+
+            try:
+                for res in map_unordered(execute_unit, tasks()):
+                    lk = held.pop(res["unit"], None)
+                    if lk is not None:
+                        lk.release()
+                    progress.unit_done(ctx.stage, res["unit"], res["record"], res["computed"])
+            finally:
+                for lk in held.values():
+                    lk.release()
+            # Units another run is computing: wait for it to finish them, or take over if it died.
+            remaining = [u for u in busy if not art.is_unit_done(u)]
+            for u in busy:
+                if u not in remaining:
+                    progress.unit_done(ctx.stage, u, art.unit_record(u), False)
+            if remaining:
+                holder = art.lock(remaining[0]).holder()
+                progress.message(f"{ctx.stage}: waiting for {len(remaining)} unit(s) being computed by another run ({holder})")
+                while remaining and all(not self._lock_free(art, u) for u in remaining):
+                    time.sleep(LOCK_POLL_S)
+                    done_now = [u for u in remaining if art.is_unit_done(u)]
+                    for u in done_now:
+                        progress.unit_done(ctx.stage, u, art.unit_record(u), False)
+                    remaining = [u for u in remaining if u not in done_now]
+
+    @staticmethod
+    def _lock_free(art: Artifact, unit: str) -> bool:
+        lk = art.lock(unit)
+        if lk.try_acquire():
+            lk.release()
+            return True
+        return False
+
+    def commit(self, name: str) -> dict:
+        """Write the manifest once every unit exists: from then on the stage is complete."""
+        stage = self.stages[name]
+        ctx = self.context(name)
+        art = ctx.artifact
+        units = self.units(name, ctx)
+        if not art.exists():
+            raise PipelineError(f"cannot commit {name}: nothing has run for its current fingerprint ({art.short})")
+        missing = [u for u in units if not art.is_unit_done(u)]
+        if missing:
+            shown = ", ".join(missing[:8]) + (" …" if len(missing) > 8 else "")
+            raise PipelineError(f"cannot commit {name}: {len(units) - len(missing)}/{len(units)} units done; missing: {shown}")
+        records = {u: art.unit_record(u) for u in units}
+        unit_stats = {u: r.get("stats", {}) for u, r in records.items()}
+        skipped = [s for u in units for s in unit_stats[u].get("skipped", [])]
+        inputs = self.fingerprint_inputs(name)
+        manifest = {
+            "stage": name,
+            "fingerprint": art.fp,
+            "code_version": stage.code_version,
+            "params": inputs["params"],
+            "upstream": inputs["upstream"],
+            "dataset": inputs["dataset"],
+            "options": to_jsonable(self.dataset.options),
+            "versions": self.versions,
+            "n_units": len(units),
+            "units": records,
+            "skipped": skipped,
+            "summary": to_jsonable(stage.summarize(ctx, unit_stats)),
+            "committed": time.time(),
+            "total_unit_wall_s": round(sum(r.get("timing", {}).get("wall_s", 0.0) for r in records.values()), 3),
+        }
+        art.write_manifest(manifest)
+        return manifest
+
+    # --- status and gc -----------------------------------------------------------------------
+    def status_of(self, name: str) -> StageStatus:
+        art = self.artifact(name)
+        st = StageStatus(stage=name, state="MISSING", fingerprint=art.short, path=str(art.path))
+        if art.is_complete():
+            st.state = "FRESH"
+            st.total = st.done = (art.manifest() or {}).get("n_units")
+            return st
+        if art.exists():
+            st.state = "PARTIAL"
+            try:
+                units = self.units(name)
+                st.total, st.done = len(units), len(art.done_units(units))
+            except Exception:  # units may need upstream outputs that are not there yet
+                st.total, st.done = None, 0
+            return st
+        current = self.fingerprint_inputs(name)
+        same_data = [
+            a for a in self.store.artifacts(name)
+            if (doc := a.fingerprint_doc()) is not None
+            and all(doc["inputs"].get("dataset", {}).get(k) == current["dataset"].get(k) for k in ("adapter", "root"))
+        ]
+        if same_data:
+            baseline = next((a for a in same_data if a.is_complete()), same_data[0])
+            st.state = "STALE"
+            st.causes = diff_causes(baseline.fingerprint_doc()["inputs"], current)
+            st.path = str(baseline.path)
+        return st
+
+    def status(self) -> list[StageStatus]:
+        return [self.status_of(n) for n in self.order()]
+
+    def gc(self, dry_run: bool = True) -> list[tuple[Path, int, str]]:
+        """Remove what the current configuration does not reach: other fingerprints, abandoned temp dirs."""
+        keep = {self.artifact(n).path for n in self.stages}
+        found: list[tuple[Path, int, str]] = []
+        for stage_name in self.store.stage_dirs():
+            for d in sorted((self.store.root / stage_name).iterdir()):
+                if not d.is_dir():
+                    continue
+                if d not in keep:
+                    state = "complete" if (d / "manifest.json").exists() else "partial"
+                    why = f"{state}, not the current configuration" if stage_name in self.stages else f"{state}, unknown stage"
+                    found.append((d, dir_size(d), why))
+                    continue
+                art = Artifact(self.store.root, stage_name, self.fingerprint(stage_name))
+                tmp_root = d / TMP
+                if tmp_root.is_dir():
+                    for t in sorted(tmp_root.iterdir()):
+                        unit = t.name.rsplit("-", 2)[0].replace("__", "/")
+                        if self._lock_free(art, unit):  # nobody is writing it
+                            found.append((t, dir_size(t), "abandoned temporary unit"))
+        if not dry_run:
+            for path, _, _ in found:
+                shutil.rmtree(path, ignore_errors=True)
+            for stage_name in self.store.stage_dirs():
+                sd = self.store.root / stage_name
+                if sd.is_dir() and not any(sd.iterdir()):
+                    sd.rmdir()
+        return found

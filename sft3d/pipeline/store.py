@@ -1,0 +1,197 @@
+"""The artifact store: ``<store>/<stage>/<fp[:12]>/`` directories with atomic units and a manifest.
+
+Layout of one artifact::
+
+    <store>/<stage>/<fp[:12]>/
+        fingerprint.json      what the fingerprint was computed from (written first)
+        <unit>/               one directory per finished unit, renamed into place whole
+            unit.json         the unit's stats and timings
+            ...               the stage's files (Zarr groups, Parquet tables)
+        .tmp/                 units being written (never read)
+        .locks/               per-unit lock files
+        manifest.json         written last: the stage is complete exactly when it exists
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..errors import PipelineError
+from .fingerprint import canonical_json
+from .locks import UnitLock
+
+MANIFEST = "manifest.json"
+FINGERPRINT = "fingerprint.json"
+UNIT_RECORD = "unit.json"
+TMP = ".tmp"
+LOCKS = ".locks"
+FP_DIGITS = 12
+
+_UNIT_PART = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")
+
+
+def check_unit_name(unit: str) -> None:
+    """Unit names are relative paths of plain components, e.g. ``00`` or ``00/w0003``."""
+    parts = unit.split("/")
+    if not parts or not all(_UNIT_PART.match(p) for p in parts) or parts[0] in (TMP, LOCKS):
+        raise ValueError(f"invalid unit name {unit!r}")
+
+
+def write_json_atomic(path: Path, doc: Any) -> None:
+    """Write JSON to a temporary sibling, fsync, then rename over ``path``."""
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(doc, f, indent=2, sort_keys=True)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_json(path: Path) -> Any:
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
+
+
+def dir_size(path: Path) -> int:
+    total = 0
+    for root, _dirs, files in os.walk(path):
+        for name in files:
+            try:
+                total += os.lstat(os.path.join(root, name)).st_size
+            except OSError:
+                pass
+    return total
+
+
+@dataclass(frozen=True)
+class Artifact:
+    """One stage output version on disk. Cheap to construct and to pickle (it is just paths)."""
+
+    store_root: Path
+    stage: str
+    fp: str
+
+    @property
+    def path(self) -> Path:
+        return self.store_root / self.stage / self.fp[:FP_DIGITS]
+
+    @property
+    def short(self) -> str:
+        return self.fp[:FP_DIGITS]
+
+    # --- state -------------------------------------------------------------------------------
+    def exists(self) -> bool:
+        return (self.path / FINGERPRINT).exists()
+
+    def is_complete(self) -> bool:
+        return (self.path / MANIFEST).exists()
+
+    def manifest(self) -> dict | None:
+        p = self.path / MANIFEST
+        return read_json(p) if p.exists() else None
+
+    def fingerprint_doc(self) -> dict | None:
+        p = self.path / FINGERPRINT
+        return read_json(p) if p.exists() else None
+
+    def unit_dir(self, unit: str) -> Path:
+        return self.path / unit
+
+    def is_unit_done(self, unit: str) -> bool:
+        return (self.unit_dir(unit) / UNIT_RECORD).exists()
+
+    def unit_record(self, unit: str) -> dict:
+        return read_json(self.unit_dir(unit) / UNIT_RECORD)
+
+    def done_units(self, units: list[str]) -> list[str]:
+        return [u for u in units if self.is_unit_done(u)]
+
+    def lock(self, unit: str) -> UnitLock:
+        return UnitLock(self.path / LOCKS / (unit.replace("/", "__") + ".lock"))
+
+    # --- writing -------------------------------------------------------------------------------
+    def begin(self, doc: dict) -> None:
+        """Create the artifact directory and record the fingerprint inputs (idempotent)."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        existing = self.fingerprint_doc()
+        if existing is None:
+            write_json_atomic(self.path / FINGERPRINT, {"fingerprint": self.fp, "created": time.time(), "inputs": doc})
+        elif existing.get("fingerprint") != self.fp:
+            raise PipelineError(
+                f"{self.path}: holds fingerprint {existing.get('fingerprint')}, expected {self.fp} "
+                "(a 12-digit prefix collision; remove the directory)"
+            )
+
+    def new_tmp_dir(self, unit: str) -> Path:
+        tmp = self.path / TMP / f"{unit.replace('/', '__')}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        tmp.mkdir(parents=True)
+        return tmp
+
+    def commit_unit(self, tmp: Path, unit: str, record: dict) -> bool:
+        """Write the unit record into ``tmp`` and rename it into place.
+
+        Returns False (and discards ``tmp``) when another run finished the same unit first; outputs
+        are deterministic, so either copy is the same.
+        """
+        write_json_atomic(tmp / UNIT_RECORD, record)
+        final = self.unit_dir(unit)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        if final.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+            return False
+        try:
+            # rename() onto an existing *empty* directory replaces it silently, onto a non-empty one
+            # it fails: either way a complete unit is never overwritten by a partial one.
+            os.rename(tmp, final)
+        except OSError:
+            shutil.rmtree(tmp, ignore_errors=True)
+            return False
+        return True
+
+    def write_manifest(self, doc: dict) -> None:
+        write_json_atomic(self.path / MANIFEST, doc)
+
+
+class Store:
+    """A directory of artifacts, one subdirectory per stage."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root).absolute()
+
+    def artifact(self, stage: str, fp: str) -> Artifact:
+        return Artifact(self.root, stage, fp)
+
+    def artifacts(self, stage: str) -> list[Artifact]:
+        """Every artifact of ``stage`` that has a fingerprint record, most recently created first."""
+        stage_dir = self.root / stage
+        if not stage_dir.is_dir():
+            return []
+        found = []
+        for d in stage_dir.iterdir():
+            p = d / FINGERPRINT
+            if d.is_dir() and p.exists():
+                try:
+                    doc = read_json(p)
+                except (OSError, ValueError):
+                    continue
+                found.append((doc.get("created", 0.0), Artifact(self.root, stage, doc["fingerprint"])))
+        found.sort(key=lambda t: -t[0])
+        return [a for _, a in found]
+
+    def stage_dirs(self) -> list[str]:
+        if not self.root.is_dir():
+            return []
+        return sorted(d.name for d in self.root.iterdir() if d.is_dir() and not d.name.startswith("."))
+
+
+def same_doc(a: Any, b: Any) -> bool:
+    return canonical_json(a) == canonical_json(b)

@@ -1,0 +1,78 @@
+"""Assemble a Pipeline from user-facing options (CLI, scripts, benchmarks all come through here)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+
+from .config import FileConfig, load_config_file, parse_set, resolve_params
+from .data import dataset_ref
+from .errors import ConfigError
+from .pipeline import Pipeline, Store
+from .stages import all_stages
+
+DEFAULT_STORE = "artifacts"
+DEFAULT_DATASET = "semantickitti"
+# Libraries whose versions go into every manifest.
+KEY_LIBRARIES = ("sft3d", "numpy", "scipy", "zarr", "pyarrow", "pypatchworkpp", "hdbscan", "fast-hdbscan", "joblib")
+
+
+@dataclass
+class Options:
+    """The global options every command takes; None means "not given" (config file, then default)."""
+
+    store: str | None = None
+    dataset: str | None = None
+    root: str | None = None
+    sequences: str | None = None  # "00,01"
+    config: str | None = None
+    sets: tuple[str, ...] = field(default_factory=tuple)
+    on_bad_scan: str = "fail"
+
+    def merged(self, other: "Options") -> "Options":
+        """These options, with gaps filled from ``other`` (group-level options under command-level ones)."""
+        return Options(
+            store=self.store or other.store,
+            dataset=self.dataset or other.dataset,
+            root=self.root or other.root,
+            sequences=self.sequences or other.sequences,
+            config=self.config or other.config,
+            sets=tuple(other.sets) + tuple(self.sets),
+            on_bad_scan=self.on_bad_scan if self.on_bad_scan != "fail" else other.on_bad_scan,
+        )
+
+
+def library_versions() -> dict[str, str]:
+    out = {}
+    for name in KEY_LIBRARIES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    import platform
+    out["python"] = platform.python_version()
+    return out
+
+
+def store_path(opts: Options, cfg: FileConfig | None = None) -> Path:
+    cfg = cfg or load_config_file(opts.config)
+    return Path(opts.store or cfg.store or DEFAULT_STORE)
+
+
+def open_pipeline(opts: Options) -> Pipeline:
+    """Resolve dataset, parameters and store into a Pipeline; raises Sft3dError on bad options."""
+    cfg = load_config_file(opts.config)
+    dataset = opts.dataset or cfg.dataset.get("name") or DEFAULT_DATASET
+    root = opts.root or cfg.dataset.get("root")
+    if root is None:
+        raise ConfigError("no dataset root: pass --root PATH or set [dataset] root in a --config file")
+    if opts.sequences:
+        sequences = [s.strip() for s in opts.sequences.split(",") if s.strip()]
+    else:
+        seqs = cfg.dataset.get("sequences")
+        sequences = [str(s) for s in seqs] if seqs else None
+    params = resolve_params(dataset, cfg, parse_set(opts.sets))
+    adapter = dataset if dataset != "sim" else "semantickitti"  # simulated data is written as SemanticKITTI
+    ref = dataset_ref(adapter, root, sequences, on_bad_scan=opts.on_bad_scan)
+    return Pipeline(Store(store_path(opts, cfg)), all_stages(), params, ref, versions=library_versions())

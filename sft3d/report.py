@@ -1,0 +1,99 @@
+"""Rich rendering of status and inspect results (the data comes from the library, the looks from here)."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+
+from rich.console import Console
+from rich.table import Table
+
+STATE_STYLE = {"FRESH": "green", "PARTIAL": "yellow", "STALE": "red", "MISSING": "dim"}
+MAX_ROWS = 25
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return json.dumps(v, sort_keys=True)
+    return str(v)
+
+
+def print_status(console: Console, rows) -> None:
+    t = Table(title="pipeline status")
+    for col in ("stage", "state", "fingerprint", "cause / path"):
+        t.add_column(col)
+    for r in rows:
+        style = STATE_STYLE.get(r.state, "")
+        detail = "; ".join(r.causes) if r.causes else r.path
+        t.add_row(r.stage, f"[{style}]{r.label()}[/{style}]", r.fingerprint, detail)
+    console.print(t)
+
+
+def _kv_table(title: str, mapping: dict) -> Table:
+    t = Table(title=title, show_header=False)
+    t.add_column("key", style="bold")
+    t.add_column("value")
+    for k, v in mapping.items():
+        t.add_row(str(k), _fmt(v))
+    return t
+
+
+def _rows_table(title: str, rows: list[dict], columns: list[str]) -> Table:
+    t = Table(title=title + (f" (first {MAX_ROWS} of {len(rows)}; --json for all)" if len(rows) > MAX_ROWS else ""))
+    for c in columns:
+        t.add_column(c)
+    for r in rows[:MAX_ROWS]:
+        t.add_row(*(_fmt(r.get(c, "")) for c in columns))
+    return t
+
+
+def print_inspect(console: Console, info: dict) -> None:
+    manifest = info.get("manifest") or {}
+    inputs = info.get("inputs", {})
+    head = {
+        "stage": info["stage"],
+        "fingerprint": info["fingerprint"],
+        "path": info["path"],
+        "state": "complete" if info["complete"] else f"incomplete ({info['units_done']} units done)",
+        "code version": inputs.get("code_version"),
+        "dataset": inputs.get("dataset"),
+        "upstream": inputs.get("upstream") or "-",
+    }
+    if manifest:
+        head["committed"] = dt.datetime.fromtimestamp(manifest["committed"]).isoformat(timespec="seconds")
+        head["units"] = manifest.get("n_units")
+        head["unit wall time (s)"] = manifest.get("total_unit_wall_s")
+        head["versions"] = ", ".join(f"{k} {v}" for k, v in manifest.get("versions", {}).items())
+    console.print(_kv_table("artifact", head))
+    console.print(_kv_table("parameters", inputs.get("params", {})))
+    if manifest.get("summary"):
+        flat = {}
+        for k, v in manifest["summary"].items():
+            if isinstance(v, dict):
+                flat.update({f"{k}.{kk}": vv for kk, vv in v.items()})
+            else:
+                flat[k] = v
+        console.print(_kv_table("summary", flat))
+    if manifest.get("skipped"):
+        console.print(_rows_table("skipped inputs", manifest["skipped"], ["file", "problem"]))
+    unit_rows = []
+    for u, rec in info["units"].items():
+        stats = {k: v for k, v in rec.get("stats", {}).items() if not isinstance(v, (dict, list))}
+        unit_rows.append({"unit": u, "wall_s": rec.get("timing", {}).get("wall_s"), **stats})
+    if unit_rows:
+        cols = ["unit", "wall_s"] + [c for c in unit_rows[0] if c not in ("unit", "wall_s")]
+        console.print(_rows_table("units", unit_rows, cols))
+    if info["arrays"]:
+        console.print(_rows_table("arrays", info["arrays"], ["unit", "file", "array", "shape", "dtype", "chunks"]))
+    if info["tables"]:
+        rows = [{**t, "schema": ", ".join(f"{k}: {v}" for k, v in t["schema"].items())} for t in info["tables"]]
+        console.print(_rows_table("tables", rows, ["unit", "file", "rows", "schema"]))
+    per_scan = (info.get("extra") or {}).get("per_scan")
+    if per_scan:
+        cols = list(per_scan)
+        rows = [dict(zip(cols, vals)) for vals in zip(*per_scan.values())]
+        console.print(_rows_table("per scan", rows, cols))

@@ -1,0 +1,117 @@
+"""Stage ``ground``: Patchwork++ on every scan in its own sensor frame → a per-point ground mask.
+
+One unit per sequence: Patchwork++ adapts its thresholds from call to call, so a sequence's scans run
+in order inside one unit (``stateful = true``, the reference's behaviour) and a resumed run redoes the
+whole sequence, giving the same masks.
+
+Writes per sequence ``<seq>/ground.zarr`` (``ground``: (N,) bool over the concatenated scans,
+``offsets``: (S+1,) int64; attrs list the scans and skipped files) and ``<seq>/scans.parquet``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..config import GroundParams
+from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
+from ..io.tables import SCANS_SCHEMA, read_table, write_table
+from ..ops.ground import ground_confusion, ground_mask, make_patchwork, prf
+from ..pipeline.stage import Stage, StageContext
+
+GROUP = "ground.zarr"
+SCANS_TABLE = "scans.parquet"
+
+
+class GroundStage(Stage):
+    name = "ground"
+    upstream = ()
+    code_version = 1
+    Params = GroundParams
+    description = "Patchwork++ ground segmentation per scan, in the sensor frame"
+
+    def units(self, ctx: StageContext) -> list[str]:
+        return list(ctx.dataset.sequence_ids)
+
+    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
+        params: GroundParams = ctx.params
+        seq = ctx.dataset.sequence(unit)
+        pp = make_patchwork(params) if params.stateful else None
+        masks: list[np.ndarray] = []
+        rows: dict[str, list] = {f.name: [] for f in SCANS_SCHEMA}
+        scans: list[str] = []
+        tp_all = fp_all = fn_all = 0
+        patchwork_s = 0.0
+        for scan, points, labels in seq.iter_scans(with_labels=True):
+            if not params.stateful:
+                pp = make_patchwork(params)
+            t0 = time.perf_counter()
+            mask = ground_mask(pp, points)
+            patchwork_s += time.perf_counter() - t0
+            masks.append(mask)
+            scans.append(scan)
+            conf = ground_confusion(mask, labels, params.ground_classes) if labels is not None else (None,) * 3
+            if labels is not None:
+                tp_all, fp_all, fn_all = tp_all + conf[0], fp_all + conf[1], fn_all + conf[2]
+            for key, value in zip(("sequence", "scan", "n_points", "n_ground", "tp", "fp", "fn"),
+                                  (unit, scan, len(mask), int(mask.sum()), *conf)):
+                rows[key].append(value)
+        offsets = offsets_from_counts([len(m) for m in masks])
+        whole = np.concatenate(masks) if masks else np.zeros(0, dtype=bool)
+        write_ragged(
+            out_dir / GROUP, {"ground": whole}, offsets,
+            attrs={"stage": self.name, "sequence": unit, "scans": scans, "skipped": seq.skipped,
+                   "fingerprint": ctx.artifact.fp},
+        )
+        write_table(out_dir / SCANS_TABLE, rows, SCANS_SCHEMA)
+        stats = {
+            "n_scans": len(scans),
+            "n_points": int(len(whole)),
+            "n_ground": int(whole.sum()),
+            "ground_share": round(float(whole.mean()) if len(whole) else 0.0, 6),
+            "skipped": seq.skipped,
+            "timing": {"patchwork_s": round(patchwork_s, 4)},
+        }
+        if seq.has_labels and scans:
+            stats["confusion"] = {"tp": tp_all, "fp": fp_all, "fn": fn_all}
+            stats.update(prf(tp_all, fp_all, fn_all))
+        return stats
+
+    def summarize(self, ctx: StageContext, unit_stats: dict[str, dict]) -> dict:
+        n_points = sum(s["n_points"] for s in unit_stats.values())
+        n_ground = sum(s["n_ground"] for s in unit_stats.values())
+        out = {
+            "n_scans": sum(s["n_scans"] for s in unit_stats.values()),
+            "n_points": n_points,
+            "ground_share": round(n_ground / n_points, 6) if n_points else 0.0,
+            "n_skipped": sum(len(s.get("skipped", [])) for s in unit_stats.values()),
+        }
+        conf = [s["confusion"] for s in unit_stats.values() if "confusion" in s]
+        if conf:
+            tp, fp, fn = (sum(c[k] for c in conf) for k in ("tp", "fp", "fn"))
+            out["ground_vs_labels"] = {"tp": tp, "fp": fp, "fn": fn, **prf(tp, fp, fn)}
+        return out
+
+    def inspect_extra(self, artifact, units):
+        """Per-scan ground share and, with labels, precision / recall / F1."""
+        import pyarrow as pa
+
+        tables = [read_table(artifact.unit_dir(u) / SCANS_TABLE) for u in units]
+        if not tables:
+            return {}
+        t = pa.concat_tables(tables).to_pydict()
+        per_scan = {"sequence": t["sequence"], "scan": t["scan"], "n_points": t["n_points"],
+                    "ground_share": [round(g / n, 4) for g, n in zip(t["n_ground"], t["n_points"])]}
+        if any(v is not None for v in t["tp"]):
+            scores = [prf(tp, fp, fn) if tp is not None else {} for tp, fp, fn in zip(t["tp"], t["fp"], t["fn"])]
+            for k in ("precision", "recall", "f1"):
+                per_scan[k] = [round(s[k], 4) if s else None for s in scores]
+        return {"per_scan": per_scan}
+
+    def scan_values(self, artifact, units):
+        for unit in units:
+            g = RaggedGroup(artifact.unit_dir(unit) / GROUP)
+            for i, scan in enumerate(g.attrs["scans"]):
+                yield unit, scan, g.scan("ground", i).astype(np.int32)
