@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -43,6 +44,7 @@ class Options:
         )
 
 
+@functools.lru_cache(maxsize=1)
 def library_versions() -> dict[str, str]:
     out = {}
     for name in KEY_LIBRARIES:
@@ -75,4 +77,4 @@ def open_pipeline(opts: Options) -> Pipeline:
     params = resolve_params(dataset, cfg, parse_set(opts.sets))
     adapter = dataset if dataset != "sim" else "semantickitti"  # simulated data is written as SemanticKITTI
     ref = dataset_ref(adapter, root, sequences, on_bad_scan=opts.on_bad_scan)
-    return Pipeline(Store(store_path(opts, cfg)), all_stages(), params, ref, versions=library_versions())
+    return Pipeline(Store(store_path(opts, cfg)), all_stages(), params, ref, versions=dict(library_versions()))

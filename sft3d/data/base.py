@@ -88,6 +88,8 @@ def check_points(points: np.ndarray, path: Path) -> np.ndarray:
         raise InputError(path, f"expected (N, 4) points, got shape {points.shape}")
     if len(points) == 0:
         raise InputError(path, "empty scan (0 points)")
+    if np.isfinite(points).all():  # one flat reduction; the per-row check only runs for bad scans
+        return points
     bad = ~np.isfinite(points).all(axis=1)
     if bad.any():
         raise InputError(path, f"{int(bad.sum())} points with non-finite values (first at row {int(np.argmax(bad))})")

@@ -1,6 +1,7 @@
 """Where units run: in this process, in local worker processes, or on a Dask or Ray cluster.
 
-All but ``serial`` go through joblib backends, so the engine sees one interface: an unordered map.
+Local processes and Dask go through joblib backends, Ray through its own task API (its joblib
+backend cannot yield results as they finish); the engine sees one interface: an unordered map.
 """
 
 from __future__ import annotations
@@ -80,13 +81,12 @@ def _dask_backend(spec: ExecutorSpec) -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def _ray_backend(spec: ExecutorSpec) -> Iterator[None]:
+def _ray_map(spec: ExecutorSpec) -> Iterator[Callable[[Callable[[Any], Any], Iterable[Any]], Iterator[Any]]]:
+    """Ray directly: its joblib backend cannot return results as they finish, which progress needs."""
     try:
         import ray
-        from ray.util.joblib import register_ray
     except ImportError as e:  # pragma: no cover - depends on the optional extra
         raise ConfigError("the ray executor needs the 'cluster' extra: pip install 'sft3d[cluster]'") from e
-    import joblib
 
     started = False
     if not ray.is_initialized():
@@ -96,10 +96,34 @@ def _ray_backend(spec: ExecutorSpec) -> Iterator[None]:
             ray.init(num_cpus=spec.jobs, include_dashboard=False, log_to_driver=False,
                      runtime_env={"env_vars": dict(_WORKER_ENV)})
         started = True
-    register_ray()
+    slots = max(1, int(ray.cluster_resources().get("CPU", spec.jobs)))
+    remote = ray.remote(num_cpus=1)(_with_worker_env)
+
+    def map_unordered(fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[Any]:
+        pending: list = []
+        it = iter(tasks)
+        exhausted = False
+        while True:
+            # Pull tasks lazily, one free slot at a time, so the caller's per-task work (locks)
+            # happens only when a task is really about to run.
+            while not exhausted and len(pending) < slots:
+                try:
+                    pending.append(remote.remote(fn, next(it)))
+                except StopIteration:
+                    exhausted = True
+            if not pending:
+                return
+            ready, pending = ray.wait(pending, num_returns=1)
+            try:
+                yield ray.get(ready[0])
+            except ray.exceptions.RayTaskError as err:
+                for ref in pending:
+                    ray.cancel(ref)
+                cause = getattr(err, "cause", None)
+                raise (cause if isinstance(cause, BaseException) else err) from None
+
     try:
-        with joblib.parallel_config(backend="ray"):
-            yield
+        yield map_unordered
     finally:
         if started:
             ray.shutdown()
@@ -116,17 +140,19 @@ def executor(spec: ExecutorSpec) -> Iterator[Callable[[Callable[[Any], Any], Ite
         yield lambda fn, tasks: (fn(t) for t in tasks)
         return
 
+    if spec.kind == "ray":
+        with _ray_map(spec) as map_unordered:
+            yield map_unordered
+        return
+
     import joblib
 
     if spec.kind == "local":
         backend_cm = joblib.parallel_config(backend="loky", inner_max_num_threads=1)
         n_jobs = spec.jobs
-    elif spec.kind == "dask":
+    else:
         backend_cm = _dask_backend(spec)
         n_jobs = -1
-    else:
-        backend_cm = _ray_backend(spec)
-        n_jobs = -1 if spec.address else spec.jobs
 
     with backend_cm:
         def map_unordered(fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[Any]:

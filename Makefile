@@ -1,0 +1,32 @@
+# sft3d: `make setup ground` does everything on a fresh machine; `make test` runs the tests.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+ROOT ?= ../shared/data/semkitti-seq00-0to5
+STORE ?= artifacts
+JOBS ?= 2
+
+.PHONY: setup test ground bench clean
+
+setup: $(VENV)/.installed
+
+# Installs from the repo's own files only. torch is not needed until the training stage.
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev,cluster]'
+	touch $@
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+# The main job until the pseudo-label stages land: Patchwork++ ground on the shared real scans.
+ground: setup
+	$(BIN)/sft3d run ground --root $(ROOT) --store $(STORE) -j $(JOBS)
+	$(BIN)/sft3d inspect ground --root $(ROOT) --store $(STORE)
+
+bench: setup
+	$(BIN)/python benchmarks/ground.py --root $(ROOT)
+
+clean:
+	rm -rf $(STORE) exports

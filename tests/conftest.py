@@ -1,0 +1,73 @@
+"""Shared fixtures: the real SemanticKITTI scans (skipped when absent) and small SemanticKITTI trees
+written on the fly, so that the suite runs on any machine."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kitti_tree import write_kitti_tree
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_KITTI = REPO.parent / "shared" / "data" / "semkitti-seq00-0to5"
+
+
+@pytest.fixture(scope="session")
+def real_kitti() -> Path:
+    """The six real labelled SemanticKITTI scans of ../shared/data (read in place, never copied)."""
+    if not (SHARED_KITTI / "sequences" / "00" / "velodyne").is_dir():
+        pytest.skip(f"real SemanticKITTI scans not found at {SHARED_KITTI} (../shared/data is absent)")
+    return SHARED_KITTI
+
+
+@pytest.fixture(scope="session")
+def small_tree(tmp_path_factory) -> Path:
+    """3 sequences × 4 scans of a simple scene (flat ground and boxes), labelled, with poses."""
+    root = tmp_path_factory.mktemp("kitti")
+    write_kitti_tree(root, n_sequences=3, n_scans=4, seed=1)
+    return root
+
+
+@pytest.fixture
+def fresh_tree(tmp_path) -> Path:
+    """A small tree private to one test (for tests that damage files)."""
+    root = tmp_path / "data"
+    write_kitti_tree(root, n_sequences=2, n_scans=3, seed=2)
+    return root
+
+
+def run_sft3d(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
+    """The real console entry point in a subprocess."""
+    env = dict(os.environ)
+    env.pop("COLUMNS", None)
+    return subprocess.run([sys.executable, "-m", "sft3d.cli", *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=timeout, env=env)
+
+
+def output_files(artifact_dir: Path) -> dict[str, bytes]:
+    """The data files of an artifact (not records with timings, locks or temporaries) by relative path."""
+    out = {}
+    for p in sorted(artifact_dir.rglob("*")):
+        rel = p.relative_to(artifact_dir)
+        if p.is_dir() or rel.parts[0] in (".tmp", ".locks"):
+            continue
+        if p.name in ("unit.json", "manifest.json", "fingerprint.json"):
+            continue
+        out[str(rel)] = p.read_bytes()
+    return out
+
+
+def only_artifact(store: Path, stage: str) -> Path:
+    dirs = [d for d in (store / stage).iterdir() if d.is_dir()]
+    assert len(dirs) == 1, dirs
+    return dirs[0]
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)

@@ -1,0 +1,141 @@
+"""The command line through click's CliRunner: every command, JSON output, errors, and help examples."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from sft3d.cli import main
+from sft3d.io.export import read_seg
+from sft3d.io.ragged import RaggedGroup
+
+
+@pytest.fixture
+def cli(small_tree, tmp_path):
+    runner = CliRunner()
+    store = tmp_path / "store"
+
+    def invoke(*args, expect=0):
+        r = runner.invoke(main, [*args, "--root", str(small_tree), "--store", str(store)])
+        assert r.exit_code == expect, (r.output, r.exception)
+        return r
+
+    invoke.store = store
+    invoke.runner = runner
+    return invoke
+
+
+def _commands():
+    return sorted(main.commands)
+
+
+def test_every_command_has_help_with_an_example():
+    runner = CliRunner()
+    top = runner.invoke(main, ["--help"])
+    assert top.exit_code == 0 and "Example:" in top.output
+    for name in _commands():
+        r = runner.invoke(main, [name, "--help"])
+        assert r.exit_code == 0, name
+        assert "Example:" in r.output, f"`sft3d {name} --help` has no example"
+        example = r.output.split("Example:")[1].strip().splitlines()[0].strip()
+        assert example.startswith(f"sft3d {name}"), example
+        for opt in ("--store", "--dataset", "--root", "--sequences", "--config", "--set"):
+            assert opt in r.output, f"{name} lacks {opt}"
+
+
+def test_run_status_inspect_export(cli, tmp_path):
+    r = cli("status", "--json")
+    assert [s["label"] for s in json.loads(r.output)] == ["MISSING"]
+    cli("run", "ground", "-q")
+    st = json.loads(cli("status", "--json").output)
+    assert st[0]["state"] == "FRESH" and st[0]["done"] == st[0]["total"] == 3
+
+    info = json.loads(cli("inspect", "ground", "--json").output)
+    assert info["complete"] and info["stage"] == "ground"
+    assert {(a["unit"], a["array"]) for a in info["arrays"]} == {(s, n) for s in ("00", "01", "02") for n in ("ground", "offsets")}
+    ground_rows = [a for a in info["arrays"] if a["array"] == "ground"]
+    assert all(a["dtype"] == "bool" for a in ground_rows)
+    tables = {t["unit"]: t for t in info["tables"]}
+    assert tables["01"]["rows"] == 4 and tables["01"]["schema"]["n_ground"] == "int64"
+    per_scan = info["extra"]["per_scan"]
+    assert len(per_scan["scan"]) == 12 and all(0.3 < g < 0.95 for g in per_scan["ground_share"])
+    # what inspect reports agrees with the artifact itself
+    g = RaggedGroup(tmp_path / "store" / "ground" / info["fingerprint"][:12] / "00" / "ground.zarr")
+    assert info["units"]["00"]["stats"]["n_ground"] == int(g["ground"].sum())
+    assert "ground_vs_labels" in info["manifest"]["summary"]
+
+    human = cli("inspect", "ground").output
+    assert "per scan" in human and "ground.zarr" in human
+
+    out = tmp_path / "exp"
+    cli("export", "ground", "--out", str(out))
+    files = sorted(p.relative_to(out).as_posix() for p in out.rglob("*.seg"))
+    assert files == [f"{s:02d}/{i:06d}.seg" for s in range(3) for i in range(4)]
+    g01 = RaggedGroup(g.path.parent.parent / "01" / "ground.zarr")
+    seg = read_seg(out / "01" / "000002.seg")
+    assert seg.dtype == np.int32
+    np.testing.assert_array_equal(seg, g01.scan("ground", 2))
+    cli("export", "ground", "--out", str(tmp_path / "lab"), "--format", "label")
+    lab = np.fromfile(tmp_path / "lab" / "00" / "000000.label", dtype=np.uint32)
+    np.testing.assert_array_equal(lab >> 16, g.scan("ground", 0).astype(np.uint32))
+    assert not (lab & 0xFFFF).any()
+
+
+def test_stale_cause_and_gc(cli):
+    cli("run", "ground", "-q")
+    r = cli("status", "--set", "ground.sensor_height=1.9")
+    assert "STALE" in r.output and "sensor_height: 1.723 → 1.9" in r.output
+    cli("run", "ground", "-q", "--set", "ground.sensor_height=1.9")
+    r = cli("gc", "--dry-run")
+    assert "would remove" in r.output and "complete, not the current configuration" in r.output
+    cli("gc")
+    assert len([d for d in (cli.store / "ground").iterdir()]) == 1
+
+
+def test_shards_then_commit(cli):
+    r = cli("run", "ground", "--shard", "0/2", "-q")
+    assert "partial" in r.output
+    r = cli("commit", "ground", expect=1)
+    assert "cannot commit ground: 2/3 units done; missing: 01" in r.output
+    cli("run", "ground", "--shard", "1/2", "-q")
+    r = cli("commit", "ground")
+    assert "complete (3 units)" in r.output
+
+
+def test_group_level_options_work_too(small_tree, tmp_path):
+    r = CliRunner().invoke(main, ["--root", str(small_tree), "--store", str(tmp_path / "s"), "--sequences", "01",
+                                  "run", "ground", "-q"])
+    assert r.exit_code == 0, r.output
+    info = json.loads(CliRunner().invoke(main, ["--store", str(tmp_path / "s"), "inspect", "ground", "--json"]).output)
+    assert list(info["units"]) == ["01"]
+
+
+@pytest.mark.parametrize("args, message, code", [
+    (["run", "nosuchstage"], "unknown stage 'nosuchstage'", 1),
+    (["run", "ground", "--set", "ground.foo=1"], "unknown parameter ground.foo", 2),
+    (["run", "ground", "--shard", "3/2"], "need 0 <= i < n", 1),
+    (["run", "ground", "--sequences", "42"], "sequence not found", 2),
+    (["export", "ground", "--out", "x"], "ground is MISSING", 1),
+])
+def test_user_errors_are_one_line(cli, args, message, code):
+    r = cli(*args, expect=code)
+    assert message in r.output and "Traceback" not in r.output
+    assert len(r.output.strip().splitlines()) == 1
+
+
+def test_no_root_is_a_clear_error(tmp_path):
+    r = CliRunner().invoke(main, ["status", "--store", str(tmp_path)])
+    assert r.exit_code == 2 and "no dataset root" in r.output
+
+
+def test_config_file_drives_the_run(small_tree, tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'store = "{tmp_path / "cs"}"\n[dataset]\nroot = "{small_tree}"\nsequences = ["02"]\n'
+                   "[ground]\nsensor_height = 1.75\n")
+    r = CliRunner().invoke(main, ["run", "ground", "--config", str(cfg), "-q"])
+    assert r.exit_code == 0, r.output
+    info = json.loads(CliRunner().invoke(main, ["inspect", "ground", "--config", str(cfg), "--json"]).output)
+    assert info["inputs"]["params"]["sensor_height"] == 1.75 and list(info["units"]) == ["02"]

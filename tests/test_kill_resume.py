@@ -1,0 +1,73 @@
+"""Crash and concurrency with real processes: SIGKILL mid-stage then rerun, and two runs on one store."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import only_artifact, output_files
+from kitti_tree import write_kitti_tree
+
+
+@pytest.fixture(scope="module")
+def tree(tmp_path_factory):
+    root = tmp_path_factory.mktemp("killtree")
+    write_kitti_tree(root, n_sequences=8, n_scans=6, seed=5)
+    return root
+
+
+@pytest.fixture(scope="module")
+def clean_outputs(tree, tmp_path_factory):
+    store = tmp_path_factory.mktemp("clean")
+    subprocess.run(_cmd(tree, store), check=True, capture_output=True, timeout=300)
+    return output_files(only_artifact(store, "ground"))
+
+
+def _cmd(tree, store, *extra):
+    return [sys.executable, "-m", "sft3d.cli", "run", "ground", "--root", str(tree), "--store", str(store), *extra]
+
+
+def _done_units(store):
+    return len(list(store.glob("ground/*/[0-9][0-9]/unit.json")))
+
+
+@pytest.mark.parametrize("kill_after_units", [0, 1, 4])
+def test_sigkill_mid_stage_then_rerun_gives_identical_outputs(tree, clean_outputs, tmp_path, kill_after_units):
+    store = tmp_path / "store"
+    proc = subprocess.Popen(_cmd(tree, store, "-q"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.time() + 120
+    if kill_after_units == 0:
+        # as soon as the artifact directory exists: inside the first unit
+        while time.time() < deadline and not list(store.glob("ground/*/.tmp/*")):
+            time.sleep(0.002)
+    else:
+        while time.time() < deadline and _done_units(store) < kill_after_units:
+            time.sleep(0.002)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not list(store.glob("ground/*/manifest.json")), "a killed run must not be complete"
+    done_before = _done_units(store)
+    assert done_before < 8
+
+    r = subprocess.run(_cmd(tree, store), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert f"{8 - done_before} of 8 units to run" in r.stderr
+    assert output_files(only_artifact(store, "ground")) == clean_outputs
+
+
+def test_two_concurrent_runs_share_the_store_without_corrupting_it(tree, clean_outputs, tmp_path):
+    store = tmp_path / "store"
+    procs = [subprocess.Popen(_cmd(tree, store), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    art = only_artifact(store, "ground")
+    assert (art / "manifest.json").exists()
+    assert output_files(art) == clean_outputs
+    assert not list((art / ".tmp").iterdir())

@@ -1,0 +1,80 @@
+"""LiDAR-free stages for engine tests: the engine must work with any stage, not just the LiDAR ones."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sft3d.pipeline import DatasetRef, Stage
+
+
+def open_toy(identity: dict, options: dict) -> dict:
+    return identity
+
+
+def toy_dataset(n_items: int = 6, name: str = "toy") -> DatasetRef:
+    return DatasetRef(identity={"adapter": name, "root": "/nowhere", "items": n_items}, opener=open_toy)
+
+
+@dataclass(frozen=True)
+class SourceParams:
+    scale: float = 1.0
+    delay_s: float = 0.0
+    fail_on: str = ""
+
+
+class SourceStage(Stage):
+    """One unit per item: writes ``values.npy`` = item index × scale × arange(100)."""
+
+    name = "source"
+    code_version = 1
+    Params = SourceParams
+
+    def units(self, ctx):
+        return [f"i{k:02d}" for k in range(ctx.dataset["items"])]
+
+    def run_unit(self, ctx, unit, out_dir: Path):
+        if ctx.params.fail_on == unit:
+            raise RuntimeError(f"failing on {unit} as asked")
+        time.sleep(ctx.params.delay_s)
+        k = int(unit[1:])
+        values = k * ctx.params.scale * np.arange(100, dtype=np.float64)
+        np.save(out_dir / "values.npy", values)
+        return {"sum": float(values.sum())}
+
+    def summarize(self, ctx, unit_stats):
+        return {"total": sum(s["sum"] for s in unit_stats.values())}
+
+
+@dataclass(frozen=True)
+class DoubleParams:
+    factor: int = 2
+
+
+class DoubleStage(Stage):
+    """Reads the source's values and multiplies them; one unit per source unit, grouped by 3."""
+
+    name = "double"
+    upstream = ("source",)
+    code_version = 1
+    Params = DoubleParams
+
+    def units(self, ctx):
+        n = ctx.dataset["items"]
+        return [f"g{g}/part" for g in range((n + 2) // 3)]
+
+    def run_unit(self, ctx, unit, out_dir: Path):
+        g = int(unit.split("/")[0][1:])
+        src = ctx.upstream["source"]
+        total = 0.0
+        for k in range(3 * g, min(3 * g + 3, ctx.dataset["items"])):
+            total += float(np.load(src.unit_dir(f"i{k:02d}") / "values.npy").sum()) * ctx.params.factor
+        (out_dir / "total.txt").write_text(f"{total:.6f}\n")
+        return {"total": total}
+
+
+def toy_stages() -> dict[str, Stage]:
+    return {"source": SourceStage(), "double": DoubleStage()}
