@@ -220,5 +220,30 @@ def export(opts, stage, out_dir, fmt):
     click.echo(f"{stage}: wrote {n} .{fmt} files under {out_dir}")
 
 
+@main.command("eval")
+@click.option("--pred-stage", default=None, help="Score a pipeline stage's per-point output (current configuration).")
+@click.option("--pred", "pred_dir", type=click.Path(file_okay=False), default=None,
+              help="Score a folder of exports: PRED/<sequence>/<scan>.seg or .label.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of a table.")
+@with_options
+def eval_(opts, pred_stage, pred_dir, as_json):
+    """Score instance labels against ground truth: S_assoc^temp, IoU*, S_assoc, unfiltered and filtered.
+
+    \b
+    Example:
+        sft3d eval --root ../shared/data/semkitti-seq00-0to5 --pred exports/link
+    """
+    from .scoring import run_eval
+
+    result = run_eval(open_pipeline(opts), opts.dataset or "semantickitti", pred_stage, pred_dir)
+    if as_json:
+        click.echo(json.dumps(result.summary(), indent=2))
+        return
+    from rich.console import Console
+    from .report import print_eval
+
+    print_eval(Console(), result)
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

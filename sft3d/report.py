@@ -97,3 +97,20 @@ def print_inspect(console: Console, info: dict) -> None:
         cols = list(per_scan)
         rows = [dict(zip(cols, vals)) for vals in zip(*per_scan.values())]
         console.print(_rows_table("per scan", rows, cols))
+
+
+def print_eval(console: Console, result) -> None:
+    s = result.summary()
+
+    def f(v):
+        return "n/a" if v is None else f"{100 * v:.1f}"
+
+    t = Table(title=f"association scores ×100 — {s['source']}")
+    t.add_column("", style="bold")
+    for col in ("S_assoc^temp", "IoU*", "S_assoc", "GT instances"):
+        t.add_column(col, justify="right")
+    t.add_row("unfiltered", f(s["s_assoc_temp"]), f(s["iou_star"]), f(s["s_assoc"]), str(s["n_gt"]))
+    t.add_row("filtered (>50 points)", f(s["s_assoc_temp_filtered"]), f(s["iou_star_filtered"]),
+              f(s["s_assoc_filtered"]), str(s["n_gt_filtered"]))
+    console.print(t)
+    console.print(f"{s['n_scans']} scans; table: {s['table']}")

@@ -139,3 +139,49 @@ def test_config_file_drives_the_run(small_tree, tmp_path):
     assert r.exit_code == 0, r.output
     info = json.loads(CliRunner().invoke(main, ["inspect", "ground", "--config", str(cfg), "--json"]).output)
     assert info["inputs"]["params"]["sensor_height"] == 1.75 and list(info["units"]) == ["02"]
+
+
+def _export_ground_truth(root, out):
+    """Ground-truth instances of every scan as .seg files (int32, -1 where no instance)."""
+    for lab_file in sorted(root.glob("sequences/*/labels/*.label")):
+        lab = np.fromfile(lab_file, dtype=np.uint32).astype(np.int64)
+        inst = np.where((lab >> 16) != 0, lab >> 16, -1).astype(np.int32)
+        d = out / lab_file.parent.parent.name
+        d.mkdir(parents=True, exist_ok=True)
+        inst.tofile(d / f"{lab_file.stem}.seg")
+
+
+def test_eval_scores_a_folder_and_a_stage(cli, small_tree, tmp_path):
+    pred = tmp_path / "gt_as_pred"
+    _export_ground_truth(small_tree, pred)
+    r = cli("eval", "--pred", str(pred), "--json")
+    s = json.loads(r.output)
+    assert set(s) >= {"s_assoc_temp", "iou_star", "s_assoc", "s_assoc_temp_filtered", "iou_star_filtered",
+                      "s_assoc_filtered", "n_gt"}
+    assert s["s_assoc_temp"] == s["iou_star"] == s["s_assoc"] == 1.0
+    assert s["n_gt"] == 3 * 6 and s["n_scans"] == 12  # 6 boxes per sequence, ids stable over its scans
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(s["table"]).to_pydict()
+    assert table["scope"] == ["00", "01", "02", "all"] and table["s_assoc_temp"][-1] == 1.0
+
+    human = cli("eval", "--pred", str(pred)).output
+    assert "S_assoc^temp" in human and "100.0" in human
+
+    cli("run", "ground", "-q")
+    s = json.loads(cli("eval", "--pred-stage", "ground", "--json").output)
+    assert 0.0 < s["s_assoc_temp"] < 0.5  # "ground" as one segment overlaps each box only a little
+
+
+def test_eval_bad_predictions(cli, small_tree, tmp_path):
+    pred = tmp_path / "p"
+    _export_ground_truth(small_tree, pred)
+    bad = pred / "01" / "000002.seg"
+    bad.write_bytes(bad.read_bytes()[:-8])
+    r = cli("eval", "--pred", str(pred), expect=2)
+    assert str(bad) in r.output and "predicted values for" in r.output
+    bad.unlink()
+    r = cli("eval", "--pred", str(pred), expect=2)
+    assert str(bad) in r.output and "prediction file missing" in r.output
+    r = cli("eval", expect=2)
+    assert "exactly one of --pred-stage STAGE or --pred DIR" in r.output

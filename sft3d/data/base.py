@@ -49,6 +49,14 @@ class Sequence(ABC):
     def scan_file(self, scan: str) -> Path:
         """The file the scan's points are read from (named in error messages)."""
 
+    @abstractmethod
+    def label_file(self, scan: str) -> Path:
+        """The file the scan's labels are (or would be) read from (named in error messages)."""
+
+    @abstractmethod
+    def n_points(self, scan: str) -> int:
+        """Number of points in the scan, known without reading it."""
+
     def poses(self, scans: list[str] | None = None) -> np.ndarray:
         """(S, 4, 4) float64 poses of ``scans`` (default: every usable scan)."""
         return np.stack([self.pose(s) for s in (scans if scans is not None else self.scan_ids)])

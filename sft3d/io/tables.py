@@ -23,6 +23,27 @@ SCANS_SCHEMA = pa.schema(
 )
 
 
+# One row per evaluated sequence plus one "all" row, written by `sft3d eval`.
+METRICS_SCHEMA = pa.schema(
+    [
+        pa.field("scope", pa.string(), nullable=False),  # a sequence id, or "all"
+        pa.field("s_assoc_temp", pa.float64()),
+        pa.field("iou_star", pa.float64()),
+        pa.field("s_assoc", pa.float64()),
+        pa.field("s_assoc_temp_filtered", pa.float64()),
+        pa.field("iou_star_filtered", pa.float64()),
+        pa.field("s_assoc_filtered", pa.float64()),
+        pa.field("n_gt", pa.int64(), nullable=False),
+        pa.field("n_gt_filtered", pa.int64(), nullable=False),
+        pa.field("n_scans", pa.int64(), nullable=False),
+        pa.field("source", pa.string(), nullable=False),  # e.g. "stage cluster 1a2b3c4d5e6f" or "dir /path"
+        pa.field("dataset_root", pa.string(), nullable=False),
+        pa.field("evaluated_at", pa.float64(), nullable=False, metadata={"unit": "unix seconds"}),
+    ],
+    metadata={"table": "metrics"},
+)
+
+
 def write_table(path: Path, rows: dict[str, list], schema: pa.Schema) -> None:
     """Write column lists as Parquet with ``schema``; no dictionary encoding for float columns."""
     table = pa.Table.from_pydict(rows, schema=schema)

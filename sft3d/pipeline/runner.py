@@ -16,7 +16,7 @@ from .executors import ExecutorSpec, executor
 from .fingerprint import fingerprint, to_jsonable
 from .progress import NullProgress, Progress
 from .stage import DatasetRef, Stage, StageContext
-from .store import LOCKS, TMP, Artifact, Store, check_unit_name, dir_size
+from .store import FINGERPRINT, TMP, Artifact, Store, check_unit_name, dir_size
 
 LOCK_POLL_S = 0.5
 
@@ -373,7 +373,7 @@ class Pipeline:
         found: list[tuple[Path, int, str]] = []
         for stage_name in self.store.stage_dirs():
             for d in sorted((self.store.root / stage_name).iterdir()):
-                if not d.is_dir():
+                if not (d / FINGERPRINT).exists():  # not an artifact (e.g. the eval tables)
                     continue
                 if d not in keep:
                     state = "complete" if (d / "manifest.json").exists() else "partial"

@@ -1,0 +1,118 @@
+"""``sft3d eval``: score a per-point instance labelling (a pipeline artifact or a folder of exported
+files) against a dataset's ground truth, with each dataset's conventions."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from .errors import InputError
+from .ops.association import AssociationEval
+
+METRIC_KEYS = ("s_assoc_temp", "iou_star", "s_assoc", "s_assoc_temp_filtered", "iou_star_filtered", "s_assoc_filtered")
+FILTER_POINTS = 50
+
+
+@dataclass(frozen=True)
+class EvalRules:
+    """Which points are dropped and which predicted ids mean "no instance".
+
+    Ground truth always comes as SemanticKITTI-style uint32 labels from the adapter: an instance is
+    the full 32-bit label wherever its high 16 bits are non-zero.
+    """
+
+    ignore_classes: tuple[int, ...]
+    no_instance: tuple[int, ...]
+
+
+RULES = {
+    # learning_map → 0: unlabeled, outlier, other-structure, other-object
+    "semantickitti": EvalRules(ignore_classes=(0, 1, 52, 99), no_instance=(0, -1)),
+    "sim": EvalRules(ignore_classes=(0, 1, 52, 99), no_instance=(0, -1)),
+    "nuscenes": EvalRules(ignore_classes=(0,), no_instance=(-1,)),
+    "pandaset": EvalRules(ignore_classes=(), no_instance=()),
+}
+
+
+def ground_truth_ids(labels: np.ndarray) -> np.ndarray:
+    """(N,) int64 instance ids from raw uint32 labels: the full label where instance bits are set, else 0."""
+    labels = labels.astype(np.int64)
+    return np.where((labels >> 16) != 0, labels, 0)
+
+
+def add_scan(acc: AssociationEval, rules: EvalRules, sequence: str, labels: np.ndarray, pred: np.ndarray) -> None:
+    """Apply the dataset's conventions to one scan and feed it to the accumulator."""
+    keep_lut = np.ones(1 << 16, dtype=bool)
+    keep_lut[list(rules.ignore_classes)] = False
+    keep = keep_lut[labels & 0xFFFF]
+    gt = ground_truth_ids(labels[keep])
+    p = pred[keep].astype(np.int64)
+    valid = ~np.isin(p, rules.no_instance) if rules.no_instance else np.ones(len(p), dtype=bool)
+    acc.add_scan(sequence, gt, p, valid)
+
+
+def read_prediction_file(path: Path, n_points: int) -> np.ndarray:
+    """(N,) int64 predicted ids from a ``.seg`` (int32) or ``.label`` (instance = high 16 bits) file."""
+    if not path.is_file():
+        raise InputError(path, "prediction file missing for this scan")
+    if path.suffix == ".label":
+        raw = np.fromfile(path, dtype="<u4")
+        pred = (raw >> 16).astype(np.int64)
+    else:
+        pred = np.fromfile(path, dtype="<i4").astype(np.int64)
+    if len(pred) != n_points:
+        raise InputError(path, f"{len(pred)} predicted values for {n_points} points")
+    return pred
+
+
+def predictions_from_dir(pred_dir: Path, dataset) -> Iterator[tuple[str, str, np.ndarray]]:
+    """``DIR/<sequence>/<scan>.seg`` (or ``.label``) for every scan of the dataset."""
+    pred_dir = Path(pred_dir)
+    if not pred_dir.is_dir():
+        raise InputError(pred_dir, "prediction folder not found")
+    for seq_id in dataset.sequence_ids:
+        seq = dataset.sequence(seq_id)
+        d = pred_dir / seq_id
+        if not d.is_dir():
+            raise InputError(d, "no predictions for this sequence")
+        fmt = "seg" if any(d.glob("*.seg")) else "label"
+        for scan in seq.scan_ids:
+            yield seq_id, scan, read_prediction_file(d / f"{scan}.{fmt}", seq.n_points(scan))
+
+
+def evaluate(dataset, predictions: Iterator[tuple[str, str, np.ndarray]], rules: EvalRules,
+             progress=None) -> AssociationEval:
+    """Score ``(sequence, scan, (N,) ids)`` predictions against the dataset's labels."""
+    acc = AssociationEval(min_points=(0, FILTER_POINTS))
+    seqs: dict[str, object] = {}
+    for seq_id, scan, pred in predictions:
+        seq = seqs.get(seq_id) or seqs.setdefault(seq_id, dataset.sequence(seq_id))
+        if not seq.has_labels:
+            raise InputError(seq.label_file(scan).parent, "no ground-truth labels for this sequence")
+        labels = seq.labels(scan)
+        if len(pred) != len(labels):
+            raise InputError(seq.label_file(scan), f"{len(labels)} labels but {len(pred)} predicted values")
+        add_scan(acc, rules, seq_id, labels, pred)
+        if progress is not None:
+            progress(seq_id, scan)
+    return acc
+
+
+def result_rows(acc: AssociationEval, source: str, dataset_identity: dict) -> dict[str, list]:
+    """Columns for the metrics table: one row per sequence and one for all of them."""
+    rows: dict[str, list] = {k: [] for k in ("scope", *METRIC_KEYS, "n_gt", "n_gt_filtered", "n_scans")}
+    scopes = sorted(acc.n_scans) + ["all"]
+    for scope in scopes:
+        scores = acc.scores(None if scope == "all" else scope)
+        rows["scope"].append(scope)
+        for k in (*METRIC_KEYS, "n_gt", "n_gt_filtered", "n_scans"):
+            rows[k].append(scores[k])
+    n = len(scopes)
+    rows["source"] = [source] * n
+    rows["dataset_root"] = [dataset_identity.get("root", "")] * n
+    rows["evaluated_at"] = [time.time()] * n
+    return rows
