@@ -6,7 +6,7 @@ ROOT ?= ../shared/data/semkitti-seq00-0to5
 STORE ?= artifacts
 JOBS ?= 2
 
-.PHONY: setup test ground bench clean
+.PHONY: setup test ground sim bench clean
 
 setup: $(VENV)/.installed
 
@@ -25,8 +25,13 @@ ground: setup
 	$(BIN)/sft3d run ground --root $(ROOT) --store $(STORE) -j $(JOBS)
 	$(BIN)/sft3d inspect ground --root $(ROOT) --store $(STORE)
 
+# A default simulated sequence (git-ignored): 1 sequence of 120 scans.
+sim: setup
+	$(BIN)/sft3d simulate --out data/sim --sequences 1 --scans 120 --seed 0
+
 bench: setup
 	$(BIN)/python benchmarks/ground.py --root $(ROOT)
+	$(BIN)/python benchmarks/simulate.py
 
 clean:
 	rm -rf $(STORE) exports

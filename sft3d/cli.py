@@ -220,6 +220,41 @@ def export(opts, stage, out_dir, fmt):
     click.echo(f"{stage}: wrote {n} .{fmt} files under {out_dir}")
 
 
+@main.command()
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Dataset root to write.")
+@click.option("--sequences", "n_sequences", type=int, default=1, show_default=True, help="Number of sequences (00, 01, …).")
+@click.option("--scans", "n_scans", type=int, default=120, show_default=True, help="Scans per sequence (10 Hz).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Same seed, same bytes.")
+@click.option("--trajectory", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="Drive along a KITTI poses.txt (camera frame) instead of a generated street.")
+@click.option("--calib", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="calib.txt with the Tr of --trajectory [default: KITTI's axis convention].")
+@click.option("--start", type=int, default=0, show_default=True, help="First row of --trajectory to use.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress output.")
+def simulate(out_dir, n_sequences, n_scans, seed, trajectory, calib, start, quiet):
+    """Write simulated LiDAR sequences with exact labels as a SemanticKITTI tree.
+
+    Takes no pipeline options: it writes a dataset, not an artifact.
+
+    \b
+    Example:
+        sft3d simulate --out data/sim --sequences 2 --scans 120 --seed 0
+    """
+    from .sim.writer import read_kitti_trajectory, simulate as write_sim
+
+    traj = read_kitti_trajectory(Path(trajectory), Path(calib) if calib else None, start, n_scans) if trajectory else None
+    total = n_sequences * n_scans
+    done = [0]
+
+    def progress(seq_id, i):
+        done[0] += 1
+        if not quiet and (done[0] % 20 == 0 or done[0] == total):
+            click.echo(f"simulate: {done[0]}/{total} scans (sequence {seq_id})", err=True)
+
+    ids = write_sim(Path(out_dir), n_sequences, n_scans, seed, traj, progress)
+    click.echo(f"wrote {len(ids)} sequence(s) × {n_scans} scans under {Path(out_dir) / 'sequences'}")
+
+
 @main.command("eval")
 @click.option("--pred-stage", default=None, help="Score a pipeline stage's per-point output (current configuration).")
 @click.option("--pred", "pred_dir", type=click.Path(file_okay=False), default=None,

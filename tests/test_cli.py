@@ -28,6 +28,10 @@ def cli(small_tree, tmp_path):
     return invoke
 
 
+# commands that write a dataset rather than work on one: the pipeline options mean nothing to them
+WRITES_DATASETS = {"simulate"}
+
+
 def _commands():
     return sorted(main.commands)
 
@@ -42,6 +46,8 @@ def test_every_command_has_help_with_an_example():
         assert "Example:" in r.output, f"`sft3d {name} --help` has no example"
         example = r.output.split("Example:")[1].strip().splitlines()[0].strip()
         assert example.startswith(f"sft3d {name}"), example
+        if name in WRITES_DATASETS:
+            continue
         for opt in ("--store", "--dataset", "--root", "--sequences", "--config", "--set"):
             assert opt in r.output, f"{name} lacks {opt}"
 

@@ -1,0 +1,332 @@
+"""What the sensor sees: static shapes (buildings, poles, vegetation, parked cars) and moving agents
+(cars, cyclists, pedestrians) over a ground raster, in the world frame (metres, z up).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .ground import GroundRaster, StreetProfile
+from .path import Path, generated_path
+
+BOX, CYLINDER, ELLIPSOID = 0, 1, 2
+
+# SemanticKITTI raw classes used by the simulator
+CAR, BICYCLIST, PERSON = 10, 31, 30
+MOVING = {CAR: 252, BICYCLIST: 253, PERSON: 254}
+BUILDING, FENCE, VEGETATION, TRUNK, POLE, SIGN, OUTLIER = 50, 51, 70, 71, 80, 81, 1
+
+
+@dataclass
+class Shape:
+    """One primitive. ``center`` is the world position of its centre (a cylinder's: the middle of its
+    axis); ``size`` is (length, width, height) for a box, (radius, radius, height) for a cylinder and
+    the three radii of an ellipsoid. Only boxes use ``yaw``."""
+
+    kind: int
+    center: np.ndarray
+    size: np.ndarray
+    yaw: float = 0.0
+    semantic: int = BUILDING
+    instance: int = 0
+    reflectance: float = 0.3
+    porosity: float = 0.0  # probability that a ray passes through (foliage)
+
+    def radius(self) -> float:
+        """Radius of a bounding sphere around ``center``."""
+        if self.kind == BOX:
+            return float(np.linalg.norm(self.size) / 2)
+        if self.kind == CYLINDER:
+            return float(np.hypot(self.size[0], self.size[2] / 2))
+        return float(np.max(self.size))
+
+
+@dataclass
+class Motion:
+    """Where an agent is at time t (seconds): on the street at a lateral offset, or on a straight line.
+
+    ``path`` None: a straight line from ``start`` along ``heading`` (a road crossing). Moves between
+    ``t_start`` and ``t_stop`` at ``speed`` (m/s; negative: against the path's direction)."""
+
+    path: Path | None
+    s0: float = 0.0
+    lateral: float = 0.0
+    speed: float = 0.0
+    t_start: float = 0.0
+    t_stop: float = np.inf
+    start: tuple[float, float] = (0.0, 0.0)
+    heading: float = 0.0
+
+    def _travel(self, t: float) -> float:
+        return self.speed * (np.clip(t, self.t_start, self.t_stop) - self.t_start)
+
+    def pose(self, t: float) -> tuple[float, float, float]:
+        """(x, y, yaw) at time t."""
+        d = self._travel(t)
+        if self.path is None:
+            return (self.start[0] + abs(d) * np.cos(self.heading), self.start[1] + abs(d) * np.sin(self.heading),
+                    self.heading)
+        s = self.s0 + d
+        x, y = self.path.offset(np.array([s]), self.lateral)[0]
+        yaw = float(self.path.heading_at(np.array([s]))[0]) + (np.pi if self.speed < 0 else 0.0)
+        return float(x), float(y), yaw
+
+    def moving(self, t: float) -> bool:
+        return self.speed != 0 and self.t_start <= t < self.t_stop
+
+
+@dataclass
+class Agent:
+    """A thing with an instance id: its shapes are given in its own frame (x forward, z up from the ground)."""
+
+    instance: int
+    semantic: int
+    shapes: list[Shape]
+    motion: Motion
+
+    def posed(self, t: float, ground: GroundRaster) -> list[Shape]:
+        x, y, yaw = self.motion.pose(t)
+        z = float(np.nan_to_num(ground.height_at(np.array([x]), np.array([y]))[0]))
+        c, s = np.cos(yaw), np.sin(yaw)
+        sem = MOVING.get(self.semantic, self.semantic) if self.motion.moving(t) else self.semantic
+        out = []
+        for sh in self.shapes:
+            lx, ly, lz = sh.center
+            out.append(Shape(sh.kind, np.array([x + c * lx - s * ly, y + s * lx + c * ly, z + lz]), sh.size,
+                             yaw + sh.yaw, sem, self.instance, sh.reflectance, sh.porosity))
+        return out
+
+
+def car_shapes(rng: np.random.Generator) -> list[Shape]:
+    L, W = rng.uniform(3.8, 4.9), rng.uniform(1.65, 1.9)
+    body_h = rng.uniform(0.75, 0.95)
+    cab_h = rng.uniform(0.45, 0.6)
+    refl = rng.uniform(0.05, 0.6)
+    clearance = 0.18
+    return [
+        Shape(BOX, np.array([0.0, 0.0, clearance + body_h / 2]), np.array([L, W, body_h]), 0.0, CAR, 0, refl),
+        Shape(BOX, np.array([-0.08 * L, 0.0, clearance + body_h + cab_h / 2]), np.array([0.55 * L, 0.9 * W, cab_h]),
+              0.0, CAR, 0, refl * 0.6),
+    ]
+
+
+def person_shapes(rng: np.random.Generator) -> list[Shape]:
+    h = rng.uniform(1.55, 1.9)
+    r = rng.uniform(0.18, 0.25)
+    refl = rng.uniform(0.15, 0.5)
+    return [
+        Shape(CYLINDER, np.array([0.0, 0.0, (h - 0.22) / 2]), np.array([r, r, h - 0.22]), 0.0, PERSON, 0, refl),
+        Shape(ELLIPSOID, np.array([0.0, 0.0, h - 0.11]), np.array([0.1, 0.1, 0.12]), 0.0, PERSON, 0, refl),
+    ]
+
+
+def cyclist_shapes(rng: np.random.Generator) -> list[Shape]:
+    refl = rng.uniform(0.15, 0.5)
+    return [
+        Shape(BOX, np.array([0.0, 0.0, 0.5]), np.array([1.75, 0.45, 0.9]), 0.0, BICYCLIST, 0, refl * 0.7),
+        Shape(CYLINDER, np.array([-0.1, 0.0, 1.35]), np.array([0.22, 0.22, 0.75]), 0.0, BICYCLIST, 0, refl),
+    ]
+
+
+@dataclass
+class Ego:
+    """The ego vehicle's track: sensor poses (x, y, yaw) per scan time."""
+
+    times: np.ndarray
+    xy: np.ndarray
+    yaw: np.ndarray
+
+
+@dataclass
+class Scene:
+    ground: GroundRaster
+    static: list[Shape]
+    agents: list[Agent] = field(default_factory=list)
+    ego: Ego | None = None
+    path: Path | None = None
+
+    def __post_init__(self) -> None:
+        self._static_centers = np.array([s.center for s in self.static]).reshape(-1, 3)
+        self._static_radii = np.array([s.radius() for s in self.static])
+
+    def shapes_near(self, t: float, xy: np.ndarray, max_range: float) -> list[Shape]:
+        """Static shapes that can be within range of ``xy``, and every agent posed at time t."""
+        out = []
+        if len(self.static):
+            d = np.linalg.norm(self._static_centers[:, :2] - xy, axis=1) - self._static_radii
+            out = [self.static[i] for i in np.flatnonzero(d < max_range)]
+        for a in self.agents:
+            posed = a.posed(t, self.ground)
+            if np.linalg.norm(posed[0].center[:2] - xy) < max_range + 5:
+                out.extend(posed)
+        return out
+
+
+# --- the default street scene ---------------------------------------------------------------------
+EGO_LATERAL = 1.6  # the ego drives in the right lane: the road centre is this far to its left
+
+
+def street_scene(rng: np.random.Generator, n_scans: int, dt: float = 0.1, ego_track: np.ndarray | None = None,
+                 ego_yaw: np.ndarray | None = None) -> Scene:
+    """A residential street around the ego track (generated, or given as (S, 2) positions and yaws)."""
+    if ego_track is None:
+        speed = rng.uniform(4.0, 8.0)
+        length = max(60.0, speed * dt * n_scans + 40.0)
+        path = generated_path(rng, length + 40.0)
+        s_ego = 20.0 + speed * dt * np.arange(n_scans)
+        ego_xy = path.point(s_ego)
+        ego_yaw = path.heading_at(s_ego)
+    else:
+        track = np.asarray(ego_track, dtype=np.float64)
+        ahead = track[-1] + 30 * np.array([np.cos(ego_yaw[-1]), np.sin(ego_yaw[-1])])
+        behind = track[0] - 30 * np.array([np.cos(ego_yaw[0]), np.sin(ego_yaw[0])])
+        path = Path(np.vstack([behind, track, ahead]))
+        ego_xy, s_ego = track, path.project(track)[0]
+    profile = StreetProfile(
+        sidewalk_left=rng.uniform(1.8, 3.2), sidewalk_right=rng.uniform(1.8, 3.0),
+        grade=rng.uniform(-0.015, 0.015), wave_amplitude=rng.uniform(0.1, 0.4),
+    )
+    center = EGO_LATERAL  # road centre line relative to the path (which the ego follows)
+    s_lo, s_hi = -120.0, path.length + 120.0
+    parking = []
+    s = s_lo
+    while s < s_hi:
+        span = rng.uniform(20, 80)
+        if rng.random() < 0.6:
+            parking.append((s, s + span))
+        s += span + rng.uniform(10, 40)
+    ground = GroundRaster.street(path, center, profile, np.array(parking).reshape(-1, 2), rng)
+    ids = iter(range(1, 1 << 15))
+    static: list[Shape] = []
+    agents: list[Agent] = []
+
+    def gz(xy):
+        return float(np.nan_to_num(ground.height_at(np.array([xy[0]]), np.array([xy[1]]))[0]))
+
+    for side in (-1, 1):
+        walk = profile.sidewalk_left if side > 0 else profile.sidewalk_right
+        edge = profile.curb + walk  # lateral of the sidewalk's outer edge from the road centre
+        # building facades with gaps
+        s = s_lo + rng.uniform(0, 10)
+        while s < s_hi:
+            length = rng.uniform(8, 30)
+            depth, height = rng.uniform(6, 15), rng.uniform(5, 18)
+            setback = rng.uniform(0.5, 5)
+            mid = s + length / 2
+            lat = center + side * (edge + setback + depth / 2)
+            xy = path.offset(np.array([mid]), lat)[0]
+            yaw = float(path.heading_at(np.array([mid]))[0])
+            static.append(Shape(BOX, np.array([*xy, gz(xy) + height / 2 - 0.3]), np.array([length, depth, height]),
+                                yaw, BUILDING, 0, rng.uniform(0.2, 0.5)))
+            front = rng.random()
+            if front < 0.25:  # a fence in front of some buildings
+                fxy = path.offset(np.array([mid]), center + side * (edge + 0.3))[0]
+                static.append(Shape(BOX, np.array([*fxy, gz(fxy) + 0.6]), np.array([length, 0.08, 1.2]), yaw,
+                                    FENCE, 0, 0.3, porosity=0.3))
+            elif front < 0.55:  # or a hedge
+                hh = rng.uniform(0.8, 2.2)
+                hxy = path.offset(np.array([mid]), center + side * (edge + 0.6))[0]
+                static.append(Shape(BOX, np.array([*hxy, gz(hxy) + hh / 2]), np.array([length * rng.uniform(0.6, 1.0), 0.9, hh]),
+                                    yaw, VEGETATION, 0, rng.uniform(0.3, 0.6), porosity=0.15))
+            s += length + (rng.uniform(1, 5) if rng.random() < 0.85 else rng.uniform(8, 20))
+        # a second row of buildings behind the first: what a real street shows through its gaps
+        s = s_lo + rng.uniform(0, 10)
+        while s < s_hi:
+            length, depth, height = rng.uniform(15, 40), rng.uniform(10, 20), rng.uniform(6, 22)
+            mid = s + length / 2
+            lat = center + side * (edge + rng.uniform(20, 32) + depth / 2)
+            xy = path.offset(np.array([mid]), lat)[0]
+            yaw = float(path.heading_at(np.array([mid]))[0])
+            static.append(Shape(BOX, np.array([*xy, gz(xy) + height / 2 - 0.5]), np.array([length, depth, height]),
+                                yaw, BUILDING, 0, rng.uniform(0.2, 0.5)))
+            s += length + rng.uniform(1, 8)
+        # trees and bushes on the terrain strip, poles and signs at the curb
+        s = s_lo + rng.uniform(0, 8)
+        while s < s_hi:
+            lat = center + side * (edge + rng.uniform(0.5, 3.0))
+            xy = path.offset(np.array([s]), lat)[0]
+            z = gz(xy)
+            if rng.random() < 0.75:
+                trunk_h, r = rng.uniform(1.8, 3.5), rng.uniform(0.12, 0.3)
+                static.append(Shape(CYLINDER, np.array([*xy, z + trunk_h / 2]), np.array([r, r, trunk_h]), 0.0,
+                                    TRUNK, 0, 0.35))
+                for _ in range(rng.integers(2, 6)):
+                    rad = rng.uniform(1.2, 3.2)
+                    off = rng.normal(0, 0.8, 2)
+                    static.append(Shape(ELLIPSOID, np.array([xy[0] + off[0], xy[1] + off[1], z + trunk_h + rad * 0.7]),
+                                        np.array([rad, rad, rad * rng.uniform(0.7, 1.2)]), 0.0, VEGETATION, 0,
+                                        rng.uniform(0.3, 0.6), porosity=0.25))
+            else:
+                rad = rng.uniform(0.5, 1.4)
+                static.append(Shape(ELLIPSOID, np.array([*xy, z + rad * 0.6]), np.array([rad * 1.4, rad * 1.4, rad]),
+                                    0.0, VEGETATION, 0, rng.uniform(0.3, 0.6), porosity=0.2))
+            s += rng.uniform(3, 9)
+        s = s_lo + rng.uniform(0, 20)
+        while s < s_hi:
+            xy = path.offset(np.array([s]), center + side * (profile.curb + 0.4))[0]
+            z = gz(xy)
+            h = rng.uniform(4, 8)
+            static.append(Shape(CYLINDER, np.array([*xy, z + h / 2]), np.array([0.1, 0.1, h]), 0.0, POLE, 0, 0.5))
+            if rng.random() < 0.3:
+                static.append(Shape(BOX, np.array([*xy, z + h + 0.35]), np.array([0.05, 0.7, 0.7]),
+                                    float(path.heading_at(np.array([s]))[0]), SIGN, 0, 0.9))
+            s += rng.uniform(15, 40)
+        # parked cars along the parking strips
+        for s0, s1 in parking:
+            s = s0 + rng.uniform(0, 4)
+            while s < s1:
+                shapes = car_shapes(rng)
+                length = shapes[0].size[0]
+                if rng.random() < 0.65:
+                    lat = center + side * (profile.road_half_width + profile.strip_width / 2)
+                    agents.append(Agent(next(ids), CAR, shapes, Motion(path, s + length / 2, lat, 0.0)))
+                s += length + rng.uniform(0.6, 5)
+
+    t_end = dt * n_scans
+    ego_speed = np.diff(s_ego) / dt if len(s_ego) > 1 else np.array([0.0])
+    v_min, v_max = float(ego_speed.min()), float(ego_speed.max())
+    n_cars = int(6 + path.length / 25)
+    for _ in range(n_cars):
+        if rng.random() < 0.7:  # oncoming traffic in the left lane
+            lat, speed = center + EGO_LATERAL, -rng.uniform(4, 13)
+            s0 = rng.uniform(s_lo + 40, s_hi - 40)
+        else:
+            # the ego's lane: ahead of it and at least as fast, or behind it and at most as fast, so
+            # that no car ever drives through the ego vehicle
+            lat = center - EGO_LATERAL
+            if rng.random() < 0.5:
+                s0 = s_ego[0] + rng.uniform(15, 80)
+                speed = rng.uniform(v_max, v_max + 5)
+            else:
+                s0 = s_ego[0] - rng.uniform(15, 60)
+                speed = rng.uniform(max(0.0, v_min - 4), v_min)
+        agents.append(Agent(next(ids), CAR, car_shapes(rng), Motion(path, s0, lat, speed)))
+    for _ in range(int(3 + path.length / 60)):
+        direction = rng.choice([-1, 1])
+        lat = center + (-1 if direction > 0 else 1) * (profile.road_half_width - 0.7)
+        agents.append(Agent(next(ids), BICYCLIST, cyclist_shapes(rng),
+                            Motion(path, rng.uniform(s_lo + 40, s_hi - 40), lat, direction * rng.uniform(3, 7))))
+    for _ in range(int(8 + path.length / 15)):
+        side = rng.choice([-1, 1])
+        walk = profile.sidewalk_left if side > 0 else profile.sidewalk_right
+        lat = center + side * (profile.curb + rng.uniform(0.4, walk - 0.4))
+        speed = 0.0 if rng.random() < 0.3 else rng.choice([-1, 1]) * rng.uniform(0.8, 1.7)
+        agents.append(Agent(next(ids), PERSON, person_shapes(rng), Motion(path, rng.uniform(s_lo + 40, s_hi - 40), lat, speed)))
+    times = dt * np.arange(n_scans)
+    for _ in range(int(1 + path.length / 80)):  # people crossing the street, never through the ego
+        for _try in range(20):
+            sc = rng.uniform(s_ego[0] - 10, s_ego[-1] + 40)
+            speed = rng.uniform(1.0, 1.6)
+            width = 2 * (profile.curb + 0.5)
+            t0 = rng.uniform(0, max(t_end - 2, 0.1))
+            during = (times >= t0 - 1) & (times <= t0 + width / speed + 1)
+            if not during.any() or np.min(np.abs(s_ego[during] - sc)) > 8:
+                break
+        side = rng.choice([-1, 1])
+        start = path.offset(np.array([sc]), center + side * (profile.curb + 0.5))[0]
+        heading = float(path.heading_at(np.array([sc]))[0]) - side * np.pi / 2
+        agents.append(Agent(next(ids), PERSON, person_shapes(rng),
+                            Motion(None, speed=speed, t_start=t0, t_stop=t0 + width / speed, start=tuple(start), heading=heading)))
+    return Scene(ground, static, agents, Ego(times, np.asarray(ego_xy), np.asarray(ego_yaw)), path)
