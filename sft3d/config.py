@@ -57,8 +57,54 @@ class GroundParams:
     ground_classes: tuple[int, ...] = (40, 44, 48, 49, 60, 72)
 
 
+@dataclass(frozen=True)
+class AggregateParams:
+    """Windows of scans in the sequence frame, grouped into 4D cells (the reference's grid_sample).
+
+    Every point (ground included) goes into a cell; a cell's ground flag and ego distance are those
+    of its first point, as in the reference."""
+
+    window: int = 40  # scans per window
+    stride: int = 40  # scans between window starts (< window: overlapping windows)
+    voxel: float = 0.05  # metres, x, y and z
+    frames_per_cell: int = 5
+    time_scale: float = 0.03  # the 4th coordinate is (mean frame index in the window) × time_scale
+    z_scale: float = 1.0  # z is multiplied by this before gridding and clustering (nuScenes: 0.25)
+    ego_radius: float = 2.2  # metres of elliptic distance (sensor frame); 0 switches the filter off
+    ego_center_x: float = 0.5
+    ego_x_scale: float = 0.75
+
+
+@dataclass(frozen=True)
+class ClusterParams:
+    """HDBSCAN on a window's non-ground cells.
+
+    method: "sft3d" (exact minimum spanning tree + the library's condensed-tree rules, in numba: the
+    same clustering as exact hdbscan, >10× faster), "hdbscan" (the library, exact tree),
+    "hdbscan-approx" (the library's default approximate tree, which the original scripts ran) or
+    "fast_hdbscan"."""
+
+    method: str = "sft3d"
+    min_cluster_size: int = 300  # cells
+    min_samples: int = 1
+    min_points: int = 50  # segments with fewer points over the window become noise (−1)
+    knn: int = 8  # neighbours per cell that resolve most of the spanning tree's searches ("sft3d")
+    leaf_size: int = 100  # KD-tree leaf size of the hdbscan library methods, as in the reference
+
+
+@dataclass(frozen=True)
+class LinkParams:
+    """Window-local segments → sequence-long ids ("++" linking)."""
+
+    iou_threshold: float = 0.5  # BEV convex-hull IoU (or point IoU with overlapping windows) to link
+    min_points: int = 5  # a segment needs this many points in the boundary scan to be linked
+
+
 STAGE_PARAMS: dict[str, type] = {
     "ground": GroundParams,
+    "aggregate": AggregateParams,
+    "cluster": ClusterParams,
+    "link": LinkParams,
 }
 
 # Per-dataset parameter overrides, from the reference configuration (see DESIGN.md).
@@ -67,8 +113,9 @@ DATASET_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "nuscenes": {
         "ground": {"sensor_height": 1.84, "th_seeds": 0.5, "th_dist": 0.25, "min_range": 2.0,
                    "num_sectors_each_zone": (8, 16, 27, 16)},
+        "aggregate": {"window": 80, "stride": 80, "z_scale": 0.25, "ego_radius": 2.0},
     },
-    "pandaset": {},
+    "pandaset": {"aggregate": {"ego_radius": 0.0}},
     "sim": {},
 }
 

@@ -23,6 +23,33 @@ SCANS_SCHEMA = pa.schema(
 )
 
 
+# One row per segment of a window, written by the cluster stage.
+SEGMENTS_SCHEMA = pa.schema(
+    [
+        pa.field("sequence", pa.string(), nullable=False),
+        pa.field("window", pa.int32(), nullable=False),
+        pa.field("segment", pa.int32(), nullable=False),  # window-local id, 1..K by size
+        pa.field("n_points", pa.int64(), nullable=False),
+        pa.field("n_scans", pa.int32(), nullable=False),  # scans of the window it has points in
+        pa.field("first_scan", pa.string(), nullable=False),
+        pa.field("last_scan", pa.string(), nullable=False),
+    ],
+    metadata={"table": "segments"},
+)
+
+# One row per window-local segment, written by the link stage: which sequence-long track it became.
+LINKS_SCHEMA = pa.schema(
+    [
+        pa.field("sequence", pa.string(), nullable=False),
+        pa.field("window", pa.int32(), nullable=False),
+        pa.field("segment", pa.int32(), nullable=False),
+        pa.field("track", pa.int32(), nullable=False),
+        pa.field("linked", pa.bool_(), nullable=False),  # continues a track of the previous window
+        pa.field("iou", pa.float64()),  # of the link that continued it (null for new tracks)
+    ],
+    metadata={"table": "links"},
+)
+
 # One row per evaluated sequence plus one "all" row, written by `sft3d eval`.
 METRICS_SCHEMA = pa.schema(
     [

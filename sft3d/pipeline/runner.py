@@ -187,8 +187,10 @@ class Pipeline:
             stage=name,
             params=self.params[name],
             artifact=self.artifact(name),
-            upstream={up: self.artifact(up) for up in st.upstream},
+            # every stage upstream (not only the direct ones), so that e.g. cluster can read ground
+            upstream={up: self.artifact(up) for up in self.closure(name) if up != name},
             dataset_ref=self.dataset,
+            upstream_params={up: self.params[up] for up in self.closure(name) if up != name},
         )
 
     def units(self, name: str, ctx: StageContext | None = None) -> list[str]:

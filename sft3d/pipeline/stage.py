@@ -42,10 +42,17 @@ class StageContext:
     artifact: Artifact
     upstream: dict[str, Artifact]
     dataset_ref: DatasetRef
+    upstream_params: dict[str, Any] = field(default_factory=dict)
 
     @cached_property
     def dataset(self) -> Any:
         return self.dataset_ref.open()
+
+    def upstream_artifact(self, name: str) -> Artifact:
+        """The artifact of a direct or indirect upstream stage."""
+        if name not in self.upstream:
+            raise KeyError(f"stage {self.stage!r} does not depend on {name!r}")
+        return self.upstream[name]
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 from ..pipeline.stage import Stage
+from .aggregate import AggregateStage
+from .cluster import ClusterStage
 from .ground import GroundStage
+from .link import LinkStage
 
 
 def all_stages() -> dict[str, Stage]:
-    stages = [GroundStage()]
+    stages = [GroundStage(), AggregateStage(), ClusterStage(), LinkStage()]
     return {s.name: s for s in stages}
 
 

@@ -1,0 +1,281 @@
+"""Exact Euclidean minimum spanning tree, fast: k-nearest-neighbour lists resolve most of Borůvka's
+"nearest point outside my component" questions, and a component-aware KD-tree search answers the rest.
+
+Why this is exact: in each Borůvka round, a component's lightest outgoing edge starts at one of its
+points p. If p's sorted kNN list holds a point of another component, the first such point is p's
+nearest foreign point. If not, every foreign point is at least r_k(p) (p's k-th neighbour distance)
+away, so p matters only when r_k(p) is below the best edge found so far; those points are searched
+exactly in a KD-tree whose nodes know when all their points belong to one component (pruned).
+With min_samples = 1 the HDBSCAN mutual-reachability distance is the Euclidean distance, so this tree
+is exactly what the hdbscan library's exact Borůvka computes (up to the order of equal weights).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "sft3d", "numba"))
+
+import numba  # noqa: E402
+from numba import njit, prange  # noqa: E402
+
+
+@njit(cache=True)
+def _find(parent, x):
+    root = x
+    while parent[root] != root:
+        root = parent[root]
+    while parent[x] != root:
+        nxt = parent[x]
+        parent[x] = root
+        x = nxt
+    return root
+
+
+@njit(cache=True, parallel=True)
+def _knn_candidates(comp, nbr, dist, cand_d, cand_j):
+    n, k = nbr.shape
+    for p in prange(n):
+        c = comp[p]
+        cand_d[p] = np.inf
+        cand_j[p] = -1
+        for m in range(k):
+            j = nbr[p, m]
+            if j < 0 or j == p:
+                continue
+            if comp[j] != c:
+                cand_d[p] = dist[p, m]
+                cand_j[p] = j
+                break
+
+
+@njit(cache=True)
+def _node_components(comp, idx_array, node_start, node_end, n_nodes):
+    """node_comp[i] = the component of every point under node i, or -1 when mixed (heap layout)."""
+    node_comp = np.full(n_nodes, -1, dtype=np.int64)
+    for i in range(n_nodes - 1, -1, -1):
+        left = 2 * i + 1
+        if left >= n_nodes:  # leaf
+            c = comp[idx_array[node_start[i]]]
+            same = True
+            for q in range(node_start[i] + 1, node_end[i]):
+                if comp[idx_array[q]] != c:
+                    same = False
+                    break
+            node_comp[i] = c if same else -1
+        else:
+            a = node_comp[left]
+            b = node_comp[left + 1] if left + 1 < n_nodes else a
+            node_comp[i] = a if (a == b and a >= 0) else -1
+    return node_comp
+
+
+@njit(cache=True)
+def _box_dist2(x, lo, hi, node):
+    s = 0.0
+    for d in range(x.shape[0]):
+        v = x[d]
+        if v < lo[node, d]:
+            t = lo[node, d] - v
+            s += t * t
+        elif v > hi[node, d]:
+            t = v - hi[node, d]
+            s += t * t
+    return s
+
+
+@njit(cache=True)
+def _nearest_foreign(p, X, comp, idx_array, node_start, node_end, lo, hi, node_comp, bound2):
+    """Nearest point of another component than p's within sqrt(bound2); (d2, j) or (bound2, -1)."""
+    n_nodes = node_start.shape[0]
+    c = comp[p]
+    x = X[p]
+    best2 = bound2
+    best_j = -1
+    stack = np.empty(128, dtype=np.int64)
+    top = 0
+    stack[top] = 0
+    top += 1
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        if node_comp[node] == c:
+            continue
+        if _box_dist2(x, lo, hi, node) >= best2:
+            continue
+        left = 2 * node + 1
+        if left >= n_nodes:
+            for q in range(node_start[node], node_end[node]):
+                j = idx_array[q]
+                if comp[j] == c:
+                    continue
+                s = 0.0
+                for d in range(x.shape[0]):
+                    t = X[j, d] - x[d]
+                    s += t * t
+                if s < best2:
+                    best2 = s
+                    best_j = j
+        else:
+            right = left + 1
+            dl = _box_dist2(x, lo, hi, left)
+            dr = _box_dist2(x, lo, hi, right) if right < n_nodes else np.inf
+            # push the farther child first so the nearer one is searched first
+            if dl <= dr:
+                if right < n_nodes:
+                    stack[top] = right
+                    top += 1
+                stack[top] = left
+                top += 1
+            else:
+                stack[top] = left
+                top += 1
+                stack[top] = right
+                top += 1
+    return best2, best_j
+
+
+@njit(cache=True, parallel=True)
+def _search_components(order, starts, X, comp, idx_array, node_start, node_end, lo, hi, node_comp,
+                       best_d, best_u, best_v, lower):
+    """For each component (points order[starts[i]:starts[i+1]]), search its unresolved points in turn,
+    tightening the component's bound as better edges are found.
+
+    ``lower[p]`` is a lower bound on p's distance to any point outside its component. It stays valid
+    in later rounds (components only grow), so each search raises it: to the distance found, or to the
+    bound the search was cut at."""
+    n_groups = starts.shape[0] - 1
+    for g in prange(n_groups):
+        first = order[starts[g]]
+        c = comp[first]
+        b = best_d[c]
+        bound2 = b * b if np.isfinite(b) else np.inf
+        bu = best_u[c]
+        bv = best_v[c]
+        for q in range(starts[g], starts[g + 1]):
+            p = order[q]
+            if lower[p] * lower[p] >= bound2:
+                continue
+            d2, j = _nearest_foreign(p, X, comp, idx_array, node_start, node_end, lo, hi, node_comp, bound2)
+            lower[p] = np.sqrt(d2)
+            if j >= 0 and d2 < bound2:
+                bound2 = d2
+                bu = p
+                bv = j
+        best_d[c] = np.sqrt(bound2) if bu >= 0 else np.inf
+        best_u[c] = bu
+        best_v[c] = bv
+
+
+@njit(cache=True)
+def _component_best(comp, cand_d, cand_j, n_comp):
+    best_d = np.full(n_comp, np.inf)
+    best_u = np.full(n_comp, -1, dtype=np.int64)
+    best_v = np.full(n_comp, -1, dtype=np.int64)
+    for p in range(comp.shape[0]):
+        c = comp[p]
+        d = cand_d[p]
+        if d < best_d[c]:
+            best_d[c] = d
+            best_u[c] = p
+            best_v[c] = cand_j[p]
+    return best_d, best_u, best_v
+
+
+@njit(cache=True)
+def _merge(parent, comp, best_d, best_u, best_v, edges, n_edges):
+    for c in range(best_d.shape[0]):
+        u = best_u[c]
+        if u < 0:
+            continue
+        v = best_v[c]
+        ru = _find(parent, u)
+        rv = _find(parent, v)
+        if ru != rv:
+            parent[ru] = rv
+            edges[n_edges, 0] = u
+            edges[n_edges, 1] = v
+            edges[n_edges, 2] = best_d[c]
+            n_edges += 1
+    return n_edges
+
+
+@njit(cache=True)
+def _relabel(parent, comp):
+    n = comp.shape[0]
+    label = np.full(n, -1, dtype=np.int64)
+    m = 0
+    for p in range(n):
+        r = _find(parent, p)
+        if label[r] < 0:
+            label[r] = m
+            m += 1
+        comp[p] = label[r]
+    return m
+
+
+def euclidean_mst(X: np.ndarray, k: int = 8, workers: int = -1, leaf_size: int = 32) -> np.ndarray:
+    """(n − 1, 3) float64 edges [u, v, distance] of the exact Euclidean MST of (n, d) points, by weight.
+
+    Ties between equal distances are broken arbitrarily, as in any MST code.
+    """
+    from scipy.spatial import cKDTree
+    from sklearn.neighbors import KDTree
+
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    n = len(X)
+    if n < 2:
+        return np.zeros((0, 3))
+    k = min(k, n - 1)
+    dist, nbr = cKDTree(X).query(X, k=k + 1, workers=workers)
+    nbr = nbr.astype(np.int64)
+    lower = dist[:, -1].copy()  # every point not in p's list is at least its k-th distance away
+
+    tree = KDTree(X, leaf_size=leaf_size)
+    _, idx_array, node_data, node_bounds = tree.get_arrays()
+    idx_array = np.asarray(idx_array, dtype=np.int64)
+    node_start = np.asarray(node_data["idx_start"], dtype=np.int64)
+    node_end = np.asarray(node_data["idx_end"], dtype=np.int64)
+    lo = np.ascontiguousarray(node_bounds[0])
+    hi = np.ascontiguousarray(node_bounds[1])
+    n_nodes = len(node_start)
+
+    parent = np.arange(n, dtype=np.int64)
+    comp = np.arange(n, dtype=np.int64)
+    n_comp = n
+    edges = np.zeros((n - 1, 3))
+    n_edges = 0
+    cand_d = np.empty(n)
+    cand_j = np.empty(n, dtype=np.int64)
+    while n_comp > 1:
+        _knn_candidates(comp, nbr, dist, cand_d, cand_j)
+        found = cand_j >= 0
+        lower[found] = np.maximum(lower[found], cand_d[found])
+        best_d, best_u, best_v = _component_best(comp, cand_d, cand_j, n_comp)
+        # points whose kNN lists hold no foreign point but could still beat their component's best
+        need = (cand_j < 0) & (lower < best_d[comp])
+        if need.any():
+            # Borůvka stays correct when a round adds the lightest edges of only some components, as
+            # long as it adds one: leave out the component with the most points to search (in late
+            # rounds the giant one), whose edge the others' searches find anyway.
+            per_comp = np.bincount(comp[need], minlength=n_comp)
+            if n_comp > 1 and np.count_nonzero(np.isfinite(best_d) | (per_comp > 0)) > 1:
+                heavy = int(np.argmax(per_comp))
+                need &= comp != heavy
+                best_d[heavy], best_u[heavy], best_v[heavy] = np.inf, -1, -1
+        if need.any():
+            pts = np.flatnonzero(need)
+            # within a component, the most promising points (smallest lower bound) first: a tight bound
+            # found early lets the remaining points be skipped without a search
+            order = pts[np.lexsort((lower[pts], comp[pts]))]
+            cuts = np.flatnonzero(np.diff(comp[order])) + 1
+            starts = np.concatenate([[0], cuts, [len(order)]]).astype(np.int64)
+            node_comp = _node_components(comp, idx_array, node_start, node_end, n_nodes)
+            _search_components(order, starts, X, comp, idx_array, node_start, node_end, lo, hi, node_comp,
+                               best_d, best_u, best_v, lower)
+        n_edges = _merge(parent, comp, best_d, best_u, best_v, edges, n_edges)
+        n_comp = _relabel(parent, comp)
+    edges = edges[:n_edges]
+    return edges[np.argsort(edges[:, 2], kind="stable")]

@@ -1,0 +1,80 @@
+""""++" linking: window-local segments → sequence-long tracks, one window boundary at a time."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from .bev import box_overlap, convex_hull, hull_iou, polygon_area
+
+
+@dataclass
+class Hull:
+    poly: np.ndarray
+    area: float
+    lo: np.ndarray
+    hi: np.ndarray
+
+
+def segment_hulls(xy: np.ndarray, labels: np.ndarray, min_points: int) -> dict[int, Hull]:
+    """BEV convex hull of every segment (label > 0) with at least ``min_points`` points."""
+    out = {}
+    m = labels > 0
+    if not m.any():
+        return out
+    order = np.argsort(labels[m], kind="stable")
+    lab = labels[m][order]
+    pts = xy[m][order]
+    cuts = np.flatnonzero(np.diff(lab)) + 1
+    for chunk_lab, chunk in zip(np.split(lab, cuts), np.split(pts, cuts)):
+        if len(chunk) < min_points:
+            continue
+        poly = convex_hull(chunk)
+        out[int(chunk_lab[0])] = Hull(poly, polygon_area(poly), chunk.min(0), chunk.max(0))
+    return out
+
+
+def match(iou: np.ndarray, threshold: float) -> list[tuple[int, int, float]]:
+    """One-to-one (Hungarian) pairs (row, col, iou) maximising total IoU among pairs above threshold."""
+    if iou.size == 0:
+        return []
+    eligible = iou > threshold
+    cost = np.where(eligible, -iou, 0.0)
+    rows, cols = linear_sum_assignment(cost)
+    return [(int(r), int(c), float(iou[r, c])) for r, c in zip(rows, cols) if eligible[r, c]]
+
+
+def hull_links(prev: dict[int, Hull], nxt: dict[int, Hull], threshold: float) -> list[tuple[int, int, float]]:
+    """Links (prev id, next id, IoU) between the segments of two consecutive scans in one frame."""
+    a_ids, b_ids = sorted(prev), sorted(nxt)
+    iou = np.zeros((len(a_ids), len(b_ids)))
+    for i, a in enumerate(a_ids):
+        ha = prev[a]
+        for j, b in enumerate(b_ids):
+            hb = nxt[b]
+            if box_overlap(ha.lo, ha.hi, hb.lo, hb.hi):
+                iou[i, j] = hull_iou(ha.poly, hb.poly, ha.area, hb.area)
+    return [(a_ids[r], b_ids[c], v) for r, c, v in match(iou, threshold)]
+
+
+def overlap_links(prev: np.ndarray, nxt: np.ndarray, threshold: float, min_points: int) -> list[tuple[int, int, float]]:
+    """Links by point IoU between two labellings of the same points (windows that share scans)."""
+    sa = np.unique(prev[prev > 0], return_counts=True)
+    sb = np.unique(nxt[nxt > 0], return_counts=True)
+    a_ids = sa[0][sa[1] >= min_points]
+    b_ids = sb[0][sb[1] >= min_points]
+    if len(a_ids) == 0 or len(b_ids) == 0:
+        return []
+    size_a = dict(zip(*sa))
+    size_b = dict(zip(*sb))
+    both = (prev > 0) & (nxt > 0)
+    pairs, inter = np.unique(np.stack([prev[both], nxt[both]], 1), axis=0, return_counts=True)
+    ia = {v: i for i, v in enumerate(a_ids.tolist())}
+    ib = {v: i for i, v in enumerate(b_ids.tolist())}
+    iou = np.zeros((len(a_ids), len(b_ids)))
+    for (a, b), n in zip(pairs.tolist(), inter.tolist()):
+        if a in ia and b in ib:
+            iou[ia[a], ib[b]] = n / (size_a[a] + size_b[b] - n)
+    return [(int(a_ids[r]), int(b_ids[c]), v) for r, c, v in match(iou, threshold)]

@@ -1,0 +1,86 @@
+"""Stage ``aggregate``: windows of scans in the sequence frame → 4D grid cells and the point → cell map.
+
+Per window ``<seq>/w<k>``: ``points.zarr`` (ragged over the window's scans: ``cell`` (N,) int32, the
+point's non-ground cell or −1 for points in ground cells) and ``cells.zarr`` (the non-ground cells:
+``xyzt`` (C, 4) float32 — x, y, z metres in the sequence frame (z × z_scale) and t = mean frame ×
+time_scale —, ``ego`` (C,) bool within the ego filter, ``n_points`` (C,) int32).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..config import AggregateParams
+from ..errors import InputError
+from ..io.ragged import offsets_from_counts, write_ragged
+from ..ops.voxel import elliptic_ego_distance, grid_cells
+from ..ops.windows import window_bounds
+from ..pipeline.stage import Stage, StageContext
+from .common import ground_group, parse_window_unit, to_frame, window_units
+
+POINTS = "points.zarr"
+CELLS = "cells.zarr"
+
+
+class AggregateStage(Stage):
+    name = "aggregate"
+    upstream = ("ground",)
+    code_version = 1
+    Params = AggregateParams
+    description = "windows of scans in one frame, grouped into 4D cells"
+
+    def units(self, ctx: StageContext) -> list[str]:
+        return window_units(ctx, ctx.params.window, ctx.params.stride)
+
+    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
+        p: AggregateParams = ctx.params
+        seq_id, k = parse_window_unit(unit)
+        g = ground_group(ctx, seq_id)
+        scans = list(g.attrs["scans"])
+        start, end = window_bounds(len(scans), p.window, p.stride)[k]
+        seq = ctx.dataset.sequence(seq_id)
+        ground_all = g["ground"]
+        xyz, frames, ground, ego_d, counts = [], [], [], [], []
+        for i in range(start, end):
+            pts = seq.points(scans[i])
+            mask = ground_all[g.offsets[i]:g.offsets[i + 1]]
+            if len(mask) != len(pts):
+                raise InputError(seq.scan_file(scans[i]), f"{len(pts)} points but the ground artifact has {len(mask)}")
+            xyz.append(to_frame(pts, seq.pose(scans[i])))
+            frames.append(np.full(len(pts), i - start, dtype=np.int32))
+            ground.append(mask)
+            ego_d.append(elliptic_ego_distance(pts[:, :2].astype(np.float64), p.ego_center_x, p.ego_x_scale))
+            counts.append(len(pts))
+        if sum(counts) == 0:
+            raise InputError(seq.scan_file(scans[start]).parent, f"window {unit} has no points")
+        cells = grid_cells(np.concatenate(xyz), np.concatenate(frames), p.voxel, p.frames_per_cell,
+                           p.time_scale, p.z_scale)
+        ground_pts = np.concatenate(ground)
+        cell_ground = ground_pts[cells.first]  # the reference's rule: the first point decides
+        cell_ego = (np.concatenate(ego_d)[cells.first] < p.ego_radius) if p.ego_radius > 0 else np.zeros(len(cells.first), bool)
+        keep = ~cell_ground
+        ng_index = np.full(len(keep), -1, dtype=np.int64)
+        ng_index[keep] = np.arange(int(keep.sum()))
+        point_cell = ng_index[cells.point_cell].astype(np.int32)
+        attrs = {"stage": self.name, "sequence": seq_id, "window": k, "start": start, "end": end,
+                 "scans": scans[start:end], "fingerprint": ctx.artifact.fp}
+        write_ragged(out_dir / POINTS, {"cell": point_cell}, offsets_from_counts(counts), attrs)
+        n_ng = int(keep.sum())
+        write_ragged(out_dir / CELLS, {"xyzt": cells.xyzt[keep], "ego": cell_ego[keep],
+                                       "n_points": cells.count[keep].astype(np.int32)},
+                     np.array([0, n_ng], dtype=np.int64), attrs)
+        return {
+            "n_scans": end - start,
+            "n_points": int(sum(counts)),
+            "n_cells": int(len(keep)),
+            "n_nonground_cells": n_ng,
+            "n_ego_cells": int(cell_ego[keep].sum()),
+        }
+
+    def summarize(self, ctx, unit_stats):
+        keys = ("n_scans", "n_points", "n_cells", "n_nonground_cells", "n_ego_cells")
+        out = {k: int(sum(s[k] for s in unit_stats.values())) for k in keys}
+        out["n_windows"] = len(unit_stats)
+        return out

@@ -1,0 +1,42 @@
+"""Helpers the LiDAR stages share: reading the ground artifact, window units, transforms."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..io.ragged import RaggedGroup
+from ..ops.windows import window_bounds
+from ..pipeline.stage import StageContext
+
+GROUND_GROUP = "ground.zarr"
+
+
+def ground_group(ctx: StageContext, seq_id: str) -> RaggedGroup:
+    return RaggedGroup(ctx.upstream_artifact("ground").unit_dir(seq_id) / GROUND_GROUP)
+
+
+def sequence_scans(ctx: StageContext, seq_id: str) -> list[str]:
+    """The scans of a sequence that the ground stage kept (all usable scans before it has run)."""
+    art = ctx.upstream_artifact("ground")
+    if art.is_unit_done(seq_id):
+        return list(ground_group(ctx, seq_id).attrs["scans"])
+    return list(ctx.dataset.sequence(seq_id).scan_ids)
+
+
+def window_units(ctx: StageContext, window: int, stride: int) -> list[str]:
+    units = []
+    for seq_id in ctx.dataset.sequence_ids:
+        n = len(sequence_scans(ctx, seq_id))
+        units += [f"{seq_id}/w{k:04d}" for k in range(len(window_bounds(n, window, stride)))]
+    return units
+
+
+def parse_window_unit(unit: str) -> tuple[str, int]:
+    seq_id, w = unit.split("/")
+    return seq_id, int(w[1:])
+
+
+def to_frame(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """(N, 3) float64: (N, ≥3) sensor-frame points moved by a (4, 4) pose."""
+    xyz = points[:, :3].astype(np.float64)
+    return xyz @ pose[:3, :3].T + pose[:3, 3]

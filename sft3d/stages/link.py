@@ -1,0 +1,114 @@
+"""Stage ``link``: window-local segments → sequence-long track ids ("++" linking).
+
+Non-overlapping windows: segments in the last scan of window k and the first scan of window k+1,
+both in the sequence frame, are linked when their BEV convex hulls have IoU > ``iou_threshold``,
+one-to-one (Hungarian). Overlapping windows: by point IoU over the scans the two windows share.
+Unlinked segments start new tracks; ground (0) and noise (−1) never link.
+
+Per sequence: ``labels.zarr`` (ragged over the sequence's scans: ``track`` (N,) int32) and
+``links.parquet`` (every window-local segment and the track it became).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..config import LinkParams
+from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
+from ..io.tables import LINKS_SCHEMA, write_table
+from ..ops.linking import hull_links, overlap_links, segment_hulls
+from ..ops.windows import nearest_window
+from ..pipeline.stage import Stage, StageContext
+from .cluster import SEGMENTS
+from .common import parse_window_unit, sequence_scans, to_frame, window_units
+
+LABELS = "labels.zarr"
+LINKS_TABLE = "links.parquet"
+
+
+class LinkStage(Stage):
+    name = "link"
+    upstream = ("cluster",)
+    code_version = 1
+    Params = LinkParams
+    description = "window-local segments linked into sequence-long tracks"
+
+    def units(self, ctx: StageContext) -> list[str]:
+        return list(ctx.dataset.sequence_ids)
+
+    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
+        p: LinkParams = ctx.params
+        agg = ctx.upstream_params["aggregate"]
+        seq_id = unit
+        wins = [u for u in window_units(ctx, agg.window, agg.stride) if parse_window_unit(u)[0] == seq_id]
+        groups = [RaggedGroup(ctx.upstream_artifact("cluster").unit_dir(u) / SEGMENTS) for u in wins]
+        bounds = [(int(g.attrs["start"]), int(g.attrs["end"])) for g in groups]
+        scans = sequence_scans(ctx, seq_id)
+        seq = ctx.dataset.sequence(seq_id)
+        overlapping = agg.stride < agg.window
+
+        def scan_xy(i: int) -> np.ndarray:
+            return to_frame(seq.points(scans[i]), seq.pose(scans[i]))[:, :2]
+
+        tracks: list[np.ndarray] = []  # per window: local id → track id
+        rows: dict[str, list] = {f.name: [] for f in LINKS_SCHEMA}
+        next_track = 1
+        n_links = 0
+        for k, g in enumerate(groups):
+            n_local = max(0, int(g["segment"].max())) if g.offsets[-1] else 0
+            lut = np.zeros(n_local + 1, dtype=np.int64)
+            ious: dict[int, float] = {}
+            if k > 0 and n_local:
+                prev_g, prev_lut = groups[k - 1], tracks[k - 1]
+                if overlapping:
+                    s0, s1 = bounds[k][0], bounds[k - 1][1]
+                    a = np.concatenate([prev_g.scan("segment", s - bounds[k - 1][0]) for s in range(s0, s1)])
+                    b = np.concatenate([g.scan("segment", s - bounds[k][0]) for s in range(s0, s1)])
+                    links = overlap_links(a, b, p.iou_threshold, p.min_points)
+                else:
+                    last, first = bounds[k - 1][1] - 1, bounds[k][0]
+                    a_hulls = segment_hulls(scan_xy(last), prev_g.scan("segment", last - bounds[k - 1][0]), p.min_points)
+                    b_hulls = segment_hulls(scan_xy(first), g.scan("segment", 0), p.min_points)
+                    links = hull_links(a_hulls, b_hulls, p.iou_threshold)
+                for a_id, b_id, iou in links:
+                    lut[b_id] = prev_lut[a_id]
+                    ious[b_id] = iou
+                n_links += len(links)
+            for local in range(1, n_local + 1):
+                if lut[local] == 0:
+                    lut[local] = next_track
+                    next_track += 1
+                for key, value in zip(("sequence", "window", "segment", "track", "linked", "iou"),
+                                      (seq_id, k, local, int(lut[local]), local in ious, ious.get(local))):
+                    rows[key].append(value)
+            tracks.append(lut)
+
+        per_scan, counts = [], []
+        for s in range(len(scans)):
+            k = nearest_window(bounds, s)
+            v = groups[k].scan("segment", s - bounds[k][0]).astype(np.int64)
+            out = np.where(v > 0, tracks[k][np.maximum(v, 0)], v).astype(np.int32)
+            per_scan.append(out)
+            counts.append(len(out))
+        labels = np.concatenate(per_scan) if per_scan else np.zeros(0, np.int32)
+        write_ragged(out_dir / LABELS, {"track": labels}, offsets_from_counts(counts),
+                     {"stage": self.name, "sequence": seq_id, "scans": scans, "fingerprint": ctx.artifact.fp})
+        write_table(out_dir / LINKS_TABLE, rows, LINKS_SCHEMA)
+        return {
+            "n_windows": len(groups),
+            "n_local_segments": len(rows["segment"]),
+            "n_links": n_links,
+            "n_tracks": next_track - 1,
+        }
+
+    def summarize(self, ctx, unit_stats):
+        keys = ("n_windows", "n_local_segments", "n_links", "n_tracks")
+        return {k: int(sum(s[k] for s in unit_stats.values())) for k in keys}
+
+    def scan_values(self, artifact, units):
+        for seq_id in units:
+            g = RaggedGroup(artifact.unit_dir(seq_id) / LABELS)
+            for i, scan in enumerate(g.attrs["scans"]):
+                yield seq_id, scan, g.scan("track", i)
