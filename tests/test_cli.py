@@ -54,10 +54,12 @@ def test_every_command_has_help_with_an_example():
 
 def test_run_status_inspect_export(cli, tmp_path):
     r = cli("status", "--json")
-    assert [s["label"] for s in json.loads(r.output)] == ["MISSING"]
+    assert [(s["stage"], s["label"]) for s in json.loads(r.output)] == [
+        ("ground", "MISSING"), ("aggregate", "MISSING"), ("cluster", "MISSING"), ("link", "MISSING")]
     cli("run", "ground", "-q")
-    st = json.loads(cli("status", "--json").output)
-    assert st[0]["state"] == "FRESH" and st[0]["done"] == st[0]["total"] == 3
+    st = {s["stage"]: s for s in json.loads(cli("status", "--json").output)}
+    assert st["ground"]["state"] == "FRESH" and st["ground"]["done"] == st["ground"]["total"] == 3
+    assert st["aggregate"]["state"] == "MISSING"
 
     info = json.loads(cli("inspect", "ground", "--json").output)
     assert info["complete"] and info["stage"] == "ground"
