@@ -32,7 +32,7 @@ def test_toml_then_set_override_with_types(tmp_path):
     (["ground.num_iter=2.5"], "expected an integer"),
     (["ground.stateful=maybe"], "expected true or false"),
     (["ground.sensor_height=high"], "expected a number"),
-    (["cluster.x=1"], "unknown stage 'cluster'"),
+    (["clusters.x=1"], "unknown stage 'clusters'"),
     (["sensor_height=1"], "expected stage.param=value"),
 ])
 def test_bad_overrides(sets, message):
