@@ -98,6 +98,10 @@ class LinkParams:
 
     iou_threshold: float = 0.5  # BEV convex-hull IoU (or point IoU with overlapping windows) to link
     min_points: int = 5  # a segment needs this many points in the boundary scan to be linked
+    # Move each hull of window k by its segment's centroid step between the window's last two scans
+    # before comparing it with window k+1's first scan: moving objects then overlap themselves.
+    # False: the plain rule (no motion model).
+    motion_compensation: bool = True
 
 
 STAGE_PARAMS: dict[str, type] = {

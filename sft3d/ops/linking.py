@@ -18,6 +18,21 @@ class Hull:
     hi: np.ndarray
 
 
+def segment_centroids(xy: np.ndarray, labels: np.ndarray) -> dict[int, np.ndarray]:
+    """BEV centroid (2,) of every segment (label > 0)."""
+    m = labels > 0
+    if not m.any():
+        return {}
+    ids, inv, counts = np.unique(labels[m], return_inverse=True, return_counts=True)
+    cx = np.bincount(inv, xy[m, 0]) / counts
+    cy = np.bincount(inv, xy[m, 1]) / counts
+    return {int(i): np.array([x, y]) for i, x, y in zip(ids, cx, cy)}
+
+
+def shifted(h: Hull, step: np.ndarray) -> Hull:
+    return Hull(h.poly + step, h.area, h.lo + step, h.hi + step)
+
+
 def segment_hulls(xy: np.ndarray, labels: np.ndarray, min_points: int) -> dict[int, Hull]:
     """BEV convex hull of every segment (label > 0) with at least ``min_points`` points."""
     out = {}
@@ -46,16 +61,21 @@ def match(iou: np.ndarray, threshold: float) -> list[tuple[int, int, float]]:
     return [(int(r), int(c), float(iou[r, c])) for r, c in zip(rows, cols) if eligible[r, c]]
 
 
-def hull_links(prev: dict[int, Hull], nxt: dict[int, Hull], threshold: float) -> list[tuple[int, int, float]]:
-    """Links (prev id, next id, IoU) between the segments of two consecutive scans in one frame."""
+def hull_links(prev: dict[int, Hull], nxt: dict[int, Hull], threshold: float,
+               prev_moved: dict[int, Hull] | None = None) -> list[tuple[int, int, float]]:
+    """Links (prev id, next id, IoU) between the segments of two consecutive scans in one frame.
+
+    ``prev_moved``: the same hulls moved by each segment's own motion; a pair's IoU is then the
+    larger of the two, so moving objects can link without static ones losing anything."""
     a_ids, b_ids = sorted(prev), sorted(nxt)
     iou = np.zeros((len(a_ids), len(b_ids)))
     for i, a in enumerate(a_ids):
-        ha = prev[a]
+        candidates = [prev[a]] + ([prev_moved[a]] if prev_moved and a in prev_moved else [])
         for j, b in enumerate(b_ids):
             hb = nxt[b]
-            if box_overlap(ha.lo, ha.hi, hb.lo, hb.hi):
-                iou[i, j] = hull_iou(ha.poly, hb.poly, ha.area, hb.area)
+            for ha in candidates:
+                if box_overlap(ha.lo, ha.hi, hb.lo, hb.hi):
+                    iou[i, j] = max(iou[i, j], hull_iou(ha.poly, hb.poly, ha.area, hb.area))
     return [(a_ids[r], b_ids[c], v) for r, c, v in match(iou, threshold)]
 
 

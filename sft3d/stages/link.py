@@ -18,7 +18,7 @@ import numpy as np
 from ..config import LinkParams
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
 from ..io.tables import LINKS_SCHEMA, write_table
-from ..ops.linking import hull_links, overlap_links, segment_hulls
+from ..ops.linking import hull_links, overlap_links, segment_centroids, segment_hulls, shifted
 from ..ops.windows import nearest_window
 from ..pipeline.stage import Stage, StageContext
 from .cluster import SEGMENTS
@@ -31,7 +31,7 @@ LINKS_TABLE = "links.parquet"
 class LinkStage(Stage):
     name = "link"
     upstream = ("cluster",)
-    code_version = 1
+    code_version = 2
     Params = LinkParams
     description = "window-local segments linked into sequence-long tracks"
 
@@ -69,9 +69,16 @@ class LinkStage(Stage):
                     links = overlap_links(a, b, p.iou_threshold, p.min_points)
                 else:
                     last, first = bounds[k - 1][1] - 1, bounds[k][0]
-                    a_hulls = segment_hulls(scan_xy(last), prev_g.scan("segment", last - bounds[k - 1][0]), p.min_points)
+                    a_lab = prev_g.scan("segment", last - bounds[k - 1][0])
+                    a_hulls = segment_hulls(scan_xy(last), a_lab, p.min_points)
                     b_hulls = segment_hulls(scan_xy(first), g.scan("segment", 0), p.min_points)
-                    links = hull_links(a_hulls, b_hulls, p.iou_threshold)
+                    moved = None
+                    if p.motion_compensation and last - 1 >= bounds[k - 1][0]:
+                        now = segment_centroids(scan_xy(last), a_lab)
+                        before = segment_centroids(scan_xy(last - 1), prev_g.scan("segment", last - 1 - bounds[k - 1][0]))
+                        scale = first - last  # scans between the two boundary scans (1 unless scans were skipped)
+                        moved = {i: shifted(h, scale * (now[i] - before[i])) for i, h in a_hulls.items() if i in before}
+                    links = hull_links(a_hulls, b_hulls, p.iou_threshold, moved)
                 for a_id, b_id, iou in links:
                     lut[b_id] = prev_lut[a_id]
                     ious[b_id] = iou
