@@ -2,11 +2,13 @@
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
-ROOT ?= ../shared/data/semkitti-seq00-0to5
+KITTI ?= ../shared/data/semkitti-seq00-0to5
+DATASET ?= sim
+ROOT ?= data/sim
 STORE ?= artifacts
 JOBS ?= 2
 
-.PHONY: setup test ground sim bench clean
+.PHONY: setup test pseudolabels ground sim bench clean
 
 setup: $(VENV)/.installed
 
@@ -20,18 +22,25 @@ $(VENV)/.installed: pyproject.toml
 test: setup
 	$(BIN)/python -m pytest -q
 
-# The main job until the pseudo-label stages land: Patchwork++ ground on the shared real scans.
+# The main job: pseudo-labels for the default simulated sequence (written first if missing), or
+# `make pseudolabels DATASET=semantickitti ROOT=/path/to/dataset`.
+pseudolabels: setup
+	@if [ "$(ROOT)" = "data/sim" ] && [ ! -d data/sim/sequences ]; then $(MAKE) --no-print-directory sim; fi
+	$(BIN)/sft3d pseudolabels --dataset $(DATASET) --root $(ROOT) --store $(STORE) -j $(JOBS) --out exports/link
+
+# Patchwork++ ground on the shared real scans, and what it found.
 ground: setup
-	$(BIN)/sft3d run ground --root $(ROOT) --store $(STORE) -j $(JOBS)
-	$(BIN)/sft3d inspect ground --root $(ROOT) --store $(STORE)
+	$(BIN)/sft3d run ground --root $(KITTI) --store $(STORE) -j $(JOBS)
+	$(BIN)/sft3d inspect ground --root $(KITTI) --store $(STORE)
 
 # A default simulated sequence (git-ignored): 1 sequence of 120 scans.
 sim: setup
 	$(BIN)/sft3d simulate --out data/sim --sequences 1 --scans 120 --seed 0
 
 bench: setup
-	$(BIN)/python benchmarks/ground.py --root $(ROOT)
+	$(BIN)/python benchmarks/ground.py --root $(KITTI)
 	$(BIN)/python benchmarks/simulate.py
+	$(BIN)/python benchmarks/pseudolabels.py
 
 clean:
 	rm -rf $(STORE) exports

@@ -20,29 +20,10 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from _data import cycled_tree
 from sft3d.config import GroundParams
 from sft3d.ops.ground import make_patchwork
 from sft3d.project import Options, open_pipeline
-
-
-def cycled_tree(src_root: Path, dst_root: Path, n_scans: int, seq: str = "00") -> Path:
-    """A SemanticKITTI tree of ``n_scans`` scans linking the source sequence's files in a cycle."""
-    src = src_root / "sequences" / seq
-    dst = dst_root / "sequences" / seq
-    (dst / "velodyne").mkdir(parents=True)
-    bins = sorted((src / "velodyne").glob("*.bin"))
-    has_labels = (src / "labels").is_dir()
-    if has_labels:
-        (dst / "labels").mkdir()
-    for i in range(n_scans):
-        b = bins[i % len(bins)]
-        (dst / "velodyne" / f"{i:06d}.bin").symlink_to(b.resolve())
-        if has_labels:
-            (dst / "labels" / f"{i:06d}.label").symlink_to((src / "labels" / f"{b.stem}.label").resolve())
-    poses = (src / "poses.txt").read_text().splitlines()
-    (dst / "poses.txt").write_text("".join(poses[i % len(poses)] + "\n" for i in range(n_scans)))
-    (dst / "calib.txt").symlink_to((src / "calib.txt").resolve())
-    return dst_root
 
 
 def bare_patchwork(scans: list[np.ndarray]) -> float:

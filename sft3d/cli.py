@@ -221,6 +221,52 @@ def export(opts, stage, out_dir, fmt):
 
 
 @main.command()
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="exports/link", show_default=True,
+              help="Where the pseudo-labels are exported (OUT/<sequence>/<scan>.seg).")
+@click.option("--format", "fmt", type=click.Choice(["seg", "label"]), default="seg", show_default=True)
+@click.option("-j", "--jobs", type=int, default=1, show_default=True, help="Worker processes (or cluster workers).")
+@click.option("--executor", type=click.Choice(["serial", "local", "dask", "ray"]), default=None)
+@click.option("--address", default=None, help="Dask scheduler or Ray cluster address.")
+@click.option("--on-bad-scan", type=click.Choice(["fail", "skip"]), default="fail", show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@with_options
+def pseudolabels(opts, out_dir, fmt, jobs, executor, address, as_json):
+    """Run ground → aggregate → cluster → link, export the pseudo-labels and summarise the run.
+
+    \b
+    Example:
+        sft3d pseudolabels --dataset sim --root data/sim -j 2 --out exports/link
+    """
+    from .io.export import export_scans
+    from .pipeline import ExecutorSpec
+    from .pipeline.progress import default_progress
+    from .summary import pseudolabel_summary
+
+    pipe = open_pipeline(opts)
+    progress = default_progress(as_json)
+    try:
+        pipe.run("link", ExecutorSpec.from_options(executor, jobs, address), None, progress)
+    finally:
+        getattr(progress, "close", lambda: None)()
+    n = export_scans(pipe.stages["link"].scan_values(pipe.artifact("link"), pipe.units("link")), Path(out_dir), fmt)
+    scores = None
+    dataset = pipe.dataset.open()
+    if all(dataset.sequence(s).has_labels for s in dataset.sequence_ids):
+        from .scoring import run_eval
+
+        scores = run_eval(pipe, opts.dataset or "semantickitti", "link", None).summary()
+    summary = pseudolabel_summary(pipe, scores)
+    summary["exported"] = {"files": n, "folder": str(out_dir), "format": fmt}
+    if as_json:
+        click.echo(json.dumps(summary, indent=2))
+        return
+    from rich.console import Console
+    from .report import print_pseudolabel_summary
+
+    print_pseudolabel_summary(Console(), summary)
+
+
+@main.command()
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Dataset root to write.")
 @click.option("--sequences", "n_sequences", type=int, default=1, show_default=True, help="Number of sequences (00, 01, …).")
 @click.option("--scans", "n_scans", type=int, default=120, show_default=True, help="Scans per sequence (10 Hz).")

@@ -88,7 +88,7 @@ class ClusterParams:
     min_cluster_size: int = 300  # cells
     min_samples: int = 1
     min_points: int = 50  # segments with fewer points over the window become noise (−1)
-    knn: int = 8  # neighbours per cell that resolve most of the spanning tree's searches ("sft3d")
+    knn: int = 6  # neighbours per cell that resolve most of the spanning tree's searches ("sft3d"; measured fastest)
     leaf_size: int = 100  # KD-tree leaf size of the hdbscan library methods, as in the reference
 
 

@@ -114,3 +114,27 @@ def print_eval(console: Console, result) -> None:
               f(s["s_assoc_filtered"]), str(s["n_gt_filtered"]))
     console.print(t)
     console.print(f"{s['n_scans']} scans; table: {s['table']}")
+
+
+def print_pseudolabel_summary(console: Console, s: dict) -> None:
+    t = Table(title="pseudo-labels")
+    for col in ("scans", "windows", "segments (window-local)", "tracks after linking", "links"):
+        t.add_column(col, justify="right")
+    t.add_row(*(str(s[k]) for k in ("scans", "windows", "segments", "tracks", "links")))
+    console.print(t)
+    c = Table(title="cost per stage (summed over units)")
+    for col in ("stage", "units", "wall s", "peak RSS MB"):
+        c.add_column(col, justify="right" if col != "stage" else "left")
+    for name, v in s["stages"].items():
+        c.add_row(name, str(v["units"]), f"{v['unit_wall_s']:.1f}", f"{v['peak_rss_mb']:.0f}")
+    console.print(c)
+    if "scores" in s:
+        sc = s["scores"]
+        q = Table(title="against ground truth (×100)")
+        for col in ("S_assoc^temp", "IoU*", "S_assoc", "GT instances"):
+            q.add_column(col, justify="right")
+        q.add_row(*(("n/a" if sc[k] is None else f"{100 * sc[k]:.1f}") for k in ("s_assoc_temp", "iou_star", "s_assoc")),
+                  str(sc["n_gt"]))
+        console.print(q)
+    e = s["exported"]
+    console.print(f"exported {e['files']} .{e['format']} files to {e['folder']}/<sequence>/<scan>.{e['format']}")

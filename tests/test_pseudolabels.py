@@ -160,3 +160,22 @@ def test_a_window_without_non_ground_cells_gives_no_segments(tmp_path):
     pipe.run("link")
     stats = pipe.artifact("cluster").manifest()["summary"]
     assert stats["n_segments"] == 0
+
+
+def test_pseudolabels_command_runs_exports_and_summarises(sim6, tmp_path):
+    from click.testing import CliRunner
+
+    from sft3d.cli import main
+
+    out = tmp_path / "exp"
+    args = ["pseudolabels", "--dataset", "sim", "--root", str(sim6), "--store", str(tmp_path / "s"), "--out", str(out),
+            "--json", *[a for s in SMALL_WINDOWS for a in ("--set", s)]]
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.output)
+    assert (summary["scans"], summary["windows"]) == (6, 2)
+    assert summary["tracks"] == summary["segments"] - summary["links"]
+    assert set(summary["stages"]) == {"ground", "aggregate", "cluster", "link"}
+    assert all(v["units"] >= 1 and v["unit_wall_s"] > 0 for v in summary["stages"].values())
+    assert 0.2 < summary["scores"]["s_assoc_temp"] <= 1.0
+    assert summary["exported"]["files"] == 6 and len(list(out.glob("00/*.seg"))) == 6

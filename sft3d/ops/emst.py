@@ -35,10 +35,18 @@ def _find(parent, x):
 
 
 @njit(cache=True, parallel=True)
-def _knn_candidates(comp, nbr, dist, cand_d, cand_j):
+def _knn_candidates(comp, nbr, dist, cand_d, cand_j, nf_d, nf_j):
+    """Each point's nearest foreign point when known exactly: a point found by an earlier search that
+    is still foreign (the foreign set only shrinks, so it is still the nearest), else the first foreign
+    point of the sorted kNN list."""
     n, k = nbr.shape
     for p in prange(n):
         c = comp[p]
+        j = nf_j[p]
+        if j >= 0 and comp[j] != c:
+            cand_d[p] = nf_d[p]
+            cand_j[p] = j
+            continue
         cand_d[p] = np.inf
         cand_j[p] = -1
         for m in range(k):
@@ -137,36 +145,107 @@ def _nearest_foreign(p, X, comp, idx_array, node_start, node_end, lo, hi, node_c
     return best2, best_j
 
 
-@njit(cache=True, parallel=True)
-def _search_components(order, starts, X, comp, idx_array, node_start, node_end, lo, hi, node_comp,
-                       best_d, best_u, best_v, lower):
-    """For each component (points order[starts[i]:starts[i+1]]), search its unresolved points in turn,
-    tightening the component's bound as better edges are found.
+@njit(cache=True)
+def _box_box_dist2(lo, hi, a, b):
+    s = 0.0
+    for d in range(lo.shape[1]):
+        t = lo[b, d] - hi[a, d]
+        u = lo[a, d] - hi[b, d]
+        if t > 0:
+            s += t * t
+        elif u > 0:
+            s += u * u
+    return s
 
-    ``lower[p]`` is a lower bound on p's distance to any point outside its component. It stays valid
-    in later rounds (components only grow), so each search raises it: to the distance found, or to the
-    bound the search was cut at."""
-    n_groups = starts.shape[0] - 1
-    for g in prange(n_groups):
-        first = order[starts[g]]
+
+@njit(cache=True, parallel=True)
+def _leaf_lower_bounds(leaves, X, comp, idx_array, node_start, node_end, lo, hi, node_comp, comp_best, out):
+    """For each pure leaf (all its points in one component c), the squared distance from its box to the
+    nearest point of another component, searched only up to c's best edge (else that bound)."""
+    n_nodes = node_start.shape[0]
+    for t in prange(leaves.shape[0]):
+        leaf = leaves[t]
+        c = node_comp[leaf]
+        b = comp_best[c]
+        best2 = b * b if np.isfinite(b) else np.inf
+        stack = np.empty(128, dtype=np.int64)
+        top = 0
+        stack[top] = 0
+        top += 1
+        while top > 0:
+            top -= 1
+            node = stack[top]
+            if node_comp[node] == c:
+                continue
+            if _box_box_dist2(lo, hi, leaf, node) >= best2:
+                continue
+            left = 2 * node + 1
+            if left >= n_nodes:
+                for q in range(node_start[node], node_end[node]):
+                    j = idx_array[q]
+                    if comp[j] == c:
+                        continue
+                    s = 0.0
+                    for d in range(X.shape[1]):
+                        v = X[j, d]
+                        if v < lo[leaf, d]:
+                            e = lo[leaf, d] - v
+                            s += e * e
+                        elif v > hi[leaf, d]:
+                            e = v - hi[leaf, d]
+                            s += e * e
+                    if s < best2:
+                        best2 = s
+            else:
+                right = left + 1
+                dl = _box_box_dist2(lo, hi, leaf, left)
+                dr = _box_box_dist2(lo, hi, leaf, right) if right < n_nodes else np.inf
+                if dl <= dr:
+                    if right < n_nodes:
+                        stack[top] = right
+                        top += 1
+                    stack[top] = left
+                    top += 1
+                else:
+                    stack[top] = left
+                    top += 1
+                    stack[top] = right
+                    top += 1
+        out[t] = best2
+
+
+@njit(cache=True, parallel=True)
+def _search_tasks(order, task_start, task_end, task_step, X, comp, idx_array, node_start, node_end, lo, hi,
+                  node_comp, comp_best, lower, nf_d, nf_j, task_d, task_u, task_v):
+    """Search unresolved points, one task per (component, chunk): a task walks its component's points
+    (sorted by lower bound) with a stride, tightening its own bound as it finds better edges.
+
+    ``lower[p]`` bounds p's distance to any point outside its component from below. It stays valid in
+    later rounds (components only grow), so each search raises it: to the distance found (and then
+    the point found is cached in nf_d / nf_j), or to the bound the search was cut at."""
+    for t in prange(task_start.shape[0]):
+        first = order[task_start[t]]
         c = comp[first]
-        b = best_d[c]
+        b = comp_best[c]
         bound2 = b * b if np.isfinite(b) else np.inf
-        bu = best_u[c]
-        bv = best_v[c]
-        for q in range(starts[g], starts[g + 1]):
+        bu = -1
+        bv = -1
+        for q in range(task_start[t], task_end[t], task_step[t]):
             p = order[q]
             if lower[p] * lower[p] >= bound2:
                 continue
             d2, j = _nearest_foreign(p, X, comp, idx_array, node_start, node_end, lo, hi, node_comp, bound2)
             lower[p] = np.sqrt(d2)
-            if j >= 0 and d2 < bound2:
-                bound2 = d2
-                bu = p
-                bv = j
-        best_d[c] = np.sqrt(bound2) if bu >= 0 else np.inf
-        best_u[c] = bu
-        best_v[c] = bv
+            if j >= 0:
+                nf_d[p] = lower[p]
+                nf_j[p] = j
+                if d2 < bound2:
+                    bound2 = d2
+                    bu = p
+                    bv = j
+        task_d[t] = np.sqrt(bound2) if bu >= 0 else np.inf
+        task_u[t] = bu
+        task_v[t] = bv
 
 
 @njit(cache=True)
@@ -216,7 +295,7 @@ def _relabel(parent, comp):
     return m
 
 
-def euclidean_mst(X: np.ndarray, k: int = 8, workers: int = -1, leaf_size: int = 32) -> np.ndarray:
+def euclidean_mst(X: np.ndarray, k: int = 6, workers: int = -1, leaf_size: int = 32) -> np.ndarray:
     """(n − 1, 3) float64 edges [u, v, distance] of the exact Euclidean MST of (n, d) points, by weight.
 
     Ties between equal distances are broken arbitrarily, as in any MST code.
@@ -230,8 +309,11 @@ def euclidean_mst(X: np.ndarray, k: int = 8, workers: int = -1, leaf_size: int =
         return np.zeros((0, 3))
     k = min(k, n - 1)
     dist, nbr = cKDTree(X).query(X, k=k + 1, workers=workers)
-    nbr = nbr.astype(np.int64)
+    nbr = nbr.astype(np.int32)  # half the memory of the library's int64
     lower = dist[:, -1].copy()  # every point not in p's list is at least its k-th distance away
+    nf_d = np.full(n, np.inf)
+    nf_j = np.full(n, -1, dtype=np.int64)
+    threads = numba.get_num_threads()
 
     tree = KDTree(X, leaf_size=leaf_size)
     _, idx_array, node_data, node_bounds = tree.get_arrays()
@@ -241,6 +323,10 @@ def euclidean_mst(X: np.ndarray, k: int = 8, workers: int = -1, leaf_size: int =
     lo = np.ascontiguousarray(node_bounds[0])
     hi = np.ascontiguousarray(node_bounds[1])
     n_nodes = len(node_start)
+    first_leaf = (n_nodes - 1) // 2
+    point_leaf = np.empty(n, dtype=np.int64)
+    for leaf in range(first_leaf, n_nodes):
+        point_leaf[idx_array[node_start[leaf]:node_end[leaf]]] = leaf
 
     parent = np.arange(n, dtype=np.int64)
     comp = np.arange(n, dtype=np.int64)
@@ -250,7 +336,7 @@ def euclidean_mst(X: np.ndarray, k: int = 8, workers: int = -1, leaf_size: int =
     cand_d = np.empty(n)
     cand_j = np.empty(n, dtype=np.int64)
     while n_comp > 1:
-        _knn_candidates(comp, nbr, dist, cand_d, cand_j)
+        _knn_candidates(comp, nbr, dist, cand_d, cand_j, nf_d, nf_j)
         found = cand_j >= 0
         lower[found] = np.maximum(lower[found], cand_d[found])
         best_d, best_u, best_v = _component_best(comp, cand_d, cand_j, n_comp)
@@ -265,16 +351,48 @@ def euclidean_mst(X: np.ndarray, k: int = 8, workers: int = -1, leaf_size: int =
                 heavy = int(np.argmax(per_comp))
                 need &= comp != heavy
                 best_d[heavy], best_u[heavy], best_v[heavy] = np.inf, -1, -1
+        node_comp = None
+        if need.any():
+            # leaf-level pruning: a pure leaf whose box is at least the component's best edge away from
+            # every foreign point holds no point that can beat it; its points skip the search, and keep
+            # that distance as their lower bound (valid in later rounds too)
+            node_comp = _node_components(comp, idx_array, node_start, node_end, n_nodes)
+            need_leaf = np.zeros(n_nodes, dtype=np.bool_)
+            need_leaf[point_leaf[need]] = True
+            leaves = np.flatnonzero(need_leaf & (node_comp >= 0)).astype(np.int64)
+            if len(leaves):
+                lb2 = np.empty(len(leaves))
+                _leaf_lower_bounds(leaves, X, comp, idx_array, node_start, node_end, lo, hi, node_comp, best_d, lb2)
+                leaf_lb = np.zeros(n_nodes)
+                leaf_lb[leaves] = np.sqrt(lb2)
+                lb_p = leaf_lb[point_leaf]
+                lower = np.maximum(lower, lb_p)
+                need &= lower < best_d[comp]
         if need.any():
             pts = np.flatnonzero(need)
             # within a component, the most promising points (smallest lower bound) first: a tight bound
             # found early lets the remaining points be skipped without a search
             order = pts[np.lexsort((lower[pts], comp[pts]))]
             cuts = np.flatnonzero(np.diff(comp[order])) + 1
-            starts = np.concatenate([[0], cuts, [len(order)]]).astype(np.int64)
-            node_comp = _node_components(comp, idx_array, node_start, node_end, n_nodes)
-            _search_components(order, starts, X, comp, idx_array, node_start, node_end, lo, hi, node_comp,
-                               best_d, best_u, best_v, lower)
+            starts = np.concatenate([[0], cuts])
+            ends = np.concatenate([cuts, [len(order)]])
+            # big components are split into strided chunks so that every thread has work
+            sizes = ends - starts
+            chunks = np.maximum(1, np.minimum(4 * threads, sizes // 2048))
+            task_comp_start = np.repeat(starts, chunks)
+            task_offset = np.concatenate([np.arange(m) for m in chunks])
+            task_start = (task_comp_start + task_offset).astype(np.int64)
+            task_end = np.repeat(ends, chunks).astype(np.int64)
+            task_step = np.repeat(chunks, chunks).astype(np.int64)
+            nt = len(task_start)
+            task_d, task_u, task_v = np.empty(nt), np.empty(nt, dtype=np.int64), np.empty(nt, dtype=np.int64)
+            _search_tasks(order, task_start, task_end, task_step, X, comp, idx_array, node_start, node_end, lo, hi,
+                          node_comp, best_d, lower, nf_d, nf_j, task_d, task_u, task_v)
+            better = np.flatnonzero(task_u >= 0)
+            for t in better[np.argsort(task_d[better], kind="stable")[::-1]]:
+                c = comp[task_u[t]]
+                if task_d[t] < best_d[c]:
+                    best_d[c], best_u[c], best_v[c] = task_d[t], task_u[t], task_v[t]
         n_edges = _merge(parent, comp, best_d, best_u, best_v, edges, n_edges)
         n_comp = _relabel(parent, comp)
     edges = edges[:n_edges]

@@ -16,10 +16,12 @@ def order_by_size(labels: np.ndarray, min_points: int) -> np.ndarray:
     seg = labels > 0
     if not seg.any():
         return out
-    ids, inv, counts = np.unique(labels[seg], return_inverse=True, return_counts=True)
+    counts_all = np.bincount(labels[seg])  # ids are small: O(N), no sort over points
+    ids = np.flatnonzero(counts_all)
+    counts = counts_all[ids]
     rank = np.lexsort((ids, -counts))  # biggest first, then by id
-    new_id = np.empty(len(ids), dtype=np.int32)
-    new_id[rank] = np.arange(1, len(ids) + 1, dtype=np.int32)
-    new_id[counts < min_points] = -1
-    out[seg] = new_id[inv]
+    new_of_rank = np.arange(1, len(ids) + 1, dtype=np.int32)
+    lut = np.full(len(counts_all), -1, dtype=np.int32)
+    lut[ids[rank]] = np.where(counts[rank] >= min_points, new_of_rank, -1)
+    out[seg] = lut[labels[seg]]
     return out

@@ -1,12 +1,18 @@
 """4D grid cells: points (x, y, z, frame) → cells holding the mean of their points, plus the point →
 cell map. The grouping follows the reference exactly: key = round(coordinate / resolution) per axis
-(numpy's round-half-to-even), frames binned by ``frames_per_cell``."""
+(numpy's round-half-to-even) in the sequence frame, frames binned by ``frames_per_cell``.
+
+Keys are packed into one int64 per point (21 + 21 + 13 + 8 bits): x, y within ±52 km of the sequence
+origin at 5 cm, z within ±204 m, up to 255 time bins per window."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
+_BITS = (21, 21, 13, 8)  # x, y, z, t
+_OFFSETS = (1 << 20, 1 << 20, 1 << 12, 0)
 
 
 @dataclass
@@ -21,33 +27,46 @@ class Cells:
     point_cell: np.ndarray
 
 
-def grid_cells(xyz: np.ndarray, frame: np.ndarray, voxel: float, frames_per_cell: int, time_scale: float,
-               z_scale: float = 1.0) -> Cells:
-    """Group (N, 3) float64 points (sequence frame, metres) with (N,) integer frame indices into cells."""
-    coords = np.empty((len(xyz), 4), dtype=np.float64)
-    coords[:, :3] = xyz
-    if z_scale != 1.0:
-        coords[:, 2] *= z_scale
-    coords[:, 3] = frame
-    res = np.array([voxel, voxel, voxel, float(frames_per_cell)])
-    keys = np.round(coords / res).astype(np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    if float(np.prod(span.astype(np.float64))) >= 2.0 ** 62:
-        raise ValueError("window too large to pack its cell keys into 64 bits")
-    packed = ((keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]) * span[3] + keys[:, 3]
-    order = np.argsort(packed, kind="stable")  # stable: equal keys keep input order → first point first
-    sorted_keys = packed[order]
-    starts = np.flatnonzero(np.concatenate([[True], sorted_keys[1:] != sorted_keys[:-1]]))
+def pack_keys(xyz: np.ndarray, frame: np.ndarray, voxel: float, frames_per_cell: int, z_scale: float = 1.0) -> np.ndarray:
+    """(N,) int64 packed cell keys of (N, 3) float64 points (sequence frame) and their frame indices."""
+    kx = np.round(xyz[:, 0] / voxel).astype(np.int64) + _OFFSETS[0]
+    ky = np.round(xyz[:, 1] / voxel).astype(np.int64) + _OFFSETS[1]
+    kz = np.round(xyz[:, 2] * z_scale / voxel).astype(np.int64) + _OFFSETS[2]
+    kt = np.round(np.asarray(frame, dtype=np.float64) / frames_per_cell).astype(np.int64)
+    for k, bits, name in ((kx, _BITS[0], "x"), (ky, _BITS[1], "y"), (kz, _BITS[2], "z"), (kt, _BITS[3], "time")):
+        if len(k) and (k.min() < 0 or k.max() >= (1 << bits)):
+            raise ValueError(f"{name} coordinates out of the packable range of the cell grid")
+    return (((kx << _BITS[1] | ky) << _BITS[2] | kz) << _BITS[3]) | kt
+
+
+def cells_from_keys(keys: np.ndarray, xyz: np.ndarray, frame: np.ndarray, time_scale: float,
+                    z_scale: float = 1.0, origin: np.ndarray | None = None) -> Cells:
+    """Cells from packed keys; ``xyz`` (N, 3) may be float32 relative to ``origin`` (added back)."""
+    order = np.argsort(keys, kind="stable")  # stable: equal keys keep input order → first point first
+    sk = keys[order]
+    starts = np.flatnonzero(np.concatenate([[True], sk[1:] != sk[:-1]]))
+    del sk
     first = order[starts]
     count = np.diff(np.append(starts, len(order)))
     point_cell = np.empty(len(order), dtype=np.int64)
     point_cell[order] = np.repeat(np.arange(len(starts)), count)
+    del order
     means = np.empty((len(starts), 4), dtype=np.float64)
-    for k in range(4):
-        means[:, k] = np.add.reduceat(coords[order, k], starts) / count
-    means[:, 3] *= time_scale
+    for k in range(3):
+        means[:, k] = np.bincount(point_cell, weights=xyz[:, k], minlength=len(starts)) / count
+        if origin is not None:
+            means[:, k] += origin[k]
+    if z_scale != 1.0:
+        means[:, 2] *= z_scale
+    means[:, 3] = np.bincount(point_cell, weights=frame, minlength=len(starts)) / count * time_scale
     return Cells(means.astype(np.float32), first, count, point_cell)
+
+
+def grid_cells(xyz: np.ndarray, frame: np.ndarray, voxel: float, frames_per_cell: int, time_scale: float,
+               z_scale: float = 1.0) -> Cells:
+    """Group (N, 3) float64 points (sequence frame, metres) with (N,) integer frame indices into cells."""
+    keys = pack_keys(xyz, frame, voxel, frames_per_cell, z_scale)
+    return cells_from_keys(keys, xyz, frame, time_scale, z_scale)
 
 
 def elliptic_ego_distance(xy: np.ndarray, center_x: float = 0.5, x_scale: float = 0.75) -> np.ndarray:

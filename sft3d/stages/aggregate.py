@@ -15,7 +15,7 @@ import numpy as np
 from ..config import AggregateParams
 from ..errors import InputError
 from ..io.ragged import offsets_from_counts, write_ragged
-from ..ops.voxel import elliptic_ego_distance, grid_cells
+from ..ops.voxel import cells_from_keys, elliptic_ego_distance, pack_keys
 from ..ops.windows import window_bounds
 from ..pipeline.stage import Stage, StageContext
 from .common import ground_group, parse_window_unit, to_frame, window_units
@@ -42,21 +42,29 @@ class AggregateStage(Stage):
         start, end = window_bounds(len(scans), p.window, p.stride)[k]
         seq = ctx.dataset.sequence(seq_id)
         ground_all = g["ground"]
-        xyz, frames, ground, ego_d, counts = [], [], [], [], []
+        origin = seq.pose(scans[start])[:3, 3]
+        keys, rel, frames, ground, ego_d, counts = [], [], [], [], [], []
         for i in range(start, end):
             pts = seq.points(scans[i])
             mask = ground_all[g.offsets[i]:g.offsets[i + 1]]
             if len(mask) != len(pts):
                 raise InputError(seq.scan_file(scans[i]), f"{len(pts)} points but the ground artifact has {len(mask)}")
-            xyz.append(to_frame(pts, seq.pose(scans[i])))
-            frames.append(np.full(len(pts), i - start, dtype=np.int32))
+            xyz = to_frame(pts, seq.pose(scans[i]))
+            frame = np.full(len(pts), i - start, dtype=np.int16)
+            try:
+                keys.append(pack_keys(xyz, frame, p.voxel, p.frames_per_cell, p.z_scale))
+            except ValueError as e:
+                raise InputError(seq.scan_file(scans[i]), f"{e} (is the pose in metres?)") from None
+            # float32 relative to the window origin: 60 MB instead of 120 for 5 M points, µm precision
+            rel.append((xyz - origin).astype(np.float32))
+            frames.append(frame)
             ground.append(mask)
-            ego_d.append(elliptic_ego_distance(pts[:, :2].astype(np.float64), p.ego_center_x, p.ego_x_scale))
+            ego_d.append(elliptic_ego_distance(pts[:, :2].astype(np.float64), p.ego_center_x, p.ego_x_scale).astype(np.float32))
             counts.append(len(pts))
         if sum(counts) == 0:
             raise InputError(seq.scan_file(scans[start]).parent, f"window {unit} has no points")
-        cells = grid_cells(np.concatenate(xyz), np.concatenate(frames), p.voxel, p.frames_per_cell,
-                           p.time_scale, p.z_scale)
+        cells = cells_from_keys(np.concatenate(keys), np.concatenate(rel), np.concatenate(frames), p.time_scale,
+                                p.z_scale, origin)
         ground_pts = np.concatenate(ground)
         cell_ground = ground_pts[cells.first]  # the reference's rule: the first point decides
         cell_ego = (np.concatenate(ego_d)[cells.first] < p.ego_radius) if p.ego_radius > 0 else np.zeros(len(cells.first), bool)

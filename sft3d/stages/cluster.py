@@ -113,15 +113,20 @@ def segment_rows(seq_id: str, window: int, seg: np.ndarray, offsets: np.ndarray,
     rows: dict[str, list] = {f.name: [] for f in SEGMENTS_SCHEMA}
     if not (seg > 0).any():
         return rows
-    scan_of_point = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+    n_scan_total = len(offsets) - 1
+    scan_of_point = np.repeat(np.arange(n_scan_total), np.diff(offsets))
     m = seg > 0
-    ids, counts = np.unique(seg[m], return_counts=True)
-    pairs = np.unique(np.stack([seg[m], scan_of_point[m]], 1), axis=0)
+    counts_all = np.bincount(seg[m])
+    ids = np.flatnonzero(counts_all)
+    counts = counts_all[ids]
+    # (segment, scan) pairs present, through one packed integer per point
+    present = np.unique(seg[m].astype(np.int64) * n_scan_total + scan_of_point[m])
+    p_seg, p_scan = present // n_scan_total, present % n_scan_total
     first = np.full(ids.max() + 1, np.iinfo(np.int64).max)
     last = np.full(ids.max() + 1, -1)
-    np.minimum.at(first, pairs[:, 0], pairs[:, 1])
-    np.maximum.at(last, pairs[:, 0], pairs[:, 1])
-    n_scans = np.bincount(pairs[:, 0], minlength=ids.max() + 1)
+    np.minimum.at(first, p_seg, p_scan)
+    np.maximum.at(last, p_seg, p_scan)
+    n_scans = np.bincount(p_seg, minlength=ids.max() + 1)
     for sid, c in zip(ids.tolist(), counts.tolist()):
         rows["sequence"].append(seq_id)
         rows["window"].append(window)
