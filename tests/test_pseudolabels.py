@@ -179,3 +179,19 @@ def test_pseudolabels_command_runs_exports_and_summarises(sim6, tmp_path):
     assert all(v["units"] >= 1 and v["unit_wall_s"] > 0 for v in summary["stages"].values())
     assert 0.2 < summary["scores"]["s_assoc_temp"] <= 1.0
     assert summary["exported"]["files"] == 6 and len(list(out.glob("00/*.seg"))) == 6
+
+
+def test_overlapping_windows_link_by_shared_points(sim6, tmp_path):
+    pipe = _pipe(sim6, tmp_path, "aggregate.window=4", "aggregate.stride=2")
+    pipe.run("link")
+    assert pipe.artifact("aggregate").manifest()["summary"]["n_windows"] == 2  # scans 0–3 and 2–5
+    link = pipe.artifact("link").manifest()["summary"]
+    assert link["n_links"] >= 10
+    import pyarrow.parquet as pq
+
+    rows = pq.read_table(pipe.artifact("link").unit_dir("00") / "links.parquet").to_pydict()
+    linked = [iou for iou, ok in zip(rows["iou"], rows["linked"]) if ok]
+    assert linked and min(linked) > 0.5
+    # every scan is labelled once, from the window whose centre is nearest
+    g = RaggedGroup(pipe.artifact("link").unit_dir("00") / "labels.zarr")
+    assert g.n_scans == 6
