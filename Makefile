@@ -8,7 +8,7 @@ ROOT ?= data/sim
 STORE ?= artifacts
 JOBS ?= 2
 
-.PHONY: setup test pseudolabels ground sim bench clean
+.PHONY: setup test pseudolabels baselines ground sim bench clean
 
 setup: $(VENV)/.installed
 
@@ -28,6 +28,11 @@ pseudolabels: setup
 	@if [ "$(ROOT)" = "data/sim" ] && [ ! -d data/sim/sequences ]; then $(MAKE) --no-print-directory sim; fi
 	$(BIN)/sft3d pseudolabels --dataset $(DATASET) --root $(ROOT) --store $(STORE) -j $(JOBS) --out exports/link
 
+# The paper's Table I baselines on the same data, as one table (also artifacts/eval/compare.md).
+baselines: setup
+	@if [ "$(ROOT)" = "data/sim" ] && [ ! -d data/sim/sequences ]; then $(MAKE) --no-print-directory sim; fi
+	$(BIN)/sft3d compare --dataset $(DATASET) --root $(ROOT) --store $(STORE) -j $(JOBS)
+
 # Patchwork++ ground on the shared real scans, and what it found.
 ground: setup
 	$(BIN)/sft3d run ground --root $(KITTI) --store $(STORE) -j $(JOBS)
@@ -41,6 +46,7 @@ bench: setup
 	$(BIN)/python benchmarks/ground.py --root $(KITTI)
 	$(BIN)/python benchmarks/simulate.py
 	$(BIN)/python benchmarks/pseudolabels.py
+	$(BIN)/python benchmarks/eval.py
 
 clean:
 	rm -rf $(STORE) exports

@@ -267,6 +267,43 @@ def pseudolabels(opts, out_dir, fmt, jobs, executor, address, as_json):
 
 
 @main.command()
+@click.option("--methods", default="4D-Seg,4D-Seg++,TARL-Seg,TARL-Seg++", show_default=True,
+              help="Comma-separated baselines to run and score.")
+@click.option("-j", "--jobs", type=int, default=1, show_default=True, help="Worker processes (or cluster workers).")
+@click.option("--executor", type=click.Choice(["serial", "local", "dask", "ray"]), default=None)
+@click.option("--address", default=None, help="Dask scheduler or Ray cluster address.")
+@click.option("--json", "as_json", is_flag=True, help="Print the rows as JSON.")
+@with_options
+def compare(opts, methods, jobs, executor, address, as_json):
+    """Run the paper's baselines on the dataset and print one table like the paper's Table I.
+
+    Also writes <store>/eval/compare.md and compare.parquet.
+
+    \b
+    Example:
+        sft3d compare --dataset sim --root data/sim -j 2 --methods 4D-Seg,4D-Seg++
+    """
+    from .baselines import compare as run_compare, rows_to_markdown, write_compare
+    from .pipeline import ExecutorSpec
+    from .pipeline.progress import default_progress
+
+    pipe = open_pipeline(opts)
+    progress = default_progress(as_json)
+    names = [m.strip() for m in methods.split(",") if m.strip()]
+    try:
+        rows = run_compare(pipe, names, ExecutorSpec.from_options(executor, jobs, address), opts.dataset or "semantickitti",
+                           tuple(opts.sets), progress)
+    finally:
+        getattr(progress, "close", lambda: None)()
+    md, pq_path = write_compare(rows, pipe.store.root / "eval")
+    if as_json:
+        click.echo(json.dumps([{"method": r.method, "online": r.online, **r.scores, "seconds": r.seconds} for r in rows], indent=2))
+        return
+    click.echo(rows_to_markdown(rows), nl=False)
+    click.echo(f"written: {md} and {pq_path}", err=True)
+
+
+@main.command()
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Dataset root to write.")
 @click.option("--sequences", "n_sequences", type=int, default=1, show_default=True, help="Number of sequences (00, 01, …).")
 @click.option("--scans", "n_scans", type=int, default=120, show_default=True, help="Scans per sequence (10 Hz).")

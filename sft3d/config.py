@@ -73,6 +73,10 @@ class AggregateParams:
     ego_radius: float = 2.2  # metres of elliptic distance (sensor frame); 0 switches the filter off
     ego_center_x: float = 0.5
     ego_x_scale: float = 0.75
+    # False: no grid, every point is its own cell (TARL-Seg's full-resolution clustering)
+    grid: bool = True
+    # "sequence": the sequence frame (the reference's); "last": the frame of the window's last scan (TARL)
+    frame: str = "sequence"
 
 
 @dataclass(frozen=True)
@@ -89,6 +93,7 @@ class ClusterParams:
     min_samples: int = 1
     min_points: int = 50  # segments with fewer points over the window become noise (−1)
     knn: int = 6  # neighbours per cell that resolve most of the spanning tree's searches ("sft3d"; measured fastest)
+    max_segments: int = 0  # keep only this many largest clusters (by cells) per window; 0 keeps all (TARL: 50)
     leaf_size: int = 100  # KD-tree leaf size of the hdbscan library methods, as in the reference
 
 

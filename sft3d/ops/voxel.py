@@ -62,6 +62,20 @@ def cells_from_keys(keys: np.ndarray, xyz: np.ndarray, frame: np.ndarray, time_s
     return Cells(means.astype(np.float32), first, count, point_cell)
 
 
+def point_cells(xyz: np.ndarray, frame: np.ndarray, time_scale: float, z_scale: float = 1.0,
+                origin: np.ndarray | None = None) -> Cells:
+    """No grid: every point is a cell of its own (full-resolution clustering)."""
+    n = len(xyz)
+    xyzt = np.empty((n, 4), dtype=np.float64)
+    xyzt[:, :3] = xyz
+    if origin is not None:
+        xyzt[:, :3] += origin
+    xyzt[:, 2] *= z_scale
+    xyzt[:, 3] = np.asarray(frame, dtype=np.float64) * time_scale
+    idx = np.arange(n, dtype=np.int64)
+    return Cells(xyzt.astype(np.float32), idx, np.ones(n, dtype=np.int64), idx)
+
+
 def grid_cells(xyz: np.ndarray, frame: np.ndarray, voxel: float, frames_per_cell: int, time_scale: float,
                z_scale: float = 1.0) -> Cells:
     """Group (N, 3) float64 points (sequence frame, metres) with (N,) integer frame indices into cells."""

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from ..config import AggregateParams
-from ..errors import InputError
+from ..errors import ConfigError, InputError
 from ..io.ragged import offsets_from_counts, write_ragged
-from ..ops.voxel import cells_from_keys, elliptic_ego_distance, pack_keys
+from ..ops.voxel import cells_from_keys, elliptic_ego_distance, pack_keys, point_cells
 from ..ops.windows import window_bounds
 from ..pipeline.stage import Stage, StageContext
 from .common import ground_group, parse_window_unit, to_frame, window_units
@@ -27,7 +27,7 @@ CELLS = "cells.zarr"
 class AggregateStage(Stage):
     name = "aggregate"
     upstream = ("ground",)
-    code_version = 1
+    code_version = 2
     Params = AggregateParams
     description = "windows of scans in one frame, grouped into 4D cells"
 
@@ -42,14 +42,18 @@ class AggregateStage(Stage):
         start, end = window_bounds(len(scans), p.window, p.stride)[k]
         seq = ctx.dataset.sequence(seq_id)
         ground_all = g["ground"]
-        origin = seq.pose(scans[start])[:3, 3]
+        if p.frame not in ("sequence", "last"):
+            raise ConfigError(f"aggregate.frame must be sequence or last, got {p.frame!r}")
+        # "last": every scan in the frame of the window's last scan (rigid, so clusters are the same)
+        to_window = np.linalg.inv(seq.pose(scans[end - 1])) if p.frame == "last" else np.eye(4)
+        origin = (to_window @ seq.pose(scans[start]))[:3, 3]
         keys, rel, frames, ground, ego_d, counts = [], [], [], [], [], []
         for i in range(start, end):
             pts = seq.points(scans[i])
             mask = ground_all[g.offsets[i]:g.offsets[i + 1]]
             if len(mask) != len(pts):
                 raise InputError(seq.scan_file(scans[i]), f"{len(pts)} points but the ground artifact has {len(mask)}")
-            xyz = to_frame(pts, seq.pose(scans[i]))
+            xyz = to_frame(pts, to_window @ seq.pose(scans[i]))
             frame = np.full(len(pts), i - start, dtype=np.int16)
             try:
                 keys.append(pack_keys(xyz, frame, p.voxel, p.frames_per_cell, p.z_scale))
@@ -63,8 +67,11 @@ class AggregateStage(Stage):
             counts.append(len(pts))
         if sum(counts) == 0:
             raise InputError(seq.scan_file(scans[start]).parent, f"window {unit} has no points")
-        cells = cells_from_keys(np.concatenate(keys), np.concatenate(rel), np.concatenate(frames), p.time_scale,
-                                p.z_scale, origin)
+        if p.grid:
+            cells = cells_from_keys(np.concatenate(keys), np.concatenate(rel), np.concatenate(frames), p.time_scale,
+                                    p.z_scale, origin)
+        else:
+            cells = point_cells(np.concatenate(rel), np.concatenate(frames), p.time_scale, p.z_scale, origin)
         ground_pts = np.concatenate(ground)
         cell_ground = ground_pts[cells.first]  # the reference's rule: the first point decides
         cell_ego = (np.concatenate(ego_d)[cells.first] < p.ego_radius) if p.ego_radius > 0 else np.zeros(len(cells.first), bool)

@@ -57,6 +57,8 @@ class ClusterStage(Stage):
         t0 = time.perf_counter()
         labels = cluster_cells(X, p.method, p.min_cluster_size, p.min_samples, p.knn, p.leaf_size)
         cluster_s = time.perf_counter() - t0
+        if p.max_segments > 0:
+            labels = keep_largest(labels, p.max_segments)
         seg = window_labels(labels, cells["ego"], points["cell"], p.min_points)
         attrs = dict(points.attrs)
         attrs.update({"stage": self.name, "fingerprint": ctx.artifact.fp})
@@ -106,6 +108,17 @@ class ClusterStage(Stage):
                 v = g.scan("segment", i).astype(np.int64)
                 v = np.where(v > 0, v + offsets[k], v)
                 yield seq_id, g.attrs["scans"][i], v.astype(np.int32)
+
+
+def keep_largest(labels: np.ndarray, n: int) -> np.ndarray:
+    """Only the ``n`` largest clusters (by cells) stay; the others become noise."""
+    if labels.max(initial=-1) < 0:
+        return labels
+    counts = np.bincount(labels[labels >= 0])
+    order = np.lexsort((np.arange(len(counts)), -counts))
+    keep = np.zeros(len(counts), dtype=bool)
+    keep[order[:n]] = True
+    return np.where((labels >= 0) & keep[np.maximum(labels, 0)], labels, -1)
 
 
 def segment_rows(seq_id: str, window: int, seg: np.ndarray, offsets: np.ndarray, scans: list[str]) -> dict[str, list]:

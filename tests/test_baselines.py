@@ -1,0 +1,49 @@
+"""The paper's baselines as presets: each runs, is scored, and lands in one table."""
+
+from __future__ import annotations
+
+import json
+
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+
+from sft3d.baselines import BASELINES, TARL, baseline_pipeline
+from sft3d.cli import main
+from sft3d.project import Options, open_pipeline
+
+
+def test_presets_resolve_to_distinct_artifacts(small_tree, tmp_path):
+    pipe = open_pipeline(Options(store=str(tmp_path), root=str(small_tree)))
+    fps = {name: baseline_pipeline(pipe, b, ()).fingerprint(b.stage) for name, b in BASELINES.items()}
+    assert len(set(fps.values())) == 4
+    tarl = baseline_pipeline(pipe, BASELINES["TARL-Seg"], ())
+    assert tarl.params["aggregate"].window == 12 and tarl.params["aggregate"].grid is False
+    assert tarl.params["cluster"].max_segments == 50 and tarl.params["cluster"].method == "hdbscan-approx"
+    # the user's --set still wins over the preset
+    mine = baseline_pipeline(pipe, BASELINES["TARL-Seg"], ("aggregate.window=2",))
+    assert mine.params["aggregate"].window == 2 and mine.params["aggregate"].stride == TARL["aggregate"]["stride"]
+
+
+def test_compare_runs_every_baseline_into_one_table(small_tree, tmp_path):
+    store = tmp_path / "store"
+    args = ["compare", "--root", str(small_tree), "--store", str(store), "--json", "--sequences", "00",
+            "--set", "aggregate.window=2", "--set", "aggregate.stride=1", "--set", "cluster.min_cluster_size=20"]
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, r.output
+    rows = {row["method"]: row for row in json.loads(r.output)}
+    assert list(rows) == ["4D-Seg", "4D-Seg++", "TARL-Seg", "TARL-Seg++"]
+    for row in rows.values():
+        assert 0.0 <= row["s_assoc_temp"] <= 1.0 and row["n_gt"] == 6 and row["online"] is False
+    # linking changes ids across windows, never the partition of a single scan
+    assert rows["4D-Seg"]["s_assoc"] == rows["4D-Seg++"]["s_assoc"]
+    assert rows["TARL-Seg"]["s_assoc"] == rows["TARL-Seg++"]["s_assoc"]
+    table = pq.read_table(store / "eval" / "compare.parquet").to_pydict()
+    assert table["method"] == list(rows)
+    md = (store / "eval" / "compare.md").read_text()
+    assert md.startswith("| method | online | S_assoc^temp") and "TARL-Seg++" in md
+
+
+def test_unknown_baseline(small_tree, tmp_path):
+    r = CliRunner().invoke(main, ["compare", "--root", str(small_tree), "--store", str(tmp_path), "--methods", "3DUIS++"])
+    assert r.exit_code == 2 and "unknown baseline '3DUIS++'" in r.output
