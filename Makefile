@@ -47,6 +47,7 @@ bench: setup
 	$(BIN)/python benchmarks/simulate.py
 	$(BIN)/python benchmarks/pseudolabels.py
 	$(BIN)/python benchmarks/eval.py
+	$(BIN)/python benchmarks/synth.py
 
 clean:
 	rm -rf $(STORE) exports

@@ -27,7 +27,7 @@ class Sft3dGroup(click.Group):
             ctx.exit(130)
 
 
-def _global_options(f):
+def _global_options(f, skip: tuple[str, ...] = ()):
     """The options every command takes (also accepted before the command name)."""
     options = [
         click.option("--store", type=click.Path(file_okay=False), default=None,
@@ -40,9 +40,15 @@ def _global_options(f):
         click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE",
                      help="Override one parameter (repeatable), e.g. --set ground.sensor_height=1.8."),
     ]
-    for opt in reversed(options):
-        f = opt(f)
+    names = ["store", "dataset", "root", "sequences", "config", "set"]
+    for name, opt in reversed(list(zip(names, options))):
+        if name not in skip:
+            f = opt(f)
     return f
+
+
+def _global_options_but_sequences(f):
+    return _global_options(f, skip=("sequences",))
 
 
 def _options(ctx: click.Context, store, dataset, root, sequences, config_file, sets, on_bad_scan="fail") -> Options:
@@ -218,6 +224,9 @@ def export(opts, stage, out_dir, fmt):
     except NotImplementedError:
         raise PipelineError(f"stage {stage!r} has no per-point output to export") from None
     click.echo(f"{stage}: wrote {n} .{fmt} files under {out_dir}")
+    trees = pipe.stages[stage].export_tree(pipe.context(stage), units, Path(out_dir))
+    if trees:
+        click.echo(f"{stage}: wrote {trees} scans as a SemanticKITTI tree under {Path(out_dir) / 'sequences'}")
 
 
 @main.command()
@@ -264,6 +273,48 @@ def pseudolabels(opts, out_dir, fmt, jobs, executor, address, as_json):
     from .report import print_pseudolabel_summary
 
     print_pseudolabel_summary(Console(), summary)
+
+
+@main.command()
+@click.option("--n-objects", type=int, default=600, show_default=True, help="Objects sampled per synthetic sequence.")
+@click.option("--sequences", "n_sequences", type=int, default=1, show_default=True, help="Synthetic sequences to build.")
+@click.option("--length", type=int, default=40, show_default=True, help="Scans per synthetic sequence.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("-j", "--jobs", type=int, default=1, show_default=True, help="Worker processes (or cluster workers).")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@_global_options_but_sequences
+@click.pass_context
+def synth(ctx, store, dataset, root, config_file, sets, n_objects, n_sequences, length, seed, jobs, as_json):
+    """Build synthetic sequences: database objects pasted collision-free into base windows.
+
+    The base dataset's sequences can be chosen before the command: sft3d --sequences 00 synth ...
+
+    \b
+    Example:
+        sft3d synth --n-objects 600 --sequences 2 --length 40 --seed 0 --root data/sim
+    """
+    from .pipeline import ExecutorSpec
+    from .pipeline.progress import default_progress
+
+    extra = (f"synth.n_objects={n_objects}", f"synth.n_sequences={n_sequences}", f"synth.length={length}", f"synth.seed={seed}")
+    opts = _options(ctx, store, dataset, root, None, config_file, tuple(sets) + extra)
+    pipe = open_pipeline(opts)
+    progress = default_progress(as_json)
+    try:
+        pipe.run("synth", ExecutorSpec.from_options(None, jobs, None), None, progress)
+    finally:
+        getattr(progress, "close", lambda: None)()
+    summary = pipe.artifact("synth").manifest()["summary"]
+    summary["path"] = str(pipe.artifact("synth").path)
+    if as_json:
+        click.echo(json.dumps(summary, indent=2))
+        return
+    for note in summary["notes"]:
+        click.echo(f"note: {note}")
+    rejected = ", ".join(f"{k} {v}" for k, v in summary["rejected"].items() if v)
+    click.echo(f"synth: {summary['n_accepted']} of {summary['n_sampled']} sampled objects placed in "
+               f"{summary['n_sequences']} sequence(s); rejected: {rejected or 'none'}")
+    click.echo(f"synth: {summary['path']}  (sft3d export synth --out DIR writes SemanticKITTI trees)")
 
 
 @main.command()

@@ -109,11 +109,56 @@ class LinkParams:
     motion_compensation: bool = True
 
 
+@dataclass(frozen=True)
+class ValidMapParams:
+    """BEV grid per scan in the sequence frame; a cell is valid when it holds ground points.
+
+    0.5 m: at 20–30 m a 64-beam scan's ground rings are ~0.5–1 m apart, so finer cells leave the
+    road riddled with holes between rings, and coarser ones smear curbs and road edges."""
+
+    cell: float = 0.5  # metres
+    min_points: int = 1  # ground points for a cell to be valid
+
+
+@dataclass(frozen=True)
+class ObjectsParams:
+    """Which linked tracks become object snippets.
+
+    Defaults measured on 80 simulated scans against their ground truth (README): of 259 tracks with
+    ≥ 3 frames, 63 are mostly things; extent ≤ 6 m, height 0.5–2.5 m keeps 97 tracks, 56 % of them
+    things and 86 % of all things (extent ≤ 12 m: 45 % / 97 %; height ≤ 4 m: 45 % / 86 %)."""
+
+    min_points: int = 30  # per frame
+    min_frames: int = 3  # consecutive frames, each with min_points
+    max_extent: float = 6.0  # metres, longest side of the BEV box in any frame (walls, buildings)
+    max_height: float = 2.5  # metres above the local ground (trees, facades)
+    min_height: float = 0.5  # metres: flatter segments are ground remnants, curbs, road markings
+
+
+@dataclass(frozen=True)
+class SynthParams:
+    """Synthetic sequences: database objects pasted into base windows of real (or simulated) scans."""
+
+    n_objects: int = 600  # sampled per synthetic sequence (with replacement beyond the database size)
+    n_sequences: int = 1
+    length: int = 40  # scans per synthetic sequence
+    seed: int = 0
+    scale_min: float = 0.9
+    scale_max: float = 1.1
+    occlusion: bool = True  # range-image line of sight between base and pasted points
+    occlusion_margin: float = 0.25  # metres nearer another surface must be to hide a point
+    ego_clearance: float = 3.0  # metres kept free around the sensor
+    obstacle_cell: float = 0.2  # metres: BEV raster of the base scene's non-ground points
+
+
 STAGE_PARAMS: dict[str, type] = {
     "ground": GroundParams,
     "aggregate": AggregateParams,
     "cluster": ClusterParams,
     "link": LinkParams,
+    "validmap": ValidMapParams,
+    "objects": ObjectsParams,
+    "synth": SynthParams,
 }
 
 # Per-dataset parameter overrides, from the reference configuration (see DESIGN.md).

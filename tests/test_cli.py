@@ -55,7 +55,7 @@ def test_every_command_has_help_with_an_example():
 def test_run_status_inspect_export(cli, tmp_path):
     r = cli("status", "--json")
     assert [(s["stage"], s["label"]) for s in json.loads(r.output)] == [
-        ("ground", "MISSING"), ("aggregate", "MISSING"), ("cluster", "MISSING"), ("link", "MISSING")]
+        (name, "MISSING") for name in ("ground", "aggregate", "cluster", "link", "validmap", "objects", "synth")]
     cli("run", "ground", "-q")
     st = {s["stage"]: s for s in json.loads(cli("status", "--json").output)}
     assert st["ground"]["state"] == "FRESH" and st["ground"]["done"] == st["ground"]["total"] == 3

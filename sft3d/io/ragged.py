@@ -46,13 +46,17 @@ def _write_array(group: zarr.Group, name: str, arr: np.ndarray) -> None:
 
 
 class RaggedGroup:
-    """Read side: ``group.scan("ground", i)`` or the whole concatenated array with ``group["ground"]``."""
+    """Read side: ``group.scan("ground", i)`` or the whole concatenated array with ``group["ground"]``.
+
+    An array is read whole on first use and kept: reading scan by scan through zarr decompresses a
+    whole chunk per call (~10 ms), which dominated stages that visit every scan."""
 
     def __init__(self, path: Path):
         self.path = Path(path)
         self.group = zarr.open_group(str(path), mode="r", zarr_format=3)
         self.offsets = np.asarray(self.group["offsets"][...])
         self.attrs = dict(self.group.attrs)
+        self._arrays: dict[str, np.ndarray] = {}
 
     @property
     def n_scans(self) -> int:
@@ -62,10 +66,12 @@ class RaggedGroup:
         return sorted(k for k in self.group.array_keys() if k != "offsets")
 
     def __getitem__(self, name: str) -> np.ndarray:
-        return np.asarray(self.group[name][...])
+        if name not in self._arrays:
+            self._arrays[name] = np.asarray(self.group[name][...])
+        return self._arrays[name]
 
     def scan(self, name: str, i: int) -> np.ndarray:
-        return np.asarray(self.group[name][int(self.offsets[i]) : int(self.offsets[i + 1])])
+        return self[name][int(self.offsets[i]) : int(self.offsets[i + 1])]
 
     def split(self, name: str) -> list[np.ndarray]:
         """The whole array, split into one view per scan."""

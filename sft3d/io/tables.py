@@ -50,6 +50,78 @@ LINKS_SCHEMA = pa.schema(
     metadata={"table": "links"},
 )
 
+# The object database: one row per object snippet (objects stage).
+OBJECTS_SCHEMA = pa.schema(
+    [
+        pa.field("sequence", pa.string(), nullable=False),
+        pa.field("object", pa.int32(), nullable=False),  # 1..n within the sequence
+        pa.field("track", pa.int32(), nullable=False),  # the link stage's track id
+        pa.field("first_scan", pa.string(), nullable=False),
+        pa.field("last_scan", pa.string(), nullable=False),
+        pa.field("n_frames", pa.int32(), nullable=False),
+        pa.field("n_points", pa.int64(), nullable=False),
+        pa.field("max_extent", pa.float32(), nullable=False, metadata={"unit": "m"}),
+        pa.field("max_height", pa.float32(), nullable=False, metadata={"unit": "m"}),
+        pa.field("motion_x", pa.float32(), nullable=False, metadata={"unit": "m"}),  # centroid, first → last frame
+        pa.field("motion_y", pa.float32(), nullable=False, metadata={"unit": "m"}),
+        pa.field("speed", pa.float32(), nullable=False, metadata={"unit": "m/s"}),
+        pa.field("windows", pa.list_(pa.int32()), nullable=False),  # the cluster windows it came from
+    ],
+    metadata={"table": "objects"},
+)
+
+# One row per frame of an object snippet; boxes in the object frame (origin: the first frame's BEV
+# box centre, sequence-frame axes, z from the local ground).
+OBJECT_FRAMES_SCHEMA = pa.schema(
+    [
+        pa.field("sequence", pa.string(), nullable=False),
+        pa.field("object", pa.int32(), nullable=False),
+        pa.field("frame", pa.int32(), nullable=False),
+        pa.field("scan", pa.string(), nullable=False),
+        pa.field("n_points", pa.int32(), nullable=False),
+        pa.field("centroid_x", pa.float64(), nullable=False),  # sequence frame, metres
+        pa.field("centroid_y", pa.float64(), nullable=False),
+        pa.field("centroid_z", pa.float64(), nullable=False),
+        pa.field("ground_z", pa.float64(), nullable=False),
+        pa.field("aabb_min_x", pa.float32(), nullable=False),  # object frame
+        pa.field("aabb_min_y", pa.float32(), nullable=False),
+        pa.field("aabb_max_x", pa.float32(), nullable=False),
+        pa.field("aabb_max_y", pa.float32(), nullable=False),
+        pa.field("box_x", pa.float32(), nullable=False),  # oriented box, object frame
+        pa.field("box_y", pa.float32(), nullable=False),
+        pa.field("box_length", pa.float32(), nullable=False),
+        pa.field("box_width", pa.float32(), nullable=False),
+        pa.field("box_yaw", pa.float32(), nullable=False),
+        pa.field("height", pa.float32(), nullable=False),
+        pa.field("pool_index", pa.int64(), nullable=False),  # row of this frame in points.zarr's offsets
+    ],
+    metadata={"table": "object_frames"},
+)
+
+# One row per synthetic object and frame (synth stage).
+PLACEMENTS_SCHEMA = pa.schema(
+    [
+        pa.field("synthetic_sequence", pa.string(), nullable=False),
+        pa.field("instance", pa.int32(), nullable=False),  # label of its points in the synthetic scans
+        pa.field("source_sequence", pa.string(), nullable=False),
+        pa.field("source_object", pa.int32(), nullable=False),
+        pa.field("frame", pa.int32(), nullable=False),  # frame of the source snippet
+        pa.field("scan", pa.int32(), nullable=False),  # scan index in the synthetic sequence
+        pa.field("x", pa.float64(), nullable=False),  # where the snippet's origin lands, sequence frame
+        pa.field("y", pa.float64(), nullable=False),
+        pa.field("ground_z", pa.float64(), nullable=False),
+        pa.field("yaw", pa.float32(), nullable=False),  # rotation applied to the snippet, radians
+        pa.field("scale", pa.float32(), nullable=False),
+        pa.field("box_x", pa.float64(), nullable=False),  # placed oriented BEV box, sequence frame
+        pa.field("box_y", pa.float64(), nullable=False),
+        pa.field("box_length", pa.float32(), nullable=False),
+        pa.field("box_width", pa.float32(), nullable=False),
+        pa.field("box_yaw", pa.float32(), nullable=False),
+        pa.field("n_points", pa.int32(), nullable=False),  # pasted in this scan, after occlusion
+    ],
+    metadata={"table": "placements"},
+)
+
 # One row per evaluated sequence plus one "all" row, written by `sft3d eval`.
 METRICS_SCHEMA = pa.schema(
     [

@@ -6,10 +6,22 @@ import numpy as np
 
 
 def convex_hull(xy: np.ndarray) -> np.ndarray:
-    """(H, 2) counter-clockwise hull vertices of (N, 2) points (Andrew's monotone chain).
+    """(H, 2) counter-clockwise hull vertices of (N, 2) points (Qhull; Andrew's monotone chain for
+    the degenerate inputs Qhull refuses). Fewer than 3 distinct points, or collinear points, give a
+    degenerate hull (area 0)."""
+    xy = np.asarray(xy, dtype=np.float64)
+    if len(xy) >= 8:
+        from scipy.spatial import ConvexHull, QhullError
 
-    Fewer than 3 distinct points, or collinear points, give a degenerate hull (area 0)."""
-    pts = np.unique(np.asarray(xy, dtype=np.float64), axis=0)  # sorted by x, then y
+        try:
+            return xy[ConvexHull(xy).vertices]  # counter-clockwise in 2D
+        except QhullError:
+            pass
+    return _monotone_chain(xy)
+
+
+def _monotone_chain(xy: np.ndarray) -> np.ndarray:
+    pts = np.unique(xy, axis=0)  # sorted by x, then y
     if len(pts) < 3:
         return pts
 

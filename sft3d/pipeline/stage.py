@@ -89,6 +89,10 @@ class Stage(ABC):
         """Stage-specific statistics shown by ``sft3d inspect`` (tables as column lists)."""
         return {}
 
+    def export_tree(self, ctx: StageContext, units: list[str], out: Path) -> int:
+        """Stages whose output is a dataset write it here as a dataset tree; returns scans written."""
+        return 0
+
     def scan_values(self, artifact: Artifact, units: list[str]) -> Iterator[tuple[str, str, np.ndarray]]:
         """Per-point values for export: ``(sequence, scan, (N,) int32)`` in each scan's point order."""
         raise NotImplementedError

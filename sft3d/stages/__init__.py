@@ -7,10 +7,13 @@ from .aggregate import AggregateStage
 from .cluster import ClusterStage
 from .ground import GroundStage
 from .link import LinkStage
+from .objects import ObjectsStage
+from .synth import SynthStage
+from .validmap import ValidMapStage
 
 
 def all_stages() -> dict[str, Stage]:
-    stages = [GroundStage(), AggregateStage(), ClusterStage(), LinkStage()]
+    stages = [GroundStage(), AggregateStage(), ClusterStage(), LinkStage(), ValidMapStage(), ObjectsStage(), SynthStage()]
     return {s.name: s for s in stages}
 
 

@@ -1,0 +1,113 @@
+"""Greedy, collision-aware placement of object snippets on valid ground, frame by frame.
+
+Everything is in the sequence frame (metres). A snippet is a list of frames, each with an oriented
+BEV box in the object frame; a placement is (scan offset t0, target position P, yaw θ, scale s) and
+maps object-frame xy to P + s·R(θ)·xy (the object frame's origin, the first frame's box centre,
+lands on P)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .boxes import overlaps, points_in_box
+
+
+@dataclass
+class Placement:
+    instance: int
+    source: int  # index into the snippet list
+    t0: int
+    position: np.ndarray  # (2,)
+    yaw: float
+    scale: float
+    boxes: np.ndarray  # (F, 5) placed boxes, one per frame, scans t0 .. t0+F−1
+
+
+@dataclass
+class SceneFrame:
+    """What one base scan offers: where the ground is valid and what is already occupied."""
+
+    valid: object  # ValidMapLookup
+    obstacles: np.ndarray  # (K, 2) centres of occupied BEV cells (non-ground base points)
+    obstacle_cell: float
+    sensor_xy: np.ndarray  # (2,)
+    placed: list = field(default_factory=list)  # boxes placed so far (5,) each
+
+    def __post_init__(self) -> None:
+        self._obstacle_keys = None
+
+    def obstacle_hit(self, box: np.ndarray) -> bool:
+        """Does the box touch an occupied cell (its centre within the box grown by half a cell)?"""
+        if len(self.obstacles) == 0:
+            return False
+        r = np.hypot(box[2], box[3]) / 2 + self.obstacle_cell
+        near = np.abs(self.obstacles - box[:2]).max(axis=1) <= r
+        if not near.any():
+            return False
+        return bool(points_in_box(self.obstacles[near], box, margin=self.obstacle_cell / 2).any())
+
+
+def transform_boxes(boxes: np.ndarray, position: np.ndarray, yaw: float, scale: float) -> np.ndarray:
+    """(F, 5) object-frame boxes → sequence frame under the placement."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    out = boxes.astype(np.float64).copy()
+    out[:, 0] = position[0] + scale * (c * boxes[:, 0] - s * boxes[:, 1])
+    out[:, 1] = position[1] + scale * (s * boxes[:, 0] + c * boxes[:, 1])
+    out[:, 2:4] *= scale
+    out[:, 4] = boxes[:, 4] + yaw
+    return out
+
+
+def transform_points(xy: np.ndarray, position: np.ndarray, yaw: float, scale: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([position[0] + scale * (c * xy[:, 0] - s * xy[:, 1]),
+                     position[1] + scale * (s * xy[:, 0] + c * xy[:, 1])], axis=1)
+
+
+def place(snippet_boxes: list[np.ndarray], order: np.ndarray, frames: list[SceneFrame], rng: np.random.Generator,
+          scale_range: tuple[float, float], ego_clearance: float, first_instance: int) -> tuple[list[Placement], dict]:
+    """Try the snippets in ``order`` (indices into snippet_boxes), accept greedily.
+
+    Returns the placements and the count of rejections by reason."""
+    L = len(frames)
+    reasons = {"no valid ground": 0, "off valid ground": 0, "overlaps a placed object": 0,
+               "overlaps the base scene": 0, "too close to the sensor": 0}
+    placements: list[Placement] = []
+    centers = [f.valid.centers() for f in frames]
+    for src in order:
+        boxes = snippet_boxes[src][:L]
+        F = len(boxes)
+        t0 = int(rng.integers(0, L - F + 1))
+        yaw = float(rng.uniform(0, 2 * np.pi))
+        scale = float(rng.uniform(*scale_range))
+        if len(centers[t0]) == 0:
+            reasons["no valid ground"] += 1
+            continue
+        target = centers[t0][int(rng.integers(0, len(centers[t0])))]
+        # the first frame's box centre lands on the chosen valid cell
+        first = transform_boxes(boxes[:1], np.zeros(2), yaw, scale)[0, :2]
+        position = target - first
+        placed = transform_boxes(boxes, position, yaw, scale)
+        reason = None
+        for f in range(F):
+            fr = frames[t0 + f]
+            box = placed[f]
+            if not fr.valid.query(box[None, :2])[0][0]:
+                reason = "off valid ground"
+            elif points_in_box(fr.sensor_xy[None, :], box, margin=ego_clearance)[0]:
+                reason = "too close to the sensor"
+            elif fr.placed and overlaps(box, np.array(fr.placed)).any():
+                reason = "overlaps a placed object"
+            elif fr.obstacle_hit(box):
+                reason = "overlaps the base scene"
+            if reason:
+                break
+        if reason:
+            reasons[reason] += 1
+            continue
+        for f in range(F):
+            frames[t0 + f].placed.append(placed[f])
+        placements.append(Placement(first_instance + len(placements), int(src), t0, position, yaw, scale, placed))
+    return placements, reasons

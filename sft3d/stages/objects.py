@@ -1,0 +1,161 @@
+"""Stage ``objects``: the object database — linked tracks that look like objects, as temporal snippets.
+
+Per sequence: ``objects.parquet`` (one row per object), ``object_frames.parquet`` (one row per
+object frame) and ``points.zarr`` (the point pool, ragged over object frames: ``xyzi`` (P, 4) float32 —
+x, y relative to the object's first-frame BEV box centre, z above the local ground, intensity).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..config import ObjectsParams
+from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
+from ..io.tables import OBJECT_FRAMES_SCHEMA, OBJECTS_SCHEMA, read_table, write_table
+from ..ops.boxes import min_area_box
+from ..pipeline.stage import Stage, StageContext
+from .common import sequence_scans, to_frame
+from .link import LABELS, LINKS_TABLE
+from .validmap import lookup, read_validmap
+
+POOL = "points.zarr"
+OBJECTS_TABLE = "objects.parquet"
+FRAMES_TABLE = "object_frames.parquet"
+
+
+def longest_run(frames: np.ndarray) -> tuple[int, int]:
+    """[start, end) indices into sorted ``frames`` of its longest run of consecutive values."""
+    if len(frames) == 0:
+        return 0, 0
+    breaks = np.flatnonzero(np.diff(frames) != 1) + 1
+    starts = np.concatenate([[0], breaks])
+    ends = np.concatenate([breaks, [len(frames)]])
+    k = int(np.argmax(ends - starts))
+    return int(starts[k]), int(ends[k])
+
+
+class ObjectsStage(Stage):
+    name = "objects"
+    upstream = ("link", "validmap")
+    code_version = 1
+    Params = ObjectsParams
+    description = "object snippets from linked pseudo-label tracks"
+
+    def units(self, ctx: StageContext) -> list[str]:
+        return list(ctx.dataset.sequence_ids)
+
+    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
+        p: ObjectsParams = ctx.params
+        seq = ctx.dataset.sequence(unit)
+        scans = sequence_scans(ctx, unit)
+        labels = RaggedGroup(ctx.upstream_artifact("link").unit_dir(unit) / LABELS)
+        vm, cell = read_validmap(ctx.upstream_artifact("validmap"), unit)
+        links = read_table(ctx.upstream_artifact("link").unit_dir(unit) / LINKS_TABLE).to_pydict()
+        windows_of: dict[int, set] = {}
+        for w, t in zip(links["window"], links["track"]):
+            windows_of.setdefault(t, set()).add(w)
+
+        # pass 1: per (track, scan) point counts, to choose snippets before touching points again
+        counts: dict[int, dict[int, int]] = {}
+        for i in range(len(scans)):
+            tr = labels.scan("track", i)
+            ids, n = np.unique(tr[tr > 0], return_counts=True)
+            for t, c in zip(ids.tolist(), n.tolist()):
+                if c >= p.min_points:
+                    counts.setdefault(t, {})[i] = c
+        spans = {}
+        for t, per_scan in counts.items():
+            frames = np.array(sorted(per_scan))
+            a, b = longest_run(frames)
+            if b - a >= p.min_frames:
+                spans[t] = (int(frames[a]), int(frames[b - 1]) + 1)
+
+        # pass 2: gather each candidate's points scan by scan
+        frames_of: dict[int, list] = {t: [] for t in spans}
+        for i in range(len(scans)):
+            active = [t for t, (s0, s1) in spans.items() if s0 <= i < s1]
+            if not active:
+                continue
+            pts = seq.points(scans[i])
+            xyz = to_frame(pts, seq.pose(scans[i]))
+            tr = labels.scan("track", i)
+            vmap = lookup(vm, i, cell)
+            for t in active:
+                m = tr == t
+                obj = xyz[m]
+                c = obj.mean(0)
+                valid, h = vmap.query(c[None, :2])
+                ground_z = float(h[0]) if valid[0] else float(obj[:, 2].min())
+                frames_of[t].append((i, obj, pts[m, 3], c, ground_z))
+
+        obj_rows = {f.name: [] for f in OBJECTS_SCHEMA}
+        frame_rows = {f.name: [] for f in OBJECT_FRAMES_SCHEMA}
+        pool, pool_counts = [], []
+        rejected = {"extent": 0, "height": 0, "flat": 0}
+        object_id = 0
+        for t in sorted(frames_of):
+            frs = frames_of[t]
+            boxes = [min_area_box(f[1][:, :2]) for f in frs]
+            heights = [float(f[1][:, 2].max() - f[4]) for f in frs]
+            max_extent = max(b[2] for b in boxes)
+            max_height = max(heights)
+            if max_extent > p.max_extent:
+                rejected["extent"] += 1
+                continue
+            if max_height > p.max_height:
+                rejected["height"] += 1
+                continue
+            if max_height < p.min_height:
+                rejected["flat"] += 1
+                continue
+            object_id += 1
+            first = frs[0][1]
+            lo, hi = first[:, :2].min(0), first[:, :2].max(0)
+            origin = (lo + hi) / 2  # the first frame's BEV box centre
+            for k, ((i, obj, inten, c, gz), box, h) in enumerate(zip(frs, boxes, heights)):
+                rel = np.empty((len(obj), 4), dtype=np.float32)
+                rel[:, 0] = obj[:, 0] - origin[0]
+                rel[:, 1] = obj[:, 1] - origin[1]
+                rel[:, 2] = obj[:, 2] - gz
+                rel[:, 3] = inten
+                values = {
+                    "sequence": unit, "object": object_id, "frame": k, "scan": scans[i], "n_points": len(obj),
+                    "centroid_x": float(c[0]), "centroid_y": float(c[1]), "centroid_z": float(c[2]), "ground_z": gz,
+                    "aabb_min_x": float(rel[:, 0].min()), "aabb_min_y": float(rel[:, 1].min()),
+                    "aabb_max_x": float(rel[:, 0].max()), "aabb_max_y": float(rel[:, 1].max()),
+                    "box_x": float(box[0] - origin[0]), "box_y": float(box[1] - origin[1]), "box_length": float(box[2]),
+                    "box_width": float(box[3]), "box_yaw": float(box[4]), "height": h, "pool_index": len(pool_counts),
+                }
+                for key, v in values.items():
+                    frame_rows[key].append(v)
+                pool.append(rel)
+                pool_counts.append(len(rel))
+            c0, c1 = frs[0][3], frs[-1][3]
+            duration = max(ctx.dataset.sequence(unit).time(scans[frs[-1][0]]) - ctx.dataset.sequence(unit).time(scans[frs[0][0]]), 1e-9)
+            values = {
+                "sequence": unit, "object": object_id, "track": t, "first_scan": scans[frs[0][0]],
+                "last_scan": scans[frs[-1][0]], "n_frames": len(frs), "n_points": int(sum(len(f[1]) for f in frs)),
+                "max_extent": max_extent, "max_height": max_height, "motion_x": float(c1[0] - c0[0]),
+                "motion_y": float(c1[1] - c0[1]), "speed": float(np.hypot(*(c1[:2] - c0[:2])) / duration),
+                "windows": sorted(windows_of.get(t, set())),
+            }
+            for key, v in values.items():
+                obj_rows[key].append(v)
+        write_table(out_dir / OBJECTS_TABLE, obj_rows, OBJECTS_SCHEMA)
+        write_table(out_dir / FRAMES_TABLE, frame_rows, OBJECT_FRAMES_SCHEMA)
+        write_ragged(out_dir / POOL, {"xyzi": np.concatenate(pool) if pool else np.zeros((0, 4), np.float32)},
+                     offsets_from_counts(pool_counts), {"stage": self.name, "sequence": unit, "fingerprint": ctx.artifact.fp})
+        return {"n_tracks": len(counts), "n_candidates": len(spans), "n_objects": object_id,
+                "rejected": rejected, "n_frames": len(pool_counts), "n_points": int(sum(pool_counts))}
+
+    def summarize(self, ctx, unit_stats):
+        rej = {}
+        for s in unit_stats.values():
+            for k, v in s["rejected"].items():
+                rej[k] = rej.get(k, 0) + v
+        return {"n_objects": sum(s["n_objects"] for s in unit_stats.values()),
+                "n_frames": sum(s["n_frames"] for s in unit_stats.values()),
+                "n_points": sum(s["n_points"] for s in unit_stats.values()),
+                "n_candidates": sum(s["n_candidates"] for s in unit_stats.values()), "rejected": rej}

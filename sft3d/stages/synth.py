@@ -1,0 +1,223 @@
+"""Stage ``synth``: synthetic sequences — database objects pasted, collision-free, into base windows.
+
+Per synthetic sequence ``s<k>``: ``scans.zarr`` (ragged over its scans: ``points`` (N, 4) float32
+sensor frame, ``label`` (N,) int32 — the base scene's pseudo-labels, pasted objects with new ids —,
+``synthetic`` (N,) bool; attrs: base sequence, base scans, sensor poses in the base sequence frame)
+and ``placements.parquet`` (per pasted object and frame).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..config import SynthParams
+from ..errors import PipelineError
+from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
+from ..io.tables import PLACEMENTS_SCHEMA, read_table, write_table
+from ..ops.occlusion import visible
+from ..ops.placement import SceneFrame, place, transform_points
+from ..pipeline.stage import Stage, StageContext
+from .common import sequence_scans, to_frame
+from .link import LABELS
+from .objects import FRAMES_TABLE, OBJECTS_TABLE, POOL
+from .validmap import lookup, read_validmap
+
+SCANS = "scans.zarr"
+PLACEMENTS_TABLE = "placements.parquet"
+
+
+class Database:
+    """Every object snippet of the objects artifact: per object its frames' boxes and point rows."""
+
+    def __init__(self, artifact, sequences: list[str]):
+        self.keys: list[tuple[str, int]] = []
+        self.boxes: list[np.ndarray] = []
+        self.pool_rows: list[np.ndarray] = []
+        self.pools: dict[str, RaggedGroup] = {}
+        for seq_id in sequences:
+            d = artifact.unit_dir(seq_id)
+            objects = read_table(d / OBJECTS_TABLE).column("object").to_numpy()
+            if len(objects) == 0:
+                continue
+            t = read_table(d / FRAMES_TABLE)
+            col = {name: t.column(name).to_numpy() for name in
+                   ("object", "frame", "box_x", "box_y", "box_length", "box_width", "box_yaw", "pool_index")}
+            order = np.lexsort((col["frame"], col["object"]))
+            obj_sorted = col["object"][order]
+            cuts = np.flatnonzero(np.diff(obj_sorted)) + 1
+            boxes = np.stack([col[c] for c in ("box_x", "box_y", "box_length", "box_width", "box_yaw")], 1)[order]
+            rows = col["pool_index"][order]
+            self.pools[seq_id] = RaggedGroup(d / POOL)
+            for ids, b, r in zip(np.split(obj_sorted, cuts), np.split(boxes, cuts), np.split(rows, cuts)):
+                self.keys.append((seq_id, int(ids[0])))
+                self.boxes.append(b.astype(np.float64))
+                self.pool_rows.append(r)
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def points(self, k: int, frame: int) -> np.ndarray:
+        seq_id, _ = self.keys[k]
+        return self.pools[seq_id].scan("xyzi", int(self.pool_rows[k][frame]))
+
+
+class SynthStage(Stage):
+    name = "synth"
+    upstream = ("objects", "validmap", "link")
+    code_version = 1
+    Params = SynthParams
+    description = "synthetic sequences with pasted objects"
+
+    def units(self, ctx: StageContext) -> list[str]:
+        return [f"s{k:03d}" for k in range(ctx.params.n_sequences)]
+
+    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
+        p: SynthParams = ctx.params
+        k = int(unit[1:])
+        rng = np.random.default_rng([p.seed, k])
+        seqs = list(ctx.dataset.sequence_ids)
+        base_id = seqs[k % len(seqs)]
+        scans = sequence_scans(ctx, base_id)
+        length = min(p.length, len(scans))
+        start = int(rng.integers(0, len(scans) - length + 1))
+        seq = ctx.dataset.sequence(base_id)
+        labels = RaggedGroup(ctx.upstream_artifact("link").unit_dir(base_id) / LABELS)
+        vm, cell = read_validmap(ctx.upstream_artifact("validmap"), base_id)
+
+        base = []
+        frames = []
+        for i in range(start, start + length):
+            pts = seq.points(scans[i])
+            lab = labels.scan("track", i)
+            pose = seq.pose(scans[i])
+            xyz = to_frame(pts, pose)
+            ij = np.floor(xyz[lab != 0, :2] / p.obstacle_cell).astype(np.int64) + (1 << 31)
+            keys = np.unique(ij[:, 0] << 32 | ij[:, 1])  # occupied BEV cells, one packed key each
+            occupied = np.stack([(keys >> 32) - (1 << 31), (keys & 0xFFFFFFFF) - (1 << 31)], 1)
+            frames.append(SceneFrame(lookup(vm, i, cell), (occupied + 0.5) * p.obstacle_cell, p.obstacle_cell, pose[:2, 3].copy()))
+            base.append((pts, lab, pose))
+
+        db = Database(ctx.upstream_artifact("objects"), seqs)
+        notes = []
+        placements, reasons = [], {}
+        if len(db) == 0:
+            notes.append("the object database is empty: no objects placed")
+        elif all(len(f.valid.keys) == 0 for f in frames):
+            notes.append("no base scan of this window has valid ground: no objects placed")
+        else:
+            replace = p.n_objects > len(db)
+            if replace:
+                notes.append(f"{p.n_objects} objects asked for, the database holds {len(db)}: sampled with replacement")
+            order = rng.choice(len(db), size=p.n_objects, replace=replace)
+            first_id = int(max(labels.scan("track", i).max(initial=0) for i in range(start, start + length))) + 1
+            placements, reasons = place(db.boxes, order, frames, rng, (p.scale_min, p.scale_max), p.ego_clearance, first_id)
+
+        rows = {f.name: [] for f in PLACEMENTS_SCHEMA}
+        out_pts, out_lab, out_syn, counts = [], [], [], []
+        hidden_base = hidden_pasted = 0
+        for t, (pts, lab, pose) in enumerate(base):
+            inv = np.linalg.inv(pose)
+            pasted, pasted_lab, group, info = [], [], [], []
+            for g, pl in enumerate(placements, start=1):
+                f = t - pl.t0
+                if not 0 <= f < len(pl.boxes):
+                    continue
+                obj = db.points(pl.source, f)
+                xy = transform_points(obj[:, :2].astype(np.float64), pl.position, pl.yaw, pl.scale)
+                _, gz = frames[t].valid.query(pl.boxes[f][None, :2])
+                z = gz[0] + pl.scale * obj[:, 2].astype(np.float64)
+                world = np.column_stack([xy, z])
+                sensor = world @ inv[:3, :3].T + inv[:3, 3]
+                pasted.append(np.column_stack([sensor, obj[:, 3]]).astype(np.float32))
+                pasted_lab.append(np.full(len(obj), pl.instance, np.int32))
+                group.append(np.full(len(obj), g, np.int64))
+                info.append((pl, f, float(gz[0])))
+            if pasted:
+                all_pts = np.concatenate([pts] + pasted)
+                all_lab = np.concatenate([lab.astype(np.int32)] + pasted_lab)
+                all_grp = np.concatenate([np.zeros(len(pts), np.int64)] + group)
+                keep = visible(all_pts[:, :3].astype(np.float64), all_grp, p.occlusion_margin) if p.occlusion \
+                    else np.ones(len(all_pts), bool)
+                hidden_base += int((~keep[: len(pts)]).sum())
+                hidden_pasted += int((~keep[len(pts):]).sum())
+                kept_grp = all_grp[keep]
+                all_pts, all_lab, syn = all_pts[keep], all_lab[keep], kept_grp > 0
+                n_per_group = np.bincount(kept_grp, minlength=len(placements) + 1)
+            else:
+                all_pts, all_lab, syn = pts, lab.astype(np.int32), np.zeros(len(pts), bool)
+                n_per_group = np.zeros(len(placements) + 1, np.int64)
+            for pl, f, gz in info:
+                src_seq, src_obj = db.keys[pl.source]
+                b = pl.boxes[f]
+                values = {"synthetic_sequence": unit, "instance": pl.instance, "source_sequence": src_seq,
+                          "source_object": src_obj, "frame": f, "scan": t, "x": float(pl.position[0]),
+                          "y": float(pl.position[1]), "ground_z": gz, "yaw": pl.yaw, "scale": pl.scale,
+                          "box_x": float(b[0]), "box_y": float(b[1]), "box_length": float(b[2]), "box_width": float(b[3]),
+                          "box_yaw": float(b[4]), "n_points": int(n_per_group[pl.instance - placements[0].instance + 1])}
+                for key, v in values.items():
+                    rows[key].append(v)
+            out_pts.append(all_pts)
+            out_lab.append(all_lab)
+            out_syn.append(syn)
+            counts.append(len(all_pts))
+
+        if not counts:
+            raise PipelineError(f"{unit}: no base scans")
+        attrs = {"stage": self.name, "base_sequence": base_id, "base_scans": scans[start:start + length],
+                 "poses": [b[2].tolist() for b in base], "notes": notes, "fingerprint": ctx.artifact.fp}
+        write_ragged(out_dir / SCANS, {"points": np.concatenate(out_pts), "label": np.concatenate(out_lab),
+                                       "synthetic": np.concatenate(out_syn)}, offsets_from_counts(counts), attrs)
+        write_table(out_dir / PLACEMENTS_TABLE, rows, PLACEMENTS_SCHEMA)
+        return {"base_sequence": base_id, "base_start": start, "n_scans": length, "n_database": len(db),
+                "n_sampled": p.n_objects if len(db) else 0, "n_accepted": len(placements), "rejected": reasons,
+                "notes": notes, "hidden_base_points": hidden_base, "hidden_pasted_points": hidden_pasted,
+                "pasted_points": int(sum(s.sum() for s in out_syn))}
+
+    def summarize(self, ctx, unit_stats):
+        rej: dict[str, int] = {}
+        for s in unit_stats.values():
+            for key, v in s["rejected"].items():
+                rej[key] = rej.get(key, 0) + v
+        return {"n_sequences": len(unit_stats), "n_accepted": sum(s["n_accepted"] for s in unit_stats.values()),
+                "n_sampled": sum(s["n_sampled"] for s in unit_stats.values()), "rejected": rej,
+                "notes": sorted({n for s in unit_stats.values() for n in s["notes"]})}
+
+    def scan_values(self, artifact, units):
+        for unit in units:
+            g = RaggedGroup(artifact.unit_dir(unit) / SCANS)
+            for i in range(g.n_scans):
+                yield unit, f"{i:06d}", g.scan("label", i)
+
+    def export_tree(self, ctx: StageContext, units: list[str], out: Path) -> int:
+        """Each synthetic sequence as a SemanticKITTI tree: velodyne/*.bin, labels/*.label (exact ground
+        truth of the pasted objects, semantic 10, instance in the high bits; base points 0 = unlabeled),
+        poses.txt (camera frame, relative to the first scan), calib.txt (the base sequence's Tr), times.txt."""
+        from ..data.semantickitti import read_calib_tr
+        from ..sim.writer import SIM_TR
+
+        n = 0
+        for unit in units:
+            g = RaggedGroup(ctx.artifact.unit_dir(unit) / SCANS)
+            base = ctx.dataset.sequence(g.attrs["base_sequence"])
+            calib = getattr(base, "dir", None)
+            tr = read_calib_tr(calib / "calib.txt") if calib is not None and (calib / "calib.txt").is_file() else SIM_TR
+            d = out / "sequences" / unit
+            (d / "velodyne").mkdir(parents=True, exist_ok=True)
+            (d / "labels").mkdir(exist_ok=True)
+            for i in range(g.n_scans):
+                g.scan("points", i).astype("<f4").tofile(d / "velodyne" / f"{i:06d}.bin")
+                lab = g.scan("label", i).astype(np.int64)
+                syn = g.scan("synthetic", i)
+                gt = np.where(syn, 10 | (lab << 16), 0).astype("<u4")
+                gt.tofile(d / "labels" / f"{i:06d}.label")
+                n += 1
+            poses = np.array(g.attrs["poses"])
+            rel = np.linalg.inv(poses[0]) @ poses
+            cam = tr @ rel @ np.linalg.inv(tr)
+            np.savetxt(d / "poses.txt", cam[:, :3, :].reshape(len(cam), 12), fmt="%.12e")
+            times = [base.time(s) for s in g.attrs["base_scans"]]
+            (d / "times.txt").write_text("".join(f"{t - times[0]:.6e}\n" for t in times))
+            (d / "calib.txt").write_text("Tr: " + " ".join(f"{v:.12e}" for v in tr[:3].reshape(-1)) + "\n")
+        return n

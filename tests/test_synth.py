@@ -1,0 +1,194 @@
+"""Object database, ValidMap and synthetic sequences: placement invariants, motion, ids, occlusion,
+determinism, bad cases, CLI and export."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+
+from conftest import output_files
+from sft3d.cli import main
+from sft3d.io.ragged import RaggedGroup
+from sft3d.ops.boxes import min_area_box, overlaps, points_in_box
+from sft3d.ops.occlusion import ray_cells, visible
+from sft3d.project import Options, open_pipeline
+from sft3d.sim.writer import simulate
+from sft3d.stages.validmap import lookup, read_validmap
+
+SETS = ("aggregate.window=3", "aggregate.stride=3", "synth.n_objects=150", "synth.length=6", "synth.n_sequences=2")
+
+
+@pytest.fixture(scope="module")
+def sim6(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sim6s")
+    simulate(root, n_sequences=1, n_scans=6, seed=3)
+    return root
+
+
+@pytest.fixture(scope="module")
+def synth_pipe(sim6, tmp_path_factory):
+    pipe = open_pipeline(Options(store=str(tmp_path_factory.mktemp("store")), root=str(sim6), sets=SETS))
+    pipe.run("synth")
+    return pipe
+
+
+def _placements(pipe, unit="s000"):
+    return pq.read_table(pipe.artifact("synth").unit_dir(unit) / "placements.parquet").to_pydict()
+
+
+def _boxes(rows, idx):
+    return np.array([[rows[k][i] for k in ("box_x", "box_y", "box_length", "box_width", "box_yaw")] for i in idx])
+
+
+def test_database_holds_object_like_snippets(synth_pipe):
+    m = synth_pipe.artifact("objects").manifest()["summary"]
+    assert m["n_objects"] > 10
+    objs = pq.read_table(synth_pipe.artifact("objects").unit_dir("00") / "objects.parquet").to_pydict()
+    p = synth_pipe.params["objects"]
+    assert max(objs["max_extent"]) <= p.max_extent and min(objs["max_height"]) >= p.min_height
+    assert min(objs["n_frames"]) >= p.min_frames
+    frames = pq.read_table(synth_pipe.artifact("objects").unit_dir("00") / "object_frames.parquet").to_pydict()
+    pool = RaggedGroup(synth_pipe.artifact("objects").unit_dir("00") / "points.zarr")
+    # object frame: the first frame's AABB is centred on the origin; z is above the local ground
+    first = [i for i, f in enumerate(frames["frame"]) if f == 0]
+    for i in first[:10]:
+        assert abs(frames["aabb_min_x"][i] + frames["aabb_max_x"][i]) < 1e-4
+        pts = pool.scan("xyzi", frames["pool_index"][i])
+        assert len(pts) == frames["n_points"][i] and pts[:, 2].max() <= p.max_height + 1e-4
+
+
+def test_no_two_placed_boxes_overlap_and_centres_are_on_valid_ground(synth_pipe):
+    vm, cell = read_validmap(synth_pipe.artifact("validmap"), "00")
+    for unit in ("s000", "s001"):
+        rows = _placements(synth_pipe, unit)
+        assert rows["scan"], "nothing placed"
+        g = RaggedGroup(synth_pipe.artifact("synth").unit_dir(unit) / "scans.zarr")
+        start = [int(s) for s in g.attrs["base_scans"]][0]
+        for t in set(rows["scan"]):
+            idx = [i for i, s in enumerate(rows["scan"]) if s == t]
+            boxes = _boxes(rows, idx)
+            for a in range(len(boxes)):
+                assert not overlaps(boxes[a], np.delete(boxes, a, axis=0)).any()
+            valid, _ = lookup(vm, start + t, cell).query(boxes[:, :2])
+            assert valid.all()
+
+
+def test_placed_frames_follow_the_source_motion_under_the_placement(synth_pipe):
+    rows = _placements(synth_pipe)
+    frames = pq.read_table(synth_pipe.artifact("objects").unit_dir("00") / "object_frames.parquet").to_pydict()
+    src = {(o, f): i for i, (o, f) in enumerate(zip(frames["object"], frames["frame"]))}
+    checked = 0
+    for i in range(len(rows["instance"])):
+        j = src[(rows["source_object"][i], rows["frame"][i])]
+        c, s, sc = np.cos(rows["yaw"][i]), np.sin(rows["yaw"][i]), rows["scale"][i]
+        bx, by = frames["box_x"][j], frames["box_y"][j]
+        expect = (rows["x"][i] + sc * (c * bx - s * by), rows["y"][i] + sc * (s * bx + c * by))
+        assert (rows["box_x"][i], rows["box_y"][i]) == pytest.approx(expect, abs=1e-4)
+        assert rows["box_length"][i] == pytest.approx(sc * frames["box_length"][j], rel=1e-5)
+        assert 0.9 <= sc <= 1.1
+        checked += 1
+    assert checked > 0
+
+
+def test_ids_are_new_unique_and_stable_over_time(synth_pipe):
+    rows = _placements(synth_pipe)
+    g = RaggedGroup(synth_pipe.artifact("synth").unit_dir("s000") / "scans.zarr")
+    link = RaggedGroup(synth_pipe.artifact("link").unit_dir("00") / "labels.zarr")
+    base_max = max(int(link.scan("track", i).max()) for i in range(link.n_scans))
+    instances = sorted(set(rows["instance"]))
+    assert min(instances) > base_max  # never a base id
+    per_instance_source = {}
+    for inst, src in zip(rows["instance"], rows["source_object"]):
+        assert per_instance_source.setdefault(inst, src) == src  # one source per id, over all frames
+    for t in range(g.n_scans):
+        lab, syn = g.scan("label", t), g.scan("synthetic", t)
+        assert set(np.unique(lab[syn])) <= set(instances)
+        assert not (set(np.unique(lab[~syn])) & set(instances))
+        shown = {inst for inst, s, n in zip(rows["instance"], rows["scan"], rows["n_points"]) if s == t and n > 0}
+        assert shown == set(np.unique(lab[syn]).tolist())
+
+
+def test_occlusion_removes_exactly_the_hidden_points():
+    base = np.array([
+        [20.0, 0.0, 0.0],   # behind the pasted point on the same ray → hidden
+        [20.0, 5.0, 0.0],   # another ray → kept
+        [5.0, -3.0, 0.0],   # a base wall in front of a pasted point → kept
+        [10.05, 0.0, 0.0],  # just behind the pasted surface but within the margin → kept
+    ])
+    pasted = np.array([
+        [10.0, 0.0, 0.0],   # in front of base point 0 → kept
+        [15.0, -9.0, 0.0],  # behind the wall (same ray as base point 2) → hidden
+        [10.0, 0.02, 0.0],  # a second point of the same object right beside the first → kept
+    ])
+    assert ray_cells(base[[0]])[0] == ray_cells(pasted[[0]])[0] == ray_cells(base[[3]])[0]
+    assert ray_cells(base[[2]])[0] == ray_cells(pasted[[1]])[0]
+    xyz = np.concatenate([base, pasted])
+    group = np.array([0, 0, 0, 0, 1, 1, 1])
+    np.testing.assert_array_equal(visible(xyz, group, margin=0.25), [False, True, True, True, True, False, True])
+    # a second pasted object behind the first is hidden by it too
+    xyz2 = np.concatenate([xyz, [[12.0, 0.0, 0.0]]])
+    assert not visible(xyz2, np.append(group, 2), margin=0.25)[-1]
+
+
+def test_same_seed_same_bytes(sim6, synth_pipe, tmp_path):
+    again = open_pipeline(Options(store=str(tmp_path), root=str(sim6), sets=SETS))
+    again.run("synth")
+    assert output_files(again.artifact("synth").path) == output_files(synth_pipe.artifact("synth").path)
+    other = open_pipeline(Options(store=str(tmp_path), root=str(sim6), sets=SETS + ("synth.seed=7",)))
+    other.run("synth")
+    assert output_files(other.artifact("synth").path) != output_files(synth_pipe.artifact("synth").path)
+
+
+def test_empty_database_and_missing_ground_give_zero_placements_and_a_note(sim6, synth_pipe, tmp_path):
+    empty = open_pipeline(Options(store=str(synth_pipe.store.root), root=str(sim6), sets=SETS + ("objects.min_frames=1000",)))
+    empty.run("synth")
+    s = empty.artifact("synth").manifest()["summary"]
+    assert s["n_accepted"] == 0 and "the object database is empty" in " ".join(s["notes"])
+    no_ground = open_pipeline(Options(store=str(synth_pipe.store.root), root=str(sim6), sets=SETS + ("validmap.min_points=1000000",)))
+    no_ground.run("synth")
+    s = no_ground.artifact("synth").manifest()["summary"]
+    assert s["n_accepted"] == 0 and "no base scan of this window has valid ground" in " ".join(s["notes"])
+
+
+def test_synth_command_and_export(sim6, synth_pipe, tmp_path):
+    store = str(synth_pipe.store.root)
+    sets = [a for s in SETS[:2] for a in ("--set", s)]
+    r = CliRunner().invoke(main, ["synth", "--root", str(sim6), "--store", store, "--n-objects", "150", "--sequences", "2",
+                                  "--length", "6", "--json", *sets])
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.output)
+    assert summary["n_sequences"] == 2 and summary["n_sampled"] == 300
+    assert summary["n_accepted"] == len(set(_placements(synth_pipe, "s000")["instance"])) + \
+        len(set(_placements(synth_pipe, "s001")["instance"]))
+    assert any("sampled with replacement" in n for n in summary["notes"])
+    out = tmp_path / "exp"
+    r = CliRunner().invoke(main, ["export", "synth", "--root", str(sim6), "--store", store, "--out", str(out),
+                                  *[a for s in SETS for a in ("--set", s)]])
+    assert r.exit_code == 0, r.output
+    from sft3d.data.semantickitti import SemanticKitti
+
+    ds = SemanticKitti(out)
+    assert ds.sequence_ids == ["s000", "s001"]
+    seq = ds.sequence("s000")
+    g = RaggedGroup(synth_pipe.artifact("synth").unit_dir("s000") / "scans.zarr")
+    np.testing.assert_array_equal(seq.points("000002"), g.scan("points", 2))
+    np.testing.assert_allclose(seq.pose("000000"), np.eye(4), atol=1e-9)
+    gt = seq.labels("000002")
+    np.testing.assert_array_equal(gt >> 16, np.where(g.scan("synthetic", 2), g.scan("label", 2), 0))
+    seg = np.fromfile(out / "s000" / "000002.seg", dtype="<i4")
+    np.testing.assert_array_equal(seg, g.scan("label", 2))
+
+
+def test_min_area_box_by_hand():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-1, 1, (500, 2)) * [2.0, 0.5]
+    c, s = np.cos(0.5), np.sin(0.5)
+    rot = pts @ np.array([[c, s], [-s, c]]) + [3, 4]
+    box = min_area_box(rot)
+    assert box[:2] == pytest.approx([3, 4], abs=0.05) and box[2] == pytest.approx(4, abs=0.05)
+    assert box[3] == pytest.approx(1, abs=0.05) and box[4] == pytest.approx(0.5, abs=0.01)
+    assert points_in_box(rot, box, margin=1e-6).all()
