@@ -389,6 +389,44 @@ def simulate(out_dir, n_sequences, n_scans, seed, trajectory, calib, start, quie
     click.echo(f"wrote {len(ids)} sequence(s) × {n_scans} scans under {Path(out_dir) / 'sequences'}")
 
 
+@main.command()
+@click.argument("stage")
+@click.option("--sequence", default=None, help="Sequence to show [default: the first].")
+@click.option("--scan", "scans", default="0", show_default=True, help="Scan index, or a slice like 0:40:5 for a series.")
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), default=None,
+              help="PNG (a grid for a series) or .gif (animated) to write.")
+@click.option("--beside-gt", is_flag=True, help="The ground truth in a panel beside each scan.")
+@click.option("--validmap", "show_validmap", is_flag=True, help="Overlay the scan's valid ground cells.")
+@click.option("--boxes", "show_boxes", is_flag=True, help="Overlay placed-object boxes (synth).")
+@click.option("--range", "extent", type=float, default=50.0, show_default=True, help="Half-width of the view, metres.")
+@click.option("--rrd", type=click.Path(dir_okay=False), default=None, help="Also write a rerun recording (viz extra).")
+@click.option("--show", is_flag=True, help="Open an interactive open3d window (viz extra).")
+@with_options
+def view(opts, stage, sequence, scans, out_path, beside_gt, show_validmap, show_boxes, extent, rrd, show):
+    """Bird's-eye pictures of a stage's per-point output: ids in stable colours, ground grey.
+
+    \b
+    Example:
+        sft3d view link --root data/sim --sequence 00 --scan 12 --beside-gt --out scan.png
+    """
+    from .errors import ConfigError
+    from .viz.views import build_views, render_gif, render_png, show_open3d, write_rrd
+
+    if not (out_path or rrd or show):
+        raise ConfigError("give --out FILE.png|.gif, --rrd FILE.rrd or --show")
+    pipe = open_pipeline(opts)
+    if sequence is None:
+        sequence = pipe.units("synth")[0] if stage == "synth" else pipe.dataset.identity["sequences"][0]
+    rows = build_views(pipe, stage, sequence, scans, beside_gt, show_validmap, show_boxes)
+    if out_path:
+        written = render_gif(rows, Path(out_path), extent) if out_path.endswith(".gif") else render_png(rows, Path(out_path), extent)
+        click.echo(f"wrote {written} ({len(rows)} scan(s))")
+    if rrd:
+        click.echo(f"wrote {write_rrd(rows, Path(rrd))}")
+    if show:
+        show_open3d(rows)
+
+
 @main.command("eval")
 @click.option("--pred-stage", default=None, help="Score a pipeline stage's per-point output (current configuration).")
 @click.option("--pred", "pred_dir", type=click.Path(file_okay=False), default=None,

@@ -92,11 +92,11 @@ def print_inspect(console: Console, info: dict) -> None:
     if info["tables"]:
         rows = [{**t, "schema": ", ".join(f"{k}: {v}" for k, v in t["schema"].items())} for t in info["tables"]]
         console.print(_rows_table("tables", rows, ["unit", "file", "rows", "schema"]))
-    per_scan = (info.get("extra") or {}).get("per_scan")
-    if per_scan:
-        cols = list(per_scan)
-        rows = [dict(zip(cols, vals)) for vals in zip(*per_scan.values())]
-        console.print(_rows_table("per scan", rows, cols))
+    for name, table in (info.get("extra") or {}).items():
+        # every stage statistic is a table given as columns of equal length
+        cols = list(table)
+        rows = [dict(zip(cols, vals)) for vals in zip(*table.values())]
+        console.print(_rows_table(name.replace("_", " "), rows, cols))
 
 
 def print_eval(console: Console, result) -> None:

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..config import ClusterParams
 from ..io.ragged import RaggedGroup, write_ragged
-from ..io.tables import SEGMENTS_SCHEMA, write_table
+from ..io.tables import SEGMENTS_SCHEMA, read_table, write_table
 from ..ops.clustering import cluster_cells
 from ..ops.segments import order_by_size
 from ..ops.windows import nearest_window
@@ -85,6 +85,14 @@ class ClusterStage(Stage):
                                          / max(1, sum(s["n_points"] for s in unit_stats.values())), 6),
         }
 
+    def inspect_extra(self, artifact, units):
+        """Segment size histogram (points per segment over its window)."""
+        import pyarrow as pa
+
+        tables = [read_table(artifact.unit_dir(u) / SEGMENTS_TABLE) for u in units]
+        sizes = np.concatenate([t.column("n_points").to_numpy() for t in tables]) if tables else np.zeros(0)
+        return {"segment_sizes": size_histogram(sizes, (50, 100, 200, 500, 1000, 2000, 5000, 10000, 50000))}
+
     def scan_values(self, artifact, units):
         """Window-local ids, offset per window by the largest id of the sequence's earlier windows (as
         the reference evaluates unlinked runs), so that ids of different windows never collide.
@@ -108,6 +116,18 @@ class ClusterStage(Stage):
                 v = g.scan("segment", i).astype(np.int64)
                 v = np.where(v > 0, v + offsets[k], v)
                 yield seq_id, g.attrs["scans"][i], v.astype(np.int32)
+
+
+def size_histogram(values: np.ndarray, edges: tuple) -> dict[str, list]:
+    """Counts per bin [e_i, e_i+1) (last bin open), as columns for inspect's tables."""
+    bounds = list(edges) + [np.inf]
+    labels = [(f"{int(a)}" if b - 1 == a else f"{int(a)}–{int(b) - 1}") if np.isfinite(b) else f"≥ {int(a)}"
+              for a, b in zip(bounds[:-1], bounds[1:])]
+    counts = [int(((values >= a) & (values < b)).sum()) for a, b in zip(bounds[:-1], bounds[1:])]
+    if len(values) and values.min() < edges[0]:
+        labels.insert(0, f"< {int(edges[0])}")
+        counts.insert(0, int((values < edges[0]).sum()))
+    return {"bin": labels, "count": counts}
 
 
 def keep_largest(labels: np.ndarray, n: int) -> np.ndarray:

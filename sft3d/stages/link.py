@@ -17,7 +17,7 @@ import numpy as np
 
 from ..config import LinkParams
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
-from ..io.tables import LINKS_SCHEMA, write_table
+from ..io.tables import LINKS_SCHEMA, read_table, write_table
 from ..ops.linking import hull_links, overlap_links, segment_centroids, segment_hulls, shifted
 from ..ops.windows import nearest_window
 from ..pipeline.stage import Stage, StageContext
@@ -113,6 +113,29 @@ class LinkStage(Stage):
     def summarize(self, ctx, unit_stats):
         keys = ("n_windows", "n_local_segments", "n_links", "n_tracks")
         return {k: int(sum(s[k] for s in unit_stats.values())) for k in keys}
+
+    def inspect_extra(self, artifact, units):
+        """Tracks per sequence, and track lengths in scans."""
+        from .cluster import size_histogram
+
+        per_seq = {"sequence": [], "tracks": [], "linked_segments": [], "longest_track_scans": []}
+        lengths_all = []
+        for seq_id in units:
+            g = RaggedGroup(artifact.unit_dir(seq_id) / LABELS)
+            track = g["track"]
+            scan_of = np.repeat(np.arange(g.n_scans), np.diff(g.offsets))
+            m = track > 0
+            pairs = np.unique(track[m].astype(np.int64) * max(g.n_scans, 1) + scan_of[m])
+            lengths = np.bincount(pairs // max(g.n_scans, 1))
+            lengths = lengths[lengths > 0]
+            lengths_all.append(lengths)
+            rows = read_table(artifact.unit_dir(seq_id) / LINKS_TABLE).to_pydict()
+            per_seq["sequence"].append(seq_id)
+            per_seq["tracks"].append(int(len(lengths)))
+            per_seq["linked_segments"].append(int(sum(rows["linked"])))
+            per_seq["longest_track_scans"].append(int(lengths.max()) if len(lengths) else 0)
+        lengths = np.concatenate(lengths_all) if lengths_all else np.zeros(0)
+        return {"tracks_per_sequence": per_seq, "track_lengths_scans": size_histogram(lengths, (1, 2, 6, 11, 21, 41, 81))}
 
     def scan_values(self, artifact, units):
         for seq_id in units:

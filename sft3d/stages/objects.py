@@ -150,6 +150,19 @@ class ObjectsStage(Stage):
         return {"n_tracks": len(counts), "n_candidates": len(spans), "n_objects": object_id,
                 "rejected": rejected, "n_frames": len(pool_counts), "n_points": int(sum(pool_counts))}
 
+    def inspect_extra(self, artifact, units):
+        """Objects by size (longest BEV side) and by motion (mean speed)."""
+        from .cluster import size_histogram
+
+        tables = [read_table(artifact.unit_dir(u) / OBJECTS_TABLE) for u in units]
+        ext = np.concatenate([t.column("max_extent").to_numpy() for t in tables]) if tables else np.zeros(0)
+        speed = np.concatenate([t.column("speed").to_numpy() for t in tables]) if tables else np.zeros(0)
+        frames = np.concatenate([t.column("n_frames").to_numpy() for t in tables]) if tables else np.zeros(0)
+        by_motion = {"motion": ["static (< 0.5 m/s)", "slow (0.5–3 m/s)", "fast (≥ 3 m/s)"],
+                     "count": [int((speed < 0.5).sum()), int(((speed >= 0.5) & (speed < 3)).sum()), int((speed >= 3).sum())]}
+        return {"objects_by_extent_dm": size_histogram(ext * 10, (5, 10, 20, 30, 45, 60)), "objects_by_motion": by_motion,
+                "objects_by_frames": size_histogram(frames, (3, 5, 10, 20, 40))}
+
     def summarize(self, ctx, unit_stats):
         rej = {}
         for s in unit_stats.values():

@@ -184,6 +184,22 @@ class SynthStage(Stage):
                 "n_sampled": sum(s["n_sampled"] for s in unit_stats.values()), "rejected": rej,
                 "notes": sorted({n for s in unit_stats.values() for n in s["notes"]})}
 
+    def inspect_extra(self, artifact, units):
+        """Placements accepted and rejected, and why, per synthetic sequence."""
+        rows = {"sequence": [], "base": [], "sampled": [], "accepted": []}
+        reasons: dict[str, list] = {}
+        for u in units:
+            st = artifact.unit_record(u)["stats"]
+            rows["sequence"].append(u)
+            rows["base"].append(f"{st['base_sequence']} from scan {st['base_start']}")
+            rows["sampled"].append(st["n_sampled"])
+            rows["accepted"].append(st["n_accepted"])
+            for k, v in st["rejected"].items():
+                reasons.setdefault(k, []).append(v)
+        for k, v in reasons.items():
+            rows[f"rejected: {k}"] = v
+        return {"placements": rows}
+
     def scan_values(self, artifact, units):
         for unit in units:
             g = RaggedGroup(artifact.unit_dir(unit) / SCANS)

@@ -33,7 +33,9 @@ def bev_axes(ax, points: np.ndarray, values: np.ndarray, extent: float = 50.0, t
     ax.text(x0 + bar / 2, y0 + extent * 0.03, f"{bar:g} m", ha="center", fontsize=8)
     counts = {"instances": int(len(np.unique(v[inst]))), "instance points": int(inst.sum()),
               "ground points": int(ground.sum()), "other points": int(noise.sum())}
-    ax.set_title(title + ("\n" if title else "") + ", ".join(f"{k}: {n}" for k, n in counts.items()), fontsize=8)
+    legend = (f"{counts['instances']} ids on {counts['instance points']} pts · ground {counts['ground points']}"
+              f" · other {counts['other points']}")
+    ax.set_title(title + ("\n" if title else "") + legend, fontsize=8)
     return counts
 
 
