@@ -100,15 +100,12 @@ def run(opts, stage, jobs, executor, address, shard, quiet):
         sft3d run ground --root ../shared/data/semkitti-seq00-0to5 -j 2
     """
     from .pipeline import ExecutorSpec, Shard
-    from .pipeline.progress import default_progress
+    from .pipeline.progress import progress_for
 
     pipe = open_pipeline(opts)
     spec = ExecutorSpec.from_options(executor, jobs, address)
-    progress = default_progress(quiet)
-    try:
+    with progress_for(quiet) as progress:
         outcomes = pipe.run(stage, spec, Shard.parse(shard) if shard else None, progress)
-    finally:
-        getattr(progress, "close", lambda: None)()
     for name, outcome in outcomes.items():
         art = pipe.artifact(name)
         word = {"fresh": "already fresh", "ran": "complete", "partial": "partial"}[outcome]
@@ -248,15 +245,12 @@ def pseudolabels(opts, out_dir, fmt, jobs, executor, address, as_json):
     """
     from .io.export import export_scans
     from .pipeline import ExecutorSpec
-    from .pipeline.progress import default_progress
+    from .pipeline.progress import progress_for
     from .summary import pseudolabel_summary
 
     pipe = open_pipeline(opts)
-    progress = default_progress(as_json)
-    try:
+    with progress_for(as_json) as progress:
         pipe.run("link", ExecutorSpec.from_options(executor, jobs, address), None, progress)
-    finally:
-        getattr(progress, "close", lambda: None)()
     n = export_scans(pipe.stages["link"].scan_values(pipe.artifact("link"), pipe.units("link")), Path(out_dir), fmt)
     scores = None
     dataset = pipe.dataset.open()
@@ -294,16 +288,13 @@ def synth(ctx, store, dataset, root, config_file, sets, n_objects, n_sequences, 
         sft3d synth --n-objects 600 --sequences 2 --length 40 --seed 0 --root data/sim
     """
     from .pipeline import ExecutorSpec
-    from .pipeline.progress import default_progress
+    from .pipeline.progress import progress_for
 
     extra = (f"synth.n_objects={n_objects}", f"synth.n_sequences={n_sequences}", f"synth.length={length}", f"synth.seed={seed}")
     opts = _options(ctx, store, dataset, root, None, config_file, tuple(sets) + extra)
     pipe = open_pipeline(opts)
-    progress = default_progress(as_json)
-    try:
+    with progress_for(as_json) as progress:
         pipe.run("synth", ExecutorSpec.from_options(None, jobs, None), None, progress)
-    finally:
-        getattr(progress, "close", lambda: None)()
     summary = pipe.artifact("synth").manifest()["summary"]
     summary["path"] = str(pipe.artifact("synth").path)
     if as_json:
@@ -336,16 +327,13 @@ def compare(opts, methods, jobs, executor, address, as_json):
     """
     from .baselines import compare as run_compare, rows_to_markdown, write_compare
     from .pipeline import ExecutorSpec
-    from .pipeline.progress import default_progress
+    from .pipeline.progress import progress_for
 
     pipe = open_pipeline(opts)
-    progress = default_progress(as_json)
     names = [m.strip() for m in methods.split(",") if m.strip()]
-    try:
+    with progress_for(as_json) as progress:
         rows = run_compare(pipe, names, ExecutorSpec.from_options(executor, jobs, address), opts.dataset or "semantickitti",
                            tuple(opts.sets), progress)
-    finally:
-        getattr(progress, "close", lambda: None)()
     md, pq_path = write_compare(rows, pipe.store.root / "eval")
     if as_json:
         click.echo(json.dumps([{"method": r.method, "online": r.online, **r.scores, "seconds": r.seconds} for r in rows], indent=2))

@@ -95,6 +95,24 @@ def _box_dist2(x, lo, hi, node):
 
 
 @njit(cache=True)
+def _push_children(stack, top, left, right, dl, dr, n_nodes):
+    """Push a node's children, the farther first, so that the nearer one is searched first."""
+    if dl <= dr:
+        if right < n_nodes:
+            stack[top] = right
+            top += 1
+        stack[top] = left
+        top += 1
+    else:
+        stack[top] = left
+        top += 1
+        if right < n_nodes:
+            stack[top] = right
+            top += 1
+    return top
+
+
+@njit(cache=True)
 def _nearest_foreign(p, X, comp, idx_array, node_start, node_end, lo, hi, node_comp, bound2):
     """Nearest point of another component than p's within sqrt(bound2); (d2, j) or (bound2, -1)."""
     n_nodes = node_start.shape[0]
@@ -130,18 +148,7 @@ def _nearest_foreign(p, X, comp, idx_array, node_start, node_end, lo, hi, node_c
             right = left + 1
             dl = _box_dist2(x, lo, hi, left)
             dr = _box_dist2(x, lo, hi, right) if right < n_nodes else np.inf
-            # push the farther child first so the nearer one is searched first
-            if dl <= dr:
-                if right < n_nodes:
-                    stack[top] = right
-                    top += 1
-                stack[top] = left
-                top += 1
-            else:
-                stack[top] = left
-                top += 1
-                stack[top] = right
-                top += 1
+            top = _push_children(stack, top, left, right, dl, dr, n_nodes)
     return best2, best_j
 
 
@@ -200,17 +207,7 @@ def _leaf_lower_bounds(leaves, X, comp, idx_array, node_start, node_end, lo, hi,
                 right = left + 1
                 dl = _box_box_dist2(lo, hi, leaf, left)
                 dr = _box_box_dist2(lo, hi, leaf, right) if right < n_nodes else np.inf
-                if dl <= dr:
-                    if right < n_nodes:
-                        stack[top] = right
-                        top += 1
-                    stack[top] = left
-                    top += 1
-                else:
-                    stack[top] = left
-                    top += 1
-                    stack[top] = right
-                    top += 1
+                top = _push_children(stack, top, left, right, dl, dr, n_nodes)
         out[t] = best2
 
 

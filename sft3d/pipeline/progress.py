@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
-from typing import Protocol
+from typing import Iterator, Protocol
 
 
 class Progress(Protocol):
@@ -96,3 +97,13 @@ def default_progress(quiet: bool = False):
     if quiet:
         return NullProgress()
     return RichProgress() if sys.stderr.isatty() else LogProgress()
+
+
+@contextlib.contextmanager
+def progress_for(quiet: bool = False) -> Iterator[Progress]:
+    """The default progress display for this terminal, closed (bars stopped) on the way out."""
+    progress = default_progress(quiet)
+    try:
+        yield progress
+    finally:
+        getattr(progress, "close", lambda: None)()
