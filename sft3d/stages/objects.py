@@ -7,6 +7,7 @@ x, y relative to the object's first-frame BEV box centre, z above the local grou
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,22 @@ from .validmap import lookup, read_validmap
 POOL = "points.zarr"
 OBJECTS_TABLE = "objects.parquet"
 FRAMES_TABLE = "object_frames.parquet"
+
+
+@dataclass
+class _Groups:
+    order: np.ndarray  # indices that sort the labels
+    starts: np.ndarray  # start of each label's run in that order
+    counts: np.ndarray
+
+
+def _groups(labels: np.ndarray) -> tuple[np.ndarray, _Groups]:
+    """Distinct labels and where each one's elements are, in one sort (no per-label scan of the array)."""
+    order = np.argsort(labels, kind="stable")
+    sl = labels[order]
+    starts = np.flatnonzero(np.concatenate([[True], sl[1:] != sl[:-1]])) if len(sl) else np.zeros(0, np.int64)
+    counts = np.diff(np.append(starts, len(sl)))
+    return sl[starts], _Groups(order, starts, counts)
 
 
 def longest_run(frames: np.ndarray) -> tuple[int, int]:
@@ -57,43 +74,59 @@ class ObjectsStage(Stage):
         for w, t in zip(links["window"], links["track"]):
             windows_of.setdefault(t, set()).add(w)
 
-        # pass 1: per (track, scan) point counts, to choose snippets before touching points again
-        counts: dict[int, dict[int, int]] = {}
+        # pass 1: per (track, scan) point counts and a lower bound of the BEV box length, to choose
+        # snippets (and drop walls) before gathering any points
+        counts: dict[int, dict[int, tuple[int, float]]] = {}
         for i in range(len(scans)):
             tr = labels.scan("track", i)
-            ids, n = np.unique(tr[tr > 0], return_counts=True)
-            for t, c in zip(ids.tolist(), n.tolist()):
+            m = tr > 0
+            if not m.any():
+                continue
+            xy = to_frame(seq.points(scans[i]), seq.pose(scans[i]))[m, :2]
+            ids, groups = _groups(tr[m])
+            lo = np.minimum.reduceat(xy[groups.order], groups.starts)
+            hi = np.maximum.reduceat(xy[groups.order], groups.starts)
+            # any rectangle around points spanning d along an axis is at least d / √2 long
+            length_lb = (hi - lo).max(axis=1) / np.sqrt(2)
+            for t, c, lb in zip(ids.tolist(), groups.counts.tolist(), length_lb.tolist()):
                 if c >= p.min_points:
-                    counts.setdefault(t, {})[i] = c
-        spans = {}
+                    counts.setdefault(t, {})[i] = (c, lb)
+        spans, rejected = {}, {"extent": 0, "height": 0, "flat": 0}
         for t, per_scan in counts.items():
             frames = np.array(sorted(per_scan))
             a, b = longest_run(frames)
-            if b - a >= p.min_frames:
-                spans[t] = (int(frames[a]), int(frames[b - 1]) + 1)
+            if b - a < p.min_frames:
+                continue
+            if max(per_scan[int(f)][1] for f in frames[a:b]) > p.max_extent:
+                rejected["extent"] += 1
+                continue
+            spans[t] = (int(frames[a]), int(frames[b - 1]) + 1)
+        active: dict[int, list[int]] = {}
+        for t, (s0, s1) in spans.items():
+            for i in range(s0, s1):
+                active.setdefault(i, []).append(t)
 
         # pass 2: gather each candidate's points scan by scan
         frames_of: dict[int, list] = {t: [] for t in spans}
-        for i in range(len(scans)):
-            active = [t for t, (s0, s1) in spans.items() if s0 <= i < s1]
-            if not active:
-                continue
+        for i in sorted(active):
             pts = seq.points(scans[i])
             xyz = to_frame(pts, seq.pose(scans[i]))
             tr = labels.scan("track", i)
+            ids, groups = _groups(tr)
+            where = dict(zip(ids.tolist(), range(len(ids))))
             vmap = lookup(vm, i, cell)
-            for t in active:
-                m = tr == t
-                obj = xyz[m]
+            for t in active[i]:
+                k = where[t]
+                rows = groups.order[groups.starts[k]:groups.starts[k] + groups.counts[k]]
+                obj = xyz[rows]
                 c = obj.mean(0)
                 valid, h = vmap.query(c[None, :2])
                 ground_z = float(h[0]) if valid[0] else float(obj[:, 2].min())
-                frames_of[t].append((i, obj, pts[m, 3], c, ground_z))
+                frames_of[t].append((i, obj, pts[rows, 3], c, ground_z))
 
         obj_rows = {f.name: [] for f in OBJECTS_SCHEMA}
         frame_rows = {f.name: [] for f in OBJECT_FRAMES_SCHEMA}
         pool, pool_counts = [], []
-        rejected = {"extent": 0, "height": 0, "flat": 0}
         object_id = 0
         for t in sorted(frames_of):
             frs = frames_of[t]
