@@ -45,11 +45,67 @@ def _write_array(group: zarr.Group, name: str, arr: np.ndarray) -> None:
         z[...] = arr
 
 
+class RaggedWriter:
+    """Write a ragged group scan by scan without holding it all (a 4,541-scan sequence is 560 M
+    points): rows are buffered and written in whole chunks, so zarr never reads a chunk back."""
+
+    def __init__(self, path: Path, counts: list[int], dtypes: dict[str, tuple[np.dtype, tuple[int, ...]]],
+                 attrs: dict[str, Any]):
+        self.offsets = offsets_from_counts(counts)
+        n = int(self.offsets[-1])
+        self.group = zarr.open_group(str(path), mode="w", zarr_format=3)
+        self.group.attrs.update(attrs)
+        _write_array(self.group, "offsets", self.offsets)
+        self.arrays = {}
+        for name, (dtype, tail) in dtypes.items():
+            chunks = (max(1, min(CHUNK_ROWS, n)),) + tuple(tail)
+            self.arrays[name] = self.group.create_array(name, shape=(n,) + tuple(tail), dtype=dtype, chunks=chunks,
+                                                        compressors=ZstdCodec(level=3))
+        self._buf: dict[str, list[np.ndarray]] = {k: [] for k in dtypes}
+        self._buf_rows = 0
+        self._written = 0
+        self._scan = 0
+
+    def add(self, **values: np.ndarray) -> None:
+        """The next scan's rows, one array per name."""
+        want = int(self.offsets[self._scan + 1] - self.offsets[self._scan])
+        for name, v in values.items():
+            if len(v) != want:
+                raise ValueError(f"scan {self._scan}: {name} has {len(v)} rows, expected {want}")
+            self._buf[name].append(np.asarray(v))
+        self._scan += 1
+        self._buf_rows += want
+        if self._buf_rows >= CHUNK_ROWS:
+            self._flush(final=False)
+
+    def _flush(self, final: bool) -> None:
+        if self._buf_rows == 0:
+            return
+        joined = {k: np.concatenate(v) for k, v in self._buf.items()}
+        take = self._buf_rows if final else (self._buf_rows // CHUNK_ROWS) * CHUNK_ROWS
+        for k, arr in joined.items():
+            if take:
+                self.arrays[k][self._written:self._written + take] = arr[:take]
+            self._buf[k] = [arr[take:]]
+        self._written += take
+        self._buf_rows -= take
+
+    def close(self) -> None:
+        self._flush(final=True)
+        if self._scan != len(self.offsets) - 1:
+            raise ValueError(f"{self._scan} scans written, {len(self.offsets) - 1} declared")
+
+
+# arrays up to this many rows are read whole on first use; larger ones a chunk at a time
+WHOLE_READ_ROWS = 8 * CHUNK_ROWS
+
+
 class RaggedGroup:
     """Read side: ``group.scan("ground", i)`` or the whole concatenated array with ``group["ground"]``.
 
-    An array is read whole on first use and kept: reading scan by scan through zarr decompresses a
-    whole chunk per call (~10 ms), which dominated stages that visit every scan."""
+    Reading scan by scan straight through zarr decompresses a whole chunk per call (~10 ms), which
+    dominated stages that visit every scan: arrays up to WHOLE_READ_ROWS are read whole once and
+    kept, bigger ones are read chunk by chunk (the last two chunks kept)."""
 
     def __init__(self, path: Path):
         self.path = Path(path)
@@ -57,6 +113,7 @@ class RaggedGroup:
         self.offsets = np.asarray(self.group["offsets"][...])
         self.attrs = dict(self.group.attrs)
         self._arrays: dict[str, np.ndarray] = {}
+        self._chunks: dict[str, dict[int, np.ndarray]] = {}
 
     @property
     def n_scans(self) -> int:
@@ -71,7 +128,21 @@ class RaggedGroup:
         return self._arrays[name]
 
     def scan(self, name: str, i: int) -> np.ndarray:
-        return self[name][int(self.offsets[i]) : int(self.offsets[i + 1])]
+        a, b = int(self.offsets[i]), int(self.offsets[i + 1])
+        arr = self.group[name]
+        if name in self._arrays or arr.shape[0] <= WHOLE_READ_ROWS:
+            return self[name][a:b]
+        size = arr.chunks[0]
+        cache = self._chunks.setdefault(name, {})
+        parts = []
+        for k in range(a // size, (b - 1) // size + 1 if b > a else a // size + 1):
+            if k not in cache:
+                if len(cache) >= 2:
+                    cache.pop(min(cache))
+                cache[k] = np.asarray(arr[k * size:min((k + 1) * size, arr.shape[0])])
+            lo, hi = max(a, k * size) - k * size, min(b, (k + 1) * size) - k * size
+            parts.append(cache[k][lo:hi])
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
     def split(self, name: str) -> list[np.ndarray]:
         """The whole array, split into one view per scan."""

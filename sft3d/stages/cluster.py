@@ -102,20 +102,23 @@ class ClusterStage(Stage):
             by_seq.setdefault(parse_window_unit(u)[0], []).append(u)
         for seq_id, wins in by_seq.items():
             wins.sort(key=lambda u: parse_window_unit(u)[1])
-            groups = [RaggedGroup(artifact.unit_dir(u) / SEGMENTS) for u in wins]
-            bounds = [(g.attrs["start"], g.attrs["end"]) for g in groups]
-            offsets, shift = [], 0
-            for g in groups:
+            # window bounds and id offsets from the small arrays only; segments one window at a time
+            shift, offsets, bounds = 0, [], []
+            for u in wins:
+                g = RaggedGroup(artifact.unit_dir(u) / SEGMENTS)
+                bounds.append((int(g.attrs["start"]), int(g.attrs["end"])))
                 offsets.append(shift)
-                shift += max(0, int(g["segment"].max()) if g.offsets[-1] else 0)
-            n_scans = bounds[-1][1]
-            for s in range(n_scans):
-                k = nearest_window(bounds, s)
-                g = groups[k]
-                i = s - bounds[k][0]
-                v = g.scan("segment", i).astype(np.int64)
-                v = np.where(v > 0, v + offsets[k], v)
-                yield seq_id, g.attrs["scans"][i], v.astype(np.int32)
+                shift += read_table(artifact.unit_dir(u) / SEGMENTS_TABLE).num_rows  # ids are 1..K
+            nearest = [nearest_window(bounds, s) for s in range(bounds[-1][1])]
+            for k, u in enumerate(wins):
+                g = RaggedGroup(artifact.unit_dir(u) / SEGMENTS)
+                for s in range(bounds[k][0], bounds[k][1]):
+                    if nearest[s] != k:
+                        continue
+                    i = s - bounds[k][0]
+                    v = g.scan("segment", i).astype(np.int64)
+                    v = np.where(v > 0, v + offsets[k], v)
+                    yield seq_id, g.attrs["scans"][i], v.astype(np.int32)
 
 
 def size_histogram(values: np.ndarray, edges: tuple) -> dict[str, list]:

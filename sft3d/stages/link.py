@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from ..config import LinkParams
-from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
+from ..io.ragged import RaggedGroup, RaggedWriter
 from ..io.tables import LINKS_SCHEMA, read_table, write_table
 from ..ops.linking import hull_links, overlap_links, segment_centroids, segment_hulls, shifted
-from ..ops.windows import nearest_window
+from ..ops.windows import nearest_window, window_bounds
 from ..pipeline.stage import Stage, StageContext
 from .cluster import SEGMENTS
 from .common import parse_window_unit, sequence_scans, to_frame, window_units
@@ -43,25 +43,29 @@ class LinkStage(Stage):
         agg = ctx.upstream_params["aggregate"]
         seq_id = unit
         wins = [u for u in window_units(ctx, agg.window, agg.stride) if parse_window_unit(u)[0] == seq_id]
-        groups = [RaggedGroup(ctx.upstream_artifact("cluster").unit_dir(u) / SEGMENTS) for u in wins]
-        bounds = [(int(g.attrs["start"]), int(g.attrs["end"])) for g in groups]
+        cluster = ctx.upstream_artifact("cluster")
         scans = sequence_scans(ctx, seq_id)
+        bounds = window_bounds(len(scans), agg.window, agg.stride)
+        nearest = [nearest_window(bounds, s) for s in range(len(scans))]
         seq = ctx.dataset.sequence(seq_id)
         overlapping = agg.stride < agg.window
 
         def scan_xy(i: int) -> np.ndarray:
             return to_frame(seq.points(scans[i]), seq.pose(scans[i]))[:, :2]
 
-        tracks: list[np.ndarray] = []  # per window: local id → track id
+        writer = RaggedWriter(out_dir / LABELS, [seq.n_points(s) for s in scans], {"track": (np.int32, ())},
+                              {"stage": self.name, "sequence": seq_id, "scans": scans, "fingerprint": ctx.artifact.fp})
         rows: dict[str, list] = {f.name: [] for f in LINKS_SCHEMA}
         next_track = 1
         n_links = 0
-        for k, g in enumerate(groups):
+        prev_g = prev_lut = None
+        # windows one after the other, holding only two at a time (a long sequence has >100 windows)
+        for k, u in enumerate(wins):
+            g = RaggedGroup(cluster.unit_dir(u) / SEGMENTS)
             n_local = max(0, int(g["segment"].max())) if g.offsets[-1] else 0
             lut = np.zeros(n_local + 1, dtype=np.int64)
             ious: dict[int, float] = {}
             if k > 0 and n_local:
-                prev_g, prev_lut = groups[k - 1], tracks[k - 1]
                 if overlapping:
                     s0, s1 = bounds[k][0], bounds[k - 1][1]
                     a = np.concatenate([prev_g.scan("segment", s - bounds[k - 1][0]) for s in range(s0, s1)])
@@ -90,21 +94,16 @@ class LinkStage(Stage):
                 for key, value in zip(("sequence", "window", "segment", "track", "linked", "iou"),
                                       (seq_id, k, local, int(lut[local]), local in ious, ious.get(local))):
                     rows[key].append(value)
-            tracks.append(lut)
-
-        per_scan, counts = [], []
-        for s in range(len(scans)):
-            k = nearest_window(bounds, s)
-            v = groups[k].scan("segment", s - bounds[k][0]).astype(np.int64)
-            out = np.where(v > 0, tracks[k][np.maximum(v, 0)], v).astype(np.int32)
-            per_scan.append(out)
-            counts.append(len(out))
-        labels = np.concatenate(per_scan) if per_scan else np.zeros(0, np.int32)
-        write_ragged(out_dir / LABELS, {"track": labels}, offsets_from_counts(counts),
-                     {"stage": self.name, "sequence": seq_id, "scans": scans, "fingerprint": ctx.artifact.fp})
+            # every scan whose nearest window this is gets its sequence-long ids now
+            for s in range(bounds[k][0], bounds[k][1]):
+                if nearest[s] == k:
+                    v = g.scan("segment", s - bounds[k][0]).astype(np.int64)
+                    writer.add(track=np.where(v > 0, lut[np.maximum(v, 0)], v).astype(np.int32))
+            prev_g, prev_lut = g, lut
+        writer.close()
         write_table(out_dir / LINKS_TABLE, rows, LINKS_SCHEMA)
         return {
-            "n_windows": len(groups),
+            "n_windows": len(wins),
             "n_local_segments": len(rows["segment"]),
             "n_links": n_links,
             "n_tracks": next_track - 1,
