@@ -47,3 +47,14 @@ def test_writer_checks_what_it_is_given(tmp_path):
     w.add(v=np.zeros(3, np.int32))
     with pytest.raises(ValueError, match="1 scans written, 2 declared"):
         w.close()
+
+
+def test_growing_writer_needs_no_counts_up_front(tmp_path, small_chunks):
+    counts, vals, _ = _data(seed=1)
+    w = ragged.RaggedWriter(tmp_path / "g.zarr", None, {"v": (np.int32, ())}, {})
+    for v in vals:
+        w.add(v=v)
+    np.testing.assert_array_equal(w.close(), ragged.offsets_from_counts(counts))
+    g = ragged.RaggedGroup(tmp_path / "g.zarr")
+    for i in range(len(counts)):
+        np.testing.assert_array_equal(g.scan("v", i), vals[i])

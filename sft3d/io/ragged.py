@@ -47,18 +47,24 @@ def _write_array(group: zarr.Group, name: str, arr: np.ndarray) -> None:
 
 class RaggedWriter:
     """Write a ragged group scan by scan without holding it all (a 4,541-scan sequence is 560 M
-    points): rows are buffered and written in whole chunks, so zarr never reads a chunk back."""
+    points): rows are buffered and written in whole chunks, so zarr never reads a chunk back.
 
-    def __init__(self, path: Path, counts: list[int], dtypes: dict[str, tuple[np.dtype, tuple[int, ...]]],
+    With ``counts`` the scans' sizes are declared up front (and checked); with ``counts=None`` they are
+    whatever ``add`` receives (the arrays grow, offsets are written by ``close``)."""
+
+    def __init__(self, path: Path, counts: list[int] | None, dtypes: dict[str, tuple[np.dtype, tuple[int, ...]]],
                  attrs: dict[str, Any]):
-        self.offsets = offsets_from_counts(counts)
-        n = int(self.offsets[-1])
+        self.growing = counts is None
+        self.offsets = offsets_from_counts(counts) if counts is not None else None
+        self._counts: list[int] = []
+        n = int(self.offsets[-1]) if counts is not None else 0
         self.group = zarr.open_group(str(path), mode="w", zarr_format=3)
         self.group.attrs.update(attrs)
-        _write_array(self.group, "offsets", self.offsets)
+        if not self.growing:
+            _write_array(self.group, "offsets", self.offsets)
         self.arrays = {}
         for name, (dtype, tail) in dtypes.items():
-            chunks = (max(1, min(CHUNK_ROWS, n)),) + tuple(tail)
+            chunks = (CHUNK_ROWS if self.growing else max(1, min(CHUNK_ROWS, n)),) + tuple(tail)
             self.arrays[name] = self.group.create_array(name, shape=(n,) + tuple(tail), dtype=dtype, chunks=chunks,
                                                         compressors=ZstdCodec(level=3))
         self._buf: dict[str, list[np.ndarray]] = {k: [] for k in dtypes}
@@ -68,7 +74,11 @@ class RaggedWriter:
 
     def add(self, **values: np.ndarray) -> None:
         """The next scan's rows, one array per name."""
-        want = int(self.offsets[self._scan + 1] - self.offsets[self._scan])
+        if self.growing:
+            want = len(next(iter(values.values())))
+            self._counts.append(want)
+        else:
+            want = int(self.offsets[self._scan + 1] - self.offsets[self._scan])
         for name, v in values.items():
             if len(v) != want:
                 raise ValueError(f"scan {self._scan}: {name} has {len(v)} rows, expected {want}")
@@ -84,16 +94,23 @@ class RaggedWriter:
         joined = {k: np.concatenate(v) for k, v in self._buf.items()}
         take = self._buf_rows if final else (self._buf_rows // CHUNK_ROWS) * CHUNK_ROWS
         for k, arr in joined.items():
-            if take:
+            if take and self.growing:
+                self.arrays[k].append(arr[:take], axis=0)
+            elif take:
                 self.arrays[k][self._written:self._written + take] = arr[:take]
             self._buf[k] = [arr[take:]]
         self._written += take
         self._buf_rows -= take
 
-    def close(self) -> None:
+    def close(self) -> np.ndarray:
+        """Write what is buffered; returns the offsets."""
         self._flush(final=True)
-        if self._scan != len(self.offsets) - 1:
+        if self.growing:
+            self.offsets = offsets_from_counts(self._counts)
+            _write_array(self.group, "offsets", self.offsets)
+        elif self._scan != len(self.offsets) - 1:
             raise ValueError(f"{self._scan} scans written, {len(self.offsets) - 1} declared")
+        return self.offsets
 
 
 # arrays up to this many rows are read whole on first use; larger ones a chunk at a time

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import GroundParams
-from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
+from ..io.ragged import RaggedGroup, RaggedWriter
 from ..io.tables import SCANS_SCHEMA, read_table, write_table
 from ..ops.ground import ground_confusion, ground_mask, make_patchwork, prf
 from ..pipeline.stage import Stage, StageContext
@@ -39,7 +39,10 @@ class GroundStage(Stage):
         params: GroundParams = ctx.params
         seq = ctx.dataset.sequence(unit)
         pp = make_patchwork(params) if params.stateful else None
-        masks: list[np.ndarray] = []
+        # masks go to disk as they come: a 4,541-scan sequence is 560 M points
+        writer = RaggedWriter(out_dir / GROUP, None, {"ground": (np.bool_, ())},
+                              {"stage": self.name, "sequence": unit, "fingerprint": ctx.artifact.fp})
+        n_points = n_ground = 0
         rows: dict[str, list] = {f.name: [] for f in SCANS_SCHEMA}
         scans: list[str] = []
         tp_all = fp_all = fn_all = 0
@@ -50,7 +53,9 @@ class GroundStage(Stage):
             t0 = time.perf_counter()
             mask = ground_mask(pp, points)
             patchwork_s += time.perf_counter() - t0
-            masks.append(mask)
+            writer.add(ground=mask)
+            n_points += len(mask)
+            n_ground += int(mask.sum())
             scans.append(scan)
             conf = ground_confusion(mask, labels, params.ground_classes) if labels is not None else (None,) * 3
             if labels is not None:
@@ -58,19 +63,14 @@ class GroundStage(Stage):
             for key, value in zip(("sequence", "scan", "n_points", "n_ground", "tp", "fp", "fn"),
                                   (unit, scan, len(mask), int(mask.sum()), *conf)):
                 rows[key].append(value)
-        offsets = offsets_from_counts([len(m) for m in masks])
-        whole = np.concatenate(masks) if masks else np.zeros(0, dtype=bool)
-        write_ragged(
-            out_dir / GROUP, {"ground": whole}, offsets,
-            attrs={"stage": self.name, "sequence": unit, "scans": scans, "skipped": seq.skipped,
-                   "fingerprint": ctx.artifact.fp},
-        )
+        writer.group.attrs.update({"scans": scans, "skipped": seq.skipped})  # known only now
+        writer.close()
         write_table(out_dir / SCANS_TABLE, rows, SCANS_SCHEMA)
         stats = {
             "n_scans": len(scans),
-            "n_points": int(len(whole)),
-            "n_ground": int(whole.sum()),
-            "ground_share": round(float(whole.mean()) if len(whole) else 0.0, 6),
+            "n_points": n_points,
+            "n_ground": n_ground,
+            "ground_share": round(n_ground / n_points if n_points else 0.0, 6),
             "skipped": seq.skipped,
             "timing": {"patchwork_s": round(patchwork_s, 4)},
         }
