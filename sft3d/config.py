@@ -171,6 +171,7 @@ DATASET_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     },
     "pandaset": {"aggregate": {"ego_radius": 0.0}},
     "sim": {},
+    "synthetic": {},
 }
 
 

@@ -33,6 +33,7 @@ RULES = {
     # learning_map → 0: unlabeled, outlier, other-structure, other-object
     "semantickitti": EvalRules(ignore_classes=(0, 1, 52, 99), no_instance=(0, -1)),
     "sim": EvalRules(ignore_classes=(0, 1, 52, 99), no_instance=(0, -1)),
+    "synthetic": EvalRules(ignore_classes=(0, 1, 52, 99), no_instance=(0, -1)),
     "nuscenes": EvalRules(ignore_classes=(0,), no_instance=(-1,)),
     "pandaset": EvalRules(ignore_classes=(), no_instance=()),
 }

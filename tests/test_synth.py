@@ -192,3 +192,27 @@ def test_min_area_box_by_hand():
     assert box[:2] == pytest.approx([3, 4], abs=0.05) and box[2] == pytest.approx(4, abs=0.05)
     assert box[3] == pytest.approx(1, abs=0.05) and box[4] == pytest.approx(0.5, abs=0.01)
     assert points_in_box(rot, box, margin=1e-6).all()
+
+
+def test_synthetic_sequences_read_through_the_dataset_interface(synth_pipe, tmp_path):
+    from sft3d.data.synthetic import SyntheticDataset
+    from sft3d.scoring import run_eval
+
+    art = synth_pipe.artifact("synth").path
+    ds = SyntheticDataset(art)
+    assert ds.sequence_ids == ["s000", "s001"]
+    seq = ds.sequence("s000")
+    g = RaggedGroup(art / "s000" / "scans.zarr")
+    np.testing.assert_array_equal(seq.points("000003"), g.scan("points", 3))
+    np.testing.assert_allclose(seq.pose("000000"), np.eye(4), atol=1e-9)
+    gt = seq.labels("000003")
+    np.testing.assert_array_equal(gt >> 16, np.where(g.scan("synthetic", 3), g.scan("label", 3), 0))
+    # the pipeline runs on it, and the pasted objects score as exact ground truth
+    pipe = open_pipeline(Options(store=str(tmp_path), root=str(art), dataset="synthetic",
+                                 sets=("aggregate.window=3", "aggregate.stride=3")))
+    pipe.run("link")
+    s = run_eval(pipe, "synthetic", "link", None).summary()
+    seen = sum(len({i for i, n in zip(r["instance"], r["n_points"]) if n > 0})
+               for r in (_placements(synth_pipe, "s000"), _placements(synth_pipe, "s001")))
+    assert s["n_gt"] == seen  # every pasted object that kept a point, and nothing else
+    assert 0.0 < s["s_assoc_temp"] <= 1.0

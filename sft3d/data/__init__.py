@@ -8,13 +8,16 @@ from ..errors import ConfigError
 from ..pipeline.stage import DatasetRef
 from .base import BAD_SCAN_POLICIES, Dataset, Sequence
 
-ADAPTERS = ("semantickitti",)
+ADAPTERS = ("semantickitti", "synthetic")
 
 
 def _adapter_class(name: str):
     if name == "semantickitti":
         from .semantickitti import SemanticKitti
         return SemanticKitti
+    if name == "synthetic":
+        from .synthetic import SyntheticDataset
+        return SyntheticDataset
     raise ConfigError(f"no dataset adapter {name!r} (available: {', '.join(ADAPTERS)})")
 
 
