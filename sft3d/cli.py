@@ -178,15 +178,24 @@ def commit(opts, stage):
 
 @main.command()
 @click.option("--dry-run", is_flag=True, help="Only list what would be removed.")
+@click.option("--drop-baselines", is_flag=True, help="Also remove the baselines' artifacts (kept by default).")
 @with_options
-def gc(opts, dry_run):
+def gc(opts, dry_run, drop_baselines):
     """Remove artifacts the current configuration does not use, and abandoned temporary units.
+
+    The baselines of `sft3d compare` on the same data are kept unless --drop-baselines.
 
     \b
     Example:
         sft3d gc --root ../shared/data/semkitti-seq00-0to5 --dry-run
     """
-    found = open_pipeline(opts).gc(dry_run=dry_run)
+    pipe = open_pipeline(opts)
+    keep = []
+    if not drop_baselines:
+        from .baselines import BASELINES, baseline_pipeline
+
+        keep = [baseline_pipeline(pipe, b, tuple(opts.sets)) for b in BASELINES.values()]
+    found = pipe.gc(dry_run=dry_run, also_keep=keep)
     total = sum(size for _, size, _ in found)
     for path, size, why in found:
         click.echo(f"{'would remove' if dry_run else 'removed'} {path}  ({size / 1e6:.1f} MB, {why})")

@@ -47,3 +47,14 @@ def test_compare_runs_every_baseline_into_one_table(small_tree, tmp_path):
 def test_unknown_baseline(small_tree, tmp_path):
     r = CliRunner().invoke(main, ["compare", "--root", str(small_tree), "--store", str(tmp_path), "--methods", "3DUIS++"])
     assert r.exit_code == 2 and "unknown baseline '3DUIS++'" in r.output
+
+
+def test_gc_keeps_the_baselines_unless_asked(small_tree, tmp_path):
+    store = tmp_path / "store"
+    base = ["--root", str(small_tree), "--store", str(store), "--sequences", "00", "--set", "aggregate.window=2",
+            "--set", "aggregate.stride=1", "--set", "cluster.min_cluster_size=20"]
+    assert CliRunner().invoke(main, ["compare", "--methods", "TARL-Seg", *base]).exit_code == 0
+    r = CliRunner().invoke(main, ["gc", "--dry-run", *base])
+    assert r.exit_code == 0 and "0 item(s)" in r.output
+    r = CliRunner().invoke(main, ["gc", "--dry-run", "--drop-baselines", *base])
+    assert "would remove" in r.output and "/aggregate/" in r.output and "/cluster/" in r.output

@@ -369,9 +369,10 @@ class Pipeline:
     def status(self) -> list[StageStatus]:
         return [self.status_of(n) for n in self.order()]
 
-    def gc(self, dry_run: bool = True) -> list[tuple[Path, int, str]]:
-        """Remove what the current configuration does not reach: other fingerprints, abandoned temp dirs."""
-        keep = {self.artifact(n).path for n in self.stages}
+    def gc(self, dry_run: bool = True, also_keep: list["Pipeline"] = ()) -> list[tuple[Path, int, str]]:
+        """Remove what the current configuration (and the ``also_keep`` ones) does not reach: other
+        fingerprints, abandoned temporary units."""
+        keep = {p.artifact(n).path for p in (self, *also_keep) for n in p.stages}
         found: list[tuple[Path, int, str]] = []
         for stage_name in self.store.stage_dirs():
             for d in sorted((self.store.root / stage_name).iterdir()):
