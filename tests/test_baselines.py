@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import pyarrow.parquet as pq
-import pytest
 from click.testing import CliRunner
 
 from sft3d.baselines import BASELINES, TARL, baseline_pipeline

@@ -182,7 +182,6 @@ class Pipeline:
         return self.store.artifact(name, self.fingerprint(name))
 
     def context(self, name: str) -> StageContext:
-        st = self.stages[name]
         return StageContext(
             stage=name,
             params=self.params[name],

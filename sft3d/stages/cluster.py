@@ -87,8 +87,6 @@ class ClusterStage(Stage):
 
     def inspect_extra(self, artifact, units):
         """Segment size histogram (points per segment over its window)."""
-        import pyarrow as pa
-
         tables = [read_table(artifact.unit_dir(u) / SEGMENTS_TABLE) for u in units]
         sizes = np.concatenate([t.column("n_points").to_numpy() for t in tables]) if tables else np.zeros(0)
         return {"segment_sizes": size_histogram(sizes, (50, 100, 200, 500, 1000, 2000, 5000, 10000, 50000))}
