@@ -5,6 +5,20 @@ from __future__ import annotations
 import numpy as np
 
 
+_CELL_OFFSET = 1 << 31
+
+
+def pack_cells(ij: np.ndarray) -> np.ndarray:
+    """(N,) int64 keys of (N, 2) integer BEV cell indices (each within ±2^31), one per cell."""
+    ij = np.asarray(ij, dtype=np.int64)
+    return (ij[:, 0] + _CELL_OFFSET) << 32 | (ij[:, 1] + _CELL_OFFSET)
+
+
+def unpack_cells(keys: np.ndarray) -> np.ndarray:
+    """(N, 2) int64 cell indices of packed keys."""
+    return np.stack([(keys >> 32) - _CELL_OFFSET, (keys & 0xFFFFFFFF) - _CELL_OFFSET], 1)
+
+
 def convex_hull(xy: np.ndarray) -> np.ndarray:
     """(H, 2) counter-clockwise hull vertices of (N, 2) points (Qhull; Andrew's monotone chain for
     the degenerate inputs Qhull refuses). Fewer than 3 distinct points, or collinear points, give a

@@ -16,6 +16,7 @@ from ..config import SynthParams
 from ..errors import PipelineError
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
 from ..io.tables import PLACEMENTS_SCHEMA, read_table, write_table
+from ..ops.bev import pack_cells, unpack_cells
 from ..ops.occlusion import visible
 from ..ops.placement import SceneFrame, place, transform_points
 from ..pipeline.stage import Stage, StageContext
@@ -93,9 +94,7 @@ class SynthStage(Stage):
             lab = labels.scan("track", i)
             pose = seq.pose(scans[i])
             xyz = to_frame(pts, pose)
-            ij = np.floor(xyz[lab != 0, :2] / p.obstacle_cell).astype(np.int64) + (1 << 31)
-            keys = np.unique(ij[:, 0] << 32 | ij[:, 1])  # occupied BEV cells, one packed key each
-            occupied = np.stack([(keys >> 32) - (1 << 31), (keys & 0xFFFFFFFF) - (1 << 31)], 1)
+            occupied = unpack_cells(np.unique(pack_cells(np.floor(xyz[lab != 0, :2] / p.obstacle_cell))))
             frames.append(SceneFrame(lookup(vm, i, cell), (occupied + 0.5) * p.obstacle_cell, p.obstacle_cell, pose[:2, 3].copy()))
             base.append((pts, lab, pose))
 

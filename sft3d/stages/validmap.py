@@ -13,6 +13,7 @@ import numpy as np
 
 from ..config import ValidMapParams
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
+from ..ops.bev import pack_cells, unpack_cells
 from ..pipeline.stage import Stage, StageContext
 from .common import ground_group, to_frame
 
@@ -23,12 +24,10 @@ def ground_cells(xyz: np.ndarray, cell: float, min_points: int) -> tuple[np.ndar
     """(M, 2) int32 cells and (M,) float32 mean heights of (N, 3) ground points."""
     if len(xyz) == 0:
         return np.zeros((0, 2), np.int32), np.zeros(0, np.float32)
-    ij = np.floor(xyz[:, :2] / cell).astype(np.int64)
-    keys = (ij[:, 0] + (1 << 31)) << 32 | (ij[:, 1] + (1 << 31))
-    u, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    u, inv, counts = np.unique(pack_cells(np.floor(xyz[:, :2] / cell)), return_inverse=True, return_counts=True)
     height = np.bincount(inv, weights=xyz[:, 2]) / counts
     ok = counts >= min_points
-    cells = np.stack([(u >> 32) - (1 << 31), (u & 0xFFFFFFFF) - (1 << 31)], 1)[ok]
+    cells = unpack_cells(u)[ok]
     return cells.astype(np.int32), height[ok].astype(np.float32)
 
 
@@ -38,7 +37,7 @@ class ValidMapLookup:
     def __init__(self, cells: np.ndarray, height: np.ndarray, cell: float):
         self.cell = cell
         self.cells = cells
-        keys = (cells[:, 0].astype(np.int64) + (1 << 31)) << 32 | (cells[:, 1].astype(np.int64) + (1 << 31))
+        keys = pack_cells(cells)
         order = np.argsort(keys)
         self.keys = keys[order]
         self.height = height[order]
@@ -48,8 +47,7 @@ class ValidMapLookup:
         xy = np.atleast_2d(xy)
         if len(self.keys) == 0:
             return np.zeros(len(xy), bool), np.full(len(xy), np.nan)
-        ij = np.floor(xy / self.cell).astype(np.int64)
-        k = (ij[:, 0] + (1 << 31)) << 32 | (ij[:, 1] + (1 << 31))
+        k = pack_cells(np.floor(xy / self.cell))
         pos = np.minimum(np.searchsorted(self.keys, k), len(self.keys) - 1)
         valid = self.keys[pos] == k
         return valid, np.where(valid, self.height[pos], np.nan)
