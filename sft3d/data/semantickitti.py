@@ -78,6 +78,19 @@ def read_times(path: Path, n: int) -> np.ndarray:
     return t
 
 
+def write_metadata(seq_dir: Path, sensor_poses: np.ndarray, times: np.ndarray, tr: np.ndarray,
+                   calib_lines: tuple[str, ...] = ()) -> None:
+    """poses.txt (camera frame, relative to the first scan), times.txt and calib.txt of a sequence.
+
+    sensor_poses: (S, 4, 4) sensor → any common frame; tr: (4, 4) velodyne → camera 0."""
+    rel = np.linalg.inv(sensor_poses[0]) @ sensor_poses
+    cam = tr @ rel @ np.linalg.inv(tr)
+    np.savetxt(seq_dir / "poses.txt", cam[:, :3, :].reshape(len(cam), 12), fmt="%.12e")
+    (seq_dir / "times.txt").write_text("".join(f"{t - times[0]:.6e}\n" for t in times))
+    tr_line = "Tr: " + " ".join(f"{v:.12e}" for v in tr[:3].reshape(-1))
+    (seq_dir / "calib.txt").write_text("".join(f"{line}\n" for line in (*calib_lines, tr_line)))
+
+
 class SemanticKittiSequence(Sequence):
     def __init__(self, root: Path, seq_id: str, on_bad_scan: str = "fail"):
         super().__init__()

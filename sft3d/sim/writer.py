@@ -82,15 +82,11 @@ def write_sequence(out: Path, seq_id: str, seq_index: int, n_scans: int, seed: i
         if progress is not None:
             progress(seq_id, i)
 
+    from ..data.semantickitti import write_metadata
+
     world = render_sequence(scene, sensor, seed, seq_index, save)
-    rel = np.linalg.inv(world[0]) @ world  # sensor poses relative to the first scan
-    cam = SIM_TR @ rel @ np.linalg.inv(SIM_TR)
-    np.savetxt(d / "poses.txt", cam[:, :3, :].reshape(len(cam), 12), fmt="%.12e")
-    (d / "times.txt").write_text("".join(f"{DT * i:.6e}\n" for i in range(n_scans)))
-    (d / "calib.txt").write_text(
-        "P0: 7.188560e+02 0.0 6.071928e+02 0.0 0.0 7.188560e+02 1.852157e+02 0.0 0.0 0.0 1.0 0.0\n"
-        "Tr: " + " ".join(f"{v:.12e}" for v in SIM_TR[:3].reshape(-1)) + "\n"
-    )
+    write_metadata(d, world, DT * np.arange(n_scans), SIM_TR,
+                   ("P0: 7.188560e+02 0.0 6.071928e+02 0.0 0.0 7.188560e+02 1.852157e+02 0.0 0.0 0.0 1.0 0.0",))
     return scene
 
 

@@ -209,30 +209,23 @@ class SynthStage(Stage):
         """Each synthetic sequence as a SemanticKITTI tree: velodyne/*.bin, labels/*.label (exact ground
         truth of the pasted objects, semantic 10, instance in the high bits; base points 0 = unlabeled),
         poses.txt (camera frame, relative to the first scan), calib.txt (the base sequence's Tr), times.txt."""
-        from ..data.semantickitti import read_calib_tr
+        from ..data.semantickitti import read_calib_tr, write_metadata
+        from ..data.synthetic import SyntheticDataset
         from ..sim.writer import SIM_TR
 
+        synthetic = SyntheticDataset(ctx.artifact.path, units)
         n = 0
         for unit in units:
-            g = RaggedGroup(ctx.artifact.unit_dir(unit) / SCANS)
-            base = ctx.dataset.sequence(g.attrs["base_sequence"])
+            seq = synthetic.sequence(unit)
+            base = ctx.dataset.sequence(seq.group.attrs["base_sequence"])
             calib = getattr(base, "dir", None)
             tr = read_calib_tr(calib / "calib.txt") if calib is not None and (calib / "calib.txt").is_file() else SIM_TR
             d = out / "sequences" / unit
             (d / "velodyne").mkdir(parents=True, exist_ok=True)
             (d / "labels").mkdir(exist_ok=True)
-            for i in range(g.n_scans):
-                g.scan("points", i).astype("<f4").tofile(d / "velodyne" / f"{i:06d}.bin")
-                lab = g.scan("label", i).astype(np.int64)
-                syn = g.scan("synthetic", i)
-                gt = np.where(syn, 10 | (lab << 16), 0).astype("<u4")
-                gt.tofile(d / "labels" / f"{i:06d}.label")
+            for scan in seq.scan_ids:
+                seq.points(scan).astype("<f4").tofile(d / "velodyne" / f"{scan}.bin")
+                seq.labels(scan).astype("<u4").tofile(d / "labels" / f"{scan}.label")
                 n += 1
-            poses = np.array(g.attrs["poses"])
-            rel = np.linalg.inv(poses[0]) @ poses
-            cam = tr @ rel @ np.linalg.inv(tr)
-            np.savetxt(d / "poses.txt", cam[:, :3, :].reshape(len(cam), 12), fmt="%.12e")
-            times = [base.time(s) for s in g.attrs["base_scans"]]
-            (d / "times.txt").write_text("".join(f"{t - times[0]:.6e}\n" for t in times))
-            (d / "calib.txt").write_text("Tr: " + " ".join(f"{v:.12e}" for v in tr[:3].reshape(-1)) + "\n")
+            write_metadata(d, seq.poses(), np.array([base.time(s) for s in seq.group.attrs["base_scans"]]), tr)
         return n
