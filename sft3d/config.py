@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ConfigError
+from .ops.labels import GROUND_CLASSES
 
 
 @dataclass(frozen=True)
@@ -54,7 +55,7 @@ class GroundParams:
     # scan as in the reference. False: a fresh object per scan (every scan independent of the others).
     stateful: bool = True
     # SemanticKITTI classes counted as ground when scoring against labels.
-    ground_classes: tuple[int, ...] = (40, 44, 48, 49, 60, 72)
+    ground_classes: tuple[int, ...] = GROUND_CLASSES
 
 
 @dataclass(frozen=True)

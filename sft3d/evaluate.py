@@ -12,6 +12,7 @@ import numpy as np
 
 from .errors import InputError
 from .ops.association import AssociationEval
+from .ops.labels import class_mask
 
 METRIC_KEYS = ("s_assoc_temp", "iou_star", "s_assoc", "s_assoc_temp_filtered", "iou_star_filtered", "s_assoc_filtered")
 FILTER_POINTS = 50
@@ -47,9 +48,7 @@ def ground_truth_ids(labels: np.ndarray) -> np.ndarray:
 
 def add_scan(acc: AssociationEval, rules: EvalRules, sequence: str, labels: np.ndarray, pred: np.ndarray) -> None:
     """Apply the dataset's conventions to one scan and feed it to the accumulator."""
-    keep_lut = np.ones(1 << 16, dtype=bool)
-    keep_lut[list(rules.ignore_classes)] = False
-    keep = keep_lut[labels & 0xFFFF]
+    keep = ~class_mask(labels, rules.ignore_classes)
     gt = ground_truth_ids(labels[keep])
     p = pred[keep].astype(np.int64)
     valid = ~np.isin(p, rules.no_instance) if rules.no_instance else np.ones(len(p), dtype=bool)

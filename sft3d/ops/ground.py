@@ -10,6 +10,8 @@ from typing import Iterator
 
 import numpy as np
 
+from .labels import class_mask
+
 
 @contextlib.contextmanager
 def _quiet_stdout() -> Iterator[None]:
@@ -56,14 +58,8 @@ UNSCORED_CLASSES = (0, 1)
 
 def ground_confusion(mask: np.ndarray, labels: np.ndarray, ground_classes: tuple[int, ...]) -> tuple[int, int, int]:
     """(tp, fp, fn) of a ground mask against raw uint32 labels (semantic = low 16 bits)."""
-    sem = labels & 0xFFFF
-    # lookup tables over the 16-bit class ids: ~10× faster than np.isin on 120k points
-    truth_lut = np.zeros(1 << 16, dtype=bool)
-    truth_lut[list(ground_classes)] = True
-    scored_lut = np.ones(1 << 16, dtype=bool)
-    scored_lut[list(UNSCORED_CLASSES)] = False
-    truth = truth_lut[sem]
-    scored = scored_lut[sem]
+    truth = class_mask(labels, ground_classes)
+    scored = ~class_mask(labels, UNSCORED_CLASSES)
     tp = int(np.count_nonzero(mask & truth & scored))
     fp = int(np.count_nonzero(mask & ~truth & scored))
     fn = int(np.count_nonzero(~mask & truth & scored))

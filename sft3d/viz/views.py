@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError, PipelineError
+from ..ops.labels import GROUND_CLASSES, class_mask
 
-GROUND_CLASSES = (40, 44, 48, 49, 60, 72)
 
 
 @dataclass
@@ -70,8 +70,7 @@ def stage_scans(pipe, stage: str, sequence: str) -> tuple[list[str], dict[str, n
 
 def ground_truth_values(labels: np.ndarray) -> np.ndarray:
     inst = labels >> 16
-    sem = labels & 0xFFFF
-    return np.where(inst > 0, labels.astype(np.int64), np.where(np.isin(sem, GROUND_CLASSES), 0, -1))
+    return np.where(inst > 0, labels.astype(np.int64), np.where(class_mask(labels, GROUND_CLASSES), 0, -1))
 
 
 def build_views(pipe, stage: str, sequence: str, scans_spec: str, beside_gt: bool = False, validmap: bool = False,
