@@ -52,8 +52,9 @@ def _boxes_to_sensor(boxes: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return out
 
 
-def stage_scans(pipe, stage: str, sequence: str) -> tuple[list[str], dict[str, np.ndarray]]:
-    """The scans of ``sequence`` in a complete stage's output and their per-point values."""
+def stage_scans(pipe, stage: str, sequence: str, scans_spec: str) -> tuple[list[str], list[int], dict[int, np.ndarray]]:
+    """The scans of ``sequence`` in a complete stage's output, the indices ``scans_spec`` picks, and the
+    per-point values of those scans only (a long sequence's values would not fit in memory)."""
     art = pipe.artifact(stage)
     if not art.is_complete():
         raise PipelineError(f"{stage} is {pipe.status_of(stage).label()} for the current configuration: "
@@ -61,11 +62,24 @@ def stage_scans(pipe, stage: str, sequence: str) -> tuple[list[str], dict[str, n
     units = [u for u in pipe.units(stage) if u.split("/")[0] == sequence]
     if not units:
         raise ConfigError(f"stage {stage} has no sequence {sequence!r}")
+    from ..io.ragged import RaggedGroup
+
+    if stage == "synth":
+        from ..stages.synth import SCANS
+
+        scan_ids = [f"{i:06d}" for i in range(RaggedGroup(art.unit_dir(sequence) / SCANS).n_scans)]
+    else:  # every other stage covers the scans the ground stage kept
+        from ..stages.common import GROUND_GROUP
+
+        scan_ids = list(RaggedGroup(pipe.artifact("ground").unit_dir(sequence) / GROUND_GROUP).attrs["scans"])
+    indices = parse_scans(scans_spec, len(scan_ids))
+    wanted = {scan_ids[i]: i for i in indices}
     try:
-        values = {scan: v for seq, scan, v in pipe.stages[stage].scan_values(art, units) if seq == sequence}
+        values = {wanted[scan]: v for seq, scan, v in pipe.stages[stage].scan_values(art, units)
+                  if seq == sequence and scan in wanted}
     except NotImplementedError:
         raise PipelineError(f"stage {stage!r} has no per-point output to view") from None
-    return list(values), values
+    return scan_ids, indices, values
 
 
 def ground_truth_values(labels: np.ndarray) -> np.ndarray:
@@ -76,8 +90,7 @@ def ground_truth_values(labels: np.ndarray) -> np.ndarray:
 def build_views(pipe, stage: str, sequence: str, scans_spec: str, beside_gt: bool = False, validmap: bool = False,
                 boxes: bool = False) -> list[list[ScanView]]:
     """Rows of panels (one row per scan; two panels with the ground truth beside)."""
-    scan_ids, values = stage_scans(pipe, stage, sequence)
-    indices = parse_scans(scans_spec, len(scan_ids))
+    scan_ids, indices, values = stage_scans(pipe, stage, sequence, scans_spec)
     synth = stage == "synth"
     if synth:
         from ..io.ragged import RaggedGroup
@@ -108,7 +121,7 @@ def build_views(pipe, stage: str, sequence: str, scans_spec: str, beside_gt: boo
     rows = []
     for i in indices:
         scan = scan_ids[i]
-        v = values[scan].astype(np.int64)
+        v = values[i].astype(np.int64)
         if stage == "ground":
             v = np.where(v == 1, 0, -1)
         if synth:
