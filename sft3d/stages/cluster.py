@@ -20,7 +20,7 @@ from ..ops.segments import order_by_size
 from ..ops.windows import nearest_window
 from ..pipeline.stage import Stage, StageContext
 from .aggregate import CELLS, POINTS
-from .common import parse_window_unit, window_units
+from .common import parse_window_unit, size_histogram, window_units
 
 SEGMENTS = "segments.zarr"
 SEGMENTS_TABLE = "segments.parquet"
@@ -117,18 +117,6 @@ class ClusterStage(Stage):
                     v = g.scan("segment", i).astype(np.int64)
                     v = np.where(v > 0, v + offsets[k], v)
                     yield seq_id, g.attrs["scans"][i], v.astype(np.int32)
-
-
-def size_histogram(values: np.ndarray, edges: tuple) -> dict[str, list]:
-    """Counts per bin [e_i, e_i+1) (last bin open), as columns for inspect's tables."""
-    bounds = list(edges) + [np.inf]
-    labels = [(f"{int(a)}" if b - 1 == a else f"{int(a)}–{int(b) - 1}") if np.isfinite(b) else f"≥ {int(a)}"
-              for a, b in zip(bounds[:-1], bounds[1:])]
-    counts = [int(((values >= a) & (values < b)).sum()) for a, b in zip(bounds[:-1], bounds[1:])]
-    if len(values) and values.min() < edges[0]:
-        labels.insert(0, f"< {int(edges[0])}")
-        counts.insert(0, int((values < edges[0]).sum()))
-    return {"bin": labels, "count": counts}
 
 
 def keep_largest(labels: np.ndarray, n: int) -> np.ndarray:

@@ -40,3 +40,15 @@ def to_frame(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """(N, 3) float64: (N, ≥3) sensor-frame points moved by a (4, 4) pose."""
     xyz = points[:, :3].astype(np.float64)
     return xyz @ pose[:3, :3].T + pose[:3, 3]
+
+
+def size_histogram(values: np.ndarray, edges: tuple) -> dict[str, list]:
+    """Counts per bin [e_i, e_i+1) (last bin open), as columns for inspect's tables."""
+    bounds = list(edges) + [np.inf]
+    labels = [(f"{int(a)}" if b - 1 == a else f"{int(a)}–{int(b) - 1}") if np.isfinite(b) else f"≥ {int(a)}"
+              for a, b in zip(bounds[:-1], bounds[1:])]
+    counts = [int(((values >= a) & (values < b)).sum()) for a, b in zip(bounds[:-1], bounds[1:])]
+    if len(values) and values.min() < edges[0]:
+        labels.insert(0, f"< {int(edges[0])}")
+        counts.insert(0, int((values < edges[0]).sum()))
+    return {"bin": labels, "count": counts}

@@ -22,7 +22,7 @@ from ..ops.linking import hull_links, overlap_links, segment_centroids, segment_
 from ..ops.windows import nearest_window, window_bounds
 from ..pipeline.stage import Stage, StageContext
 from .cluster import SEGMENTS
-from .common import parse_window_unit, sequence_scans, to_frame, window_units
+from .common import parse_window_unit, sequence_scans, size_histogram, to_frame, window_units
 
 LABELS = "labels.zarr"
 LINKS_TABLE = "links.parquet"
@@ -74,11 +74,12 @@ class LinkStage(Stage):
                 else:
                     last, first = bounds[k - 1][1] - 1, bounds[k][0]
                     a_lab = prev_g.scan("segment", last - bounds[k - 1][0])
-                    a_hulls = segment_hulls(scan_xy(last), a_lab, p.min_points)
+                    a_xy = scan_xy(last)
+                    a_hulls = segment_hulls(a_xy, a_lab, p.min_points)
                     b_hulls = segment_hulls(scan_xy(first), g.scan("segment", 0), p.min_points)
                     moved = None
                     if p.motion_compensation and last - 1 >= bounds[k - 1][0]:
-                        now = segment_centroids(scan_xy(last), a_lab)
+                        now = segment_centroids(a_xy, a_lab)
                         before = segment_centroids(scan_xy(last - 1), prev_g.scan("segment", last - 1 - bounds[k - 1][0]))
                         scale = first - last  # scans between the two boundary scans (1 unless scans were skipped)
                         moved = {i: shifted(h, scale * (now[i] - before[i])) for i, h in a_hulls.items() if i in before}
@@ -115,8 +116,6 @@ class LinkStage(Stage):
 
     def inspect_extra(self, artifact, units):
         """Tracks per sequence, and track lengths in scans."""
-        from .cluster import size_histogram
-
         per_seq = {"sequence": [], "tracks": [], "linked_segments": [], "longest_track_scans": []}
         lengths_all = []
         for seq_id in units:

@@ -17,7 +17,7 @@ from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
 from ..io.tables import OBJECT_FRAMES_SCHEMA, OBJECTS_SCHEMA, read_table, write_table
 from ..ops.boxes import min_area_box
 from ..pipeline.stage import Stage, StageContext
-from .common import sequence_scans, to_frame
+from .common import sequence_scans, size_histogram, to_frame
 from .link import LABELS, LINKS_TABLE
 from .validmap import lookup, read_validmap
 
@@ -185,8 +185,6 @@ class ObjectsStage(Stage):
 
     def inspect_extra(self, artifact, units):
         """Objects by size (longest BEV side) and by motion (mean speed)."""
-        from .cluster import size_histogram
-
         tables = [read_table(artifact.unit_dir(u) / OBJECTS_TABLE) for u in units]
         ext = np.concatenate([t.column("max_extent").to_numpy() for t in tables]) if tables else np.zeros(0)
         speed = np.concatenate([t.column("speed").to_numpy() for t in tables]) if tables else np.zeros(0)
