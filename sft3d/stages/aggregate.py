@@ -41,7 +41,6 @@ class AggregateStage(Stage):
         scans = list(g.attrs["scans"])
         start, end = window_bounds(len(scans), p.window, p.stride)[k]
         seq = ctx.dataset.sequence(seq_id)
-        ground_all = g["ground"]
         if p.frame not in ("sequence", "last"):
             raise ConfigError(f"aggregate.frame must be sequence or last, got {p.frame!r}")
         # "last": every scan in the frame of the window's last scan (rigid, so clusters are the same)
@@ -50,7 +49,7 @@ class AggregateStage(Stage):
         keys, rel, frames, ground, ego_d, counts = [], [], [], [], [], []
         for i in range(start, end):
             pts = seq.points(scans[i])
-            mask = ground_all[g.offsets[i]:g.offsets[i + 1]]
+            mask = g.scan("ground", i)  # this window's scans only, not the sequence's whole mask
             if len(mask) != len(pts):
                 raise InputError(seq.scan_file(scans[i]), f"{len(pts)} points but the ground artifact has {len(mask)}")
             xyz = to_frame(pts, to_window @ seq.pose(scans[i]))

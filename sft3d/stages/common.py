@@ -23,11 +23,16 @@ def sequence_scans(ctx: StageContext, seq_id: str) -> list[str]:
     return list(ctx.dataset.sequence(seq_id).scan_ids)
 
 
+def window_unit(seq_id: str, k: int) -> str:
+    """The unit name of window k of a sequence, e.g. 00/w0003."""
+    return f"{seq_id}/w{k:04d}"
+
+
 def window_units(ctx: StageContext, window: int, stride: int) -> list[str]:
     units = []
     for seq_id in ctx.dataset.sequence_ids:
         n = len(sequence_scans(ctx, seq_id))
-        units += [f"{seq_id}/w{k:04d}" for k in range(len(window_bounds(n, window, stride)))]
+        units += [window_unit(seq_id, k) for k in range(len(window_bounds(n, window, stride)))]
     return units
 
 

@@ -22,7 +22,7 @@ from ..ops.linking import hull_links, overlap_links, segment_centroids, segment_
 from ..ops.windows import nearest_window, window_bounds
 from ..pipeline.stage import Stage, StageContext
 from .cluster import SEGMENTS
-from .common import parse_window_unit, sequence_scans, size_histogram, to_frame, window_units
+from .common import sequence_scans, size_histogram, to_frame, window_unit
 
 LABELS = "labels.zarr"
 LINKS_TABLE = "links.parquet"
@@ -42,10 +42,10 @@ class LinkStage(Stage):
         p: LinkParams = ctx.params
         agg = ctx.upstream_params["aggregate"]
         seq_id = unit
-        wins = [u for u in window_units(ctx, agg.window, agg.stride) if parse_window_unit(u)[0] == seq_id]
         cluster = ctx.upstream_artifact("cluster")
         scans = sequence_scans(ctx, seq_id)
         bounds = window_bounds(len(scans), agg.window, agg.stride)
+        wins = [window_unit(seq_id, k) for k in range(len(bounds))]
         nearest = [nearest_window(bounds, s) for s in range(len(scans))]
         seq = ctx.dataset.sequence(seq_id)
         overlapping = agg.stride < agg.window

@@ -81,10 +81,9 @@ class ValidMapStage(Stage):
         g = ground_group(ctx, unit)
         scans = list(g.attrs["scans"])
         seq = ctx.dataset.sequence(unit)
-        ground = g.split("ground")
         cells, heights, counts = [], [], []
         for i, scan in enumerate(scans):
-            xyz = to_frame(seq.points(scan), seq.pose(scan))[ground[i]]
+            xyz = to_frame(seq.points(scan)[g.scan("ground", i)], seq.pose(scan))  # ground points only
             c, h = ground_cells(xyz, p.cell, p.min_points)
             cells.append(c)
             heights.append(h)
