@@ -31,8 +31,8 @@ class SyntheticSequence(Sequence):
         self.group = RaggedGroup(self.path)
         self.scan_ids = [f"{i:06d}" for i in range(self.group.n_scans)]
         self._index = {s: i for i, s in enumerate(self.scan_ids)}
-        poses = np.array(self.group.attrs["poses"])
-        self._poses = np.linalg.inv(poses[0]) @ poses
+        self._base_poses = np.array(self.group.attrs["poses"])
+        self._poses = np.linalg.inv(self._base_poses[0]) @ self._base_poses
         self.has_labels = True
 
     def _i(self, scan: str) -> int:
@@ -55,6 +55,10 @@ class SyntheticSequence(Sequence):
 
     def pose(self, scan: str) -> np.ndarray:
         return self._poses[self._i(scan)]
+
+    def base_pose(self, scan: str) -> np.ndarray:
+        """(4, 4) sensor → the base sequence's frame, the frame placements are recorded in."""
+        return self._base_poses[self._i(scan)]
 
     def time(self, scan: str) -> float:
         return 0.1 * self._i(scan)

@@ -92,15 +92,15 @@ def build_views(pipe, stage: str, sequence: str, scans_spec: str, beside_gt: boo
     """Rows of panels (one row per scan; two panels with the ground truth beside)."""
     scan_ids, indices, values = stage_scans(pipe, stage, sequence, scans_spec)
     synth = stage == "synth"
-    if synth:
-        from ..io.ragged import RaggedGroup
-        from ..stages.synth import PLACEMENTS_TABLE, SCANS
+    if synth:  # synthetic scans are read through their own adapter; boxes live in the base frame
+        from ..data.synthetic import SyntheticDataset
+        from ..stages.synth import PLACEMENTS_TABLE
 
-        g = RaggedGroup(pipe.artifact("synth").unit_dir(sequence) / SCANS)
-        poses = np.array(g.attrs["poses"])
-        seq = None
+        seq = SyntheticDataset(pipe.artifact("synth").path, [sequence]).sequence(sequence)
+        frame_pose = seq.base_pose
     else:
         seq = pipe.dataset.open().sequence(sequence)
+        frame_pose = seq.pose
     vm = None
     if validmap:
         if synth:
@@ -124,12 +124,8 @@ def build_views(pipe, stage: str, sequence: str, scans_spec: str, beside_gt: boo
         v = values[i].astype(np.int64)
         if stage == "ground":
             v = np.where(v == 1, 0, -1)
-        if synth:
-            pts = g.scan("points", i)
-            pose = poses[i]
-        else:
-            pts = seq.points(scan)
-            pose = seq.pose(scan)
+        pts = seq.points(scan)
+        pose = frame_pose(scan)
         view = ScanView(f"{stage} {sequence}/{scan}", pts, v)
         if vm is not None:
             from ..stages.validmap import lookup
@@ -142,7 +138,7 @@ def build_views(pipe, stage: str, sequence: str, scans_spec: str, beside_gt: boo
             view.boxes = _boxes_to_sensor(b.reshape(-1, 5), pose)
         row = [view]
         if beside_gt:
-            if synth or not seq.has_labels:
+            if not seq.has_labels:
                 raise ConfigError(f"--beside-gt: sequence {sequence} has no ground-truth labels")
             row.append(ScanView(f"ground truth {sequence}/{scan}", pts, ground_truth_values(seq.labels(scan))))
         rows.append(row)
