@@ -65,7 +65,7 @@ class CompareRow:
     seconds: float
 
 
-def compare(pipe: Pipeline, names: list[str], spec: ExecutorSpec, dataset_name: str, sets: tuple[str, ...],
+def compare(pipe: Pipeline, names: list[str], spec: ExecutorSpec, sets: tuple[str, ...],
             progress=None) -> list[CompareRow]:
     from .scoring import run_eval
 
@@ -77,7 +77,7 @@ def compare(pipe: Pipeline, names: list[str], spec: ExecutorSpec, dataset_name: 
         bp = baseline_pipeline(pipe, b, sets)
         t0 = time.perf_counter()
         bp.run(b.stage, spec, None, progress)
-        result = run_eval(bp, dataset_name, b.stage, None).summary()
+        result = run_eval(bp, b.stage, None).summary()
         rows.append(CompareRow(name, b.online, result, bp.artifact(b.stage).short, time.perf_counter() - t0))
     return rows
 

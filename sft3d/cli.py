@@ -266,7 +266,7 @@ def pseudolabels(opts, out_dir, fmt, jobs, executor, address, as_json):
     if all(dataset.sequence(s).has_labels for s in dataset.sequence_ids):
         from .scoring import run_eval
 
-        scores = run_eval(pipe, opts.dataset or "semantickitti", "link", None).summary()
+        scores = run_eval(pipe, "link", None).summary()
     summary = pseudolabel_summary(pipe, scores)
     summary["exported"] = {"files": n, "folder": str(out_dir), "format": fmt}
     if as_json:
@@ -341,8 +341,7 @@ def compare(opts, methods, jobs, executor, address, as_json):
     pipe = open_pipeline(opts)
     names = [m.strip() for m in methods.split(",") if m.strip()]
     with progress_for(as_json) as progress:
-        rows = run_compare(pipe, names, ExecutorSpec.from_options(executor, jobs, address), opts.dataset or "semantickitti",
-                           tuple(opts.sets), progress)
+        rows = run_compare(pipe, names, ExecutorSpec.from_options(executor, jobs, address), tuple(opts.sets), progress)
     md, pq_path = write_compare(rows, pipe.store.root / "eval")
     if as_json:
         click.echo(json.dumps([{"method": r.method, "online": r.online, **r.scores, "seconds": r.seconds} for r in rows], indent=2))
@@ -439,7 +438,7 @@ def eval_(opts, pred_stage, pred_dir, as_json):
     """
     from .scoring import run_eval
 
-    result = run_eval(open_pipeline(opts), opts.dataset or "semantickitti", pred_stage, pred_dir)
+    result = run_eval(open_pipeline(opts), pred_stage, pred_dir)
     if as_json:
         click.echo(json.dumps(result.summary(), indent=2))
         return

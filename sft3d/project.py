@@ -76,5 +76,5 @@ def open_pipeline(opts: Options) -> Pipeline:
         sequences = [str(s) for s in seqs] if seqs else None
     params = resolve_params(dataset, cfg, parse_set(opts.sets))
     adapter = dataset if dataset != "sim" else "semantickitti"  # simulated data is written as SemanticKITTI
-    ref = dataset_ref(adapter, root, sequences, on_bad_scan=opts.on_bad_scan)
+    ref = dataset_ref(adapter, root, sequences, on_bad_scan=opts.on_bad_scan, preset=dataset)
     return Pipeline(Store(store_path(opts, cfg)), all_stages(), params, ref, versions=dict(library_versions()))

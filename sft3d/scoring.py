@@ -31,10 +31,11 @@ class EvalResult:
         return out
 
 
-def run_eval(pipe: Pipeline, dataset_name: str, pred_stage: str | None, pred_dir: str | None) -> EvalResult:
+def run_eval(pipe: Pipeline, pred_stage: str | None, pred_dir: str | None) -> EvalResult:
+    """Score a stage's output or a folder of exports with the rules of the pipeline's dataset preset."""
     if (pred_stage is None) == (pred_dir is None):
         raise ConfigError("give exactly one of --pred-stage STAGE or --pred DIR")
-    rules = RULES.get(dataset_name, RULES["semantickitti"])
+    rules = RULES.get(pipe.dataset.options.get("preset", "semantickitti"), RULES["semantickitti"])
     dataset = pipe.dataset.open()
     if pred_stage is not None:
         art = pipe.artifact(pred_stage)

@@ -46,7 +46,7 @@ def test_real_scans_reach_the_reference_quality(real_kitti, tmp_path):
 
     pipe = _pipe(real_kitti, tmp_path)
     pipe.run("link")
-    s = run_eval(pipe, "semantickitti", "link", None).summary()
+    s = run_eval(pipe, "link", None).summary()
     # the reference (hdbscan, approximate tree) scores 0.70 on these six scans
     assert s["s_assoc_temp"] >= 0.69
     assert s["n_gt"] == 14

@@ -211,7 +211,7 @@ def test_synthetic_sequences_read_through_the_dataset_interface(synth_pipe, tmp_
     pipe = open_pipeline(Options(store=str(tmp_path), root=str(art), dataset="synthetic",
                                  sets=("aggregate.window=3", "aggregate.stride=3")))
     pipe.run("link")
-    s = run_eval(pipe, "synthetic", "link", None).summary()
+    s = run_eval(pipe, "link", None).summary()
     seen = sum(len({i for i, n in zip(r["instance"], r["n_points"]) if n > 0})
                for r in (_placements(synth_pipe, "s000"), _placements(synth_pipe, "s001")))
     assert s["n_gt"] == seen  # every pasted object that kept a point, and nothing else

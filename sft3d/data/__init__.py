@@ -27,14 +27,17 @@ def open_dataset(identity: dict, options: dict) -> Dataset:
     return cls(identity["root"], identity["sequences"], on_bad_scan=options.get("on_bad_scan", "fail"))
 
 
-def dataset_ref(adapter: str, root: str | Path, sequences: list[str] | None, on_bad_scan: str = "fail") -> DatasetRef:
-    """Resolve the dataset (absolute root, the actual sequence list) into a ``DatasetRef``."""
+def dataset_ref(adapter: str, root: str | Path, sequences: list[str] | None, on_bad_scan: str = "fail",
+                preset: str | None = None) -> DatasetRef:
+    """Resolve the dataset (absolute root, the actual sequence list) into a ``DatasetRef``; ``preset``
+    (default: the adapter's name) picks the dataset's conventions, e.g. its evaluation rules."""
     if on_bad_scan not in BAD_SCAN_POLICIES:
         raise ConfigError(f"--on-bad-scan must be one of {', '.join(BAD_SCAN_POLICIES)}, got {on_bad_scan!r}")
     cls = _adapter_class(adapter)
     ds = cls(Path(root).resolve(), sequences, on_bad_scan=on_bad_scan)
     identity = {"adapter": adapter, "root": str(ds.root), "sequences": list(ds.sequence_ids)}
-    return DatasetRef(identity=identity, opener=open_dataset, options={"on_bad_scan": on_bad_scan})
+    return DatasetRef(identity=identity, opener=open_dataset,
+                      options={"on_bad_scan": on_bad_scan, "preset": preset or adapter})
 
 
 __all__ = ["ADAPTERS", "Dataset", "Sequence", "dataset_ref", "open_dataset"]
