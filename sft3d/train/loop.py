@@ -1,0 +1,253 @@
+"""The training loop: two stages (single scans, then FTS pairs with auto-regressive queries), AdamW with
+a cosine schedule per stage, checkpoints in a working folder, exact resume.
+
+Everything a step draws (which scans, the augmentation) comes from generators seeded by (seed, step),
+the model is initialised from ``seed``, and the checkpoint holds the weights, the optimizer and the
+scheduler: a run resumed from a checkpoint repeats, on the CPU, the uninterrupted run's losses exactly.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from .data import ScanInput, ScanSource, make_input, to_sequence_frame, voxel_targets
+from .losses import LossSwitches, ScanTargets, displacements, pair_consistency, scan_loss
+from .model import ModelConfig, OnlineSegmenter, VoxelBatch, build_model
+from .sampler import FtsConfig, Sample, draw_step, step_rng
+
+CHECKPOINT = "checkpoint.pt"
+METRIC_COLUMNS = ("step", "stage", "loss", "dice", "bce", "consistency", "instances", "lr", "seconds")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    model: ModelConfig
+    steps: int = 1000  # optimisation steps over both stages
+    stage1_fraction: float = 0.3  # share of the steps on single scans
+    batch_single: int = 1
+    batch_pair: int = 1
+    lr: float = 1e-4
+    weight_decay: float = 1e-2
+    synthetic_ratio: float = 0.5  # share of stage-2 samples drawn from synthetic sequences (when any)
+    fts: FtsConfig = field(default_factory=FtsConfig)
+    losses: LossSwitches = field(default_factory=LossSwitches)
+    seed: int = 0
+    checkpoint_every: int = 100
+    device: str = "cpu"
+
+    @property
+    def stage1_steps(self) -> int:
+        return int(round(self.steps * self.stage1_fraction))
+
+    def digest(self) -> str:
+        """What a checkpoint must have been written for (device excluded: a CPU checkpoint resumes on CUDA)."""
+        d = dataclasses.asdict(self)
+        d.pop("device")
+        return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def cosine_factor(step: int, start: int, length: int) -> float:
+    """The learning-rate factor at ``step`` of a stage running ``start .. start + length``: 1 → 0."""
+    if length <= 0:
+        return 1.0
+    return 0.5 * (1.0 + math.cos(math.pi * min(max(step - start, 0), length) / length))
+
+
+def scan_targets(inp: ScanInput, p2v: torch.Tensor, n_voxels: int, raw_xyz: np.ndarray, device) -> ScanTargets:
+    """Voxel-level targets of one scan as tensors (centroids in the sequence frame, unaugmented)."""
+    vt = voxel_targets(p2v.cpu().numpy(), inp.labels, n_voxels, to_sequence_frame(raw_xyz, inp.pose))
+    valid = vt.voxel_instance >= 0
+    masks = np.zeros((len(vt.ids), n_voxels), dtype=np.float32)
+    masks[vt.voxel_instance[valid], np.flatnonzero(valid)] = 1.0
+    return ScanTargets(masks=torch.as_tensor(masks, device=device), ids=torch.as_tensor(vt.ids, device=device),
+                       valid=torch.as_tensor(valid, device=device),
+                       centroids=torch.as_tensor(vt.centroids, dtype=torch.float32, device=device))
+
+
+class Trainer:
+    """Trains an :class:`OnlineSegmenter` from real and synthetic scan sources.
+
+    ``work_dir`` holds ``checkpoint.pt``; ``on_step(step, total, row)`` reports progress."""
+
+    def __init__(self, cfg: TrainConfig, real: list[ScanSource], synthetic: list[ScanSource], work_dir: Path,
+                 on_step: Callable[[int, int, dict], None] | None = None):
+        if not real and not synthetic:
+            raise ValueError("nothing to train on: no sequences")
+        self.cfg = cfg
+        self.sources = list(real) + list(synthetic)
+        self.real_lengths = [s.n_scans for s in real]
+        self.synth_lengths = [s.n_scans for s in synthetic]
+        self.work_dir = Path(work_dir)
+        self.on_step = on_step or (lambda *a: None)
+        self.device = torch.device(cfg.device)
+        torch.manual_seed(cfg.seed)
+        self.model: OnlineSegmenter = build_model(cfg.model).to(self.device)
+        self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.rows: dict[str, list] = {c: [] for c in METRIC_COLUMNS}
+        self.step = 0
+
+    # --- checkpoints --------------------------------------------------------------------------
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.work_dir / CHECKPOINT
+
+    def save_checkpoint(self) -> None:
+        self.work_dir.mkdir(parents=True, exist_ok=True)
+        tmp = self.checkpoint_path.with_suffix(".pt.tmp")
+        torch.save({"config_digest": self.cfg.digest(), "step": self.step, "model": self.model.state_dict(),
+                    "optimizer": self.opt.state_dict(), "rows": self.rows,
+                    "torch_rng": torch.get_rng_state()}, tmp)
+        os.replace(tmp, self.checkpoint_path)
+
+    def load_checkpoint(self) -> bool:
+        """Resume from the working folder's checkpoint; False when there is none."""
+        path = self.checkpoint_path
+        if not path.is_file():
+            return False
+        try:
+            state = torch.load(path, map_location=self.device, weights_only=False)
+        except Exception as err:  # a truncated or foreign file: say which, never a traceback
+            raise InputError(path, f"unreadable checkpoint ({type(err).__name__}); delete it to start over") from None
+        if not isinstance(state, dict) or state.get("config_digest") != self.cfg.digest():
+            raise InputError(path, "checkpoint was written for another training configuration; delete it to start over")
+        self.model.load_state_dict(state["model"])
+        self.opt.load_state_dict(state["optimizer"])
+        self.rows = state["rows"]
+        self.step = int(state["step"])
+        torch.set_rng_state(state["torch_rng"])
+        return True
+
+    # --- one step -----------------------------------------------------------------------------
+    def _inputs(self, sample_scans: list[tuple[int, int]], augment_rng: np.random.Generator | None
+                ) -> tuple[list[ScanInput], list[np.ndarray]]:
+        inputs, raw = [], []
+        for src, i in sample_scans:
+            source = self.sources[src]
+            pts = source.points(i)
+            inputs.append(make_input(pts, source.pose(i), source.targets(i).astype(np.int64), augment_rng))
+            raw.append(pts[:, :3])
+        return inputs, raw
+
+    def _forward(self, inputs: list[ScanInput], raw: list[np.ndarray], queries=None):
+        vb: VoxelBatch = self.model.batch(inputs, self.device)
+        preds = self.model(vb, queries)
+        targets = [scan_targets(inp, vb.point_to_voxel[b], vb.bounds[1][b + 1] - vb.bounds[1][b], raw[b], self.device)
+                   for b, inp in enumerate(inputs)]
+        return preds, targets
+
+    def _step_loss(self, samples: list[Sample], stage: int) -> tuple[torch.Tensor, dict]:
+        sw = self.cfg.losses
+        terms = {"dice": 0.0, "bce": 0.0, "consistency": 0.0, "instances": 0}
+        if stage == 1:
+            inputs, raw = self._inputs([(s.source, s.scans[0]) for s in samples], step_rng(self.cfg.seed, self.step, 1))
+            preds, targets = self._forward(inputs, raw)
+            total = preds[0].layers[-1].sum() * 0.0
+            for p, t in zip(preds, targets):
+                loss, tm, _ = scan_loss(p.layers, t, torch.zeros(len(t.ids), device=self.device), sw)
+                total = total + loss
+                terms["dice"] += tm["dice"]
+                terms["bce"] += tm["bce"]
+                terms["instances"] += len(t.ids)
+            return total / len(samples), terms
+        in_a, raw_a = self._inputs([(s.source, s.scans[0]) for s in samples], None)
+        in_b, raw_b = self._inputs([(s.source, s.scans[1]) for s in samples], None)
+        preds_a, tg_a = self._forward(in_a, raw_a)
+        preds_b, tg_b = self._forward(in_b, raw_b, [p.queries for p in preds_a])  # auto-regressive
+        total = preds_a[0].layers[-1].sum() * 0.0
+        for pa, ta, pb, tb in zip(preds_a, tg_a, preds_b, tg_b):
+            da, db = displacements(ta, tb), displacements(tb, ta)
+            la, tma, _ = scan_loss(pa.layers, ta, da, sw)
+            lb, tmb, _ = scan_loss(pb.layers, tb, db, sw)
+            cons = pair_consistency(pa.layers[-1], ta, pb.layers[-1], tb, db, sw)
+            total = total + la + lb + cons
+            terms["dice"] += tma["dice"] + tmb["dice"]
+            terms["bce"] += tma["bce"] + tmb["bce"]
+            terms["consistency"] += float(cons.detach())
+            terms["instances"] += len(ta.ids) + len(tb.ids)
+        return total / len(samples), terms
+
+    def _set_lr(self) -> float:
+        s1 = self.cfg.stage1_steps
+        if self.step < s1:
+            factor = cosine_factor(self.step, 0, s1)
+        else:
+            factor = cosine_factor(self.step, s1, self.cfg.steps - s1)
+        lr = self.cfg.lr * factor
+        for g in self.opt.param_groups:
+            g["lr"] = lr
+        return lr
+
+    def train_step(self) -> dict:
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        stage = 1 if self.step < cfg.stage1_steps else 2
+        pairs = stage == 2
+        if pairs:  # stage 2: real and synthetic sequences mixed
+            real, synth, ratio = self.real_lengths, self.synth_lengths, cfg.synthetic_ratio
+        elif self.real_lengths:  # stage 1: single real scans
+            real, synth, ratio = self.real_lengths, [], 0.0
+        else:
+            real, synth, ratio = [], self.synth_lengths, 1.0
+        samples = draw_step(cfg.seed, self.step, pairs, cfg.batch_pair if pairs else cfg.batch_single,
+                            real, synth, ratio, cfg.fts)
+        lr = self._set_lr()
+        self.model.train()
+        self.opt.zero_grad(set_to_none=True)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.device.type == "cuda"):
+            loss, terms = self._step_loss(samples, stage)
+        loss.backward()
+        self.opt.step()
+        row = {"step": self.step, "stage": stage, "loss": float(loss.detach()), **terms, "lr": lr,
+               "seconds": time.perf_counter() - t0}
+        for c in METRIC_COLUMNS:
+            self.rows[c].append(row[c])
+        self.step += 1
+        return row
+
+    def run(self) -> dict[str, list]:
+        """Train to ``cfg.steps`` (resuming from the checkpoint, if any); returns the metric columns.
+
+        Ctrl-C lets the running step finish, saves a checkpoint and raises KeyboardInterrupt."""
+        self.load_checkpoint()
+        with _deferred_interrupt() as interrupted:
+            while self.step < self.cfg.steps:
+                row = self.train_step()
+                if self.step % self.cfg.checkpoint_every == 0 or self.step == self.cfg.steps or interrupted():
+                    self.save_checkpoint()
+                self.on_step(self.step, self.cfg.steps, row)
+                if interrupted():
+                    raise KeyboardInterrupt
+        return self.rows
+
+
+@contextlib.contextmanager
+def _deferred_interrupt():
+    """SIGINT sets a flag instead of interrupting a step half-way (outside the main thread: no change)."""
+    flag = {"set": False}
+
+    def handler(signum, frame):
+        flag["set"] = True
+
+    try:
+        previous = signal.signal(signal.SIGINT, handler)
+    except ValueError:  # not the main thread
+        yield lambda: False
+        return
+    try:
+        yield lambda: flag["set"]
+    finally:
+        signal.signal(signal.SIGINT, previous)

@@ -1,0 +1,189 @@
+"""Mask losses of the online segmenter: Hungarian matching, Dice + BCE with SFT3D's dynamic weighting
+(confidence weights, CLS; motion weights, MWDO) and UNIT's time-consistency term.
+
+Shapes: a scan has M voxels; ``logits`` (M, Q) are the mask logits of Q queries; ``targets`` (K, M)
+float {0, 1} are the K target instance masks (ground is one of them); ``valid`` (M,) bool marks
+voxels that take part (voxels whose target is "ignored", −1, do not).
+
+Formulas (../shared/DESIGN.md, "Training"):
+- matching cost per (query, instance) = 5·BCE + 2·Dice, Dice = 1 − (2Σpy + 1)/(Σp + Σy + 1);
+- CLS: on positive voxels w = max(ε, 1 − α(1 − sg(S))), S = the matched query's probability there,
+  in the BCE and the Dice numerator;
+- MWDO: A_o = ‖ΔC_o‖² (0 when o is in one scan only), A_norm = (A_o + β) / Σ(A + β);
+- consistency: H_o = softmax over queries of the mean logit over o's voxels, KL(H_o^t ‖ H_o^{t+k})
+  with stop-gradient on t;
+- loss = (1/N) Σ_o A_norm · (dice + bce + cons), N = min(Q, K). Without MWDO every A_norm is 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy.optimize import linear_sum_assignment
+
+BCE_COST = 5.0
+DICE_COST = 2.0
+
+
+@dataclass(frozen=True)
+class LossSwitches:
+    """What the loss contains (the paper's ablations switch these)."""
+
+    cls: bool = True  # confidence weights on positives (DWL, CLS)
+    mwdo: bool = True  # motion weights per instance (DWL, MWDO)
+    consistency: bool = True  # KL between the two scans' query distributions per instance
+    alpha: float = 0.6
+    eps: float = 0.1
+    beta: float = 0.2  # m², added to every instance's squared displacement
+
+
+def pairwise_cost(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """(Q, K) matching cost 5·BCE + 2·Dice between every query mask and every target mask.
+
+    ``logits`` (M, Q), ``targets`` (K, M) over the valid voxels only. BCE is the mean over voxels."""
+    m = max(logits.shape[0], 1)
+    pos = F.softplus(-logits)  # −log σ(x)
+    neg = F.softplus(logits)  # −log(1 − σ(x))
+    bce = (pos.T @ targets.T + neg.T @ (1.0 - targets).T) / m
+    p = logits.sigmoid()
+    inter = p.T @ targets.T
+    dice = 1.0 - (2.0 * inter + 1.0) / (p.sum(0)[:, None] + targets.sum(1)[None, :] + 1.0)
+    return BCE_COST * bce + DICE_COST * dice
+
+
+def hungarian(cost: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """Optimal one-to-one assignment: (query indices, instance indices), min(Q, K) pairs, sorted by instance."""
+    q, k = linear_sum_assignment(cost.detach().cpu().double().numpy())
+    order = np.argsort(k, kind="stable")
+    return q[order], k[order]
+
+
+def confidence_weights(prob: torch.Tensor, targets: torch.Tensor, sw: LossSwitches) -> torch.Tensor:
+    """(K, M) per-voxel weights: 1 on negatives, max(ε, 1 − α(1 − sg(S))) on positives when CLS is on."""
+    if not sw.cls:
+        return torch.ones_like(targets)
+    w_pos = torch.clamp(1.0 - sw.alpha * (1.0 - prob.detach()), min=sw.eps)
+    return torch.where(targets > 0.5, w_pos, torch.ones_like(targets))
+
+
+def matched_mask_losses(logits: torch.Tensor, targets: torch.Tensor, sw: LossSwitches
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per matched pair (K rows, in the matching's order): Dice and BCE, each (K,).
+
+    ``logits`` (K, M) are the matched queries' logits, ``targets`` (K, M)."""
+    prob = logits.sigmoid()
+    w = confidence_weights(prob, targets, sw)
+    m = max(logits.shape[1], 1)
+    bce_el = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    bce = (w * bce_el).sum(1) / m
+    num = 2.0 * (w * prob * targets).sum(1) + 1.0
+    den = prob.sum(1) + targets.sum(1) + 1.0
+    dice = 1.0 - num / den
+    return dice, bce
+
+
+def motion_weights(displacement_sq: torch.Tensor, sw: LossSwitches) -> torch.Tensor:
+    """(K,) A_norm = (A + β) / Σ(A + β) from squared centroid displacements (m²); ones without MWDO."""
+    if not sw.mwdo:
+        return torch.ones_like(displacement_sq)
+    a = displacement_sq + sw.beta
+    return a / a.sum()
+
+
+def query_distribution(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """(K, Q) log-softmax over queries of each instance's mean logit over its voxels.
+
+    ``logits`` (M, Q), ``targets`` (K, M)."""
+    size = targets.sum(1, keepdim=True).clamp(min=1.0)
+    mean = (targets @ logits) / size
+    return F.log_softmax(mean, dim=1)
+
+
+def consistency_kl(logits_t: torch.Tensor, targets_t: torch.Tensor,
+                   logits_u: torch.Tensor, targets_u: torch.Tensor) -> torch.Tensor:
+    """(K,) KL(H^t ‖ H^u) per instance present in both scans, with stop-gradient on scan t.
+
+    Rows of ``targets_t`` and ``targets_u`` are the same instances in the same order."""
+    log_h_t = query_distribution(logits_t, targets_t).detach()
+    log_h_u = query_distribution(logits_u, targets_u)
+    return (log_h_t.exp() * (log_h_t - log_h_u)).sum(1)
+
+
+@dataclass
+class ScanTargets:
+    """One scan's targets at voxel level.
+
+    ``masks`` (K, M) float; ``ids`` (K,) int64 instance ids (shared between the scans of a pair);
+    ``valid`` (M,) bool; ``centroids`` (K, 3) float metres in a frame common to the pair."""
+
+    masks: torch.Tensor
+    ids: torch.Tensor
+    valid: torch.Tensor
+    centroids: torch.Tensor
+
+
+def displacements(a: ScanTargets, b: ScanTargets | None) -> torch.Tensor:
+    """(K_a,) squared displacement of each of a's instances to the same id in b (0 if absent there)."""
+    out = torch.zeros(len(a.ids), dtype=a.centroids.dtype, device=a.centroids.device)
+    if b is None or len(b.ids) == 0 or len(a.ids) == 0:
+        return out
+    match = a.ids[:, None] == b.ids[None, :]
+    has = match.any(1)
+    j = match.float().argmax(1)
+    d = ((a.centroids - b.centroids[j]) ** 2).sum(1)
+    return torch.where(has, d, out)
+
+
+def scan_loss(layer_logits: list[torch.Tensor], tgt: ScanTargets, disp_sq: torch.Tensor, sw: LossSwitches
+              ) -> tuple[torch.Tensor, dict[str, float], np.ndarray]:
+    """Mask loss of one scan summed over decoder layers, each layer matched on its own.
+
+    ``layer_logits``: (M, Q) per layer (the last is the final prediction). Returns the loss, its terms
+    (floats, summed over layers), and the final layer's matched query of each instance (K,) (−1 if none)."""
+    valid = tgt.valid
+    targets = tgt.masks[:, valid]
+    k_inst = targets.shape[0]
+    q_final = np.full(k_inst, -1, dtype=np.int64)
+    zero = layer_logits[-1].sum() * 0.0
+    if k_inst == 0:
+        return zero, {"dice": 0.0, "bce": 0.0}, q_final
+    a_norm = motion_weights(disp_sq, sw)
+    total = zero
+    dice_sum = bce_sum = 0.0
+    for li, logits in enumerate(layer_logits):
+        lg = logits[valid]
+        q_idx, k_idx = hungarian(pairwise_cost(lg.detach(), targets))
+        n = min(lg.shape[1], k_inst)
+        qi = torch.as_tensor(q_idx, device=lg.device)
+        ki = torch.as_tensor(k_idx, device=lg.device)
+        dice, bce = matched_mask_losses(lg[:, qi].T, targets[ki], sw)
+        total = total + (a_norm[ki] * (dice + bce)).sum() / n
+        dice_sum += float(dice.detach().mean())
+        bce_sum += float(bce.detach().mean())
+        if li == len(layer_logits) - 1:
+            q_final[k_idx] = q_idx
+    return total, {"dice": dice_sum, "bce": bce_sum}, q_final
+
+
+def pair_consistency(logits_t: torch.Tensor, tgt_t: ScanTargets, logits_u: torch.Tensor, tgt_u: ScanTargets,
+                     disp_sq_u: torch.Tensor, sw: LossSwitches) -> torch.Tensor:
+    """(1/N) Σ_o A_norm,o · KL(H_o^t ‖ H_o^u) over the instances of scan u that are also in scan t.
+
+    A_norm and N are scan u's (the scan whose mask losses the term joins)."""
+    zero = logits_u.sum() * 0.0
+    if not sw.consistency or len(tgt_t.ids) == 0 or len(tgt_u.ids) == 0:
+        return zero
+    match = tgt_u.ids[:, None] == tgt_t.ids[None, :]
+    in_both = match.any(1)
+    if not bool(in_both.any()):
+        return zero
+    iu = torch.nonzero(in_both).squeeze(1)
+    it = match[iu].float().argmax(1)
+    vt, vu = tgt_t.valid, tgt_u.valid
+    kl = consistency_kl(logits_t[vt], tgt_t.masks[it][:, vt], logits_u[vu], tgt_u.masks[iu][:, vu])
+    a_norm = motion_weights(disp_sq_u, sw)[iu]
+    n = min(logits_u.shape[1], len(tgt_u.ids))
+    return (a_norm * kl).sum() / n

@@ -1,0 +1,145 @@
+"""The online segmenter: sparse U-Net → Mask3D-style decoder, auto-regressive over a sequence's scans.
+
+``ModelConfig`` is plain data (JSON round trip), so that an exported model is weights + this config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from .data import ScanInput
+from .decoder import DecoderConfig, MaskDecoder
+from .sparse import Geometry, voxel_mean, voxelize
+from .unet import PAPER, TINY, SparseUNet, UNetConfig
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    voxel: float = 0.3  # metres
+    unet: UNetConfig = TINY
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        unet = UNetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["unet"].items()})
+        dec = DecoderConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["decoder"].items()})
+        return cls(voxel=float(d["voxel"]), unet=unet, decoder=dec)
+
+
+MODEL_PRESETS = {
+    # CPU: 0.3 m voxels, 16-32-48-64, one block per level, 100 queries, 3 layers at strides 8 and 4
+    "tiny": ModelConfig(voxel=0.3, unet=TINY, decoder=DecoderConfig(n_queries=100, d_model=64, n_heads=4, ffn=128,
+                                                                   layer_strides=(8, 4, 8))),
+    # GPU: 0.15 m as UNIT's code, Res16UNet34C-sized U-Net, 300 queries × 128-d
+    "paper": ModelConfig(voxel=0.15, unet=PAPER, decoder=DecoderConfig(n_queries=300, d_model=128, n_heads=8, ffn=1024,
+                                                                      layer_strides=(16, 8, 4, 2) * 3)),
+}
+
+
+@dataclass
+class VoxelBatch:
+    """B scans voxelised together.
+
+    ``geometry`` over the (M_1, 4) stride-1 voxels (sorted: each scan's voxels contiguous at every
+    stride); ``feats`` (M_1, C) voxel means of the point features; ``xyz`` (M_1, 3) voxel means of the
+    point positions (metres, sensor frame); ``point_to_voxel`` per scan (N_b,) rows of the scan's own
+    voxels; ``bounds[s]`` (B + 1,) row offsets of each scan at stride s."""
+
+    geometry: Geometry
+    feats: torch.Tensor
+    xyz: torch.Tensor
+    point_to_voxel: list[torch.Tensor]
+    bounds: dict[int, list[int]]
+
+    @property
+    def n_scans(self) -> int:
+        return len(self.point_to_voxel)
+
+
+def voxel_batch(scans: list[ScanInput], voxel: float, n_levels: int, device: torch.device) -> VoxelBatch:
+    """Voxelise B scans into one batch."""
+    xyz = torch.as_tensor(np.concatenate([s.xyz for s in scans]), device=device)
+    feats = torch.as_tensor(np.concatenate([s.feats for s in scans]), device=device)
+    sizes = [len(s.xyz) for s in scans]
+    batch = torch.repeat_interleave(torch.arange(len(scans), device=device), torch.as_tensor(sizes, device=device))
+    coords, p2v = voxelize(xyz, batch, voxel)
+    m = coords.shape[0]
+    geom = Geometry(coords, n_levels)
+    bounds = {}
+    for s in geom.strides:
+        col = geom.coords_at(s)[:, 0].contiguous()
+        bounds[s] = torch.searchsorted(col, torch.arange(len(scans) + 1, device=device)).tolist()
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    p2v_items = [p2v[starts[b]:starts[b + 1]] - bounds[1][b] for b in range(len(scans))]
+    return VoxelBatch(geometry=geom, feats=voxel_mean(feats, p2v, m), xyz=voxel_mean(xyz, p2v, m),
+                      point_to_voxel=p2v_items, bounds=bounds)
+
+
+@dataclass
+class ScanPrediction:
+    """The decoder's output for one scan: ``layers`` (M_1, Q) mask logits before the first decoder layer
+    and after each (the last is the prediction), ``queries`` (Q, D) output queries."""
+
+    layers: list[torch.Tensor]
+    queries: torch.Tensor
+
+
+class OnlineSegmenter(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.backbone = SparseUNet(cfg.unet)
+        ch = cfg.unet.out_channels
+        self.decoder = MaskDecoder(cfg.decoder, level_channels=ch, mask_channels=ch[1])
+
+    @property
+    def n_levels(self) -> int:
+        return self.cfg.unet.num_levels
+
+    def batch(self, scans: list[ScanInput], device: torch.device) -> VoxelBatch:
+        return voxel_batch(scans, self.cfg.voxel, self.n_levels, device)
+
+    def forward(self, vb: VoxelBatch, queries: list[torch.Tensor | None] | None = None) -> list[ScanPrediction]:
+        """Predictions for each scan of the batch; ``queries[b]`` (Q, D) are scan b's input queries
+        (None: the learned ones)."""
+        out = self.backbone(vb.feats, vb.geometry)
+        geom = vb.geometry
+        strides = self.decoder.level_proj_strides()
+        # voxel centres at the attended strides: means of their stride-1 voxels' point means
+        xyz_at = {}
+        for s in strides:
+            n = geom.coords_at(s).shape[0]
+            xyz_at[s] = voxel_mean(vb.xyz, geom.parent[s], n)
+        preds = []
+        for b in range(vb.n_scans):
+            lo1, hi1 = vb.bounds[1][b], vb.bounds[1][b + 1]
+            lv_feats, lv_xyz, parent = {}, {}, {}
+            for s in strides:
+                lo, hi = vb.bounds[s][b], vb.bounds[s][b + 1]
+                lv_feats[s] = out.feats[s][lo:hi]
+                lv_xyz[s] = xyz_at[s][lo:hi]
+                parent[s] = geom.parent[s][lo1:hi1] - lo
+            q_in = None if queries is None else queries[b]
+            layers, q_out = self.decoder(out.feats[1][lo1:hi1], lv_feats, lv_xyz, parent, q_in)
+            preds.append(ScanPrediction(layers=layers, queries=q_out))
+        return preds
+
+
+def build_model(cfg: ModelConfig) -> OnlineSegmenter:
+    return OnlineSegmenter(cfg)
+
+
+def n_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+__all__ = ["MODEL_PRESETS", "ModelConfig", "OnlineSegmenter", "ScanPrediction", "VoxelBatch", "build_model",
+           "n_parameters", "PAPER", "TINY"]

@@ -1,0 +1,173 @@
+"""The training stage's losses, matching, sampler and targets against hand-computed values."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from sft3d.train import losses as L  # noqa: E402
+from sft3d.train.data import point_features, voxel_majority, voxel_targets  # noqa: E402
+from sft3d.train.sampler import FtsConfig, draw_pair, draw_step  # noqa: E402
+
+
+def sig(x):
+    return 1.0 / (1.0 + math.exp(-x))
+
+
+def test_pairwise_cost_by_hand():
+    # 2 voxels, 1 query with logits (0, ln 3) → p = (0.5, 0.75); target (1, 0)
+    logits = torch.tensor([[0.0], [math.log(3.0)]], dtype=torch.float64)
+    tgt = torch.tensor([[1.0, 0.0]], dtype=torch.float64)
+    bce = (-math.log(0.5) - math.log(0.25)) / 2
+    dice = 1 - (2 * 0.5 + 1) / (1.25 + 1 + 1)
+    cost = L.pairwise_cost(logits, tgt)
+    assert cost.shape == (1, 1)
+    assert cost.item() == pytest.approx(5 * bce + 2 * dice, rel=1e-12)
+
+
+def test_hungarian_hand_made_case():
+    # queries 0..2, instances 0..1; the cheapest one-to-one choice is q2→k0, q0→k1 (cost 1 + 2 = 3)
+    cost = torch.tensor([[4.0, 2.0], [5.0, 6.0], [1.0, 3.0]])
+    q, k = L.hungarian(cost)
+    assert list(k) == [0, 1]
+    assert list(q) == [2, 0]
+
+
+def test_matching_recovers_permuted_masks():
+    gen = torch.Generator().manual_seed(0)
+    targets = (torch.rand(4, 50, generator=gen) > 0.5).double()
+    perm = [2, 0, 3, 1]
+    logits = torch.full((50, 6), -8.0, dtype=torch.float64)
+    for k, q in enumerate(perm):
+        logits[:, q] = torch.where(targets[k] > 0, 8.0, -8.0)
+    q, k = L.hungarian(L.pairwise_cost(logits, targets))
+    assert list(q) == perm and list(k) == [0, 1, 2, 3]
+
+
+def test_cls_weights_and_weighted_dice_bce():
+    sw = L.LossSwitches(alpha=0.6, eps=0.1)
+    logits = torch.tensor([[0.0, 2.0, -1.0]], dtype=torch.float64)
+    tgt = torch.tensor([[1.0, 1.0, 0.0]], dtype=torch.float64)
+    p = [sig(0.0), sig(2.0), sig(-1.0)]
+    w = [max(0.1, 1 - 0.6 * (1 - p[0])), max(0.1, 1 - 0.6 * (1 - p[1])), 1.0]
+    got_w = L.confidence_weights(logits.sigmoid(), tgt, sw)
+    assert got_w[0].tolist() == pytest.approx(w, rel=1e-12)
+    dice, bce = L.matched_mask_losses(logits, tgt, sw)
+    bce_ref = (w[0] * -math.log(p[0]) + w[1] * -math.log(p[1]) + w[2] * -math.log(1 - p[2])) / 3
+    dice_ref = 1 - (2 * (w[0] * p[0] + w[1] * p[1]) + 1) / (sum(p) + 2 + 1)
+    assert bce.item() == pytest.approx(bce_ref, rel=1e-12)
+    assert dice.item() == pytest.approx(dice_ref, rel=1e-12)
+    # the weights are a stop-gradient: the gradient is that of the loss with w held fixed
+    x = logits.clone().requires_grad_(True)
+    d, b = L.matched_mask_losses(x, tgt, sw)
+    (d + b).sum().backward()
+    wt = torch.tensor([w], dtype=torch.float64)
+    x2 = logits.clone().requires_grad_(True)
+    pr = x2.sigmoid()
+    b2 = (wt * torch.nn.functional.binary_cross_entropy_with_logits(x2, tgt, reduction="none")).sum() / 3
+    d2 = 1 - (2 * (wt * pr * tgt).sum() + 1) / (pr.sum() + tgt.sum() + 1)
+    (d2 + b2).backward()
+    assert torch.allclose(x.grad, x2.grad, atol=1e-12)
+
+
+def test_cls_floor_and_off():
+    prob = torch.tensor([[0.0, 1.0]])
+    tgt = torch.tensor([[1.0, 1.0]])
+    w = L.confidence_weights(prob, tgt, L.LossSwitches(alpha=0.95, eps=0.1))
+    assert w.tolist() == [[pytest.approx(0.1), pytest.approx(1.0)]]
+    assert L.confidence_weights(prob, tgt, L.LossSwitches(cls=False)).tolist() == [[1.0, 1.0]]
+
+
+def test_mwdo_normalisation():
+    disp = torch.tensor([0.0, 1.0, 4.0], dtype=torch.float64)
+    a = L.motion_weights(disp, L.LossSwitches(beta=0.2))
+    ref = np.array([0.2, 1.2, 4.2]) / 5.6
+    assert a.tolist() == pytest.approx(ref.tolist(), rel=1e-12)
+    assert L.motion_weights(disp, L.LossSwitches(mwdo=False)).tolist() == [1.0, 1.0, 1.0]
+
+
+def test_displacement_zero_when_in_one_scan_only():
+    a = L.ScanTargets(masks=torch.zeros(2, 3), ids=torch.tensor([0, 7]), valid=torch.ones(3, dtype=bool),
+                      centroids=torch.tensor([[0.0, 0, 0], [1.0, 2.0, 0.0]]))
+    b = L.ScanTargets(masks=torch.zeros(1, 3), ids=torch.tensor([7]), valid=torch.ones(3, dtype=bool),
+                      centroids=torch.tensor([[4.0, 6.0, 0.0]]))
+    assert L.displacements(a, b).tolist() == [0.0, 25.0]
+    assert L.displacements(a, None).tolist() == [0.0, 0.0]
+
+
+def test_consistency_kl_direction_and_stop_gradient():
+    # one instance over voxels {0, 1}; 2 queries
+    tgt = torch.tensor([[1.0, 1.0, 0.0]], dtype=torch.float64)
+    lt = torch.tensor([[1.0, 0.0], [3.0, 0.0], [0.0, 9.0]], dtype=torch.float64, requires_grad=True)
+    lu = torch.tensor([[0.0, 1.0], [0.0, 1.0], [5.0, 0.0]], dtype=torch.float64, requires_grad=True)
+    kl = L.consistency_kl(lt, tgt, lu, tgt)
+    ht = np.exp([2.0, 0.0]) / np.exp([2.0, 0.0]).sum()  # softmax of the mean logits (2, 0)
+    hu = np.exp([0.0, 1.0]) / np.exp([0.0, 1.0]).sum()
+    ref = float((ht * (np.log(ht) - np.log(hu))).sum())  # KL(H^t ‖ H^u), not the reverse
+    assert kl.item() == pytest.approx(ref, rel=1e-12)
+    assert ref != pytest.approx(float((hu * (np.log(hu) - np.log(ht))).sum()))
+    kl.sum().backward()
+    assert lt.grad is None or float(lt.grad.abs().sum()) == 0.0  # stop-gradient on scan t
+    assert float(lu.grad.abs().sum()) > 0
+
+
+def test_scan_loss_normalises_by_min_queries_instances():
+    # 3 instances, 2 queries: N = 2; perfect masks for instances 0 and 1 — instance 2 cannot be matched
+    masks = torch.tensor([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 1.0]], dtype=torch.float64)
+    tgt = L.ScanTargets(masks=masks, ids=torch.tensor([0, 1, 2]), valid=torch.ones(4, dtype=bool),
+                        centroids=torch.zeros(3, 3, dtype=torch.float64))
+    logits = torch.tensor([[20.0, -20], [-20, -20], [-20, 20], [-20, 20]], dtype=torch.float64)
+    sw = L.LossSwitches(cls=False, mwdo=False)
+    loss, terms, q = L.scan_loss([logits], tgt, torch.zeros(3, dtype=torch.float64), sw)
+    assert list(q) == [0, -1, 1]  # query 1 matched to instance 2, instance 1 left out
+    # matched pairs are exact, so each loss is ~ (Dice of exact masks = 0) + tiny BCE
+    d, b = L.matched_mask_losses(logits[:, [0, 1]].T, masks[[0, 2]], sw)
+    assert loss.item() == pytest.approx(float((d + b).sum()) / 2, rel=1e-12)
+
+
+def test_fts_gap_and_order_distribution():
+    rng = np.random.default_rng(0)
+    fts = FtsConfig(max_gap=4, reverse_p=0.5)
+    pairs = [draw_pair(rng, 100, fts) for _ in range(8000)]
+    gaps = np.array([abs(b - a) for a, b in pairs])
+    rev = np.mean([b < a for a, b in pairs])
+    assert set(gaps) == {1, 2, 3, 4}
+    assert np.allclose(np.bincount(gaps)[1:] / len(gaps), 0.25, atol=0.02)
+    assert rev == pytest.approx(0.5, abs=0.02)
+    assert all(0 <= a < 100 and 0 <= b < 100 for a, b in pairs)
+    fixed = [draw_pair(rng, 100, FtsConfig(fixed_gap=2, reverse_p=0.0)) for _ in range(200)]
+    assert all(b - a == 2 for a, b in fixed)
+    adjacent = [draw_pair(rng, 100, FtsConfig(max_gap=1, reverse_p=0.0)) for _ in range(200)]
+    assert all(b - a == 1 for a, b in adjacent)
+    assert draw_pair(rng, 2, FtsConfig(fixed_gap=4)) in ((0, 1), (1, 0))
+
+
+def test_step_draws_are_deterministic_and_mix_synthetic():
+    fts = FtsConfig()
+    a = draw_step(3, 17, True, 4, [50, 60], [40], 0.5, fts)
+    assert a == draw_step(3, 17, True, 4, [50, 60], [40], 0.5, fts)
+    assert a != draw_step(3, 18, True, 4, [50, 60], [40], 0.5, fts)
+    synth = [s.source == 2 for step in range(400) for s in draw_step(0, step, False, 1, [50, 60], [40], 0.25, fts)]
+    assert np.mean(synth) == pytest.approx(0.25, abs=0.05)
+    assert all(s.source < 2 for s in draw_step(0, 1, False, 8, [50, 60], [40], 0.0, fts))
+
+
+def test_voxel_majority_and_targets():
+    p2v = np.array([0, 0, 0, 1, 1, 2, 2])
+    lab = np.array([5, 5, -1, -1, -1, 3, 0])
+    assert voxel_majority(p2v, lab, 4).tolist() == [5, -1, 0, -1]  # tie 3/0 → smaller; empty voxel −1
+    xyz = np.array([[0, 0, 0], [2, 0, 0], [9, 9, 9], [9, 9, 9], [9, 9, 9], [1, 1, 1], [3, 3, 3]], dtype=float)
+    t = voxel_targets(p2v, lab, 4, xyz)
+    assert t.ids.tolist() == [0, 5]
+    assert t.voxel_instance.tolist() == [1, -1, 0, -1]
+    assert t.centroids.tolist() == [[3, 3, 3], [1, 0, 0]]
+
+
+def test_point_features():
+    xyz = np.array([[0, 0, 0], [20, 0, 0]], dtype=np.float32)
+    f = point_features(xyz, np.array([0.25, 0.5], dtype=np.float32))
+    assert f.tolist() == [[0.25, 1.0], [0.5, 1.0]]
