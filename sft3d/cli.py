@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import sys
@@ -211,6 +212,8 @@ def gc(opts, dry_run, drop_baselines):
 def export(opts, stage, out_dir, fmt):
     """Write STAGE's per-point values as one file per scan: OUT/<sequence>/<scan>.seg (or .label).
 
+    `export train` writes the trained model instead (weights.safetensors + config.json).
+
     \b
     Example:
         sft3d export ground --root ../shared/data/semkitti-seq00-0to5 --out exports/ground
@@ -219,6 +222,12 @@ def export(opts, stage, out_dir, fmt):
     from .io.export import export_scans
 
     pipe = open_pipeline(opts)
+    if stage == "train":
+        from .training import export_model
+
+        n = export_model(pipe, Path(out_dir))
+        click.echo(f"train: wrote the model ({n} files) to {out_dir}  (sft3d infer --model {out_dir})")
+        return
     art = pipe.artifact(stage)
     if not art.is_complete():
         st = pipe.status_of(stage)
@@ -421,6 +430,79 @@ def view(opts, stage, sequence, scans, out_path, beside_gt, show_validmap, show_
         click.echo(f"wrote {write_rrd(rows, Path(rrd))}")
     if show:
         show_open3d(rows)
+
+
+@main.command()
+@click.option("--preset", type=click.Choice(["tiny", "paper"]), default=None,
+              help="Model size: tiny (CPU, 0.3 m voxels) or paper (GPU, 0.15 m) [default: train.preset, tiny].")
+@click.option("--steps", type=int, default=None, help="Optimisation steps over both stages [default: train.steps].")
+@click.option("--device", default=None, help="cpu or cuda [default: train.device, cpu].")
+@click.option("-j", "--jobs", type=int, default=1, show_default=True, help="Workers for the upstream stages.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@with_options
+def train(opts, preset, steps, device, jobs, as_json):
+    """Train the online segmenter on the pseudo-labels (and synthetic sequences), resumably.
+
+    Runs whatever is missing upstream (ground … link, validmap, objects, synth) first. A killed or
+    interrupted run continues from its last checkpoint when the same command is run again.
+
+    \b
+    Example:
+        sft3d train --dataset sim --root data/sim --preset tiny --steps 1500
+    """
+    from .pipeline import ExecutorSpec
+    from .pipeline.progress import progress_for
+    from .training import train_model
+
+    extra = tuple(f"train.{k}={v}" for k, v in (("preset", preset), ("steps", steps), ("device", device)) if v is not None)
+    opts = dataclasses.replace(opts, sets=tuple(opts.sets) + extra)
+    pipe = open_pipeline(opts)
+    with progress_for(as_json) as progress:
+        summary = train_model(pipe, progress, ExecutorSpec.from_options(None, jobs, None))
+    if as_json:
+        click.echo(json.dumps(summary, indent=2))
+        return
+    click.echo(f"train: {summary['steps']} steps, loss {summary['first_loss']:.4f} → {summary['final_loss']:.4f}, "
+               f"{summary['parameters'] / 1e6:.2f} M parameters")
+    click.echo(f"train: model in {summary['model']}  (sft3d export train --out DIR copies it)")
+
+
+@main.command()
+@click.option("--model", "model_dir", type=click.Path(file_okay=False), default=None,
+              help="A model folder from `sft3d export train` [default: this store's trained model].")
+@click.option("--device", default=None, help="cpu or cuda [default: infer.device, cpu].")
+@click.option("-j", "--jobs", type=int, default=1, show_default=True, help="Sequences in parallel.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@with_options
+def infer(opts, model_dir, device, jobs, as_json):
+    """Run a trained model online over every sequence (scan t sees only scans up to t) and score it.
+
+    Writes labels in the schema of `link`, so eval, export, view and compare read them the same way.
+
+    \b
+    Example:
+        sft3d infer --dataset sim --root data/sim_test --model models/tiny
+    """
+    from .pipeline import ExecutorSpec
+    from .pipeline.progress import progress_for
+    from .training import infer_sequences
+
+    extra = tuple(f"infer.{k}={v}" for k, v in (("model", model_dir and str(Path(model_dir).resolve())),
+                                                ("device", device)) if v)
+    opts = dataclasses.replace(opts, sets=tuple(opts.sets) + extra)
+    pipe = open_pipeline(opts)
+    with progress_for(as_json) as progress:
+        summary = infer_sequences(pipe, progress, ExecutorSpec.from_options(None, jobs, None))
+    if as_json:
+        click.echo(json.dumps(summary, indent=2))
+        return
+    click.echo(f"infer: {summary['n_scans']} scans, {summary['n_ids']} instance ids  {summary['artifact']}")
+    if "scores" in summary:
+        from rich.console import Console
+        from .report import print_eval
+        from .scoring import run_eval
+
+        print_eval(Console(), run_eval(pipe, "infer", None))
 
 
 @main.command("eval")

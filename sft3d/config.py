@@ -11,7 +11,7 @@ import tomllib
 import typing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from .errors import ConfigError
 from .ops.labels import GROUND_CLASSES
@@ -152,6 +152,47 @@ class SynthParams:
     obstacle_cell: float = 0.2  # metres: BEV raster of the base scene's non-ground points
 
 
+@dataclass(frozen=True)
+class TrainParams:
+    """The online segmenter's training (``sft3d train``); formulas in DESIGN.md, "Training".
+
+    ``preset``: "tiny" (CPU: 0.3 m voxels, 16-32-48-64 U-Net, 100 queries, 3 decoder layers) or
+    "paper" (GPU: 0.15 m, Res16UNet34C-sized, 300 queries × 128-d, bf16 autocast on CUDA)."""
+
+    preset: str = "tiny"
+    steps: int = 1500  # optimisation steps over both stages
+    stage1_fraction: float = 0.3  # share of the steps on single augmented scans; the rest on pairs
+    batch_single: int = 0  # scans per stage-1 step; 0: the preset's (tiny 1, paper 3)
+    batch_pair: int = 0  # pairs per stage-2 step; 0: the preset's (tiny 1, paper 4)
+    lr: float = 1e-4
+    weight_decay: float = 1e-2
+    pcss: bool = True  # mix the synth stage's synthetic sequences into stage 2
+    synthetic_ratio: float = 0.5  # share of stage-2 pairs drawn from synthetic sequences
+    fts_max_gap: int = 4  # FTS: k uniform in 1..max_gap (1: adjacent scans only)
+    fts_reverse: bool = True  # FTS: reversed order with p = 0.5
+    fts_fixed_gap: int = 0  # > 0: always this gap
+    cls: bool = True  # DWL confidence weights
+    mwdo: bool = True  # DWL motion weights
+    consistency: bool = True  # time-consistency KL
+    alpha: float = 0.6
+    eps: float = 0.1
+    beta: float = 0.2
+    seed: int = 0
+    checkpoint_every: int = 100  # steps between checkpoints in the working folder
+    device: str = "cpu"  # "cuda" where a GPU exists (part of the fingerprint: it changes the weights)
+
+
+@dataclass(frozen=True)
+class InferParams:
+    """Online inference with a trained model (``sft3d infer``)."""
+
+    UNFINGERPRINTED: ClassVar[tuple[str, ...]] = ("model",)  # where the model is; its digest is what counts
+    model: str = ""  # folder with weights.safetensors + config.json; "": this store's current train artifact
+    model_digest: str = ""  # filled in from the model's files: a new model is a new artifact
+    jump: float = 10.0  # metres: a query whose centroid moves further between scans gets a new id
+    device: str = "cpu"
+
+
 STAGE_PARAMS: dict[str, type] = {
     "ground": GroundParams,
     "aggregate": AggregateParams,
@@ -160,6 +201,8 @@ STAGE_PARAMS: dict[str, type] = {
     "validmap": ValidMapParams,
     "objects": ObjectsParams,
     "synth": SynthParams,
+    "train": TrainParams,
+    "infer": InferParams,
 }
 
 # Per-dataset parameter overrides, from the reference configuration (see DESIGN.md).
@@ -169,6 +212,7 @@ DATASET_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "ground": {"sensor_height": 1.84, "th_seeds": 0.5, "th_dist": 0.25, "min_range": 2.0,
                    "num_sectors_each_zone": (8, 16, 27, 16)},
         "aggregate": {"window": 80, "stride": 80, "z_scale": 0.25, "ego_radius": 2.0},
+        "infer": {"jump": 5.0},
     },
     "pandaset": {"aggregate": {"ego_radius": 0.0}},
     "sim": {},

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass, field
 from importlib import metadata
@@ -77,4 +78,22 @@ def open_pipeline(opts: Options) -> Pipeline:
     params = resolve_params(dataset, cfg, parse_set(opts.sets))
     adapter = dataset if dataset != "sim" else "semantickitti"  # simulated data is written as SemanticKITTI
     ref = dataset_ref(adapter, root, sequences, on_bad_scan=opts.on_bad_scan, preset=dataset)
-    return Pipeline(Store(store_path(opts, cfg)), all_stages(), params, ref, versions=dict(library_versions()))
+    pipe = Pipeline(Store(store_path(opts, cfg)), all_stages(), params, ref, versions=dict(library_versions()))
+    return with_infer_model(pipe)
+
+
+def with_infer_model(pipe: Pipeline) -> Pipeline:
+    """Fill in ``infer.model`` (default: this store's current ``train`` artifact, once complete) and the
+    model's digest, so that an inference's fingerprint names the weights it ran."""
+    p = pipe.params["infer"]
+    model = p.model
+    if not model:
+        train = pipe.artifact("train")
+        if not train.is_complete():
+            return pipe  # nothing to run yet; `sft3d infer` says so
+        model = str(train.unit_dir("model") / "model")
+    from .train.modelfile import model_digest  # torch-free module level: only hashlib/json at import
+
+    path = Path(model).resolve()
+    pipe.params["infer"] = dataclasses.replace(p, model=str(path), model_digest=model_digest(path))
+    return pipe

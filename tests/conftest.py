@@ -4,6 +4,10 @@ written on the fly, so that the suite runs on any machine."""
 from __future__ import annotations
 
 import os
+
+# before torch is imported anywhere (see sft3d/train/__init__.py)
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import subprocess
 import sys
 from pathlib import Path

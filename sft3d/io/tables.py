@@ -122,6 +122,22 @@ PLACEMENTS_SCHEMA = pa.schema(
     metadata={"table": "placements"},
 )
 
+# One row per optimisation step, written by the train stage.
+TRAIN_METRICS_SCHEMA = pa.schema(
+    [
+        pa.field("step", pa.int64(), nullable=False),
+        pa.field("stage", pa.int8(), nullable=False),  # 1: single scans, 2: FTS pairs
+        pa.field("loss", pa.float64(), nullable=False),
+        pa.field("dice", pa.float64(), nullable=False),  # summed over decoder layers, mean over instances
+        pa.field("bce", pa.float64(), nullable=False),
+        pa.field("consistency", pa.float64(), nullable=False),
+        pa.field("instances", pa.int64(), nullable=False),  # target instances in the step's scans
+        pa.field("lr", pa.float64(), nullable=False),
+        pa.field("seconds", pa.float64(), nullable=False),
+    ],
+    metadata={"table": "train_metrics"},
+)
+
 # One row per evaluated sequence plus one "all" row, written by `sft3d eval`.
 METRICS_SCHEMA = pa.schema(
     [

@@ -116,6 +116,17 @@ def diff_causes(old: dict, new: dict) -> list[str]:
     return causes or ["fingerprint differs"]
 
 
+def fingerprinted_params(params: Any) -> Any:
+    """The parameters that decide a stage's output. A Params class may name fields that only say where
+    to find an input whose content is fingerprinted otherwise (``UNFINGERPRINTED``, e.g. a model's
+    folder beside its digest): moving the input must not make the artifact stale."""
+    doc = to_jsonable(params)
+    for name in getattr(type(params), "UNFINGERPRINTED", ()):
+        if isinstance(doc, dict):
+            doc.pop(name, None)
+    return doc
+
+
 class Pipeline:
     """A set of stages over one dataset, with resolved parameters, on one store."""
 
@@ -168,7 +179,7 @@ class Pipeline:
         return {
             "stage": name,
             "code_version": st.code_version,
-            "params": to_jsonable(self.params[name]),
+            "params": fingerprinted_params(self.params[name]),
             "upstream": {up: self.fingerprint(up) for up in st.upstream},
             "dataset": to_jsonable(self.dataset.identity),
         }

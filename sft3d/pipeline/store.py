@@ -33,6 +33,7 @@ FINGERPRINT = "fingerprint.json"
 UNIT_RECORD = "unit.json"
 TMP = ".tmp"
 LOCKS = ".locks"
+WORK = ".work"  # per-unit working folders (checkpoints of long units)
 FP_DIGITS = 12
 
 _UNIT_PART = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")
@@ -105,6 +106,11 @@ class Artifact:
 
     def unit_dir(self, unit: str) -> Path:
         return self.path / unit
+
+    def work_dir(self, unit: str) -> Path:
+        """A unit's working folder (e.g. training checkpoints): survives a kill, is reused by the
+        resumed run, and ``gc`` leaves it alone while this artifact is current."""
+        return self.path / WORK / unit
 
     def is_unit_done(self, unit: str) -> bool:
         return (self.unit_dir(unit) / UNIT_RECORD).exists()

@@ -6,14 +6,17 @@ from ..pipeline.stage import Stage
 from .aggregate import AggregateStage
 from .cluster import ClusterStage
 from .ground import GroundStage
+from .infer import InferStage
 from .link import LinkStage
 from .objects import ObjectsStage
 from .synth import SynthStage
+from .train import TrainStage
 from .validmap import ValidMapStage
 
 
 def all_stages() -> dict[str, Stage]:
-    stages = [GroundStage(), AggregateStage(), ClusterStage(), LinkStage(), ValidMapStage(), ObjectsStage(), SynthStage()]
+    stages = [GroundStage(), AggregateStage(), ClusterStage(), LinkStage(), ValidMapStage(), ObjectsStage(), SynthStage(),
+              TrainStage(), InferStage()]
     return {s.name: s for s in stages}
 
 

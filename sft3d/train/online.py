@@ -1,0 +1,67 @@
+"""Online inference: scan by scan, each scan's output queries are the next scan's input queries, so
+scan t's labels depend only on scans ≤ t.
+
+Labels: point id = the query with the highest mask logit; the query most frequent on the sequence's
+first scan is ground (0) for the whole sequence; each other query keeps one id while its centroid
+(sequence frame) moves at most ``jump`` metres from one scan where it has points to the next, and gets
+a new id when it jumps further (10 m SemanticKITTI / PandaSet, 5 m nuScenes)."""
+
+from __future__ import annotations
+
+from typing import Iterable, Iterator
+
+import numpy as np
+import torch
+
+from .data import make_input, to_sequence_frame
+from .model import OnlineSegmenter
+
+
+class QueryTracker:
+    """Query slots → sequence-long ids."""
+
+    def __init__(self, jump: float):
+        self.jump = jump
+        self.ground_query: int | None = None
+        self.ids: dict[int, int] = {}
+        self.centroids: dict[int, np.ndarray] = {}
+        self.next_id = 1
+
+    def assign(self, point_query: np.ndarray, xyz_seq: np.ndarray) -> np.ndarray:
+        """(N,) int32 labels from each point's query (N,) and the points in the sequence frame (N, 3)."""
+        if self.ground_query is None:
+            self.ground_query = int(np.bincount(point_query).argmax())
+        queries, inv, counts = np.unique(point_query, return_inverse=True, return_counts=True)
+        cent = np.zeros((len(queries), 3))
+        for d in range(3):
+            cent[:, d] = np.bincount(inv, weights=xyz_seq[:, d], minlength=len(queries)) / counts
+        lut = np.zeros(len(queries), dtype=np.int32)
+        for j, q in enumerate(queries.tolist()):
+            if q == self.ground_query:
+                continue
+            prev = self.centroids.get(q)
+            if prev is None or float(np.linalg.norm(cent[j] - prev)) > self.jump:
+                self.ids[q] = self.next_id
+                self.next_id += 1
+            self.centroids[q] = cent[j]
+            lut[j] = self.ids[q]
+        return lut[inv]
+
+
+@torch.no_grad()
+def segment_sequence(model: OnlineSegmenter, scans: Iterable[tuple[np.ndarray, np.ndarray]], jump: float,
+                     device: torch.device | str = "cpu") -> Iterator[np.ndarray]:
+    """Yield (N,) int32 labels per scan of ``scans`` = ((N, 4) points in the sensor frame, (4, 4) pose)."""
+    device = torch.device(device)
+    model.eval()
+    tracker = QueryTracker(jump)
+    queries = None
+    for points, pose in scans:
+        inp = make_input(points, pose)
+        vb = model.batch([inp], device)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
+            pred = model(vb, [queries])[0]
+        queries = pred.queries
+        voxel_query = pred.layers[-1].float().argmax(1)
+        point_query = voxel_query[vb.point_to_voxel[0]].cpu().numpy()
+        yield tracker.assign(point_query, to_sequence_frame(points[:, :3], pose))

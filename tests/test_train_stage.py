@@ -1,0 +1,186 @@
+"""The train and infer stages end to end on a small simulated sequence: real training steps, kill -9 and
+resume, online causality, export → infer --model, bad checkpoints and models, gc keeping the working
+folder."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+
+torch = pytest.importorskip("torch")
+
+from conftest import REPO, run_sft3d  # noqa: E402
+from sft3d.cli import main  # noqa: E402
+from sft3d.project import Options, open_pipeline  # noqa: E402
+from sft3d.sim.writer import simulate  # noqa: E402
+
+SETS = ("aggregate.window=4", "aggregate.stride=4", "synth.n_objects=100", "synth.length=4",
+        "train.steps=6", "train.stage1_fraction=0.5", "train.checkpoint_every=2", "train.lr=1e-3")
+LOSS_COLUMNS = ("step", "stage", "loss", "dice", "bce", "consistency", "instances", "lr")
+
+
+def _args(root, store, *sets):
+    out = ["--dataset", "sim", "--root", str(root), "--store", str(store)]
+    for s in SETS + sets:
+        out += ["--set", s]
+    return out
+
+
+@pytest.fixture(scope="module")
+def sim8(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sim8")
+    simulate(root, n_sequences=1, n_scans=8, seed=5)
+    return root
+
+
+@pytest.fixture(scope="module")
+def trained(sim8, tmp_path_factory):
+    """An uninterrupted run: the reference for resume, and the model for inference tests."""
+    store = tmp_path_factory.mktemp("store")
+    res = CliRunner().invoke(main, [*_args(sim8, store), "train", "--json"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    pipe = open_pipeline(Options(dataset="sim", root=str(sim8), store=str(store), sets=SETS))
+    return pipe, summary
+
+
+def _metrics(pipe):
+    t = pq.read_table(pipe.artifact("train").unit_dir("model") / "metrics.parquet").to_pydict()
+    return {k: t[k] for k in LOSS_COLUMNS}
+
+
+def test_train_writes_model_metrics_and_plot(trained):
+    pipe, summary = trained
+    unit = pipe.artifact("train").unit_dir("model")
+    assert summary["steps"] == 6
+    m = _metrics(pipe)
+    assert m["step"] == list(range(6)) and m["stage"] == [1, 1, 1, 2, 2, 2]
+    assert all(np.isfinite(m["loss"])) and min(m["instances"]) > 0
+    assert m["consistency"][3:] != [0.0, 0.0, 0.0]  # pairs share instances: the KL term is active
+    # cosine per stage: full lr at each stage's first step, falling within the stage
+    assert m["lr"][0] == pytest.approx(1e-3) and m["lr"][3] == pytest.approx(1e-3)
+    assert m["lr"][1] < m["lr"][0] and m["lr"][4] < m["lr"][3]
+    assert (unit / "model" / "weights.safetensors").stat().st_size > 100_000
+    cfg = json.loads((unit / "model" / "config.json").read_text())
+    assert cfg["model"]["voxel"] == 0.3 and cfg["train"]["steps"] == 6
+    from PIL import Image
+
+    img = np.asarray(Image.open(unit / "loss.png").convert("L"))
+    assert img.shape[0] > 100 and img.std() > 5  # a drawn curve, not a blank canvas
+    # the checkpoint stays in the working folder and gc does not touch it
+    work = pipe.artifact("train").work_dir("model") / "checkpoint.pt"
+    assert work.is_file()
+    pipe.gc(dry_run=False)
+    assert work.is_file()
+
+
+def test_kill_and_resume_repeats_the_uninterrupted_run(trained, sim8, tmp_path):
+    pipe_ref, _ = trained
+    store = tmp_path / "store"
+    args = [sys.executable, "-m", "sft3d.cli", *_args(sim8, store), "train"]
+    env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE")
+    proc = subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    pipe = open_pipeline(Options(dataset="sim", root=str(sim8), store=str(store), sets=SETS))
+    ckpt = pipe.artifact("train").work_dir("model") / "checkpoint.pt"
+    deadline = time.time() + 400
+    while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = torch.load(ckpt, weights_only=False)["step"]
+    assert 0 < killed_at < 6 and not pipe.artifact("train").is_complete()
+    res = run_sft3d(*_args(sim8, store), "train", timeout=400)
+    assert res.returncode == 0, res.stderr
+    assert _metrics(pipe) == _metrics(pipe_ref)  # same losses, step for step, bit for bit
+    a = (pipe.artifact("train").unit_dir("model") / "model" / "weights.safetensors").read_bytes()
+    b = (pipe_ref.artifact("train").unit_dir("model") / "model" / "weights.safetensors").read_bytes()
+    assert a == b
+
+
+def test_bad_checkpoint_and_config_mismatch_are_one_line_errors(sim8, tmp_path):
+    store = tmp_path / "store"
+    pipe = open_pipeline(Options(dataset="sim", root=str(sim8), store=str(store), sets=SETS))
+    pipe.run("synth")
+    ckpt = pipe.artifact("train").work_dir("model") / "checkpoint.pt"
+    ckpt.parent.mkdir(parents=True)
+    ckpt.write_bytes(b"not a checkpoint")
+    res = CliRunner().invoke(main, [*_args(sim8, store), "train"])
+    assert res.exit_code == 2
+    assert res.output.strip().splitlines()[-1] == f"error: {ckpt}: unreadable checkpoint (UnpicklingError); delete it to start over"
+    torch.save({"config_digest": "other", "step": 1}, ckpt)
+    res = CliRunner().invoke(main, [*_args(sim8, store), "train"])
+    assert res.exit_code == 2
+    assert "checkpoint was written for another training configuration" in res.output
+    assert "Traceback" not in res.output
+    assert not pipe.artifact("train").is_complete()
+
+
+def test_infer_online_export_and_eval(trained, sim8, tmp_path):
+    pipe, summary = trained
+    res = CliRunner().invoke(main, [*_args(sim8, pipe.store.root), "infer", "--json"])
+    assert res.exit_code == 0, res.output
+    inf = json.loads(res.stdout)
+    assert inf["n_scans"] == 8 and inf["n_ids"] >= 1
+    # every point labelled: ground 0 or an id, never −1; stable schema with link
+    p2 = open_pipeline(Options(dataset="sim", root=str(sim8), store=str(pipe.store.root), sets=SETS))
+    values = list(p2.stages["infer"].scan_values(p2.artifact("infer"), p2.units("infer")))
+    assert len(values) == 8 and all(v.dtype == np.int32 and v.min() >= 0 for _, _, v in values)
+    # ground is the query most frequent on the first scan: no id has more points there
+    first = values[0][2]
+    assert (first == 0).sum() >= np.bincount(first[first > 0]).max(initial=0)
+    # eval of the stage equals what infer reported
+    ev = CliRunner().invoke(main, [*_args(sim8, pipe.store.root), "eval", "--pred-stage", "infer", "--json"])
+    assert json.loads(ev.stdout)["s_assoc_temp"] == inf["scores"]["s_assoc_temp"]
+    # export → infer --model on another store: the same model digest, the same labels
+    out = tmp_path / "model"
+    res = CliRunner().invoke(main, [*_args(sim8, pipe.store.root), "export", "train", "--out", str(out)])
+    assert res.exit_code == 0 and (out / "weights.safetensors").is_file()
+    store2 = tmp_path / "store2"
+    res = CliRunner().invoke(main, [*_args(sim8, store2), "infer", "--model", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    p3 = open_pipeline(Options(dataset="sim", root=str(sim8), store=str(store2), sets=SETS + (f"infer.model={out}",)))
+    assert p3.fingerprint("infer") == p2.fingerprint("infer")
+    other = list(p3.stages["infer"].scan_values(p3.artifact("infer"), p3.units("infer")))
+    assert all(np.array_equal(a[2], b[2]) for a, b in zip(values, other))
+
+
+def test_online_causality(trained, sim8):
+    """Changing the scans after t leaves every label of scans ≤ t unchanged."""
+    from sft3d.train.modelfile import load_model
+    from sft3d.train.online import segment_sequence
+
+    pipe, _ = trained
+    model = load_model(pipe.artifact("train").unit_dir("model") / "model")
+    seq = pipe.dataset.open().sequence("00")
+    scans = [(seq.points(s), seq.pose(s)) for s in seq.scan_ids]
+    a = list(segment_sequence(model, scans, 10.0))
+    rng = np.random.default_rng(0)
+    t = 3
+    changed = scans[:t + 1] + [(np.asarray(p[rng.permutation(len(p))][: len(p) // 2]), pose) for p, pose in scans[t + 1:]]
+    b = list(segment_sequence(model, changed, 10.0))
+    for i in range(t + 1):
+        assert np.array_equal(a[i], b[i])
+    assert any(len(a[i]) != len(b[i]) for i in range(t + 1, len(scans)))
+
+
+def test_infer_without_model_and_with_a_bad_model(sim8, tmp_path):
+    res = CliRunner().invoke(main, [*_args(sim8, tmp_path / "s"), "infer"])
+    assert res.exit_code != 0
+    assert res.output.strip() == "error: no trained model: run `sft3d train` first (same store and data) or give --model DIR"
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "config.json").write_text("{ not json")
+    (bad / "weights.safetensors").write_bytes(b"x")
+    res = CliRunner().invoke(main, [*_args(sim8, tmp_path / "s"), "infer", "--model", str(bad)])
+    assert res.exit_code == 2
+    assert res.output.strip().startswith(f"error: {bad / 'config.json'}: not valid JSON")
