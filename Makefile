@@ -8,15 +8,15 @@ ROOT ?= data/sim
 STORE ?= artifacts
 JOBS ?= 2
 
-.PHONY: setup test pseudolabels baselines ground sim bench clean
+.PHONY: setup test pseudolabels baselines ground sim sim-test train bench clean
 
 setup: $(VENV)/.installed
 
-# Installs from the repo's own files only. torch is not needed until the training stage.
+# Installs from the repo's own files only; the train extra pins torch==2.13.0 (a CPU wheel here).
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev,cluster,rerun]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,cluster,rerun,train]'
 	touch $@
 
 test: setup
@@ -42,12 +42,26 @@ ground: setup
 sim: setup
 	$(BIN)/sft3d simulate --out data/sim --sequences 1 --scans 120 --seed 0
 
+# A held-out simulated sequence (another seed, never seen in training), git-ignored.
+sim-test: setup
+	@if [ ! -d data/sim_test/sequences ]; then $(BIN)/sft3d simulate --out data/sim_test --sequences 1 --scans 120 --seed 100; fi
+
+# The online model on the default simulated data: pseudo-labels → synth → train (tiny) → export, then
+# on the held-out sequence its pseudo-labels and the model's online labels, both scored.
+train: setup sim-test
+	@if [ ! -d data/sim/sequences ]; then $(MAKE) --no-print-directory sim; fi
+	$(BIN)/sft3d train --dataset sim --root data/sim --store $(STORE) -j $(JOBS) --preset tiny
+	$(BIN)/sft3d export train --dataset sim --root data/sim --store $(STORE) --out models/tiny
+	$(BIN)/sft3d pseudolabels --dataset sim --root data/sim_test --store $(STORE) -j $(JOBS) --out exports/link_test
+	$(BIN)/sft3d infer --dataset sim --root data/sim_test --store $(STORE) --model models/tiny
+
 bench: setup
 	$(BIN)/python benchmarks/ground.py --root $(KITTI)
 	$(BIN)/python benchmarks/simulate.py
 	$(BIN)/python benchmarks/pseudolabels.py
 	$(BIN)/python benchmarks/eval.py
 	$(BIN)/python benchmarks/synth.py
+	$(BIN)/python benchmarks/train.py
 
 clean:
 	rm -rf $(STORE) exports

@@ -160,11 +160,13 @@ class TrainParams:
     "paper" (GPU: 0.15 m, Res16UNet34C-sized, 300 queries × 128-d, bf16 autocast on CUDA)."""
 
     preset: str = "tiny"
-    steps: int = 1500  # optimisation steps over both stages
+    steps: int = 1000  # optimisation steps over both stages
     stage1_fraction: float = 0.3  # share of the steps on single augmented scans; the rest on pairs
     batch_single: int = 0  # scans per stage-1 step; 0: the preset's (tiny 1, paper 3)
     batch_pair: int = 0  # pairs per stage-2 step; 0: the preset's (tiny 1, paper 4)
-    lr: float = 1e-4
+    # 0: the preset's. paper 1e-4 (the paper's); tiny 1e-3, because a CPU run has ~1,000 steps, not
+    # epochs: after 120 single-scan steps on simulated pseudo-labels, mean Dice 0.992 at 1e-4, 0.904 at 1e-3
+    lr: float = 0.0
     weight_decay: float = 1e-2
     pcss: bool = True  # mix the synth stage's synthetic sequences into stage 2
     synthetic_ratio: float = 0.5  # share of stage-2 pairs drawn from synthetic sequences

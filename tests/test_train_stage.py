@@ -184,3 +184,26 @@ def test_infer_without_model_and_with_a_bad_model(sim8, tmp_path):
     res = CliRunner().invoke(main, [*_args(sim8, tmp_path / "s"), "infer", "--model", str(bad)])
     assert res.exit_code == 2
     assert res.output.strip().startswith(f"error: {bad / 'config.json'}: not valid JSON")
+
+
+def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(sim8, tmp_path):
+    store = tmp_path / "store"
+    pipe = open_pipeline(Options(dataset="sim", root=str(sim8), store=str(store), sets=SETS + ("train.checkpoint_every=100",)))
+    pipe.run("synth")  # upstream first, so that the interrupt lands in training
+    args = [sys.executable, "-m", "sft3d.cli", *_args(sim8, store, "train.checkpoint_every=100"), "train"]
+    proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen = []
+    for line in proc.stderr:  # wait for the first training step, so that the interrupt lands in training
+        seen.append(line)
+        if "train: step" in line:
+            break
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=300)
+    err = "".join(seen) + err
+    assert proc.returncode == 130, (out, err)
+    assert err.strip().splitlines()[-1].startswith("interrupted")
+    assert "Traceback" not in err
+    ckpt = pipe.artifact("train").work_dir("model") / "checkpoint.pt"
+    state = torch.load(ckpt, weights_only=False)  # saved on the interrupt (checkpoint_every is 100)
+    assert 1 <= state["step"] < 6
+    assert not pipe.artifact("train").is_complete()

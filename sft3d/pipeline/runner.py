@@ -244,6 +244,8 @@ class Pipeline:
         art.begin(self.fingerprint_inputs(name))
         selected = shard.select(units) if shard else units
         todo = [u for u in selected if not art.is_unit_done(u)]
+        if stage.in_process:
+            spec = ExecutorSpec()
         progress.stage_start(name, len(selected), len(selected) - len(todo), spec.describe())
         if todo:
             with executor(spec) as map_unordered:

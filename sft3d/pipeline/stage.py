@@ -68,6 +68,9 @@ class Stage(ABC):
     code_version: ClassVar[int]
     Params: ClassVar[type]
     description: ClassVar[str] = ""
+    # True: units run in the calling process whatever the executor (a long unit that uses every core
+    # itself, e.g. training: a worker pool would only add a process and cap its threads)
+    in_process: ClassVar[bool] = False
 
     @abstractmethod
     def units(self, ctx: StageContext) -> list[str]:

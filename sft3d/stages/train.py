@@ -27,6 +27,7 @@ UNIT = "model"
 METRICS_TABLE = "metrics.parquet"
 LOSS_PLOT = "loss.png"
 PRESET_BATCHES = {"tiny": (1, 1), "paper": (3, 4)}
+PRESET_LR = {"tiny": 1e-3, "paper": 1e-4}
 
 
 def train_config(p: TrainParams):
@@ -39,7 +40,7 @@ def train_config(p: TrainParams):
     b1, b2 = PRESET_BATCHES[p.preset]
     return TrainConfig(
         model=MODEL_PRESETS[p.preset], steps=p.steps, stage1_fraction=p.stage1_fraction,
-        batch_single=p.batch_single or b1, batch_pair=p.batch_pair or b2, lr=p.lr, weight_decay=p.weight_decay,
+        batch_single=p.batch_single or b1, batch_pair=p.batch_pair or b2, lr=p.lr or PRESET_LR[p.preset], weight_decay=p.weight_decay,
         synthetic_ratio=p.synthetic_ratio if p.pcss else 0.0,
         fts=FtsConfig(max_gap=p.fts_max_gap, reverse_p=0.5 if p.fts_reverse else 0.0, fixed_gap=p.fts_fixed_gap),
         losses=LossSwitches(cls=p.cls, mwdo=p.mwdo, consistency=p.consistency, alpha=p.alpha, eps=p.eps, beta=p.beta),
@@ -82,7 +83,8 @@ def synthetic_sources(ctx: StageContext) -> list:
 
 
 class StepBar:
-    """A rich bar (step, loss, steps/s, ETA) on a terminal; a line every 50 steps otherwise."""
+    """A rich bar (step, loss, steps/s, ETA) on a terminal; otherwise a line after the first step and
+    every 50 steps."""
 
     def __init__(self, total: int):
         self.total = total
@@ -103,7 +105,7 @@ class StepBar:
         rate = (step - self.first_step) / max(time.perf_counter() - self.t0, 1e-9)
         if self.bar is not None:
             self.bar.update(self.task, completed=step, loss=row["loss"], rate=rate)
-        elif step % 50 == 0 or step == total:
+        elif step == self.first_step + 1 or step % 50 == 0 or step == total:
             print(f"[{time.strftime('%H:%M:%S')}] train: step {step}/{total} loss {row['loss']:.4f} "
                   f"({rate:.2f} steps/s)", file=sys.stderr, flush=True)
 
@@ -119,6 +121,7 @@ class TrainStage(Stage):
     code_version = 1
     Params = TrainParams
     description = "the online segmenter, trained on pseudo-labels and synthetic sequences"
+    in_process = True
 
     def units(self, ctx: StageContext) -> list[str]:
         return [UNIT]

@@ -226,10 +226,11 @@ class Trainer:
         with _deferred_interrupt() as interrupted:
             while self.step < self.cfg.steps:
                 row = self.train_step()
-                if self.step % self.cfg.checkpoint_every == 0 or self.step == self.cfg.steps or interrupted():
+                stop = interrupted()  # read once: a signal arriving later is seen after the next step
+                if stop or self.step % self.cfg.checkpoint_every == 0 or self.step == self.cfg.steps:
                     self.save_checkpoint()
                 self.on_step(self.step, self.cfg.steps, row)
-                if interrupted():
+                if stop:
                     raise KeyboardInterrupt
         return self.rows
 
