@@ -23,6 +23,9 @@ class DecoderConfig:
     # the stride each decoder layer attends to, in order (cycled as Mask3D cycles resolutions)
     layer_strides: tuple[int, ...] = (8, 4, 8)
     pos_scale: float = 50.0  # metres: voxel positions are divided by this before the position MLP
+    # add a position embedding to the mask features: sparse convolutions are translation-invariant, so
+    # without it two alike objects get alike features and one query cannot tell them apart
+    mask_pos: bool = True
 
 
 class PositionMLP(nn.Module):
@@ -82,6 +85,7 @@ class MaskDecoder(nn.Module):
         self.level_proj = nn.ModuleDict({str(s): nn.Linear(level_channels[s], d) for s in sorted(set(cfg.layer_strides))})
         self.pos = PositionMLP(d, cfg.pos_scale)
         self.mask_proj = nn.Linear(mask_channels, d)
+        self.mask_pos = PositionMLP(d, cfg.pos_scale) if cfg.mask_pos else None
         self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in cfg.layer_strides)
         self.out_norm = nn.LayerNorm(d)
         self.mask_embed = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, d))
@@ -94,17 +98,20 @@ class MaskDecoder(nn.Module):
         """(M_1, Q) mask logits."""
         return mask_feats @ self.mask_embed(self.out_norm(q)).T
 
-    def forward(self, mask_feats: torch.Tensor, level_feats: dict[int, torch.Tensor],
+    def forward(self, mask_feats: torch.Tensor, mask_xyz: torch.Tensor, level_feats: dict[int, torch.Tensor],
                 level_xyz: dict[int, torch.Tensor], parent: dict[int, torch.Tensor],
                 queries: torch.Tensor | None = None) -> tuple[list[torch.Tensor], torch.Tensor]:
         """One scan.
 
-        ``mask_feats`` (M_1, C_1) stride-1 features; ``level_feats[s]`` (M_s, C_s) and ``level_xyz[s]``
+        ``mask_feats`` (M_1, C_1) stride-1 features and ``mask_xyz`` (M_1, 3) their positions (metres);
+        ``level_feats[s]`` (M_s, C_s) and ``level_xyz[s]``
         (M_s, 3) metres (voxel centres, sensor frame) at each attended stride; ``parent[s]`` (M_1,);
         ``queries`` (Q, D) or None for the learned ones. Returns the mask logits before the first layer
         and after every layer (each (M_1, Q); the last is the prediction) and the output queries (Q, D)."""
         q = self.initial_queries() if queries is None else queries
         mf = self.mask_proj(mask_feats)
+        if self.cfg.mask_pos:
+            mf = mf + self.mask_pos(mask_xyz)
         keys = {s: self.level_proj[str(s)](level_feats[s]) for s in self.level_proj_strides()}
         k_pos = {s: self.pos(level_xyz[s]) for s in keys}
         outputs = [self.predict(q, mf)]

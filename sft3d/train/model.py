@@ -128,7 +128,7 @@ class OnlineSegmenter(nn.Module):
                 lv_xyz[s] = xyz_at[s][lo:hi]
                 parent[s] = geom.parent[s][lo1:hi1] - lo
             q_in = None if queries is None else queries[b]
-            layers, q_out = self.decoder(out.feats[1][lo1:hi1], lv_feats, lv_xyz, parent, q_in)
+            layers, q_out = self.decoder(out.feats[1][lo1:hi1], vb.xyz[lo1:hi1], lv_feats, lv_xyz, parent, q_in)
             preds.append(ScanPrediction(layers=layers, queries=q_out))
         return preds
 
