@@ -1,0 +1,32 @@
+"""The artifacts of the default small runs are those of the pre-refactor code (issue 10): every Zarr
+array's dtype, shape and values, every Parquet column's values, each unit's stats and the scores of
+``link``, compared with the digests recorded in ``tests/golden/digests.json`` by the code at
+053b2e6 (``python tests/golden/digests.py --write`` re-records them, only on purpose)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent / "golden"))
+import digests  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def computed(request):
+    return digests.compute(include_real=True)
+
+
+def test_simulated_run_is_identical_to_the_recorded_one(computed):
+    expected = json.loads(digests.GOLDEN.read_text())["sim6"]
+    assert digests.diff(expected, computed["sim6"]) == []
+
+
+def test_real_scans_run_is_identical_to_the_recorded_one(computed):
+    if "real6" not in computed:
+        pytest.skip(f"real SemanticKITTI scans not found at {digests.SHARED_KITTI} (../shared/data is absent)")
+    expected = json.loads(digests.GOLDEN.read_text())["real6"]
+    assert digests.diff(expected, computed["real6"]) == []
