@@ -40,7 +40,7 @@ ground: setup
 
 # A default simulated sequence (git-ignored): 1 sequence of 120 scans.
 sim: setup
-	$(BIN)/sft3d simulate --out data/sim --sequences 1 --scans 120 --seed 0
+	$(BIN)/sft3d simulate --out data/sim --n-sequences 1 --scans 120 --seed 0
 
 bench: setup
 	$(BIN)/python benchmarks/ground.py --root $(KITTI)

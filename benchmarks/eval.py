@@ -31,7 +31,7 @@ def main() -> None:
     from rich.table import Table
 
     from sft3d.data.semantickitti import SemanticKitti
-    from sft3d.evaluate import RULES, evaluate, predictions_from_dir
+    from sft3d.eval.rules import RULES, evaluate, predictions_from_dir
     from sft3d.sim.writer import simulate
 
     with tempfile.TemporaryDirectory() as tmpdir:

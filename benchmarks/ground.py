@@ -23,7 +23,7 @@ from rich.table import Table
 from _data import cycled_tree
 from sft3d.config import GroundParams
 from sft3d.ops.ground import make_patchwork
-from sft3d.project import Options, open_pipeline
+from sft3d.app.project import Options, open_pipeline
 
 
 def bare_patchwork(scans: list[np.ndarray]) -> float:

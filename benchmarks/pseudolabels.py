@@ -29,7 +29,7 @@ sys.path.insert(0, str(HERE))
 
 def _worker(kind: str, root: str, store: str, out: str) -> None:
     from sft3d.io.ragged import RaggedGroup
-    from sft3d.project import Options, open_pipeline
+    from sft3d.app.project import Options, open_pipeline
 
     pipe = open_pipeline(Options(store=store, root=root))
     t0 = time.perf_counter()
@@ -55,7 +55,7 @@ def _worker(kind: str, root: str, store: str, out: str) -> None:
 
 def _s_assoc_temp(root: Path, labels: np.ndarray) -> float:
     from sft3d.data.semantickitti import SemanticKitti
-    from sft3d.evaluate import RULES, add_scan
+    from sft3d.eval.rules import RULES, add_scan
     from sft3d.ops.association import AssociationEval
 
     seq = SemanticKitti(root).sequence("00")
@@ -95,7 +95,7 @@ def main() -> None:
     from rich.table import Table
 
     from _data import SHARED_KITTI, cycled_tree
-    from sft3d.project import Options, open_pipeline
+    from sft3d.app.project import Options, open_pipeline
     from sft3d.sim.writer import simulate
 
     table = Table(title=f"pseudo-labels for one {args.scans}-scan window (2 cores; reference on one process)")

@@ -31,7 +31,7 @@ def main() -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from sft3d.project import Options, open_pipeline
+    from sft3d.app.project import Options, open_pipeline
     from sft3d.sim.writer import simulate
 
     with tempfile.TemporaryDirectory() as tmp:

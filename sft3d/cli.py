@@ -1,4 +1,9 @@
-"""The ``sft3d`` command line: a few lines per command over the library."""
+"""The ``sft3d`` command line: parsing and printing only; each command calls one ``sft3d.app`` function.
+
+Adding a command: write the workflow as a function in ``sft3d/app/``, then a ``@main.command()`` here
+that collects its options (``@with_options`` for the global ones, ``@executor_options`` and
+``@json_option`` where they apply), calls the function and prints what it returns.
+"""
 
 from __future__ import annotations
 
@@ -9,8 +14,8 @@ from pathlib import Path
 
 import click
 
+from .app.project import Options
 from .errors import Sft3dError
-from .project import Options, open_pipeline, store_path
 
 
 class Sft3dGroup(click.Group):
@@ -27,44 +32,66 @@ class Sft3dGroup(click.Group):
             ctx.exit(130)
 
 
-def _global_options(f, skip: tuple[str, ...] = ()):
+GLOBAL_OPTIONS = [
+    click.option("--store", type=click.Path(file_okay=False), default=None,
+                 help="Artifact store directory [default: ./artifacts]."),
+    click.option("--dataset", default=None, help="Dataset preset: semantickitti (default), sim, nuscenes, pandaset."),
+    click.option("--root", type=click.Path(), default=None, help="Dataset root (e.g. the folder holding sequences/)."),
+    click.option("--sequences", default=None, help="Comma-separated sequence ids, e.g. 00,01 [default: all]."),
+    click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
+                 help="TOML file: [dataset] name/root/sequences, store, and one table per stage (see sft3d config)."),
+    click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE",
+                 help="Override one parameter (repeatable), e.g. --set ground.sensor_height=1.8."),
+]
+
+
+def _global_options(f):
     """The options every command takes (also accepted before the command name)."""
-    options = [
-        click.option("--store", type=click.Path(file_okay=False), default=None,
-                     help="Artifact store directory [default: ./artifacts]."),
-        click.option("--dataset", default=None, help="Dataset preset / adapter: semantickitti (default), sim."),
-        click.option("--root", type=click.Path(), default=None, help="Dataset root (e.g. the folder holding sequences/)."),
-        click.option("--sequences", default=None, help="Comma-separated sequence ids, e.g. 00,01 [default: all]."),
-        click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
-                     help="TOML file: [dataset] name/root/sequences, store, and one table per stage."),
-        click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE",
-                     help="Override one parameter (repeatable), e.g. --set ground.sensor_height=1.8."),
-    ]
-    names = ["store", "dataset", "root", "sequences", "config", "set"]
-    for name, opt in reversed(list(zip(names, options))):
-        if name not in skip:
-            f = opt(f)
+    for opt in reversed(GLOBAL_OPTIONS):
+        f = opt(f)
     return f
 
 
-def _global_options_but_sequences(f):
-    return _global_options(f, skip=("sequences",))
-
-
-def _options(ctx: click.Context, store, dataset, root, sequences, config_file, sets, on_bad_scan="fail") -> Options:
-    mine = Options(store, dataset, root, sequences, config_file, tuple(sets), on_bad_scan)
-    return mine.merged(ctx.obj or Options())
-
-
 def with_options(f):
-    """Collect the global options of a command into one ``Options`` passed as ``opts``."""
+    """Collect the global options of a command into one ``Options`` passed as ``opts`` (command-level
+    values over those given before the command name)."""
     @_global_options
     @click.pass_context
     @functools.wraps(f)
     def wrapper(ctx, store, dataset, root, sequences, config_file, sets, **kwargs):
         on_bad = kwargs.pop("on_bad_scan", "fail")
-        return f(_options(ctx, store, dataset, root, sequences, config_file, sets, on_bad), **kwargs)
+        mine = Options(store, dataset, root, sequences, config_file, tuple(sets), on_bad)
+        return f(mine.merged(ctx.obj or Options()), **kwargs)
     return wrapper
+
+
+def executor_options(f):
+    """-j / --executor / --address, passed to the command as ``spec`` (an ExecutorSpec)."""
+    @click.option("-j", "--jobs", type=int, default=1, show_default=True, help="Worker processes (or cluster workers).")
+    @click.option("--executor", type=click.Choice(["serial", "local", "dask", "ray"]), default=None,
+                  help="Where units run [default: serial, or local with -j > 1].")
+    @click.option("--address", default=None, help="Dask scheduler or Ray cluster address (default: start a local one).")
+    @functools.wraps(f)
+    def wrapper(*args, jobs, executor, address, **kwargs):
+        from .pipeline import ExecutorSpec
+
+        return f(*args, spec=ExecutorSpec.from_options(executor, jobs, address), **kwargs)
+    return wrapper
+
+
+def bad_scan_option(f):
+    return click.option("--on-bad-scan", type=click.Choice(["fail", "skip"]), default="fail", show_default=True,
+                        help="A bad scan stops the run (fail) or is left out and listed in the manifest (skip).")(f)
+
+
+def json_option(f):
+    return click.option("--json", "as_json", is_flag=True, help="Print JSON instead of tables.")(f)
+
+
+def _console():
+    from rich.console import Console
+
+    return Console()
 
 
 @click.group(cls=Sft3dGroup, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -83,37 +110,30 @@ def main(ctx, store, dataset, root, sequences, config_file, sets):
 
 @main.command()
 @click.argument("stage")
-@click.option("-j", "--jobs", type=int, default=1, show_default=True, help="Worker processes (or cluster workers).")
-@click.option("--executor", type=click.Choice(["serial", "local", "dask", "ray"]), default=None,
-              help="Where units run [default: serial, or local with -j > 1].")
-@click.option("--address", default=None, help="Dask scheduler or Ray cluster address (default: start a local one).")
+@executor_options
 @click.option("--shard", default=None, metavar="I/N", help="Run only slice I of N (0-based) of the units, e.g. for a SLURM array.")
-@click.option("--on-bad-scan", type=click.Choice(["fail", "skip"]), default="fail", show_default=True,
-              help="A bad scan stops the run (fail) or is left out and listed in the manifest (skip).")
+@bad_scan_option
 @click.option("-q", "--quiet", is_flag=True, help="No progress output.")
 @with_options
-def run(opts, stage, jobs, executor, address, shard, quiet):
+def run(opts, stage, spec, shard, quiet):
     """Run STAGE and whatever it needs upstream; finished units are kept, so a rerun resumes.
 
     \b
     Example:
         sft3d run ground --root ../shared/data/semkitti-seq00-0to5 -j 2
     """
-    from .pipeline import ExecutorSpec, Shard
+    from .app import runs
     from .pipeline.progress import progress_for
 
-    pipe = open_pipeline(opts)
-    spec = ExecutorSpec.from_options(executor, jobs, address)
     with progress_for(quiet) as progress:
-        outcomes = pipe.run(stage, spec, Shard.parse(shard) if shard else None, progress)
-    for name, outcome in outcomes.items():
-        art = pipe.artifact(name)
-        word = {"fresh": "already fresh", "ran": "complete", "partial": "partial"}[outcome]
-        click.echo(f"{name}: {word}  {art.path}")
+        outcomes = runs.run(opts, stage, spec, shard, progress)
+    for o in outcomes:
+        word = {"fresh": "already fresh", "ran": "complete", "partial": "partial"}[o.outcome]
+        click.echo(f"{o.stage}: {word}  {o.path}")
 
 
 @main.command()
-@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
+@json_option
 @with_options
 def status(opts, as_json):
     """Show every stage as FRESH, PARTIAL k/n, STALE (with the cause) or MISSING.
@@ -122,19 +142,20 @@ def status(opts, as_json):
     Example:
         sft3d status --root ../shared/data/semkitti-seq00-0to5 --set ground.sensor_height=1.8
     """
-    rows = open_pipeline(opts).status()
+    from .app import runs
+
+    rows = runs.status(opts)
     if as_json:
         click.echo(json.dumps([r.__dict__ | {"label": r.label()} for r in rows], indent=2))
         return
-    from rich.console import Console
-    from .report import print_status
+    from .report.terminal import print_status
 
-    print_status(Console(), rows)
+    print_status(_console(), rows)
 
 
 @main.command()
 @click.argument("stage")
-@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of tables.")
+@json_option
 @click.option("--fp", default=None, help="Fingerprint prefix of the artifact (default: the current configuration's).")
 @with_options
 def inspect(opts, stage, as_json, fp):
@@ -144,21 +165,15 @@ def inspect(opts, stage, as_json, fp):
     Example:
         sft3d inspect ground --root ../shared/data/semkitti-seq00-0to5 --json
     """
-    from .inspect_artifact import describe, find_artifact
-    from .pipeline import Store
+    from .app import runs
 
-    pipe = None
-    if fp is None and (opts.root or opts.config):
-        pipe = open_pipeline(opts)
-    store = pipe.store if pipe else Store(store_path(opts))
-    info = describe(find_artifact(store, stage, fp, pipe))
+    info = runs.inspect(opts, stage, fp)
     if as_json:
         click.echo(json.dumps(info, indent=2, sort_keys=True))
         return
-    from rich.console import Console
-    from .report import print_inspect
+    from .report.terminal import print_inspect
 
-    print_inspect(Console(), info)
+    print_inspect(_console(), info)
 
 
 @main.command()
@@ -171,9 +186,10 @@ def commit(opts, stage):
     Example:
         sft3d commit ground --root /data/kitti
     """
-    pipe = open_pipeline(opts)
-    manifest = pipe.commit(stage)
-    click.echo(f"{stage}: complete ({manifest['n_units']} units)  {pipe.artifact(stage).path}")
+    from .app import runs
+
+    manifest, path = runs.commit(opts, stage)
+    click.echo(f"{stage}: complete ({manifest['n_units']} units)  {path}")
 
 
 @main.command()
@@ -183,19 +199,16 @@ def commit(opts, stage):
 def gc(opts, dry_run, drop_baselines):
     """Remove artifacts the current configuration does not use, and abandoned temporary units.
 
-    The baselines of `sft3d compare` on the same data are kept unless --drop-baselines.
+    The baselines of `sft3d compare` on the same data are kept unless --drop-baselines; the working
+    folders of the current artifacts (e.g. checkpoints) are always kept.
 
     \b
     Example:
         sft3d gc --root ../shared/data/semkitti-seq00-0to5 --dry-run
     """
-    pipe = open_pipeline(opts)
-    keep = []
-    if not drop_baselines:
-        from .baselines import BASELINES, baseline_pipeline
+    from .app import runs
 
-        keep = [baseline_pipeline(pipe, b, tuple(opts.sets)) for b in BASELINES.values()]
-    found = pipe.gc(dry_run=dry_run, also_keep=keep)
+    found = runs.gc(opts, dry_run, drop_baselines)
     total = sum(size for _, size, _ in found)
     for path, size, why in found:
         click.echo(f"{'would remove' if dry_run else 'removed'} {path}  ({size / 1e6:.1f} MB, {why})")
@@ -215,117 +228,80 @@ def export(opts, stage, out_dir, fmt):
     Example:
         sft3d export ground --root ../shared/data/semkitti-seq00-0to5 --out exports/ground
     """
-    from .errors import PipelineError
-    from .io.export import export_scans
+    from .app.export import export as run_export
 
-    pipe = open_pipeline(opts)
-    art = pipe.artifact(stage)
-    if not art.is_complete():
-        st = pipe.status_of(stage)
-        raise PipelineError(f"{stage} is {st.label()} for the current configuration: run `sft3d run {stage}` first")
-    units = pipe.units(stage)
-    try:
-        items = pipe.stages[stage].scan_values(art, units)
-        n = export_scans(items, Path(out_dir), fmt)
-    except NotImplementedError:
-        raise PipelineError(f"stage {stage!r} has no per-point output to export") from None
-    click.echo(f"{stage}: wrote {n} .{fmt} files under {out_dir}")
-    trees = pipe.stages[stage].export_tree(pipe.context(stage), units, Path(out_dir))
-    if trees:
-        click.echo(f"{stage}: wrote {trees} scans as a SemanticKITTI tree under {Path(out_dir) / 'sequences'}")
+    res = run_export(opts, stage, Path(out_dir), fmt)
+    click.echo(f"{stage}: wrote {res.files} .{fmt} files under {out_dir}")
+    if res.trees:
+        click.echo(f"{stage}: wrote {res.trees} scans as a SemanticKITTI tree under {Path(out_dir) / 'sequences'}")
 
 
 @main.command()
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="exports/link", show_default=True,
               help="Where the pseudo-labels are exported (OUT/<sequence>/<scan>.seg).")
 @click.option("--format", "fmt", type=click.Choice(["seg", "label"]), default="seg", show_default=True)
-@click.option("-j", "--jobs", type=int, default=1, show_default=True, help="Worker processes (or cluster workers).")
-@click.option("--executor", type=click.Choice(["serial", "local", "dask", "ray"]), default=None)
-@click.option("--address", default=None, help="Dask scheduler or Ray cluster address.")
-@click.option("--on-bad-scan", type=click.Choice(["fail", "skip"]), default="fail", show_default=True)
-@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@executor_options
+@bad_scan_option
+@json_option
 @with_options
-def pseudolabels(opts, out_dir, fmt, jobs, executor, address, as_json):
+def pseudolabels(opts, out_dir, fmt, spec, as_json):
     """Run ground → aggregate → cluster → link, export the pseudo-labels and summarise the run.
 
     \b
     Example:
         sft3d pseudolabels --dataset sim --root data/sim -j 2 --out exports/link
     """
-    from .io.export import export_scans
-    from .pipeline import ExecutorSpec
+    from .app.pseudolabels import pseudolabels as run_pseudolabels
     from .pipeline.progress import progress_for
-    from .summary import pseudolabel_summary
 
-    pipe = open_pipeline(opts)
     with progress_for(as_json) as progress:
-        pipe.run("link", ExecutorSpec.from_options(executor, jobs, address), None, progress)
-    n = export_scans(pipe.stages["link"].scan_values(pipe.artifact("link"), pipe.units("link")), Path(out_dir), fmt)
-    scores = None
-    dataset = pipe.dataset.open()
-    if all(dataset.sequence(s).has_labels for s in dataset.sequence_ids):
-        from .scoring import run_eval
-
-        scores = run_eval(pipe, "link", None).summary()
-    summary = pseudolabel_summary(pipe, scores)
-    summary["exported"] = {"files": n, "folder": str(out_dir), "format": fmt}
+        summary = run_pseudolabels(opts, Path(out_dir), fmt, spec, progress)
     if as_json:
         click.echo(json.dumps(summary, indent=2))
         return
-    from rich.console import Console
-    from .report import print_pseudolabel_summary
+    from .report.terminal import print_pseudolabel_summary
 
-    print_pseudolabel_summary(Console(), summary)
+    print_pseudolabel_summary(_console(), summary)
 
 
 @main.command()
 @click.option("--n-objects", type=int, default=600, show_default=True, help="Objects sampled per synthetic sequence.")
-@click.option("--sequences", "n_sequences", type=int, default=1, show_default=True, help="Synthetic sequences to build.")
+@click.option("--n-sequences", "n_synth", type=int, default=1, show_default=True, help="Synthetic sequences to build.")
 @click.option("--length", type=int, default=40, show_default=True, help="Scans per synthetic sequence.")
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("-j", "--jobs", type=int, default=1, show_default=True, help="Worker processes (or cluster workers).")
-@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
-@_global_options_but_sequences
-@click.pass_context
-def synth(ctx, store, dataset, root, config_file, sets, n_objects, n_sequences, length, seed, jobs, as_json):
+@executor_options
+@json_option
+@with_options
+def synth(opts, n_objects, n_synth, length, seed, spec, as_json):
     """Build synthetic sequences: database objects pasted collision-free into base windows.
 
-    The base dataset's sequences can be chosen before the command: sft3d --sequences 00 synth ...
+    --sequences picks the base dataset's sequences, as for every command.
 
     \b
     Example:
-        sft3d synth --n-objects 600 --sequences 2 --length 40 --seed 0 --root data/sim
+        sft3d synth --n-objects 600 --n-sequences 2 --length 40 --seed 0 --root data/sim
     """
-    from .pipeline import ExecutorSpec
+    from .app.synth import synth as run_synth
     from .pipeline.progress import progress_for
 
-    extra = (f"synth.n_objects={n_objects}", f"synth.n_sequences={n_sequences}", f"synth.length={length}", f"synth.seed={seed}")
-    opts = _options(ctx, store, dataset, root, None, config_file, tuple(sets) + extra)
-    pipe = open_pipeline(opts)
     with progress_for(as_json) as progress:
-        pipe.run("synth", ExecutorSpec.from_options(None, jobs, None), None, progress)
-    summary = pipe.artifact("synth").manifest()["summary"]
-    summary["path"] = str(pipe.artifact("synth").path)
+        summary = run_synth(opts, n_objects, n_synth, length, seed, spec, progress)
     if as_json:
         click.echo(json.dumps(summary, indent=2))
         return
-    for note in summary["notes"]:
-        click.echo(f"note: {note}")
-    rejected = ", ".join(f"{k} {v}" for k, v in summary["rejected"].items() if v)
-    click.echo(f"synth: {summary['n_accepted']} of {summary['n_sampled']} sampled objects placed in "
-               f"{summary['n_sequences']} sequence(s); rejected: {rejected or 'none'}")
-    click.echo(f"synth: {summary['path']}  (sft3d export synth --out DIR writes SemanticKITTI trees)")
+    from .report.terminal import synth_summary_lines
+
+    for line in synth_summary_lines(summary):
+        click.echo(line)
 
 
 @main.command()
 @click.option("--methods", default="4D-Seg,4D-Seg++,TARL-Seg,TARL-Seg++", show_default=True,
               help="Comma-separated baselines to run and score.")
-@click.option("-j", "--jobs", type=int, default=1, show_default=True, help="Worker processes (or cluster workers).")
-@click.option("--executor", type=click.Choice(["serial", "local", "dask", "ray"]), default=None)
-@click.option("--address", default=None, help="Dask scheduler or Ray cluster address.")
-@click.option("--json", "as_json", is_flag=True, help="Print the rows as JSON.")
+@executor_options
+@json_option
 @with_options
-def compare(opts, methods, jobs, executor, address, as_json):
+def compare(opts, methods, spec, as_json):
     """Run the paper's baselines on the dataset and print one table like the paper's Table I.
 
     Also writes <store>/eval/compare.md and compare.parquet.
@@ -334,15 +310,13 @@ def compare(opts, methods, jobs, executor, address, as_json):
     Example:
         sft3d compare --dataset sim --root data/sim -j 2 --methods 4D-Seg,4D-Seg++
     """
-    from .baselines import compare as run_compare, rows_to_markdown, write_compare
-    from .pipeline import ExecutorSpec
+    from .app.compare import compare as run_compare
+    from .eval.baselines import rows_to_markdown
     from .pipeline.progress import progress_for
 
-    pipe = open_pipeline(opts)
     names = [m.strip() for m in methods.split(",") if m.strip()]
     with progress_for(as_json) as progress:
-        rows = run_compare(pipe, names, ExecutorSpec.from_options(executor, jobs, address), tuple(opts.sets), progress)
-    md, pq_path = write_compare(rows, pipe.store.root / "eval")
+        rows, md, pq_path = run_compare(opts, names, spec, progress)
     if as_json:
         click.echo(json.dumps([{"method": r.method, "online": r.online, **r.scores, "seconds": r.seconds} for r in rows], indent=2))
         return
@@ -352,7 +326,7 @@ def compare(opts, methods, jobs, executor, address, as_json):
 
 @main.command()
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Dataset root to write.")
-@click.option("--sequences", "n_sequences", type=int, default=1, show_default=True, help="Number of sequences (00, 01, …).")
+@click.option("--n-sequences", "n_sequences", type=int, default=1, show_default=True, help="Number of sequences (00, 01, …).")
 @click.option("--scans", "n_scans", type=int, default=120, show_default=True, help="Scans per sequence (10 Hz).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Same seed, same bytes.")
 @click.option("--trajectory", type=click.Path(dir_okay=False, exists=True), default=None,
@@ -368,20 +342,15 @@ def simulate(out_dir, n_sequences, n_scans, seed, trajectory, calib, start, quie
 
     \b
     Example:
-        sft3d simulate --out data/sim --sequences 2 --scans 120 --seed 0
+        sft3d simulate --out data/sim --n-sequences 2 --scans 120 --seed 0
     """
-    from .sim.writer import read_kitti_trajectory, simulate as write_sim
+    from .app.simulate import simulate as run_simulate
 
-    traj = read_kitti_trajectory(Path(trajectory), Path(calib) if calib else None, start, n_scans) if trajectory else None
-    total = n_sequences * n_scans
-    done = [0]
+    def progress(done, total, seq_id):
+        if not quiet and (done % 20 == 0 or done == total):
+            click.echo(f"simulate: {done}/{total} scans (sequence {seq_id})", err=True)
 
-    def progress(seq_id, i):
-        done[0] += 1
-        if not quiet and (done[0] % 20 == 0 or done[0] == total):
-            click.echo(f"simulate: {done[0]}/{total} scans (sequence {seq_id})", err=True)
-
-    ids = write_sim(Path(out_dir), n_sequences, n_scans, seed, traj, progress)
+    ids = run_simulate(Path(out_dir), n_sequences, n_scans, seed, trajectory, calib, start, progress)
     click.echo(f"wrote {len(ids)} sequence(s) × {n_scans} scans under {Path(out_dir) / 'sequences'}")
 
 
@@ -405,29 +374,17 @@ def view(opts, stage, sequence, scans, out_path, beside_gt, show_validmap, show_
     Example:
         sft3d view link --root data/sim --sequence 00 --scan 12 --beside-gt --out scan.png
     """
-    from .errors import ConfigError
-    from .viz.views import build_views, render_gif, render_png, show_open3d, write_rrd
+    from .app.view import view as run_view
 
-    if not (out_path or rrd or show):
-        raise ConfigError("give --out FILE.png|.gif, --rrd FILE.rrd or --show")
-    pipe = open_pipeline(opts)
-    if sequence is None:
-        sequence = pipe.units("synth")[0] if stage == "synth" else pipe.dataset.identity["sequences"][0]
-    rows = build_views(pipe, stage, sequence, scans, beside_gt, show_validmap, show_boxes)
-    if out_path:
-        written = render_gif(rows, Path(out_path), extent) if out_path.endswith(".gif") else render_png(rows, Path(out_path), extent)
-        click.echo(f"wrote {written} ({len(rows)} scan(s))")
-    if rrd:
-        click.echo(f"wrote {write_rrd(rows, Path(rrd))}")
-    if show:
-        show_open3d(rows)
+    for line in run_view(opts, stage, sequence, scans, out_path, beside_gt, show_validmap, show_boxes, extent, rrd, show):
+        click.echo(line)
 
 
 @main.command("eval")
 @click.option("--pred-stage", default=None, help="Score a pipeline stage's per-point output (current configuration).")
 @click.option("--pred", "pred_dir", type=click.Path(file_okay=False), default=None,
               help="Score a folder of exports: PRED/<sequence>/<scan>.seg or .label.")
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of a table.")
+@json_option
 @with_options
 def eval_(opts, pred_stage, pred_dir, as_json):
     """Score instance labels against ground truth: S_assoc^temp, IoU*, S_assoc, unfiltered and filtered.
@@ -436,16 +393,15 @@ def eval_(opts, pred_stage, pred_dir, as_json):
     Example:
         sft3d eval --root ../shared/data/semkitti-seq00-0to5 --pred exports/link
     """
-    from .scoring import run_eval
+    from .app.evaluation import evaluate_cmd
 
-    result = run_eval(open_pipeline(opts), pred_stage, pred_dir)
+    result = evaluate_cmd(opts, pred_stage, pred_dir)
     if as_json:
         click.echo(json.dumps(result.summary(), indent=2))
         return
-    from rich.console import Console
-    from .report import print_eval
+    from .report.terminal import print_eval
 
-    print_eval(Console(), result)
+    print_eval(_console(), result)
 
 
 if __name__ == "__main__":  # pragma: no cover

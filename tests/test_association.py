@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sft3d.evaluate import RULES, add_scan
+from sft3d.eval.rules import RULES, add_scan
 from sft3d.ops.association import AssociationEval
 
 

@@ -7,9 +7,9 @@ import json
 import pyarrow.parquet as pq
 from click.testing import CliRunner
 
-from sft3d.baselines import BASELINES, TARL, baseline_pipeline
+from sft3d.eval.baselines import BASELINES, TARL, baseline_pipeline
 from sft3d.cli import main
-from sft3d.project import Options, open_pipeline
+from sft3d.app.project import Options, open_pipeline
 
 
 def test_presets_resolve_to_distinct_artifacts(small_tree, tmp_path):

@@ -6,7 +6,7 @@ import pytest
 
 from conftest import output_files
 from sft3d.pipeline import ExecutorSpec
-from sft3d.project import Options, open_pipeline
+from sft3d.app.project import Options, open_pipeline
 
 
 @pytest.fixture(scope="module")

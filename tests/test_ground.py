@@ -12,7 +12,7 @@ from sft3d.config import GroundParams
 from sft3d.io.ragged import RaggedGroup
 from sft3d.ops.ground import ground_confusion, ground_mask, make_patchwork, prf
 from sft3d.pipeline import Shard
-from sft3d.project import Options, open_pipeline
+from sft3d.app.project import Options, open_pipeline
 
 
 def _pipe(root, store, *sets, sequences=None):

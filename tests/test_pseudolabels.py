@@ -17,7 +17,7 @@ from sklearn.metrics import adjusted_rand_score
 from conftest import only_artifact, output_files
 from sft3d.io.ragged import RaggedGroup
 from sft3d.pipeline import ExecutorSpec
-from sft3d.project import Options, open_pipeline
+from sft3d.app.project import Options, open_pipeline
 from sft3d.sim.writer import simulate
 
 SMALL_WINDOWS = ("aggregate.window=3", "aggregate.stride=3")
@@ -42,7 +42,7 @@ def sim6_linked(sim6, tmp_path_factory):
 
 
 def test_real_scans_reach_the_reference_quality(real_kitti, tmp_path):
-    from sft3d.scoring import run_eval
+    from sft3d.app.evaluation import run_eval
 
     pipe = _pipe(real_kitti, tmp_path)
     pipe.run("link")

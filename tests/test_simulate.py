@@ -166,7 +166,7 @@ def test_a_fully_occluded_object_has_no_points():
 
 
 def test_simulate_command(tmp_path):
-    r = CliRunner().invoke(main, ["simulate", "--out", str(tmp_path / "d"), "--sequences", "2", "--scans", "2", "-q"])
+    r = CliRunner().invoke(main, ["simulate", "--out", str(tmp_path / "d"), "--n-sequences", "2", "--scans", "2", "-q"])
     assert r.exit_code == 0, r.output
     assert sorted(p.name for p in (tmp_path / "d" / "sequences").iterdir()) == ["00", "01"]
     r = CliRunner().invoke(main, ["simulate", "--out", str(tmp_path / "e"), "--scans", "0"])

@@ -15,7 +15,7 @@ from sft3d.cli import main
 from sft3d.io.ragged import RaggedGroup
 from sft3d.ops.boxes import min_area_box, overlaps, points_in_box
 from sft3d.ops.occlusion import ray_cells, visible
-from sft3d.project import Options, open_pipeline
+from sft3d.app.project import Options, open_pipeline
 from sft3d.sim.writer import simulate
 from sft3d.stages.validmap import lookup, read_validmap
 
@@ -157,7 +157,7 @@ def test_empty_database_and_missing_ground_give_zero_placements_and_a_note(sim6,
 def test_synth_command_and_export(sim6, synth_pipe, tmp_path):
     store = str(synth_pipe.store.root)
     sets = [a for s in SETS[:2] for a in ("--set", s)]
-    r = CliRunner().invoke(main, ["synth", "--root", str(sim6), "--store", store, "--n-objects", "150", "--sequences", "2",
+    r = CliRunner().invoke(main, ["synth", "--root", str(sim6), "--store", store, "--n-objects", "150", "--n-sequences", "2",
                                   "--length", "6", "--json", *sets])
     assert r.exit_code == 0, r.output
     summary = json.loads(r.output)
@@ -196,7 +196,7 @@ def test_min_area_box_by_hand():
 
 def test_synthetic_sequences_read_through_the_dataset_interface(synth_pipe, tmp_path):
     from sft3d.data.synthetic import SyntheticDataset
-    from sft3d.scoring import run_eval
+    from sft3d.app.evaluation import run_eval
 
     art = synth_pipe.artifact("synth").path
     ds = SyntheticDataset(art)

@@ -37,7 +37,8 @@ def dataset_ref(adapter: str, root: str | Path, sequences: list[str] | None, on_
     ds = cls(Path(root).resolve(), sequences, on_bad_scan=on_bad_scan)
     identity = {"adapter": adapter, "root": str(ds.root), "sequences": list(ds.sequence_ids)}
     return DatasetRef(identity=identity, opener=open_dataset,
-                      options={"on_bad_scan": on_bad_scan, "preset": preset or adapter})
+                      options={"on_bad_scan": on_bad_scan, "preset": preset or adapter},
+                      same_data=("adapter", "root"))
 
 
 __all__ = ["ADAPTERS", "Dataset", "Sequence", "dataset_ref", "open_dataset"]

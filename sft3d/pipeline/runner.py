@@ -190,6 +190,7 @@ class Pipeline:
             upstream={up: self.artifact(up) for up in self.closure(name) if up != name},
             dataset_ref=self.dataset,
             upstream_params={up: self.params[up] for up in self.closure(name) if up != name},
+            upstream_readers={up: self.stages[up].Reader for up in self.closure(name) if up != name},
         )
 
     def units(self, name: str, ctx: StageContext | None = None) -> list[str]:
@@ -220,7 +221,7 @@ class Pipeline:
                 state = self.status_of(name).label()
                 raise PipelineError(
                     f"upstream {name!r} of {target!r} is {state}: complete it first "
-                    f"(sft3d run {name}, or its shards and then sft3d commit {name})"
+                    f"(run {name}, or its shards and then commit {name})"
                 )
             outcomes[name] = self._run_stage(name, spec, shard, progress)
         return outcomes
@@ -243,7 +244,7 @@ class Pipeline:
             return "ran"
         done = len(art.done_units(units))
         progress.stage_end(name, f"shard {shard.index}/{shard.count} finished; {done}/{len(units)} units done — "
-                                 f"when every shard has finished: sft3d commit {name}")
+                                 f"when every shard has finished, commit {name}")
         return "partial"
 
     def _run_units(self, stage: Stage, ctx: StageContext, todo: list[str], map_unordered, progress: Progress) -> None:
@@ -356,7 +357,7 @@ class Pipeline:
         same_data = [
             a for a in self.store.artifacts(name)
             if (doc := a.fingerprint_doc()) is not None
-            and all(doc["inputs"].get("dataset", {}).get(k) == current["dataset"].get(k) for k in ("adapter", "root"))
+            and self.dataset.is_same_data(doc["inputs"].get("dataset", {}))
         ]
         if same_data:
             baseline = next((a for a in same_data if a.is_complete()), same_data[0])

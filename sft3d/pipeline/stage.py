@@ -10,9 +10,7 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any, Callable, ClassVar, Iterator
-
-import numpy as np
+from typing import Any, Callable, ClassVar
 
 from .store import Artifact
 
@@ -21,16 +19,39 @@ from .store import Artifact
 class DatasetRef:
     """How to open the dataset: ``opener(identity, options)``.
 
-    ``identity`` goes into every fingerprint; ``options`` (e.g. what to do with a bad scan) do not,
-    because they never change a result that gets written.
+    ``identity`` goes into every fingerprint and is opaque to the engine; ``options`` (e.g. what to
+    do with a bad scan) do not, because they never change a result that gets written. ``same_data``
+    names the identity's keys that say "the same data" (an artifact made with other values of the
+    other keys, e.g. another sequence list, is STALE rather than unrelated); empty: the whole identity.
     """
 
     identity: dict
     opener: Callable[[dict, dict], Any]
     options: dict = field(default_factory=dict)
+    same_data: tuple[str, ...] = ()
+
+    def is_same_data(self, other_identity: dict) -> bool:
+        keys = self.same_data or tuple(set(self.identity) | set(other_identity))
+        return all(other_identity.get(k) == self.identity.get(k) for k in keys)
 
     def open(self) -> Any:
         return self.opener(self.identity, self.options)
+
+
+class Reader:
+    """Read access to one finished artifact. A stage subclasses it to name its own files (its
+    ``Stage.Reader``); downstream stages get an instance from ``ctx.input(name)`` and never spell
+    another stage's file names."""
+
+    def __init__(self, artifact: Artifact, params: Any = None):
+        self.artifact = artifact
+        self.params = params
+
+    def unit_dir(self, unit: str) -> Path:
+        return self.artifact.unit_dir(unit)
+
+    def has_unit(self, unit: str) -> bool:
+        return self.artifact.is_unit_done(unit)
 
 
 @dataclass
@@ -43,6 +64,7 @@ class StageContext:
     upstream: dict[str, Artifact]
     dataset_ref: DatasetRef
     upstream_params: dict[str, Any] = field(default_factory=dict)
+    upstream_readers: dict[str, type[Reader]] = field(default_factory=dict)
 
     @cached_property
     def dataset(self) -> Any:
@@ -53,6 +75,16 @@ class StageContext:
         if name not in self.upstream:
             raise KeyError(f"stage {self.stage!r} does not depend on {name!r}")
         return self.upstream[name]
+
+    def input(self, name: str) -> Reader:
+        """The reader of an upstream stage's artifact (declared by that stage as its ``Reader``)."""
+        art = self.upstream_artifact(name)
+        return self.upstream_readers.get(name, Reader)(art, self.upstream_params.get(name))
+
+    def work_dir(self, unit: str) -> Path:
+        """A working folder of ``unit`` (e.g. checkpoints) that survives a kill, is kept by resume and
+        by gc while this artifact's fingerprint is current, and is not removed when the unit commits."""
+        return self.artifact.work_dir(unit)
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
@@ -66,7 +98,10 @@ class Stage(ABC):
     name: ClassVar[str]
     upstream: ClassVar[tuple[str, ...]] = ()
     code_version: ClassVar[int]
+    # The typed parameters (defaults; the configuration layer validates and resolves them) and the
+    # class downstream stages read this stage's artifact through.
     Params: ClassVar[type]
+    Reader: ClassVar[type[Reader]] = Reader
     description: ClassVar[str] = ""
 
     @abstractmethod
@@ -88,11 +123,3 @@ class Stage(ABC):
     def inspect_extra(self, artifact: Artifact, units: list[str]) -> dict:
         """Stage-specific statistics shown by ``sft3d inspect`` (tables as column lists)."""
         return {}
-
-    def export_tree(self, ctx: StageContext, units: list[str], out: Path) -> int:
-        """Stages whose output is a dataset write it here as a dataset tree; returns scans written."""
-        return 0
-
-    def scan_values(self, artifact: Artifact, units: list[str]) -> Iterator[tuple[str, str, np.ndarray]]:
-        """Per-point values for export: ``(sequence, scan, (N,) int32)`` in each scan's point order."""
-        raise NotImplementedError

@@ -106,6 +106,14 @@ class Artifact:
     def unit_dir(self, unit: str) -> Path:
         return self.path / unit
 
+    def work_dir(self, unit: str) -> Path:
+        """``<artifact>/<unit>.work/``, created on demand: a unit's working files (e.g. training
+        checkpoints). Never renamed, never removed by resume or by gc while the artifact is current."""
+        check_unit_name(unit)
+        d = self.path / f"{unit}.work"
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+
     def is_unit_done(self, unit: str) -> bool:
         return (self.unit_dir(unit) / UNIT_RECORD).exists()
 

@@ -106,7 +106,7 @@ def _metrics_digest(pipe) -> dict[str, str]:
     try:
         from sft3d.app.evaluation import run_eval  # after the refactoring
     except ImportError:
-        from sft3d.scoring import run_eval  # before
+        from sft3d.app.evaluation import run_eval  # before
     res = run_eval(pipe, "link", None)
     summary = res.summary()
     keep = {k: v for k, v in summary.items() if k not in ("table", "source")}
@@ -114,7 +114,7 @@ def _metrics_digest(pipe) -> dict[str, str]:
 
 
 def run_case(name: str, root: Path, sets: tuple[str, ...], store: Path) -> dict:
-    from sft3d.project import Options, open_pipeline
+    from sft3d.app.project import Options, open_pipeline
 
     pipe = open_pipeline(Options(store=str(store), root=str(root), sets=sets))
     pipe.run("synth")

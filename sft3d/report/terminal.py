@@ -138,3 +138,12 @@ def print_pseudolabel_summary(console: Console, s: dict) -> None:
         console.print(q)
     e = s["exported"]
     console.print(f"exported {e['files']} .{e['format']} files to {e['folder']}/<sequence>/<scan>.{e['format']}")
+
+
+def synth_summary_lines(summary: dict) -> list[str]:
+    lines = [f"note: {note}" for note in summary["notes"]]
+    rejected = ", ".join(f"{k} {v}" for k, v in summary["rejected"].items() if v)
+    lines.append(f"synth: {summary['n_accepted']} of {summary['n_sampled']} sampled objects placed in "
+                 f"{summary['n_sequences']} sequence(s); rejected: {rejected or 'none'}")
+    lines.append(f"synth: {summary['path']}  (sft3d export synth --out DIR writes SemanticKITTI trees)")
+    return lines

@@ -10,9 +10,9 @@ from typing import Iterator
 
 import numpy as np
 
-from .errors import InputError
-from .ops.association import AssociationEval
-from .ops.labels import class_mask
+from ..errors import InputError
+from ..ops.association import AssociationEval
+from ..ops.labels import class_mask
 
 METRIC_KEYS = ("s_assoc_temp", "iou_star", "s_assoc", "s_assoc_temp_filtered", "iou_star_filtered", "s_assoc_filtered")
 FILTER_POINTS = 50
@@ -116,3 +116,8 @@ def result_rows(acc: AssociationEval, source: str, dataset_identity: dict) -> di
     rows["dataset_root"] = [dataset_identity.get("root", "")] * n
     rows["evaluated_at"] = [time.time()] * n
     return rows
+
+
+def rules_for(preset: str | None) -> EvalRules:
+    """The evaluation rules of a dataset preset (SemanticKITTI's when the preset has none)."""
+    return RULES.get(preset or "semantickitti", RULES["semantickitti"])

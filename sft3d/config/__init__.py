@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError
-from .ops.labels import GROUND_CLASSES
+from ..errors import ConfigError
+from ..ops.labels import GROUND_CLASSES
 
 
 @dataclass(frozen=True)

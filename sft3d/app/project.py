@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
 
-from .config import FileConfig, load_config_file, parse_set, resolve_params
-from .data import dataset_ref
-from .errors import ConfigError
-from .pipeline import Pipeline, Store
-from .stages import all_stages
+from ..config import FileConfig, load_config_file, parse_set, resolve_params
+from ..data import dataset_ref
+from ..errors import ConfigError
+from ..pipeline import Pipeline, Store
+from ..stages import all_stages
 
 DEFAULT_STORE = "artifacts"
 DEFAULT_DATASET = "semantickitti"
@@ -30,6 +31,10 @@ class Options:
     config: str | None = None
     sets: tuple[str, ...] = field(default_factory=tuple)
     on_bad_scan: str = "fail"
+
+    def with_sets(self, extra: tuple[str, ...]) -> "Options":
+        """These options with more ``--set`` overrides (applied last, so they win)."""
+        return dataclasses.replace(self, sets=tuple(self.sets) + tuple(extra))
 
     def merged(self, other: "Options") -> "Options":
         """These options, with gaps filled from ``other`` (group-level options under command-level ones)."""

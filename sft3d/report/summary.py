@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .pipeline import Pipeline
+from ..pipeline import Pipeline
 
 STAGES = ("ground", "aggregate", "cluster", "link")
 

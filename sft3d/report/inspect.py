@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .errors import PipelineError
-from .pipeline import Artifact, Pipeline, Store
-from .pipeline.store import LOCKS, TMP, UNIT_RECORD
-from .stages import all_stages
+from ..errors import PipelineError
+from ..pipeline import Artifact, Pipeline, Store
+from ..pipeline.store import LOCKS, TMP, UNIT_RECORD
+from ..stages import all_stages
 
 
 def find_artifact(store: Store, stage: str, fp_prefix: str | None, pipeline: Pipeline | None) -> Artifact:

@@ -1,4 +1,4 @@
-"""The paper's Table I baselines as pipeline presets, and ``sft3d compare`` that scores them all.
+"""The paper's Table I baselines as pipeline presets, and the table ``sft3d compare`` prints.
 
 Each baseline is a set of parameter overrides plus the stage whose output it is; its artifacts have
 their own fingerprints, so all of them live side by side in one store.
@@ -6,14 +6,13 @@ their own fingerprints, so all of them live side by side in one store.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .config import apply_overrides, parse_set
-from .errors import ConfigError
-from .evaluate import METRIC_KEYS
-from .pipeline import ExecutorSpec, Pipeline
+from ..config import apply_overrides, parse_set
+from ..errors import ConfigError
+from .rules import METRIC_KEYS
+from ..pipeline import Pipeline
 
 # TARL-Seg: 12-scan windows every 4 scans in the last scan's frame, ground removed, full resolution
 # (no grid, no time), HDBSCAN min_cluster_size 20 (min_samples = 20, the library default) on the
@@ -63,23 +62,6 @@ class CompareRow:
     scores: dict
     fingerprint: str
     seconds: float
-
-
-def compare(pipe: Pipeline, names: list[str], spec: ExecutorSpec, sets: tuple[str, ...],
-            progress=None) -> list[CompareRow]:
-    from .scoring import run_eval
-
-    rows = []
-    for name in names:
-        if name not in BASELINES:
-            raise ConfigError(f"unknown baseline {name!r} (choose from {', '.join(BASELINES)})")
-        b = BASELINES[name]
-        bp = baseline_pipeline(pipe, b, sets)
-        t0 = time.perf_counter()
-        bp.run(b.stage, spec, None, progress)
-        result = run_eval(bp, b.stage, None).summary()
-        rows.append(CompareRow(name, b.online, result, bp.artifact(b.stage).short, time.perf_counter() - t0))
-    return rows
 
 
 def rows_to_markdown(rows: list[CompareRow]) -> str:

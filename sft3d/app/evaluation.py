@@ -1,0 +1,70 @@
+"""``sft3d eval``: pick the prediction source, score it with the dataset's rules, save the metrics table."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..eval.rules import rules_for
+from ..errors import ConfigError
+from ..eval.rules import METRIC_KEYS, evaluate, predictions_from_dir, result_rows
+from ..io.tables import METRICS_SCHEMA, write_table
+from ..ops.association import AssociationEval
+from ..pipeline import Pipeline
+from .common import point_values
+from .project import Options, open_pipeline
+
+EVAL_DIR = "eval"  # <store>/eval/: metrics tables and the compare table
+
+
+@dataclass
+class EvalResult:
+    acc: AssociationEval
+    source: str
+    table_path: Path
+
+    def summary(self) -> dict:
+        """The paper's row: keys s_assoc_temp, iou_star, s_assoc, *_filtered, n_gt (NaN → None)."""
+        scores = self.acc.scores()
+        out = {k: (None if scores[k] != scores[k] else round(scores[k], 6)) for k in METRIC_KEYS}
+        out["n_gt"] = scores["n_gt"]
+        out["n_gt_filtered"] = scores["n_gt_filtered"]
+        out["n_scans"] = scores["n_scans"]
+        out["source"] = self.source
+        out["table"] = str(self.table_path)
+        return out
+
+
+def _save(pipe: Pipeline, acc: AssociationEval, source: str, slug: str) -> EvalResult:
+    out = pipe.store.root / EVAL_DIR / f"{slug}.parquet"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_table(out, result_rows(acc, source, pipe.dataset.identity), METRICS_SCHEMA)
+    return EvalResult(acc=acc, source=source, table_path=out)
+
+
+def evaluate_stage(pipe: Pipeline, stage: str) -> EvalResult:
+    """Score a complete stage's per-point output with the rules of the pipeline's dataset preset."""
+    rules = rules_for(pipe.dataset.options.get("preset"))
+    acc = evaluate(pipe.dataset.open(), point_values(pipe, stage, "score"), rules)
+    art = pipe.artifact(stage)
+    return _save(pipe, acc, f"stage {stage} {art.short}", f"{stage}-{art.short}")
+
+
+def evaluate_dir(pipe: Pipeline, pred_dir: str | Path) -> EvalResult:
+    """Score a folder of exports (``<sequence>/<scan>.seg`` or ``.label``)."""
+    rules = rules_for(pipe.dataset.options.get("preset"))
+    dataset = pipe.dataset.open()
+    path = Path(pred_dir).resolve()
+    acc = evaluate(dataset, predictions_from_dir(path, dataset), rules)
+    return _save(pipe, acc, f"dir {path}", "dir-" + hashlib.sha256(str(path).encode()).hexdigest()[:12])
+
+
+def run_eval(pipe: Pipeline, pred_stage: str | None, pred_dir: str | None) -> EvalResult:
+    if (pred_stage is None) == (pred_dir is None):
+        raise ConfigError("give exactly one of --pred-stage STAGE or --pred DIR")
+    return evaluate_stage(pipe, pred_stage) if pred_stage is not None else evaluate_dir(pipe, pred_dir)
+
+
+def evaluate_cmd(opts: Options, pred_stage: str | None, pred_dir: str | None) -> EvalResult:
+    return run_eval(open_pipeline(opts), pred_stage, pred_dir)

@@ -1,0 +1,25 @@
+"""``sft3d export``: a stage's per-point values as one file per scan (and dataset trees)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..io.export import export_scans
+from ..stages.protocols import TreeExport
+from .common import point_values
+from .project import Options, open_pipeline
+
+
+@dataclass
+class ExportResult:
+    files: int
+    trees: int  # scans written as a dataset tree (stages whose output is a dataset)
+
+
+def export(opts: Options, stage: str, out_dir: Path, fmt: str = "seg") -> ExportResult:
+    pipe = open_pipeline(opts)
+    n = export_scans(point_values(pipe, stage), Path(out_dir), fmt)
+    st = pipe.stages[stage]
+    trees = st.export_tree(pipe.context(stage), pipe.units(stage), Path(out_dir)) if isinstance(st, TreeExport) else 0
+    return ExportResult(n, trees)

@@ -1,0 +1,29 @@
+"""``sft3d pseudolabels``: ground → aggregate → cluster → link, export, score, summarise."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..io.export import export_scans
+from ..pipeline import ExecutorSpec
+from ..pipeline.progress import NullProgress, Progress
+from ..report.summary import pseudolabel_summary
+from .common import point_values
+from .evaluation import evaluate_stage
+from .project import Options, open_pipeline
+
+
+def pseudolabels(opts: Options, out_dir: Path, fmt: str = "seg", spec: ExecutorSpec = ExecutorSpec(),
+                 progress: Progress | None = None) -> dict:
+    """Run the pseudo-label stages, export ``link`` to ``out_dir`` and return the run's summary
+    (with scores when the dataset has labels)."""
+    pipe = open_pipeline(opts)
+    pipe.run("link", spec, None, progress or NullProgress())
+    n = export_scans(point_values(pipe, "link"), Path(out_dir), fmt)
+    scores = None
+    dataset = pipe.dataset.open()
+    if all(dataset.sequence(s).has_labels for s in dataset.sequence_ids):
+        scores = evaluate_stage(pipe, "link").summary()
+    summary = pseudolabel_summary(pipe, scores)
+    summary["exported"] = {"files": n, "folder": str(out_dir), "format": fmt}
+    return summary

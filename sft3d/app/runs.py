@@ -1,0 +1,57 @@
+"""The engine's commands over the configured pipeline: run, status, inspect, commit, gc."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..pipeline import ExecutorSpec, Shard, Store
+from ..pipeline.progress import NullProgress, Progress
+from ..pipeline.runner import StageStatus
+from .project import Options, open_pipeline, store_path
+
+
+@dataclass
+class Outcome:
+    stage: str
+    outcome: str  # fresh | ran | partial
+    path: Path
+
+
+def run(opts: Options, stage: str, spec: ExecutorSpec = ExecutorSpec(), shard: str | None = None,
+        progress: Progress | None = None) -> list[Outcome]:
+    """Run ``stage`` and whatever it needs upstream (resuming finished units)."""
+    pipe = open_pipeline(opts)
+    outcomes = pipe.run(stage, spec, Shard.parse(shard) if shard else None, progress or NullProgress())
+    return [Outcome(name, o, pipe.artifact(name).path) for name, o in outcomes.items()]
+
+
+def status(opts: Options) -> list[StageStatus]:
+    return open_pipeline(opts).status()
+
+
+def inspect(opts: Options, stage: str, fp: str | None = None) -> dict:
+    """An artifact's manifest, arrays, tables and statistics (by fingerprint prefix, else the current
+    configuration's when dataset options are given, else the only one in the store)."""
+    from ..report.inspect import describe, find_artifact
+
+    pipe = open_pipeline(opts) if fp is None and (opts.root or opts.config) else None
+    store = pipe.store if pipe else Store(store_path(opts))
+    return describe(find_artifact(store, stage, fp, pipe))
+
+
+def commit(opts: Options, stage: str) -> tuple[dict, Path]:
+    pipe = open_pipeline(opts)
+    manifest = pipe.commit(stage)
+    return manifest, pipe.artifact(stage).path
+
+
+def gc(opts: Options, dry_run: bool = True, drop_baselines: bool = False) -> list[tuple[Path, int, str]]:
+    """What the current configuration (and, unless ``drop_baselines``, its baselines) does not use."""
+    pipe = open_pipeline(opts)
+    keep = []
+    if not drop_baselines:
+        from ..eval.baselines import BASELINES, baseline_pipeline
+
+        keep = [baseline_pipeline(pipe, b, tuple(opts.sets)) for b in BASELINES.values()]
+    return pipe.gc(dry_run=dry_run, also_keep=keep)

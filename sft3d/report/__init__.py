@@ -1,0 +1,1 @@
+"""What the terminal shows: status, inspect, eval and run summaries (rich tables)."""
