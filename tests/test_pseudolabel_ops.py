@@ -11,7 +11,7 @@ from sft3d.ops.linking import hull_links, overlap_links, segment_hulls
 from sft3d.ops.segments import order_by_size
 from sft3d.ops.voxel import elliptic_ego_distance, grid_cells
 from sft3d.ops.windows import nearest_window, window_bounds
-from sft3d.stages.cluster import window_labels
+from sft3d.ops.segments import window_labels
 
 
 def test_grid_cells_by_hand():

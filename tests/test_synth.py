@@ -17,7 +17,6 @@ from sft3d.ops.boxes import min_area_box, overlaps, points_in_box
 from sft3d.ops.occlusion import ray_cells, visible
 from sft3d.app.project import Options, open_pipeline
 from sft3d.sim.writer import simulate
-from sft3d.stages.validmap import lookup, read_validmap
 
 SETS = ("aggregate.window=3", "aggregate.stride=3", "synth.n_objects=150", "synth.length=6", "synth.n_sequences=2")
 
@@ -62,7 +61,7 @@ def test_database_holds_object_like_snippets(synth_pipe):
 
 
 def test_no_two_placed_boxes_overlap_and_centres_are_on_valid_ground(synth_pipe):
-    vm, cell = read_validmap(synth_pipe.artifact("validmap"), "00")
+    maps = synth_pipe.reader("validmap").maps("00")
     for unit in ("s000", "s001"):
         rows = _placements(synth_pipe, unit)
         assert rows["scan"], "nothing placed"
@@ -73,7 +72,7 @@ def test_no_two_placed_boxes_overlap_and_centres_are_on_valid_ground(synth_pipe)
             boxes = _boxes(rows, idx)
             for a in range(len(boxes)):
                 assert not overlaps(boxes[a], np.delete(boxes, a, axis=0)).any()
-            valid, _ = lookup(vm, start + t, cell).query(boxes[:, :2])
+            valid, _ = maps.lookup(start + t).query(boxes[:, :2])
             assert valid.all()
 
 

@@ -181,6 +181,10 @@ class Pipeline:
     def artifact(self, name: str) -> Artifact:
         return self.store.artifact(name, self.fingerprint(name))
 
+    def reader(self, name: str):
+        """The stage's own reader (its ``Stage.Reader``) of its current artifact."""
+        return self.stages[name].Reader(self.artifact(name), self.params[name])
+
     def context(self, name: str) -> StageContext:
         return StageContext(
             stage=name,

@@ -14,14 +14,26 @@ import numpy as np
 
 from ..config import AggregateParams
 from ..errors import ConfigError, InputError
-from ..io.ragged import offsets_from_counts, write_ragged
+from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
 from ..ops.voxel import cells_from_keys, elliptic_ego_distance, pack_keys, point_cells
 from ..ops.windows import window_bounds
-from ..pipeline.stage import Stage, StageContext
+from ..pipeline.stage import Reader, Stage, StageContext
 from .common import ground_group, parse_window_unit, to_frame, window_units
 
 POINTS = "points.zarr"
 CELLS = "cells.zarr"
+
+
+class AggregateReader(Reader):
+    """Per window unit: ``points.zarr`` (``cell`` (N,) int32 point → non-ground cell, −1 in ground cells;
+    attrs ``start``, ``end``, ``scans``) and ``cells.zarr`` (the non-ground cells: ``xyzt``, ``ego``,
+    ``n_points``)."""
+
+    def points(self, unit: str) -> RaggedGroup:
+        return RaggedGroup(self.unit_dir(unit) / POINTS)
+
+    def cells(self, unit: str) -> RaggedGroup:
+        return RaggedGroup(self.unit_dir(unit) / CELLS)
 
 
 class AggregateStage(Stage):
@@ -29,6 +41,7 @@ class AggregateStage(Stage):
     upstream = ("ground",)
     code_version = 2
     Params = AggregateParams
+    Reader = AggregateReader
     description = "windows of scans in one frame, grouped into 4D cells"
 
     def units(self, ctx: StageContext) -> list[str]:

@@ -8,18 +8,16 @@ from ..io.ragged import RaggedGroup
 from ..ops.windows import window_bounds
 from ..pipeline.stage import StageContext
 
-GROUND_GROUP = "ground.zarr"
-
 
 def ground_group(ctx: StageContext, seq_id: str) -> RaggedGroup:
-    return RaggedGroup(ctx.upstream_artifact("ground").unit_dir(seq_id) / GROUND_GROUP)
+    return ctx.input("ground").group(seq_id)
 
 
 def sequence_scans(ctx: StageContext, seq_id: str) -> list[str]:
     """The scans of a sequence that the ground stage kept (all usable scans before it has run)."""
-    art = ctx.upstream_artifact("ground")
-    if art.is_unit_done(seq_id):
-        return list(ground_group(ctx, seq_id).attrs["scans"])
+    ground = ctx.input("ground")
+    if ground.has_unit(seq_id):
+        return ground.scans(seq_id)
     return list(ctx.dataset.sequence(seq_id).scan_ids)
 
 

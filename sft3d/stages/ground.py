@@ -19,10 +19,25 @@ from ..config import GroundParams
 from ..io.ragged import RaggedGroup, RaggedWriter
 from ..io.tables import SCANS_SCHEMA, read_table, write_table
 from ..ops.ground import ground_confusion, ground_mask, make_patchwork, prf
-from ..pipeline.stage import Stage, StageContext
+from ..pipeline.stage import Reader, Stage, StageContext
 
 GROUP = "ground.zarr"
 SCANS_TABLE = "scans.parquet"
+
+
+class GroundReader(Reader):
+    """Per sequence: ``ground.zarr`` (``ground`` (N,) bool, ragged over the kept scans; attrs ``scans``,
+    ``skipped``) and ``scans.parquet`` (one row per scan: points, ground points, confusion counts)."""
+
+    def group(self, seq_id: str) -> RaggedGroup:
+        return RaggedGroup(self.unit_dir(seq_id) / GROUP)
+
+    def scans(self, seq_id: str) -> list[str]:
+        """The scans the stage kept (bad ones skipped), in order."""
+        return list(self.group(seq_id).attrs["scans"])
+
+    def scans_table(self, seq_id: str):
+        return read_table(self.unit_dir(seq_id) / SCANS_TABLE)
 
 
 class GroundStage(Stage):
@@ -30,6 +45,7 @@ class GroundStage(Stage):
     upstream = ()
     code_version = 1
     Params = GroundParams
+    Reader = GroundReader
     description = "Patchwork++ ground segmentation per scan, in the sensor frame"
 
     def units(self, ctx: StageContext) -> list[str]:
@@ -98,7 +114,8 @@ class GroundStage(Stage):
         """Per-scan ground share and, with labels, precision / recall / F1."""
         import pyarrow as pa
 
-        tables = [read_table(artifact.unit_dir(u) / SCANS_TABLE) for u in units]
+        reader = GroundReader(artifact)
+        tables = [reader.scans_table(u) for u in units]
         if not tables:
             return {}
         t = pa.concat_tables(tables).to_pydict()
@@ -111,7 +128,8 @@ class GroundStage(Stage):
         return {"per_scan": per_scan}
 
     def scan_values(self, artifact, units):
+        reader = GroundReader(artifact)
         for unit in units:
-            g = RaggedGroup(artifact.unit_dir(unit) / GROUP)
+            g = reader.group(unit)
             for i, scan in enumerate(g.attrs["scans"]):
                 yield unit, scan, g.scan("ground", i).astype(np.int32)

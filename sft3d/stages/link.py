@@ -20,12 +20,22 @@ from ..io.ragged import RaggedGroup, RaggedWriter
 from ..io.tables import LINKS_SCHEMA, read_table, write_table
 from ..ops.linking import hull_links, overlap_links, segment_centroids, segment_hulls, shifted
 from ..ops.windows import nearest_window, window_bounds
-from ..pipeline.stage import Stage, StageContext
-from .cluster import SEGMENTS
+from ..pipeline.stage import Reader, Stage, StageContext
 from .common import sequence_scans, size_histogram, to_frame, window_unit
 
 LABELS = "labels.zarr"
 LINKS_TABLE = "links.parquet"
+
+
+class LinkReader(Reader):
+    """Per sequence: ``labels.zarr`` (``track`` (N,) int32 sequence-long ids over the kept scans; attrs
+    ``scans``) and ``links.parquet`` (every window-local segment and the track it became)."""
+
+    def labels(self, seq_id: str) -> RaggedGroup:
+        return RaggedGroup(self.unit_dir(seq_id) / LABELS)
+
+    def links(self, seq_id: str) -> dict[str, list]:
+        return read_table(self.unit_dir(seq_id) / LINKS_TABLE).to_pydict()
 
 
 class LinkStage(Stage):
@@ -33,6 +43,7 @@ class LinkStage(Stage):
     upstream = ("cluster",)
     code_version = 2
     Params = LinkParams
+    Reader = LinkReader
     description = "window-local segments linked into sequence-long tracks"
 
     def units(self, ctx: StageContext) -> list[str]:
@@ -42,7 +53,7 @@ class LinkStage(Stage):
         p: LinkParams = ctx.params
         agg = ctx.upstream_params["aggregate"]
         seq_id = unit
-        cluster = ctx.upstream_artifact("cluster")
+        cluster = ctx.input("cluster")
         scans = sequence_scans(ctx, seq_id)
         bounds = window_bounds(len(scans), agg.window, agg.stride)
         wins = [window_unit(seq_id, k) for k in range(len(bounds))]
@@ -61,7 +72,7 @@ class LinkStage(Stage):
         prev_g = prev_lut = None
         # windows one after the other, holding only two at a time (a long sequence has >100 windows)
         for k, u in enumerate(wins):
-            g = RaggedGroup(cluster.unit_dir(u) / SEGMENTS)
+            g = cluster.segments(u)
             n_local = max(0, int(g["segment"].max())) if g.offsets[-1] else 0
             lut = np.zeros(n_local + 1, dtype=np.int64)
             ious: dict[int, float] = {}
@@ -116,10 +127,11 @@ class LinkStage(Stage):
 
     def inspect_extra(self, artifact, units):
         """Tracks per sequence, and track lengths in scans."""
+        reader = LinkReader(artifact)
         per_seq = {"sequence": [], "tracks": [], "linked_segments": [], "longest_track_scans": []}
         lengths_all = []
         for seq_id in units:
-            g = RaggedGroup(artifact.unit_dir(seq_id) / LABELS)
+            g = reader.labels(seq_id)
             track = g["track"]
             scan_of = np.repeat(np.arange(g.n_scans), np.diff(g.offsets))
             m = track > 0
@@ -127,7 +139,7 @@ class LinkStage(Stage):
             lengths = np.bincount(pairs // max(g.n_scans, 1))
             lengths = lengths[lengths > 0]
             lengths_all.append(lengths)
-            rows = read_table(artifact.unit_dir(seq_id) / LINKS_TABLE).to_pydict()
+            rows = reader.links(seq_id)
             per_seq["sequence"].append(seq_id)
             per_seq["tracks"].append(int(len(lengths)))
             per_seq["linked_segments"].append(int(sum(rows["linked"])))
@@ -136,7 +148,8 @@ class LinkStage(Stage):
         return {"tracks_per_sequence": per_seq, "track_lengths_scans": size_histogram(lengths, (1, 2, 6, 11, 21, 41, 81))}
 
     def scan_values(self, artifact, units):
+        reader = LinkReader(artifact)
         for seq_id in units:
-            g = RaggedGroup(artifact.unit_dir(seq_id) / LABELS)
+            g = reader.labels(seq_id)
             for i, scan in enumerate(g.attrs["scans"]):
                 yield seq_id, scan, g.scan("track", i)

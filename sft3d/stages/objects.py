@@ -16,14 +16,67 @@ from ..config import ObjectsParams
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
 from ..io.tables import OBJECT_FRAMES_SCHEMA, OBJECTS_SCHEMA, read_table, write_table
 from ..ops.boxes import min_area_box
-from ..pipeline.stage import Stage, StageContext
+from ..pipeline.stage import Reader, Stage, StageContext
 from .common import sequence_scans, size_histogram, to_frame
-from .link import LABELS, LINKS_TABLE
-from .validmap import lookup, read_validmap
 
 POOL = "points.zarr"
 OBJECTS_TABLE = "objects.parquet"
 FRAMES_TABLE = "object_frames.parquet"
+
+
+class ObjectsReader(Reader):
+    """Per sequence: ``objects.parquet`` (one row per object snippet), ``object_frames.parquet`` (one row
+    per frame of a snippet: boxes, counts, ``pool_index``) and ``points.zarr`` (``xyzi`` (N, 4) float32
+    points in the object frame, one ragged row per snippet frame)."""
+
+    def objects(self, seq_id: str):
+        return read_table(self.unit_dir(seq_id) / OBJECTS_TABLE)
+
+    def frames(self, seq_id: str):
+        return read_table(self.unit_dir(seq_id) / FRAMES_TABLE)
+
+    def pool(self, seq_id: str) -> RaggedGroup:
+        return RaggedGroup(self.unit_dir(seq_id) / POOL)
+
+    def database(self, sequences: list[str]) -> "Database":
+        """Every snippet of these sequences, with its frames' boxes and point rows."""
+        return Database(self, sequences)
+
+
+class Database:
+    """Every object snippet of the objects artifact: per object its frames' boxes and point rows."""
+
+    def __init__(self, reader: "ObjectsReader", sequences: list[str]):
+        self.keys: list[tuple[str, int]] = []
+        self.boxes: list[np.ndarray] = []
+        self.pool_rows: list[np.ndarray] = []
+        self.pools: dict[str, RaggedGroup] = {}
+        for seq_id in sequences:
+            objects = reader.objects(seq_id).column("object").to_numpy()
+            if len(objects) == 0:
+                continue
+            t = reader.frames(seq_id)
+            col = {name: t.column(name).to_numpy() for name in
+                   ("object", "frame", "box_x", "box_y", "box_length", "box_width", "box_yaw", "pool_index")}
+            order = np.lexsort((col["frame"], col["object"]))
+            obj_sorted = col["object"][order]
+            cuts = np.flatnonzero(np.diff(obj_sorted)) + 1
+            boxes = np.stack([col[c] for c in ("box_x", "box_y", "box_length", "box_width", "box_yaw")], 1)[order]
+            rows = col["pool_index"][order]
+            self.pools[seq_id] = reader.pool(seq_id)
+            for ids, b, r in zip(np.split(obj_sorted, cuts), np.split(boxes, cuts), np.split(rows, cuts)):
+                self.keys.append((seq_id, int(ids[0])))
+                self.boxes.append(b.astype(np.float64))
+                self.pool_rows.append(r)
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def points(self, k: int, frame: int) -> np.ndarray:
+        seq_id, _ = self.keys[k]
+        return self.pools[seq_id].scan("xyzi", int(self.pool_rows[k][frame]))
+
+
 
 
 @dataclass
@@ -58,6 +111,7 @@ class ObjectsStage(Stage):
     upstream = ("link", "validmap")
     code_version = 1
     Params = ObjectsParams
+    Reader = ObjectsReader
     description = "object snippets from linked pseudo-label tracks"
 
     def units(self, ctx: StageContext) -> list[str]:
@@ -67,9 +121,10 @@ class ObjectsStage(Stage):
         p: ObjectsParams = ctx.params
         seq = ctx.dataset.sequence(unit)
         scans = sequence_scans(ctx, unit)
-        labels = RaggedGroup(ctx.upstream_artifact("link").unit_dir(unit) / LABELS)
-        vm, cell = read_validmap(ctx.upstream_artifact("validmap"), unit)
-        links = read_table(ctx.upstream_artifact("link").unit_dir(unit) / LINKS_TABLE).to_pydict()
+        link = ctx.input("link")
+        labels = link.labels(unit)
+        valid_maps = ctx.input("validmap").maps(unit)
+        links = link.links(unit)
         windows_of: dict[int, set] = {}
         for w, t in zip(links["window"], links["track"]):
             windows_of.setdefault(t, set()).add(w)
@@ -114,7 +169,7 @@ class ObjectsStage(Stage):
             tr = labels.scan("track", i)
             ids, groups = _groups(tr)
             where = dict(zip(ids.tolist(), range(len(ids))))
-            vmap = lookup(vm, i, cell)
+            vmap = valid_maps.lookup(i)
             for t in active[i]:
                 k = where[t]
                 rows = groups.order[groups.starts[k]:groups.starts[k] + groups.counts[k]]
@@ -166,7 +221,7 @@ class ObjectsStage(Stage):
                 pool.append(rel)
                 pool_counts.append(len(rel))
             c0, c1 = frs[0][3], frs[-1][3]
-            duration = max(ctx.dataset.sequence(unit).time(scans[frs[-1][0]]) - ctx.dataset.sequence(unit).time(scans[frs[0][0]]), 1e-9)
+            duration = max(seq.time(scans[frs[-1][0]]) - seq.time(scans[frs[0][0]]), 1e-9)
             values = {
                 "sequence": unit, "object": object_id, "track": t, "first_scan": scans[frs[0][0]],
                 "last_scan": scans[frs[-1][0]], "n_frames": len(frs), "n_points": int(sum(len(f[1]) for f in frs)),
@@ -185,7 +240,8 @@ class ObjectsStage(Stage):
 
     def inspect_extra(self, artifact, units):
         """Objects by size (longest BEV side) and by motion (mean speed)."""
-        tables = [read_table(artifact.unit_dir(u) / OBJECTS_TABLE) for u in units]
+        reader = ObjectsReader(artifact)
+        tables = [reader.objects(u) for u in units]
         ext = np.concatenate([t.column("max_extent").to_numpy() for t in tables]) if tables else np.zeros(0)
         speed = np.concatenate([t.column("speed").to_numpy() for t in tables]) if tables else np.zeros(0)
         frames = np.concatenate([t.column("n_frames").to_numpy() for t in tables]) if tables else np.zeros(0)

@@ -19,49 +19,27 @@ from ..io.tables import PLACEMENTS_SCHEMA, read_table, write_table
 from ..ops.bev import pack_cells, unpack_cells
 from ..ops.occlusion import visible
 from ..ops.placement import SceneFrame, place, transform_points
-from ..pipeline.stage import Stage, StageContext
+from ..data.synthetic import SCANS, SyntheticDataset
+from ..pipeline.stage import Reader, Stage, StageContext
 from .common import sequence_scans, to_frame
-from .link import LABELS
-from .objects import FRAMES_TABLE, OBJECTS_TABLE, POOL
-from .validmap import lookup, read_validmap
 
-SCANS = "scans.zarr"
 PLACEMENTS_TABLE = "placements.parquet"
 
 
-class Database:
-    """Every object snippet of the objects artifact: per object its frames' boxes and point rows."""
+class SynthReader(Reader):
+    """Per synthetic sequence (``s000`` …): ``scans.zarr`` (``points`` (N, 4) float32 sensor frame,
+    ``label`` (N,) int32 pseudo-labels and pasted ids, ``synthetic`` (N,) bool; attrs ``base_sequence``,
+    ``base_scans``, ``poses``, ``notes``; the format ``data.synthetic`` reads) and ``placements.parquet``."""
 
-    def __init__(self, artifact, sequences: list[str]):
-        self.keys: list[tuple[str, int]] = []
-        self.boxes: list[np.ndarray] = []
-        self.pool_rows: list[np.ndarray] = []
-        self.pools: dict[str, RaggedGroup] = {}
-        for seq_id in sequences:
-            d = artifact.unit_dir(seq_id)
-            objects = read_table(d / OBJECTS_TABLE).column("object").to_numpy()
-            if len(objects) == 0:
-                continue
-            t = read_table(d / FRAMES_TABLE)
-            col = {name: t.column(name).to_numpy() for name in
-                   ("object", "frame", "box_x", "box_y", "box_length", "box_width", "box_yaw", "pool_index")}
-            order = np.lexsort((col["frame"], col["object"]))
-            obj_sorted = col["object"][order]
-            cuts = np.flatnonzero(np.diff(obj_sorted)) + 1
-            boxes = np.stack([col[c] for c in ("box_x", "box_y", "box_length", "box_width", "box_yaw")], 1)[order]
-            rows = col["pool_index"][order]
-            self.pools[seq_id] = RaggedGroup(d / POOL)
-            for ids, b, r in zip(np.split(obj_sorted, cuts), np.split(boxes, cuts), np.split(rows, cuts)):
-                self.keys.append((seq_id, int(ids[0])))
-                self.boxes.append(b.astype(np.float64))
-                self.pool_rows.append(r)
+    def scans(self, unit: str) -> RaggedGroup:
+        return RaggedGroup(self.unit_dir(unit) / SCANS)
 
-    def __len__(self) -> int:
-        return len(self.keys)
+    def placements(self, unit: str) -> dict[str, list]:
+        return read_table(self.unit_dir(unit) / PLACEMENTS_TABLE).to_pydict()
 
-    def points(self, k: int, frame: int) -> np.ndarray:
-        seq_id, _ = self.keys[k]
-        return self.pools[seq_id].scan("xyzi", int(self.pool_rows[k][frame]))
+    def dataset(self, units: list[str] | None = None) -> SyntheticDataset:
+        """The synthetic sequences through the dataset interface."""
+        return SyntheticDataset(self.artifact.path, units)
 
 
 class SynthStage(Stage):
@@ -69,6 +47,7 @@ class SynthStage(Stage):
     upstream = ("objects", "validmap", "link")
     code_version = 1
     Params = SynthParams
+    Reader = SynthReader
     description = "synthetic sequences with pasted objects"
 
     def units(self, ctx: StageContext) -> list[str]:
@@ -84,8 +63,8 @@ class SynthStage(Stage):
         length = min(p.length, len(scans))
         start = int(rng.integers(0, len(scans) - length + 1))
         seq = ctx.dataset.sequence(base_id)
-        labels = RaggedGroup(ctx.upstream_artifact("link").unit_dir(base_id) / LABELS)
-        vm, cell = read_validmap(ctx.upstream_artifact("validmap"), base_id)
+        labels = ctx.input("link").labels(base_id)
+        valid_maps = ctx.input("validmap").maps(base_id)
 
         base = []
         frames = []
@@ -95,10 +74,10 @@ class SynthStage(Stage):
             pose = seq.pose(scans[i])
             xyz = to_frame(pts, pose)
             occupied = unpack_cells(np.unique(pack_cells(np.floor(xyz[lab != 0, :2] / p.obstacle_cell))))
-            frames.append(SceneFrame(lookup(vm, i, cell), (occupied + 0.5) * p.obstacle_cell, p.obstacle_cell, pose[:2, 3].copy()))
+            frames.append(SceneFrame(valid_maps.lookup(i), (occupied + 0.5) * p.obstacle_cell, p.obstacle_cell, pose[:2, 3].copy()))
             base.append((pts, lab, pose))
 
-        db = Database(ctx.upstream_artifact("objects"), seqs)
+        db = ctx.input("objects").database(seqs)
         notes = []
         placements, reasons = [], {}
         if len(db) == 0:
@@ -201,7 +180,7 @@ class SynthStage(Stage):
 
     def scan_values(self, artifact, units):
         for unit in units:
-            g = RaggedGroup(artifact.unit_dir(unit) / SCANS)
+            g = SynthReader(artifact).scans(unit)
             for i in range(g.n_scans):
                 yield unit, f"{i:06d}", g.scan("label", i)
 
@@ -210,10 +189,9 @@ class SynthStage(Stage):
         truth of the pasted objects, semantic 10, instance in the high bits; base points 0 = unlabeled),
         poses.txt (camera frame, relative to the first scan), calib.txt (the base sequence's Tr), times.txt."""
         from ..data.semantickitti import read_calib_tr, write_metadata
-        from ..data.synthetic import SyntheticDataset
         from ..sim.writer import SIM_TR
 
-        synthetic = SyntheticDataset(ctx.artifact.path, units)
+        synthetic = SynthReader(ctx.artifact).dataset(units)
         n = 0
         for unit in units:
             seq = synthetic.sequence(unit)

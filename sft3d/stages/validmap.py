@@ -13,57 +13,34 @@ import numpy as np
 
 from ..config import ValidMapParams
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
-from ..ops.bev import pack_cells, unpack_cells
-from ..pipeline.stage import Stage, StageContext
+from ..ops.validmap import ValidMapLookup, ground_cells
+from ..pipeline.stage import Reader, Stage, StageContext
 from .common import ground_group, to_frame
 
 GROUP = "validmap.zarr"
 
 
-def ground_cells(xyz: np.ndarray, cell: float, min_points: int) -> tuple[np.ndarray, np.ndarray]:
-    """(M, 2) int32 cells and (M,) float32 mean heights of (N, 3) ground points."""
-    if len(xyz) == 0:
-        return np.zeros((0, 2), np.int32), np.zeros(0, np.float32)
-    u, inv, counts = np.unique(pack_cells(np.floor(xyz[:, :2] / cell)), return_inverse=True, return_counts=True)
-    height = np.bincount(inv, weights=xyz[:, 2]) / counts
-    ok = counts >= min_points
-    cells = unpack_cells(u)[ok]
-    return cells.astype(np.int32), height[ok].astype(np.float32)
+class ValidMapReader(Reader):
+    """Per sequence: ``validmap.zarr`` (``cell`` (M, 2) int32 valid BEV cells and ``height`` (M,) float32
+    mean ground height, ragged over the kept scans; attrs ``scans``, ``cell`` (metres))."""
+
+    def group(self, seq_id: str) -> RaggedGroup:
+        return RaggedGroup(self.unit_dir(seq_id) / GROUP)
+
+    def maps(self, seq_id: str) -> "SequenceValidMaps":
+        return SequenceValidMaps(self.group(seq_id))
 
 
-class ValidMapLookup:
-    """Fast membership and height queries on one scan's valid cells."""
+class SequenceValidMaps:
+    """One sequence's valid maps, opened once: ``lookup(i)`` for scan index ``i``."""
 
-    def __init__(self, cells: np.ndarray, height: np.ndarray, cell: float):
-        self.cell = cell
-        self.cells = cells
-        keys = pack_cells(cells)
-        order = np.argsort(keys)
-        self.keys = keys[order]
-        self.height = height[order]
+    def __init__(self, group: RaggedGroup):
+        self.group = group
+        self.cell = float(group.attrs["cell"])
+        self.scans = list(group.attrs["scans"])
 
-    def query(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(valid (n,) bool, height (n,) float, NaN where invalid) at (n, 2) positions."""
-        xy = np.atleast_2d(xy)
-        if len(self.keys) == 0:
-            return np.zeros(len(xy), bool), np.full(len(xy), np.nan)
-        k = pack_cells(np.floor(xy / self.cell))
-        pos = np.minimum(np.searchsorted(self.keys, k), len(self.keys) - 1)
-        valid = self.keys[pos] == k
-        return valid, np.where(valid, self.height[pos], np.nan)
-
-    def centers(self) -> np.ndarray:
-        """(M, 2) centres of the valid cells."""
-        return (self.cells.astype(np.float64) + 0.5) * self.cell
-
-
-def read_validmap(artifact, seq_id: str) -> tuple[RaggedGroup, float]:
-    g = RaggedGroup(artifact.unit_dir(seq_id) / GROUP)
-    return g, float(g.attrs["cell"])
-
-
-def lookup(g: RaggedGroup, i: int, cell: float) -> ValidMapLookup:
-    return ValidMapLookup(g.scan("cell", i), g.scan("height", i), cell)
+    def lookup(self, i: int) -> ValidMapLookup:
+        return ValidMapLookup(self.group.scan("cell", i), self.group.scan("height", i), self.cell)
 
 
 class ValidMapStage(Stage):
@@ -71,6 +48,7 @@ class ValidMapStage(Stage):
     upstream = ("ground",)
     code_version = 1
     Params = ValidMapParams
+    Reader = ValidMapReader
     description = "BEV cells with ground per scan, and their ground height"
 
     def units(self, ctx: StageContext) -> list[str]:

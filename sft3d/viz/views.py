@@ -59,26 +59,19 @@ def stage_scans(pipe, stage: str, sequence: str, scans_spec: str) -> tuple[list[
     if not art.is_complete():
         raise PipelineError(f"{stage} is {pipe.status_of(stage).label()} for the current configuration: "
                             f"run `sft3d run {stage}` first")
+    if not hasattr(pipe.stages[stage], "scan_values"):
+        raise PipelineError(f"stage {stage!r} has no per-point output to view")
     units = [u for u in pipe.units(stage) if u.split("/")[0] == sequence]
     if not units:
         raise ConfigError(f"stage {stage} has no sequence {sequence!r}")
-    from ..io.ragged import RaggedGroup
-
     if stage == "synth":
-        from ..stages.synth import SCANS
-
-        scan_ids = [f"{i:06d}" for i in range(RaggedGroup(art.unit_dir(sequence) / SCANS).n_scans)]
+        scan_ids = [f"{i:06d}" for i in range(pipe.reader("synth").scans(sequence).n_scans)]
     else:  # every other stage covers the scans the ground stage kept
-        from ..stages.common import GROUND_GROUP
-
-        scan_ids = list(RaggedGroup(pipe.artifact("ground").unit_dir(sequence) / GROUND_GROUP).attrs["scans"])
+        scan_ids = pipe.reader("ground").scans(sequence)
     indices = parse_scans(scans_spec, len(scan_ids))
     wanted = {scan_ids[i]: i for i in indices}
-    try:
-        values = {wanted[scan]: v for seq, scan, v in pipe.stages[stage].scan_values(art, units)
-                  if seq == sequence and scan in wanted}
-    except NotImplementedError:
-        raise PipelineError(f"stage {stage!r} has no per-point output to view") from None
+    values = {wanted[scan]: v for seq, scan, v in pipe.stages[stage].scan_values(art, units)
+              if seq == sequence and scan in wanted}
     return scan_ids, indices, values
 
 
@@ -93,10 +86,7 @@ def build_views(pipe, stage: str, sequence: str, scans_spec: str, beside_gt: boo
     scan_ids, indices, values = stage_scans(pipe, stage, sequence, scans_spec)
     synth = stage == "synth"
     if synth:  # synthetic scans are read through their own adapter; boxes live in the base frame
-        from ..data.synthetic import SyntheticDataset
-        from ..stages.synth import PLACEMENTS_TABLE
-
-        seq = SyntheticDataset(pipe.artifact("synth").path, [sequence]).sequence(sequence)
+        seq = pipe.reader("synth").dataset([sequence]).sequence(sequence)
         frame_pose = seq.base_pose
     else:
         seq = pipe.dataset.open().sequence(sequence)
@@ -105,19 +95,15 @@ def build_views(pipe, stage: str, sequence: str, scans_spec: str, beside_gt: boo
     if validmap:
         if synth:
             raise ConfigError("--validmap applies to the base sequences, not to synthetic ones")
-        from ..stages.validmap import read_validmap
-
         if not pipe.artifact("validmap").is_complete():
             raise PipelineError("the validmap stage has not run: sft3d run validmap")
-        vm, cell = read_validmap(pipe.artifact("validmap"), sequence)
-        vm_index = {s: i for i, s in enumerate(vm.attrs["scans"])}
+        vm = pipe.reader("validmap").maps(sequence)
+        vm_index = {s: i for i, s in enumerate(vm.scans)}
     placements = None
     if boxes:
         if not synth:
             raise ConfigError("--boxes shows placed objects: it applies to `sft3d view synth`")
-        import pyarrow.parquet as pq
-
-        placements = pq.read_table(pipe.artifact("synth").unit_dir(sequence) / PLACEMENTS_TABLE).to_pydict()
+        placements = pipe.reader("synth").placements(sequence)
     rows = []
     for i in indices:
         scan = scan_ids[i]
@@ -128,10 +114,8 @@ def build_views(pipe, stage: str, sequence: str, scans_spec: str, beside_gt: boo
         pose = frame_pose(scan)
         view = ScanView(f"{stage} {sequence}/{scan}", pts, v)
         if vm is not None:
-            from ..stages.validmap import lookup
-
-            lk = lookup(vm, vm_index[scan], cell)
-            view.validmap, view.cell = _to_sensor(lk.centers(), pose), cell
+            lk = vm.lookup(vm_index[scan])
+            view.validmap, view.cell = _to_sensor(lk.centers(), pose), vm.cell
         if placements is not None:
             sel = [k for k, s in enumerate(placements["scan"]) if s == i]
             b = np.array([[placements[c][k] for c in ("box_x", "box_y", "box_length", "box_width", "box_yaw")] for k in sel])
