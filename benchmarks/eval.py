@@ -31,7 +31,7 @@ def main() -> None:
     from rich.table import Table
 
     from sft3d.data.semantickitti import SemanticKitti
-    from sft3d.eval.rules import RULES, evaluate, predictions_from_dir
+    from sft3d.eval.rules import evaluate, predictions_from_dir, rules_for
     from sft3d.sim.writer import simulate
 
     with tempfile.TemporaryDirectory() as tmpdir:
@@ -63,7 +63,7 @@ def main() -> None:
         n_points = sum(ds.sequence("00").n_points(s) for s in ds.sequence("00").scan_ids[:8]) / 8
         list(predictions_from_dir(tmp / "pred", ds))[:0]  # warm the page cache of the listing
         t0 = time.perf_counter()
-        acc = evaluate(ds, predictions_from_dir(tmp / "pred", ds), RULES["semantickitti"])
+        acc = evaluate(ds, predictions_from_dir(tmp / "pred", ds), rules_for("semantickitti"))
         scores = acc.scores()
         wall = time.perf_counter() - t0
     t = Table(title=f"sft3d eval: {args.scans} scans × {n_points:.0f} points, one core")

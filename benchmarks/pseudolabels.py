@@ -55,7 +55,7 @@ def _worker(kind: str, root: str, store: str, out: str) -> None:
 
 def _s_assoc_temp(root: Path, labels: np.ndarray) -> float:
     from sft3d.data.semantickitti import SemanticKitti
-    from sft3d.eval.rules import RULES, add_scan
+    from sft3d.eval.rules import add_scan, rules_for
     from sft3d.ops.association import AssociationEval
 
     seq = SemanticKitti(root).sequence("00")
@@ -63,7 +63,7 @@ def _s_assoc_temp(root: Path, labels: np.ndarray) -> float:
     start = 0
     for s in seq.scan_ids:
         lab = seq.labels(s)
-        add_scan(acc, RULES["semantickitti"], "00", lab, labels[start:start + len(lab)])
+        add_scan(acc, rules_for("semantickitti"), "00", lab, labels[start:start + len(lab)])
         start += len(lab)
     return acc.scores()["s_assoc_temp"]
 

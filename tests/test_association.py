@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sft3d.eval.rules import RULES, add_scan
+from sft3d.eval.rules import add_scan, rules_for
 from sft3d.ops.association import AssociationEval
 
 
@@ -173,13 +173,13 @@ def test_semantickitti_conventions():
     lab = np.array([car] * 60 + [40] * 30 + [52 | (7 << 16)] * 20 + [1] * 10, dtype=np.uint32)
     pred = np.array([3] * 60 + [0] * 30 + [3] * 20 + [3] * 10, dtype=np.int64)
     acc = AssociationEval()
-    add_scan(acc, RULES["semantickitti"], "00", lab, pred)
+    add_scan(acc, rules_for("semantickitti"), "00", lab, pred)
     r = acc.scores()
     # the 30 points of dropped classes (52 with an instance id, 1) vanish from |p| too: perfect
     assert r["n_gt"] == 1 and r["s_assoc_temp"] == 1.0
     # PandaSet: nothing dropped and every predicted label counts, so an all-0 prediction is one segment
     # of 120 points over both instances (car: 60 points, the class-52 one: 20)
     acc2 = AssociationEval()
-    add_scan(acc2, RULES["pandaset"], "00", lab, np.zeros(len(lab), np.int64))
+    add_scan(acc2, rules_for("pandaset"), "00", lab, np.zeros(len(lab), np.int64))
     assert acc2.scores()["n_gt"] == 2
     assert acc2.scores()["s_assoc_temp"] == pytest.approx((60 / 120 + 20 / 120) / 2)

@@ -9,7 +9,7 @@ from importlib import metadata
 from pathlib import Path
 
 from ..config import FileConfig, load_config_file, parse_set, resolve_params
-from ..data import dataset_ref
+from ..data import preset_ref
 from ..errors import ConfigError
 from ..pipeline import Pipeline, Store
 from ..stages import all_stages
@@ -80,6 +80,5 @@ def open_pipeline(opts: Options) -> Pipeline:
         seqs = cfg.dataset.get("sequences")
         sequences = [str(s) for s in seqs] if seqs else None
     params = resolve_params(dataset, cfg, parse_set(opts.sets))
-    adapter = dataset if dataset != "sim" else "semantickitti"  # simulated data is written as SemanticKITTI
-    ref = dataset_ref(adapter, root, sequences, on_bad_scan=opts.on_bad_scan, preset=dataset)
+    ref = preset_ref(dataset, root, sequences, on_bad_scan=opts.on_bad_scan)
     return Pipeline(Store(store_path(opts, cfg)), all_stages(), params, ref, versions=dict(library_versions()))

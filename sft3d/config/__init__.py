@@ -162,20 +162,6 @@ STAGE_PARAMS: dict[str, type] = {
     "synth": SynthParams,
 }
 
-# Per-dataset parameter overrides, from the reference configuration (see DESIGN.md).
-DATASET_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    "semantickitti": {},
-    "nuscenes": {
-        "ground": {"sensor_height": 1.84, "th_seeds": 0.5, "th_dist": 0.25, "min_range": 2.0,
-                   "num_sectors_each_zone": (8, 16, 27, 16)},
-        "aggregate": {"window": 80, "stride": 80, "z_scale": 0.25, "ego_radius": 2.0},
-    },
-    "pandaset": {"aggregate": {"ego_radius": 0.0}},
-    "sim": {},
-    "synthetic": {},
-}
-
-
 def _coerce(value: Any, typ: Any, where: str) -> Any:
     """``value`` (from TOML or a ``--set`` string) as ``typ``, or a ConfigError naming ``where``."""
     origin = typing.get_origin(typ)
@@ -277,16 +263,17 @@ def load_config_file(path: str | Path | None) -> FileConfig:
 
 
 def resolve_params(dataset: str, file_cfg: FileConfig, overrides: dict[str, dict[str, Any]]) -> dict[str, Any]:
-    """Every stage's parameters for one run."""
-    if dataset not in DATASET_PRESETS:
-        raise ConfigError(f"unknown dataset preset {dataset!r} (known: {', '.join(DATASET_PRESETS)})")
+    """Every stage's parameters for one run of dataset preset ``dataset`` (declared by its adapter)."""
+    from ..data.registry import preset
+
+    preset_params = preset(dataset).params
     for stage in overrides:
         if stage not in STAGE_PARAMS:
             raise ConfigError(f"--set: unknown stage {stage!r} (stages: {', '.join(STAGE_PARAMS)})")
     resolved = {}
     for stage, cls in STAGE_PARAMS.items():
         p = cls()
-        p = apply_overrides(p, DATASET_PRESETS[dataset].get(stage, {}), stage, f"preset {dataset}")
+        p = apply_overrides(p, preset_params.get(stage, {}), stage, f"preset {dataset}")
         p = apply_overrides(p, file_cfg.stages.get(stage, {}), stage, str(file_cfg.path))
         p = apply_overrides(p, overrides.get(stage, {}), stage, "--set")
         resolved[stage] = p

@@ -8,6 +8,7 @@ frame of a scan into the sequence frame (the first scan's sensor frame for Seman
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
@@ -16,6 +17,18 @@ import numpy as np
 from ..errors import InputError
 
 BAD_SCAN_POLICIES = ("fail", "skip")
+
+
+@dataclass(frozen=True)
+class EvalRules:
+    """Which points are dropped and which predicted ids mean "no instance".
+
+    Ground truth always comes as SemanticKITTI-style uint32 labels from the adapter: an instance is
+    the full 32-bit label wherever its high 16 bits are non-zero.
+    """
+
+    ignore_classes: tuple[int, ...]
+    no_instance: tuple[int, ...]
 
 
 class Sequence(ABC):

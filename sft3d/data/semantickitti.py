@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .base import Dataset, Sequence, check_points, check_rigid
+from .base import Dataset, EvalRules, Sequence, check_points, check_rigid
+from .registry import Adapter
 
 POINT_BYTES = 16  # 4 × float32
 
@@ -200,3 +201,13 @@ class SemanticKitti(Dataset):
 
     def sequence(self, seq_id: str) -> SemanticKittiSequence:
         return SemanticKittiSequence(self.root, seq_id, self.on_bad_scan)
+
+
+# learning_map → 0: unlabeled, outlier, other-structure, other-object
+RULES = EvalRules(ignore_classes=(0, 1, 52, 99), no_instance=(0, -1))
+
+# "sim": the simulator writes this layout with exact labels; the parameters are SemanticKITTI's.
+ADAPTER = Adapter(
+    name="semantickitti", dataset=SemanticKitti, presets={"semantickitti": {}, "sim": {}}, rules={"*": RULES},
+    description="SemanticKITTI / KITTI odometry folders (and the simulator's output)",
+)

@@ -15,6 +15,8 @@ import numpy as np
 from ..errors import InputError
 from ..io.ragged import RaggedGroup
 from .base import Dataset, Sequence
+from .registry import Adapter
+from .semantickitti import RULES as KITTI_RULES
 
 SCANS = "scans.zarr"
 PASTED_SEMANTIC = 10
@@ -92,3 +94,9 @@ class SyntheticDataset(Dataset):
 
     def sequence(self, seq_id: str) -> SyntheticSequence:
         return SyntheticSequence(self.root, seq_id, self.on_bad_scan)
+
+
+ADAPTER = Adapter(
+    name="synthetic", dataset=SyntheticDataset, presets={"synthetic": {}}, rules={"*": KITTI_RULES},
+    description="sft3d's own synthetic sequences (a synth artifact directory)",
+)

@@ -4,12 +4,12 @@ files) against a dataset's ground truth, with each dataset's conventions."""
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 
+from ..data.base import EvalRules
 from ..errors import InputError
 from ..ops.association import AssociationEval
 from ..ops.labels import class_mask
@@ -18,26 +18,6 @@ METRIC_KEYS = ("s_assoc_temp", "iou_star", "s_assoc", "s_assoc_temp_filtered", "
 FILTER_POINTS = 50
 
 
-@dataclass(frozen=True)
-class EvalRules:
-    """Which points are dropped and which predicted ids mean "no instance".
-
-    Ground truth always comes as SemanticKITTI-style uint32 labels from the adapter: an instance is
-    the full 32-bit label wherever its high 16 bits are non-zero.
-    """
-
-    ignore_classes: tuple[int, ...]
-    no_instance: tuple[int, ...]
-
-
-RULES = {
-    # learning_map → 0: unlabeled, outlier, other-structure, other-object
-    "semantickitti": EvalRules(ignore_classes=(0, 1, 52, 99), no_instance=(0, -1)),
-    "sim": EvalRules(ignore_classes=(0, 1, 52, 99), no_instance=(0, -1)),
-    "synthetic": EvalRules(ignore_classes=(0, 1, 52, 99), no_instance=(0, -1)),
-    "nuscenes": EvalRules(ignore_classes=(0,), no_instance=(-1,)),
-    "pandaset": EvalRules(ignore_classes=(), no_instance=()),
-}
 
 
 def ground_truth_ids(labels: np.ndarray) -> np.ndarray:
@@ -119,5 +99,7 @@ def result_rows(acc: AssociationEval, source: str, dataset_identity: dict) -> di
 
 
 def rules_for(preset: str | None) -> EvalRules:
-    """The evaluation rules of a dataset preset (SemanticKITTI's when the preset has none)."""
-    return RULES.get(preset or "semantickitti", RULES["semantickitti"])
+    """The evaluation rules of a dataset preset (declared by its adapter in ``sft3d/data/``)."""
+    from ..data.registry import preset as find_preset
+
+    return find_preset(preset or "semantickitti").rules
