@@ -8,7 +8,7 @@ ROOT ?= data/sim
 STORE ?= artifacts
 JOBS ?= 2
 
-.PHONY: setup test pseudolabels baselines ground sim bench clean
+.PHONY: setup test check format pseudolabels baselines ground sim bench clean
 
 setup: $(VENV)/.installed
 
@@ -21,6 +21,18 @@ $(VENV)/.installed: pyproject.toml
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+# The static checks CI runs: lint (with a complexity limit), format, types, the import contract.
+check: setup
+	$(BIN)/ruff check sft3d tests benchmarks
+	$(BIN)/ruff format --check sft3d tests benchmarks
+	$(BIN)/mypy
+	$(BIN)/lint-imports
+
+# Fix what the linter and the formatter can fix by themselves.
+format: setup
+	$(BIN)/ruff check --fix sft3d tests benchmarks
+	$(BIN)/ruff format sft3d tests benchmarks
 
 # The main job: pseudo-labels for the default simulated sequence (written first if missing), or
 # `make pseudolabels DATASET=semantickitti ROOT=/path/to/dataset`.

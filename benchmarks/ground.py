@@ -21,7 +21,7 @@ from rich.console import Console
 from rich.table import Table
 
 from _data import cycled_tree
-from sft3d.config import GroundParams
+from sft3d.stages.ground import GroundParams
 from sft3d.ops.ground import make_patchwork
 from sft3d.app.project import Options, open_pipeline
 

@@ -176,6 +176,27 @@ def inspect(opts, stage, as_json, fp):
     print_inspect(_console(), info)
 
 
+@main.command("config")
+@json_option
+@with_options
+def config_(opts, as_json):
+    """Print the resolved configuration (presets, --config file, --set) as TOML for --config.
+
+    Every value is validated first: a bad one is one line naming the key, the value and what is allowed.
+
+    \b
+    Example:
+        sft3d config --dataset sim --root data/sim --set cluster.min_cluster_size=200 > run.toml
+        sft3d run link --config run.toml
+    """
+    from .app.configuration import config_toml, resolved_config
+
+    if as_json:
+        click.echo(json.dumps(resolved_config(opts), indent=2))
+        return
+    click.echo(config_toml(opts), nl=False)
+
+
 @main.command()
 @click.argument("stage")
 @with_options

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from conftest import output_files
-from sft3d.config import GroundParams
+from sft3d.stages.ground import GroundParams
 from sft3d.io.ragged import RaggedGroup
 from sft3d.ops.ground import ground_confusion, ground_mask, make_patchwork, prf
 from sft3d.pipeline import Shard
@@ -23,12 +23,12 @@ def test_defaults_are_the_library_defaults():
     import pypatchworkpp
 
     lib = pypatchworkpp.Parameters()
-    for f in dataclasses.fields(GroundParams):
-        if f.name in ("stateful", "ground_classes", "intensity_thr"):  # ours / uninitialised in the binding
+    for name in GroundParams.model_fields:
+        if name in ("stateful", "ground_classes", "intensity_thr"):  # ours / uninitialised in the binding
             continue
-        ours = getattr(GroundParams(), f.name)
-        theirs = getattr(lib, f.name)
-        assert (list(ours) if isinstance(ours, tuple) else ours) == pytest.approx(theirs), f.name
+        ours = getattr(GroundParams(), name)
+        theirs = getattr(lib, name)
+        assert (list(ours) if isinstance(ours, tuple) else ours) == pytest.approx(theirs), name
 
 
 def test_confusion_by_hand():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from ..eval.rules import rules_for
 from ..errors import ConfigError
@@ -27,7 +28,7 @@ class EvalResult:
     def summary(self) -> dict:
         """The paper's row: keys s_assoc_temp, iou_star, s_assoc, *_filtered, n_gt (NaN → None)."""
         scores = self.acc.scores()
-        out = {k: (None if scores[k] != scores[k] else round(scores[k], 6)) for k in METRIC_KEYS}
+        out: dict[str, Any] = {k: (None if scores[k] != scores[k] else round(scores[k], 6)) for k in METRIC_KEYS}
         out["n_gt"] = scores["n_gt"]
         out["n_gt_filtered"] = scores["n_gt_filtered"]
         out["n_scans"] = scores["n_scans"]

@@ -9,7 +9,7 @@ from typing import Iterator
 
 import numpy as np
 
-from ..data.base import EvalRules
+from ..data.base import EvalRules, Sequence
 from ..errors import InputError
 from ..ops.association import AssociationEval
 from ..ops.labels import class_mask
@@ -68,7 +68,7 @@ def evaluate(dataset, predictions: Iterator[tuple[str, str, np.ndarray]], rules:
              progress=None) -> AssociationEval:
     """Score ``(sequence, scan, (N,) ids)`` predictions against the dataset's labels."""
     acc = AssociationEval(min_points=(0, FILTER_POINTS))
-    seqs: dict[str, object] = {}
+    seqs: dict[str, Sequence] = {}
     for seq_id, scan, pred in predictions:
         seq = seqs.get(seq_id) or seqs.setdefault(seq_id, dataset.sequence(seq_id))
         if not seq.has_labels:

@@ -52,7 +52,7 @@ class RaggedWriter:
     With ``counts`` the scans' sizes are declared up front (and checked); with ``counts=None`` they are
     whatever ``add`` receives (the arrays grow, offsets are written by ``close``)."""
 
-    def __init__(self, path: Path, counts: list[int] | None, dtypes: dict[str, tuple[np.dtype, tuple[int, ...]]],
+    def __init__(self, path: Path, counts: list[int] | None, dtypes: dict[str, tuple[Any, tuple[int, ...]]],
                  attrs: dict[str, Any]):
         self.growing = counts is None
         self.offsets = offsets_from_counts(counts) if counts is not None else None
@@ -128,7 +128,7 @@ class RaggedGroup:
         self.path = Path(path)
         self.group = zarr.open_group(str(path), mode="r", zarr_format=3)
         self.offsets = np.asarray(self.group["offsets"][...])
-        self.attrs = dict(self.group.attrs)
+        self.attrs: dict[str, Any] = dict(self.group.attrs)
         self._arrays: dict[str, np.ndarray] = {}
         self._chunks: dict[str, dict[int, np.ndarray]] = {}
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import os
 import sys
 from typing import Iterator
@@ -34,11 +33,10 @@ def make_patchwork(params) -> object:
 
     p = pypatchworkpp.Parameters()
     skip = {"stateful", "ground_classes"}
-    for f in dataclasses.fields(params):
-        if f.name in skip:
+    for name, value in dict(params).items():  # a GroundParams model iterates as (field, value)
+        if name in skip:
             continue
-        value = getattr(params, f.name)
-        setattr(p, f.name, list(value) if isinstance(value, tuple) else value)
+        setattr(p, name, list(value) if isinstance(value, tuple) else value)
     p.verbose = False
     with _quiet_stdout():
         return pypatchworkpp.patchworkpp(p)

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .boxes import overlaps, points_in_box
+from .validmap import ValidMapLookup
 
 
 @dataclass
@@ -29,7 +30,7 @@ class Placement:
 class SceneFrame:
     """What one base scan offers: where the ground is valid and what is already occupied."""
 
-    valid: object  # ValidMapLookup
+    valid: ValidMapLookup
     obstacles: np.ndarray  # (K, 2) centres of occupied BEV cells (non-ground base points)
     obstacle_cell: float
     sensor_xy: np.ndarray  # (2,)

@@ -11,7 +11,9 @@ from typing import Any
 
 
 def to_jsonable(obj: Any) -> Any:
-    """Plain JSON types for dataclasses, tuples, paths and numpy scalars, recursively."""
+    """Plain JSON types for dataclasses, parameter models (``model_dump``), tuples, paths and numpy scalars, recursively."""
+    if hasattr(obj, "model_dump") and not isinstance(obj, type):  # a typed parameter model
+        return to_jsonable(obj.model_dump())
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
     if isinstance(obj, dict):

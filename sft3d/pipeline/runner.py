@@ -9,7 +9,7 @@ import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 from ..errors import PipelineError
 from .executors import ExecutorSpec, executor
@@ -373,7 +373,7 @@ class Pipeline:
     def status(self) -> list[StageStatus]:
         return [self.status_of(n) for n in self.order()]
 
-    def gc(self, dry_run: bool = True, also_keep: list["Pipeline"] = ()) -> list[tuple[Path, int, str]]:
+    def gc(self, dry_run: bool = True, also_keep: Sequence["Pipeline"] = ()) -> list[tuple[Path, int, str]]:
         """Remove what the current configuration (and the ``also_keep`` ones) does not reach: other
         fingerprints, abandoned temporary units."""
         keep = {p.artifact(n).path for p in (self, *also_keep) for n in p.stages}

@@ -76,8 +76,9 @@ class StageContext:
             raise KeyError(f"stage {self.stage!r} does not depend on {name!r}")
         return self.upstream[name]
 
-    def input(self, name: str) -> Reader:
-        """The reader of an upstream stage's artifact (declared by that stage as its ``Reader``)."""
+    def input(self, name: str) -> Any:
+        """The reader of an upstream stage's artifact (that stage's ``Reader``; typed ``Any`` because the
+        engine does not know the stages' reader classes)."""
         art = self.upstream_artifact(name)
         return self.upstream_readers.get(name, Reader)(art, self.upstream_params.get(name))
 

@@ -9,16 +9,39 @@ time_scale —, ``ego`` (C,) bool within the ego filter, ``n_points`` (C,) int32
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
+from pydantic import Field
 
-from ..config import AggregateParams
-from ..errors import ConfigError, InputError
+from ..config.model import StageParams
+from ..errors import InputError
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
 from ..ops.voxel import cells_from_keys, elliptic_ego_distance, pack_keys, point_cells
 from ..ops.windows import window_bounds
 from ..pipeline.stage import Reader, Stage, StageContext
 from .common import ground_group, parse_window_unit, to_frame, window_units
+
+
+class AggregateParams(StageParams):
+    """Windows of scans in the sequence frame, grouped into 4D cells (the reference's grid_sample).
+
+    Every point (ground included) goes into a cell; a cell's ground flag and ego distance are those
+    of its first point, as in the reference."""
+
+    window: int = Field(40, ge=1)  # scans per window
+    stride: int = Field(40, ge=1)  # scans between window starts (< window: overlapping windows)
+    voxel: float = Field(0.05, gt=0)  # metres, x, y and z
+    frames_per_cell: int = Field(5, ge=1)
+    time_scale: float = Field(0.03, ge=0)  # the 4th coordinate is (mean frame index in the window) × time_scale
+    z_scale: float = Field(1.0, gt=0)  # z is multiplied by this before gridding and clustering (nuScenes: 0.25)
+    ego_radius: float = Field(2.2, ge=0)  # metres of elliptic distance (sensor frame); 0 switches the filter off
+    ego_center_x: float = 0.5
+    ego_x_scale: float = Field(0.75, gt=0)
+    # False: no grid, every point is its own cell (TARL-Seg's full-resolution clustering)
+    grid: bool = True
+    # "sequence": the sequence frame (the reference's); "last": the frame of the window's last scan (TARL)
+    frame: Literal["sequence", "last"] = "sequence"
 
 POINTS = "points.zarr"
 CELLS = "cells.zarr"
@@ -54,8 +77,6 @@ class AggregateStage(Stage):
         scans = list(g.attrs["scans"])
         start, end = window_bounds(len(scans), p.window, p.stride)[k]
         seq = ctx.dataset.sequence(seq_id)
-        if p.frame not in ("sequence", "last"):
-            raise ConfigError(f"aggregate.frame must be sequence or last, got {p.frame!r}")
         # "last": every scan in the frame of the window's last scan (rigid, so clusters are the same)
         to_window = np.linalg.inv(seq.pose(scans[end - 1])) if p.frame == "last" else np.eye(4)
         origin = (to_window @ seq.pose(scans[start]))[:3, 3]

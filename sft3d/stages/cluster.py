@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
+from pydantic import Field
 
-from ..config import ClusterParams
+from ..config.model import StageParams
 from ..io.ragged import RaggedGroup, write_ragged
 from ..io.tables import SEGMENTS_SCHEMA, read_table, write_table
 from ..ops.clustering import cluster_cells
@@ -20,6 +22,23 @@ from ..ops.segments import keep_largest, segment_rows, window_labels
 from ..ops.windows import nearest_window
 from ..pipeline.stage import Reader, Stage, StageContext
 from .common import parse_window_unit, size_histogram, window_units
+
+
+class ClusterParams(StageParams):
+    """HDBSCAN on a window's non-ground cells.
+
+    method: "sft3d" (exact minimum spanning tree + the library's condensed-tree rules, in numba: the
+    same clustering as exact hdbscan, >10× faster), "hdbscan" (the library, exact tree),
+    "hdbscan-approx" (the library's default approximate tree, which the original scripts ran) or
+    "fast_hdbscan"."""
+
+    method: Literal["sft3d", "hdbscan", "hdbscan-approx", "fast_hdbscan"] = "sft3d"
+    min_cluster_size: int = Field(300, ge=2)  # cells
+    min_samples: int = Field(1, ge=1)
+    min_points: int = Field(50, ge=0)  # segments with fewer points over the window become noise (−1)
+    knn: int = Field(6, ge=1)  # neighbours per cell that resolve most of the spanning tree's searches ("sft3d"; measured fastest)
+    max_segments: int = Field(0, ge=0)  # keep only this many largest clusters (by cells) per window; 0 keeps all (TARL: 50)
+    leaf_size: int = Field(100, ge=1)  # KD-tree leaf size of the hdbscan library methods, as in the reference
 
 SEGMENTS = "segments.zarr"
 SEGMENTS_TABLE = "segments.parquet"

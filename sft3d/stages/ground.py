@@ -14,12 +14,54 @@ import time
 from pathlib import Path
 
 import numpy as np
+from pydantic import Field
 
-from ..config import GroundParams
+from ..config.model import StageParams
 from ..io.ragged import RaggedGroup, RaggedWriter
 from ..io.tables import SCANS_SCHEMA, read_table, write_table
+from ..ops.labels import GROUND_CLASSES
 from ..ops.ground import ground_confusion, ground_mask, make_patchwork, prf
 from ..pipeline.stage import Reader, Stage, StageContext
+
+
+class GroundParams(StageParams):
+    """Patchwork++ parameters (names as in ``pypatchworkpp.Parameters``; defaults = the library's).
+
+    Distances in metres, angles in degrees; the zone model is centred on the sensor.
+    """
+
+    sensor_height: float = Field(1.723, gt=0)
+    num_iter: int = Field(3, ge=1)
+    num_lpr: int = Field(20, ge=1)
+    num_min_pts: int = Field(10, ge=1)
+    th_seeds: float = 0.125
+    th_dist: float = Field(0.125, gt=0)
+    th_seeds_v: float = 0.25
+    th_dist_v: float = Field(0.1, gt=0)
+    max_range: float = Field(80.0, gt=0)
+    min_range: float = Field(2.7, ge=0)
+    uprightness_thr: float = Field(0.707, ge=0, le=1)
+    adaptive_seed_selection_margin: float = -1.2
+    RNR_ver_angle_thr: float = -15.0
+    RNR_intensity_thr: float = 0.2
+    # Not initialised by the Python binding (reads garbage if left unset), so set explicitly.
+    intensity_thr: float = 0.0
+    max_flatness_storage: int = Field(1000, ge=1)
+    max_elevation_storage: int = Field(1000, ge=1)
+    enable_RNR: bool = True
+    enable_RVPF: bool = True
+    enable_TGR: bool = True
+    num_zones: int = Field(4, ge=1)
+    num_rings_of_interest: int = Field(4, ge=1)
+    num_sectors_each_zone: tuple[int, ...] = (16, 32, 54, 32)
+    num_rings_each_zone: tuple[int, ...] = (2, 4, 4, 4)
+    elevation_thr: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
+    flatness_thr: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
+    # True: one Patchwork++ object per sequence, scans in order, so its thresholds adapt from scan to
+    # scan as in the reference. False: a fresh object per scan (every scan independent of the others).
+    stateful: bool = True
+    # SemanticKITTI classes counted as ground when scoring against labels.
+    ground_classes: tuple[int, ...] = GROUND_CLASSES
 
 GROUP = "ground.zarr"
 SCANS_TABLE = "scans.parquet"

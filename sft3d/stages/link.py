@@ -14,14 +14,26 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from pydantic import Field
 
-from ..config import LinkParams
+from ..config.model import StageParams
 from ..io.ragged import RaggedGroup, RaggedWriter
 from ..io.tables import LINKS_SCHEMA, read_table, write_table
 from ..ops.linking import hull_links, overlap_links, segment_centroids, segment_hulls, shifted
 from ..ops.windows import nearest_window, window_bounds
 from ..pipeline.stage import Reader, Stage, StageContext
 from .common import sequence_scans, size_histogram, to_frame, window_unit
+
+
+class LinkParams(StageParams):
+    """Window-local segments → sequence-long ids ("++" linking)."""
+
+    iou_threshold: float = Field(0.5, ge=0, le=1)  # BEV convex-hull IoU (or point IoU with overlapping windows) to link
+    min_points: int = Field(5, ge=0)  # a segment needs this many points in the boundary scan to be linked
+    # Move each hull of window k by its segment's centroid step between the window's last two scans
+    # before comparing it with window k+1's first scan: moving objects then overlap themselves.
+    # False: the plain rule (no motion model).
+    motion_compensation: bool = True
 
 LABELS = "labels.zarr"
 LINKS_TABLE = "links.parquet"
@@ -69,7 +81,8 @@ class LinkStage(Stage):
         rows: dict[str, list] = {f.name: [] for f in LINKS_SCHEMA}
         next_track = 1
         n_links = 0
-        prev_g = prev_lut = None
+        prev_g: RaggedGroup | None = None
+        prev_lut: np.ndarray | None = None
         # windows one after the other, holding only two at a time (a long sequence has >100 windows)
         for k, u in enumerate(wins):
             g = cluster.segments(u)

@@ -11,13 +11,28 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from pydantic import Field
 
-from ..config import ObjectsParams
+from ..config.model import StageParams
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
 from ..io.tables import OBJECT_FRAMES_SCHEMA, OBJECTS_SCHEMA, read_table, write_table
 from ..ops.boxes import min_area_box
 from ..pipeline.stage import Reader, Stage, StageContext
 from .common import sequence_scans, size_histogram, to_frame
+
+
+class ObjectsParams(StageParams):
+    """Which linked tracks become object snippets.
+
+    Defaults measured on 80 simulated scans against their ground truth (README): of 259 tracks with
+    ≥ 3 frames, 63 are mostly things; extent ≤ 6 m, height 0.5–2.5 m keeps 97 tracks, 56 % of them
+    things and 86 % of all things (extent ≤ 12 m: 45 % / 97 %; height ≤ 4 m: 45 % / 86 %)."""
+
+    min_points: int = Field(30, ge=1)  # per frame
+    min_frames: int = Field(3, ge=1)  # consecutive frames, each with min_points
+    max_extent: float = Field(6.0, gt=0)  # metres, longest side of the BEV box in any frame (walls, buildings)
+    max_height: float = Field(2.5, gt=0)  # metres above the local ground (trees, facades)
+    min_height: float = Field(0.5, ge=0)  # metres: flatter segments are ground remnants, curbs, road markings
 
 POOL = "points.zarr"
 OBJECTS_TABLE = "objects.parquet"

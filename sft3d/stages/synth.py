@@ -11,8 +11,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from pydantic import Field, model_validator
 
-from ..config import SynthParams
+from ..config.model import StageParams
 from ..errors import PipelineError
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
 from ..io.tables import PLACEMENTS_SCHEMA, read_table, write_table
@@ -22,6 +23,27 @@ from ..ops.placement import SceneFrame, place, transform_points
 from ..data.synthetic import SCANS, SyntheticDataset
 from ..pipeline.stage import Reader, Stage, StageContext
 from .common import sequence_scans, to_frame
+
+
+class SynthParams(StageParams):
+    """Synthetic sequences: database objects pasted into base windows of real (or simulated) scans."""
+
+    n_objects: int = Field(600, ge=0)  # sampled per synthetic sequence (with replacement beyond the database size)
+    n_sequences: int = Field(1, ge=1)
+    length: int = Field(40, ge=1)  # scans per synthetic sequence
+    seed: int = Field(0, ge=0)
+    scale_min: float = Field(0.9, gt=0)
+    scale_max: float = Field(1.1, gt=0)
+    occlusion: bool = True  # range-image line of sight between base and pasted points
+    occlusion_margin: float = Field(0.25, ge=0)  # metres nearer another surface must be to hide a point
+    ego_clearance: float = Field(3.0, ge=0)  # metres kept free around the sensor
+    obstacle_cell: float = Field(0.2, gt=0)  # metres: BEV raster of the base scene's non-ground points
+
+    @model_validator(mode="after")
+    def _scales(self) -> "SynthParams":
+        if self.scale_min > self.scale_max:
+            raise ValueError(f"synth.scale_min ({self.scale_min}) must be ≤ synth.scale_max ({self.scale_max})")
+        return self
 
 PLACEMENTS_TABLE = "placements.parquet"
 
@@ -126,12 +148,12 @@ class SynthStage(Stage):
             else:
                 all_pts, all_lab, syn = pts, lab.astype(np.int32), np.zeros(len(pts), bool)
                 n_per_group = np.zeros(len(placements) + 1, np.int64)
-            for pl, f, gz in info:
+            for pl, f, ground_z in info:
                 src_seq, src_obj = db.keys[pl.source]
                 b = pl.boxes[f]
                 values = {"synthetic_sequence": unit, "instance": pl.instance, "source_sequence": src_seq,
                           "source_object": src_obj, "frame": f, "scan": t, "x": float(pl.position[0]),
-                          "y": float(pl.position[1]), "ground_z": gz, "yaw": pl.yaw, "scale": pl.scale,
+                          "y": float(pl.position[1]), "ground_z": ground_z, "yaw": pl.yaw, "scale": pl.scale,
                           "box_x": float(b[0]), "box_y": float(b[1]), "box_length": float(b[2]), "box_width": float(b[3]),
                           "box_yaw": float(b[4]), "n_points": int(n_per_group[pl.instance - placements[0].instance + 1])}
                 for key, v in values.items():

@@ -10,12 +10,23 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from pydantic import Field
 
-from ..config import ValidMapParams
+from ..config.model import StageParams
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
 from ..ops.validmap import ValidMapLookup, ground_cells
 from ..pipeline.stage import Reader, Stage, StageContext
 from .common import ground_group, to_frame
+
+
+class ValidMapParams(StageParams):
+    """BEV grid per scan in the sequence frame; a cell is valid when it holds ground points.
+
+    0.5 m: at 20–30 m a 64-beam scan's ground rings are ~0.5–1 m apart, so finer cells leave the
+    road riddled with holes between rings, and coarser ones smear curbs and road edges."""
+
+    cell: float = Field(0.5, gt=0)  # metres
+    min_points: int = Field(1, ge=1)  # ground points for a cell to be valid
 
 GROUP = "validmap.zarr"
 

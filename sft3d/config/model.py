@@ -1,0 +1,67 @@
+"""The base of every stage's typed parameters, and how a bad value becomes one line."""
+
+from __future__ import annotations
+
+import typing
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from ..errors import ConfigError
+
+
+class StageParams(BaseModel):
+    """A stage's parameters: frozen, unknown keys rejected, every value checked when it is built.
+
+    A stage module declares ``class Params(StageParams)`` beside its stage (``Stage.Params``)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+_WHAT = {
+    "int_parsing": "expected an integer", "int_from_float": "expected an integer", "int_type": "expected an integer",
+    "bool_parsing": "expected true or false", "bool_type": "expected true or false",
+    "float_parsing": "expected a number", "float_type": "expected a number",
+    "string_type": "expected a string", "tuple_type": "expected a list",
+}
+
+
+def _allowed(err: Any) -> str:
+    ctx = err.get("ctx") or {}
+    kind = err["type"]
+    if kind in _WHAT:
+        return _WHAT[kind]
+    if kind == "literal_error":
+        return f"expected one of {ctx.get('expected')}"
+    for key, sign in (("ge", "≥"), ("gt", ">"), ("le", "≤"), ("lt", "<")):
+        if key in ctx:
+            return f"must be {sign} {ctx[key]}"
+    return str(err.get("msg", "not allowed")).removeprefix("Value error, ")
+
+
+def _split_list(value: Any, typ: Any) -> Any:
+    """``"8,16,27,16"`` (from ``--set``) → a list, for tuple-typed parameters."""
+    if typing.get_origin(typ) is tuple and isinstance(value, str):
+        text = value.strip().strip("[]()")
+        return [v for v in (p.strip() for p in text.split(",")) if v]
+    return value
+
+
+def build(cls: type[StageParams], base: StageParams | None, changes: dict[str, Any], stage: str,
+          source: str) -> StageParams:
+    """``cls`` with ``changes`` applied on ``base`` (or the defaults), or a ConfigError naming key, value
+    and what is allowed."""
+    fields = cls.model_fields
+    for key in changes:
+        if key not in fields:
+            raise ConfigError(f"{source}: unknown parameter {stage}.{key} (known: {', '.join(fields)})")
+    values = dict(base) if base is not None else {}
+    values.update({k: _split_list(v, fields[k].annotation) for k, v in changes.items()})
+    try:
+        return cls(**values)
+    except ValidationError as e:
+        err = e.errors()[0]
+        key = str(err["loc"][0]) if err.get("loc") else ""
+        given = changes.get(key, values.get(key)) if key else changes
+        where = f"{stage}.{key}={given}" if key else f"{stage} {given}"
+        raise ConfigError(f"{source}: {where}: {_allowed(err)}") from None
