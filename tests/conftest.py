@@ -1,5 +1,6 @@
-"""Shared fixtures: the real SemanticKITTI scans (skipped when absent) and small SemanticKITTI trees
-written on the fly, so that the suite runs on any machine."""
+"""Shared fixtures: the real SemanticKITTI scans (skipped when absent), small SemanticKITTI trees
+written on the fly, and ONE simulated sequence with a finished pipeline that the pseudo-label,
+synthesis, picture and golden tests share (built once per session)."""
 
 from __future__ import annotations
 
@@ -23,6 +24,32 @@ def real_kitti() -> Path:
     if not (SHARED_KITTI / "sequences" / "00" / "velodyne").is_dir():
         pytest.skip(f"real SemanticKITTI scans not found at {SHARED_KITTI} (../shared/data is absent)")
     return SHARED_KITTI
+
+
+# The default small run: 6 simulated scans, 3-scan windows, two 6-scan synthetic sequences.
+SIM6_SETS = ("aggregate.window=3", "aggregate.stride=3", "synth.n_objects=150", "synth.length=6",
+             "synth.n_sequences=2")
+
+
+@pytest.fixture(scope="session")
+def sim6(tmp_path_factory) -> Path:
+    """1 simulated sequence of 6 scans (seed 3), a SemanticKITTI tree with exact labels."""
+    from sft3d.sim.writer import simulate
+
+    root = tmp_path_factory.mktemp("sim6")
+    simulate(root, n_sequences=1, n_scans=6, seed=3)
+    return root
+
+
+@pytest.fixture(scope="session")
+def sim6_pipeline(sim6, tmp_path_factory):
+    """The finished pipeline (every stage through synth) on ``sim6`` with ``SIM6_SETS``. Read only:
+    a test that changes a store makes its own."""
+    from sft3d.app.project import Options, open_pipeline
+
+    pipe = open_pipeline(Options(store=str(tmp_path_factory.mktemp("sim6-store")), root=str(sim6), sets=SIM6_SETS))
+    pipe.run("synth")
+    return pipe
 
 
 @pytest.fixture(scope="session")

@@ -13,6 +13,7 @@ from conftest import output_files
 from sft3d.errors import PipelineError
 from sft3d.pipeline import ExecutorSpec, Pipeline, Shard, Store
 from sft3d.pipeline.fingerprint import canonical_json, fingerprint
+from sft3d.pipeline.progress import NullProgress
 from toy_stages import DoubleParams, SourceParams, SourceStage, toy_dataset, toy_stages
 
 
@@ -158,13 +159,18 @@ def test_second_run_waits_for_a_unit_locked_by_another_and_takes_over_when_it_di
     other = art.lock("i02")
     assert other.try_acquire()  # "another run" is computing i02
     errors = []
-    t = threading.Thread(target=lambda: _run_catching(pipe, errors))
+    waiting = threading.Event()
+
+    class Watch(NullProgress):
+        def message(self, text):
+            if "waiting for 1 unit(s)" in text:
+                waiting.set()
+
+    t = threading.Thread(target=lambda: _run_catching(pipe, errors, Watch()))
     t.start()
-    deadline = time.time() + 20
-    while time.time() < deadline and len(art.done_units([f"i{k:02d}" for k in range(6)])) < 5:
-        time.sleep(0.05)
-    time.sleep(0.3)
-    assert t.is_alive(), "the run must wait for the locked unit instead of finishing without it"
+    # no sleep-and-hope: the run says it is waiting once it has done everything else
+    assert waiting.wait(20), "the run must wait for the locked unit instead of finishing without it"
+    assert t.is_alive() and len(art.done_units([f"i{k:02d}" for k in range(6)])) == 5
     assert not art.is_unit_done("i02") and not art.is_complete()
     other.release()  # the other run died without finishing i02
     t.join(20)
@@ -172,9 +178,9 @@ def test_second_run_waits_for_a_unit_locked_by_another_and_takes_over_when_it_di
     assert art.is_unit_done("i02") and art.is_complete()
 
 
-def _run_catching(pipe, errors):
+def _run_catching(pipe, errors, progress=None):
     try:
-        pipe.run("source")
+        pipe.run("source", progress=progress)
     except Exception as e:  # pragma: no cover - reported by the assertion
         errors.append(e)
 
@@ -203,8 +209,11 @@ def test_local_process_executor_gives_identical_outputs(tmp_path):
     local.run("double", ExecutorSpec(kind="local", jobs=2))
     for stage in ("source", "double"):
         assert output_files(serial.artifact(stage).path) == output_files(local.artifact(stage).path)
+    import os
+
     pids = {local.artifact("source").unit_record(f"i{k:02d}")["timing"]["pid"] for k in range(6)}
-    assert len(pids) >= 1 and serial.artifact("source").unit_record("i00")["timing"]["pid"] not in pids
+    assert serial.artifact("source").unit_record("i00")["timing"]["pid"] == os.getpid()  # serial: in-process
+    assert os.getpid() not in pids and 1 <= len(pids) <= 2  # local: in (at most 2) worker processes
 
 
 def test_executor_spec_validation():
@@ -220,7 +229,31 @@ def test_executor_spec_validation():
         ExecutorSpec(kind="serial", address="tcp://x:1")
 
 
-def test_params_are_frozen_dataclasses():
-    p = SourceParams()
-    with pytest.raises(dataclasses.FrozenInstanceError):
-        p.scale = 3.0  # type: ignore[misc]
+def test_every_stage_declares_frozen_validated_params_and_a_reader():
+    from pydantic import ValidationError
+
+    from sft3d.pipeline.stage import Reader
+    from sft3d.stages import all_stages
+
+    for name, st in all_stages().items():
+        p = st.Params()
+        with pytest.raises(ValidationError):
+            p.__setattr__(next(iter(type(p).model_fields)), None)
+        with pytest.raises(ValidationError):
+            st.Params(not_a_parameter=1)
+        assert issubclass(st.Reader, Reader) and st.Reader is not Reader, name
+
+
+def test_work_dir_survives_the_unit_commit_resume_and_gc(tmp_path):
+    pipe = make(tmp_path)
+    ctx = pipe.context("source")
+    art = ctx.artifact
+    art.begin(pipe.fingerprint_inputs("source"))
+    work = ctx.work_dir("i01")
+    assert work == art.path / "i01.work" and work.is_dir()
+    (work / "checkpoint.pt").write_bytes(b"state")
+    pipe.run("source")
+    assert (work / "checkpoint.pt").read_bytes() == b"state"  # kept after the unit committed
+    assert pipe.run("source") == {"source": "fresh"}
+    assert pipe.gc(dry_run=False) == [] and (work / "checkpoint.pt").exists()
+    assert art.unit_record("i01")["stats"]  # the work dir is not taken for a unit

@@ -8,6 +8,8 @@ from conftest import output_files
 from sft3d.pipeline import ExecutorSpec
 from sft3d.app.project import Options, open_pipeline
 
+pytestmark = pytest.mark.slow  # real worker processes, clusters or kills
+
 
 @pytest.fixture(scope="module")
 def serial_outputs(small_tree, tmp_path_factory):

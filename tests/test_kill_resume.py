@@ -13,6 +13,8 @@ import pytest
 from conftest import only_artifact, output_files
 from kitti_tree import write_kitti_tree
 
+pytestmark = pytest.mark.slow  # real worker processes, clusters or kills
+
 
 @pytest.fixture(scope="module")
 def tree(tmp_path_factory):

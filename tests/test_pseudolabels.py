@@ -18,16 +18,8 @@ from conftest import only_artifact, output_files
 from sft3d.io.ragged import RaggedGroup
 from sft3d.pipeline import ExecutorSpec
 from sft3d.app.project import Options, open_pipeline
-from sft3d.sim.writer import simulate
 
 SMALL_WINDOWS = ("aggregate.window=3", "aggregate.stride=3")
-
-
-@pytest.fixture(scope="module")
-def sim6(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sim6")
-    simulate(root, n_sequences=1, n_scans=6, seed=3)
-    return root
 
 
 def _pipe(root, store, *sets):
@@ -35,10 +27,9 @@ def _pipe(root, store, *sets):
 
 
 @pytest.fixture(scope="module")
-def sim6_linked(sim6, tmp_path_factory):
-    pipe = _pipe(sim6, tmp_path_factory.mktemp("store"), *SMALL_WINDOWS)
-    pipe.run("link")
-    return pipe
+def sim6_linked(sim6_pipeline):
+    """The shared finished pipeline (its windows are SMALL_WINDOWS)."""
+    return sim6_pipeline
 
 
 def test_real_scans_reach_the_reference_quality(real_kitti, tmp_path):
@@ -112,12 +103,14 @@ def test_link_export_writes_sequence_long_ids(sim6_linked, tmp_path):
         np.testing.assert_array_equal(read_seg(tmp_path / "00" / f"{i:06d}.seg"), g.scan("track", i))
 
 
+@pytest.mark.slow
 def test_local_processes_give_the_same_clusters(sim6, sim6_linked, tmp_path):
     pipe = _pipe(sim6, tmp_path, *SMALL_WINDOWS)
     pipe.run("cluster", ExecutorSpec("local", jobs=2))
     assert output_files(pipe.artifact("cluster").path) == output_files(sim6_linked.artifact("cluster").path)
 
 
+@pytest.mark.slow
 def test_sigkill_during_clustering_then_rerun_gives_identical_outputs(sim6, sim6_linked, tmp_path):
     store = tmp_path / "store"
     cmd = [sys.executable, "-m", "sft3d.cli", "run", "cluster", "--root", str(sim6), "--store", str(store),
@@ -176,8 +169,19 @@ def test_pseudolabels_command_runs_exports_and_summarises(sim6, tmp_path):
     assert (summary["scans"], summary["windows"]) == (6, 2)
     assert summary["tracks"] == summary["segments"] - summary["links"]
     assert set(summary["stages"]) == {"ground", "aggregate", "cluster", "link"}
-    assert all(v["units"] >= 1 and v["unit_wall_s"] > 0 for v in summary["stages"].values())
-    assert 0.2 < summary["scores"]["s_assoc_temp"] <= 1.0
+    assert {k: v["units"] for k, v in summary["stages"].items()} == {"ground": 1, "aggregate": 2, "cluster": 2, "link": 1}
+    assert all(v["unit_wall_s"] > 0 for v in summary["stages"].values())
+    # the scores are those of `sft3d eval` on the same link artifact, and the exports are its values
+    from sft3d.app.evaluation import run_eval
+
+    pipe = _pipe(sim6, tmp_path / "s", *SMALL_WINDOWS)
+    expected = run_eval(pipe, "link", None).summary()
+    assert summary["scores"] == {k: expected[k] for k in ("s_assoc_temp", "iou_star", "s_assoc", "n_gt")}
+    assert summary["scores"]["s_assoc_temp"] > 0.2
+    from sft3d.io.export import read_seg
+
+    for seq, scan, v in pipe.stages["link"].scan_values(pipe.artifact("link"), ["00"]):
+        np.testing.assert_array_equal(read_seg(out / seq / f"{scan}.seg"), v)
     assert summary["exported"]["files"] == 6 and len(list(out.glob("00/*.seg"))) == 6
 
 

@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
-from conftest import output_files
+from conftest import SIM6_SETS, output_files
 from sft3d.cli import main
 from sft3d.io.ragged import RaggedGroup
 from sft3d.ops.boxes import min_area_box, overlaps, points_in_box
@@ -22,17 +22,10 @@ SETS = ("aggregate.window=3", "aggregate.stride=3", "synth.n_objects=150", "synt
 
 
 @pytest.fixture(scope="module")
-def sim6(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sim6s")
-    simulate(root, n_sequences=1, n_scans=6, seed=3)
-    return root
-
-
-@pytest.fixture(scope="module")
-def synth_pipe(sim6, tmp_path_factory):
-    pipe = open_pipeline(Options(store=str(tmp_path_factory.mktemp("store")), root=str(sim6), sets=SETS))
-    pipe.run("synth")
-    return pipe
+def synth_pipe(sim6_pipeline):
+    """The shared finished pipeline (conftest.SIM6_SETS, the same as SETS here)."""
+    assert tuple(SETS) == SIM6_SETS
+    return sim6_pipeline
 
 
 def _placements(pipe, unit="s000"):

@@ -11,7 +11,6 @@ from click.testing import CliRunner
 from PIL import Image
 
 from sft3d.cli import main
-from sft3d.sim.writer import simulate
 from sft3d.viz.colors import id_colors
 
 SETS = ["--set", "aggregate.window=3", "--set", "aggregate.stride=3", "--set", "synth.n_objects=100",
@@ -19,9 +18,9 @@ SETS = ["--set", "aggregate.window=3", "--set", "aggregate.stride=3", "--set", "
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
-    root = tmp_path_factory.mktemp("simv")
-    simulate(root, n_sequences=1, n_scans=6, seed=3)
+def env(sim6, tmp_path_factory):
+    """The CLI on the shared simulated sequence, in a store of its own (runs through the CLI)."""
+    root = sim6
     store = tmp_path_factory.mktemp("store")
     runner = CliRunner()
 
@@ -62,8 +61,12 @@ def test_overlays_side_by_side_series_and_gif(env, tmp_path):
     env("view", "link", "--scan", "0:6:2", "--out", str(tmp_path / "anim.gif"))
     gif = Image.open(tmp_path / "anim.gif")
     assert gif.n_frames == 3
-    env("view", "synth", "--scan", "3", "--boxes", "--out", str(tmp_path / "synth.png"))
-    assert (tmp_path / "synth.png").stat().st_size > 1000
+    env("view", "synth", "--scan", "3", "--out", str(tmp_path / "synth.png"))
+    env("view", "synth", "--scan", "3", "--boxes", "--out", str(tmp_path / "boxes.png"))
+    plain, boxed = _pixels(tmp_path / "synth.png"), _pixels(tmp_path / "boxes.png")
+    assert plain.shape == boxed.shape and (plain != 255).any(axis=2).mean() > 0.02
+    changed = (plain != boxed).any(axis=2)
+    assert 0 < changed.mean() < 0.5  # the boxes' outlines are drawn over the same picture
 
 
 def test_an_id_keeps_its_colour_whatever_else_is_in_the_scan():
