@@ -69,8 +69,14 @@ def main() -> None:
     t = Table(title=f"sft3d eval: {args.scans} scans × {n_points:.0f} points, one core")
     for col in ("wall s", "ms / scan", "S_assoc^temp", "IoU*", "S_assoc", "S_assoc^temp filt.", "S_assoc filt."):
         t.add_column(col, justify="right")
-    t.add_row(f"{wall:.1f}", f"{1e3 * wall / args.scans:.1f}",
-              *(f"{scores[k]:.4f}" for k in ("s_assoc_temp", "iou_star", "s_assoc", "s_assoc_temp_filtered", "s_assoc_filtered")))
+    t.add_row(
+        f"{wall:.1f}",
+        f"{1e3 * wall / args.scans:.1f}",
+        *(
+            f"{scores[k]:.4f}"
+            for k in ("s_assoc_temp", "iou_star", "s_assoc", "s_assoc_temp_filtered", "s_assoc_filtered")
+        ),
+    )
     Console().print(t)
     print(f"target: 4071 scans in ≤ 120 s → {'met' if wall * 4071 / args.scans <= 120 else 'missed'}")
 

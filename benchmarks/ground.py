@@ -17,13 +17,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _data import cycled_tree
 from rich.console import Console
 from rich.table import Table
 
-from _data import cycled_tree
-from sft3d.stages.ground import GroundParams
-from sft3d.ops.ground import make_patchwork
 from sft3d.app.project import Options, open_pipeline
+from sft3d.ops.ground import make_patchwork
+from sft3d.stages.ground import GroundParams
 
 
 def bare_patchwork(scans: list[np.ndarray]) -> float:
@@ -46,7 +46,9 @@ def sft3d_stage(root: Path, store: Path) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--root", type=Path, default=Path(__file__).resolve().parents[2] / "shared/data/semkitti-seq00-0to5")
+    ap.add_argument(
+        "--root", type=Path, default=Path(__file__).resolve().parents[2] / "shared/data/semkitti-seq00-0to5"
+    )
     ap.add_argument("--scans", type=int, default=60, help="length of the cycled sequence")
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()

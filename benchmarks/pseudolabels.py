@@ -28,8 +28,8 @@ sys.path.insert(0, str(HERE))
 
 
 def _worker(kind: str, root: str, store: str, out: str) -> None:
-    from sft3d.io.ragged import RaggedGroup
     from sft3d.app.project import Options, open_pipeline
+    from sft3d.io.ragged import RaggedGroup
 
     pipe = open_pipeline(Options(store=store, root=root))
     t0 = time.perf_counter()
@@ -45,8 +45,7 @@ def _worker(kind: str, root: str, store: str, out: str) -> None:
         gg = RaggedGroup(pipe.artifact("ground").unit_dir("00") / "ground.zarr")
         scans = gg.attrs["scans"]
         pts = [np.fromfile(seq.scan_file(s), dtype=np.float32).reshape(-1, 4) for s in scans]
-        labels = reference_window(pts, [seq.pose(s) for s in scans], gg.split("ground"),
-                                  approx=(kind == "reference"))
+        labels = reference_window(pts, [seq.pose(s) for s in scans], gg.split("ground"), approx=(kind == "reference"))
     wall = time.perf_counter() - t0
     np.save(out, labels.astype(np.int32))
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -63,7 +62,7 @@ def _s_assoc_temp(root: Path, labels: np.ndarray) -> float:
     start = 0
     for s in seq.scan_ids:
         lab = seq.labels(s)
-        add_scan(acc, rules_for("semantickitti"), "00", lab, labels[start:start + len(lab)])
+        add_scan(acc, rules_for("semantickitti"), "00", lab, labels[start : start + len(lab)])
         start += len(lab)
     return acc.scores()["s_assoc_temp"]
 
@@ -71,8 +70,12 @@ def _s_assoc_temp(root: Path, labels: np.ndarray) -> float:
 def _run(kind: str, root: Path, store: Path, tmp: Path, jobs_env: dict) -> dict:
     out = tmp / f"{kind}.npy"
     env = dict(os.environ, **jobs_env)
-    r = subprocess.run([sys.executable, __file__, "--worker", kind, str(root), str(store), str(out)],
-                       capture_output=True, text=True, env=env)
+    r = subprocess.run(
+        [sys.executable, __file__, "--worker", kind, str(root), str(store), str(out)],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     if r.returncode:
         raise SystemExit(r.stderr)
     res = json.loads(r.stdout.strip().splitlines()[-1])
@@ -91,10 +94,10 @@ def main() -> None:
         _worker(*args.worker)
         return
 
+    from _data import SHARED_KITTI, cycled_tree
     from rich.console import Console
     from rich.table import Table
 
-    from _data import SHARED_KITTI, cycled_tree
     from sft3d.app.project import Options, open_pipeline
     from sft3d.sim.writer import simulate
 
@@ -122,10 +125,19 @@ def main() -> None:
             base = results["reference"]["wall_s"]
             for kind in kinds:
                 r = results[kind]
-                label = {"reference": "reference (hdbscan, approximate tree)",
-                         "reference-exact": "reference, exact tree", "sft3d": "sft3d default"}[kind]
-                table.add_row(name, label, f"{r['wall_s']:.1f}", f"{r['peak_rss_mb']:.0f}",
-                              f"{base / r['wall_s']:.1f}×", f"{r['s_assoc_temp']:.4f}")
+                label = {
+                    "reference": "reference (hdbscan, approximate tree)",
+                    "reference-exact": "reference, exact tree",
+                    "sft3d": "sft3d default",
+                }[kind]
+                table.add_row(
+                    name,
+                    label,
+                    f"{r['wall_s']:.1f}",
+                    f"{r['peak_rss_mb']:.0f}",
+                    f"{base / r['wall_s']:.1f}×",
+                    f"{r['s_assoc_temp']:.4f}",
+                )
     Console().print(table)
 
 

@@ -17,8 +17,9 @@ from __future__ import annotations
 import numpy as np
 
 
-def reference_window(points_list, poses, ground_list, resolution=(0.05, 0.05, 0.05, 5), temporal_weight=0.03,
-                     ego_radius=2.2, approx=True):
+def reference_window(
+    points_list, poses, ground_list, resolution=(0.05, 0.05, 0.05, 5), temporal_weight=0.03, ego_radius=2.2, approx=True
+):
     """Per-point window labels (int16 as the reference writes them) for one window."""
     import hdbscan
 
@@ -48,8 +49,14 @@ def reference_window(points_list, poses, ground_list, resolution=(0.05, 0.05, 0.
     cells[:, 3] *= temporal_weight
 
     cell_ground = ground[indexes]
-    clusterer = hdbscan.HDBSCAN(min_cluster_size=300, min_samples=1, gen_min_span_tree=False, leaf_size=100,
-                                core_dist_n_jobs=1, approx_min_span_tree=approx)
+    clusterer = hdbscan.HDBSCAN(
+        min_cluster_size=300,
+        min_samples=1,
+        gen_min_span_tree=False,
+        leaf_size=100,
+        core_dist_n_jobs=1,
+        approx_min_span_tree=approx,
+    )
     clusterer.fit(cells[~cell_ground])
     lab = clusterer.labels_.copy()
     lab[lab >= 0] += 1

@@ -1,6 +1,6 @@
 """Simulator speed: seconds per scan on one core (scene building reported apart), target ≤ 0.5 s.
 
-    python benchmarks/simulate.py [--scans 40] [--seeds 3]
+python benchmarks/simulate.py [--scans 40] [--seeds 3]
 """
 
 from __future__ import annotations
@@ -38,8 +38,13 @@ def main() -> None:
         build = time.perf_counter() - t0
         stats = []
         t0 = time.perf_counter()
-        render_sequence(scene, SensorModel(), seed, 0,
-                        lambda i, s: stats.append((len(s.points), np.isin(s.labels & 0xFFFF, [40, 44, 48, 72]).mean())))
+        render_sequence(
+            scene,
+            SensorModel(),
+            seed,
+            0,
+            lambda i, s: stats.append((len(s.points), np.isin(s.labels & 0xFFFF, [40, 44, 48, 72]).mean())),
+        )
         render = (time.perf_counter() - t0) / args.scans
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
@@ -47,7 +52,9 @@ def main() -> None:
             total = (time.perf_counter() - t0) / args.scans
         per_scan.append(total)
         a = np.array(stats)
-        t.add_row(str(seed), f"{build:.2f}", f"{render:.3f}", f"{total:.3f}", f"{a[:, 0].mean():.0f}", f"{a[:, 1].mean():.2f}")
+        t.add_row(
+            str(seed), f"{build:.2f}", f"{render:.3f}", f"{total:.3f}", f"{a[:, 0].mean():.0f}", f"{a[:, 1].mean():.2f}"
+        )
     Console().print(t)
     print(f"mean {np.mean(per_scan):.3f} s per written scan (scene build included), target ≤ 0.5 s")
 

@@ -43,11 +43,19 @@ def main() -> None:
         base.run("objects")
         n_db = base.artifact("objects").manifest()["summary"]["n_objects"]
         t = Table(title=f"sft3d synth: N_s = 600, {args.length}-scan sequences, one core (database: {n_db} objects)")
-        for col in ("seed", "s / synthetic scan", "accepted / 600", "pasted points / scan", "hidden base points / scan"):
+        for col in (
+            "seed",
+            "s / synthetic scan",
+            "accepted / 600",
+            "pasted points / scan",
+            "hidden base points / scan",
+        ):
             t.add_column(col, justify="right")
         per_scan = []
         for seed in range(args.seeds):
-            pipe = open_pipeline(Options(store=store, root=root, sets=(f"synth.seed={seed}", f"synth.length={args.length}")))
+            pipe = open_pipeline(
+                Options(store=store, root=root, sets=(f"synth.seed={seed}", f"synth.length={args.length}"))
+            )
             ctx = pipe.context("synth")
             out = Path(tmp) / f"out{seed}"
             out.mkdir()
@@ -55,8 +63,13 @@ def main() -> None:
             stats = pipe.stages["synth"].run_unit(ctx, "s000", out)
             dt = (time.perf_counter() - t0) / stats["n_scans"]
             per_scan.append(dt)
-            t.add_row(str(seed), f"{dt:.3f}", str(stats["n_accepted"]), f"{stats['pasted_points'] / stats['n_scans']:.0f}",
-                      f"{stats['hidden_base_points'] / stats['n_scans']:.0f}")
+            t.add_row(
+                str(seed),
+                f"{dt:.3f}",
+                str(stats["n_accepted"]),
+                f"{stats['pasted_points'] / stats['n_scans']:.0f}",
+                f"{stats['hidden_base_points'] / stats['n_scans']:.0f}",
+            )
     Console().print(t)
     print(f"mean {sum(per_scan) / len(per_scan):.3f} s per synthetic scan (target ≤ 0.25 s)")
 

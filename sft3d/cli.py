@@ -33,15 +33,29 @@ class Sft3dGroup(click.Group):
 
 
 GLOBAL_OPTIONS = [
-    click.option("--store", type=click.Path(file_okay=False), default=None,
-                 help="Artifact store directory [default: ./artifacts]."),
+    click.option(
+        "--store",
+        type=click.Path(file_okay=False),
+        default=None,
+        help="Artifact store directory [default: ./artifacts].",
+    ),
     click.option("--dataset", default=None, help="Dataset preset: semantickitti (default), sim, nuscenes, pandaset."),
     click.option("--root", type=click.Path(), default=None, help="Dataset root (e.g. the folder holding sequences/)."),
     click.option("--sequences", default=None, help="Comma-separated sequence ids, e.g. 00,01 [default: all]."),
-    click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
-                 help="TOML file: [dataset] name/root/sequences, store, and one table per stage (see sft3d config)."),
-    click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE",
-                 help="Override one parameter (repeatable), e.g. --set ground.sensor_height=1.8."),
+    click.option(
+        "--config",
+        "config_file",
+        type=click.Path(dir_okay=False),
+        default=None,
+        help="TOML file: [dataset] name/root/sequences, store, and one table per stage (see sft3d config).",
+    ),
+    click.option(
+        "--set",
+        "sets",
+        multiple=True,
+        metavar="STAGE.PARAM=VALUE",
+        help="Override one parameter (repeatable), e.g. --set ground.sensor_height=1.8.",
+    ),
 ]
 
 
@@ -55,6 +69,7 @@ def _global_options(f):
 def with_options(f):
     """Collect the global options of a command into one ``Options`` passed as ``opts`` (command-level
     values over those given before the command name)."""
+
     @_global_options
     @click.pass_context
     @functools.wraps(f)
@@ -62,26 +77,38 @@ def with_options(f):
         on_bad = kwargs.pop("on_bad_scan", "fail")
         mine = Options(store, dataset, root, sequences, config_file, tuple(sets), on_bad)
         return f(mine.merged(ctx.obj or Options()), **kwargs)
+
     return wrapper
 
 
 def executor_options(f):
     """-j / --executor / --address, passed to the command as ``spec`` (an ExecutorSpec)."""
+
     @click.option("-j", "--jobs", type=int, default=1, show_default=True, help="Worker processes (or cluster workers).")
-    @click.option("--executor", type=click.Choice(["serial", "local", "dask", "ray"]), default=None,
-                  help="Where units run [default: serial, or local with -j > 1].")
+    @click.option(
+        "--executor",
+        type=click.Choice(["serial", "local", "dask", "ray"]),
+        default=None,
+        help="Where units run [default: serial, or local with -j > 1].",
+    )
     @click.option("--address", default=None, help="Dask scheduler or Ray cluster address (default: start a local one).")
     @functools.wraps(f)
     def wrapper(*args, jobs, executor, address, **kwargs):
         from .pipeline import ExecutorSpec
 
         return f(*args, spec=ExecutorSpec.from_options(executor, jobs, address), **kwargs)
+
     return wrapper
 
 
 def bad_scan_option(f):
-    return click.option("--on-bad-scan", type=click.Choice(["fail", "skip"]), default="fail", show_default=True,
-                        help="A bad scan stops the run (fail) or is left out and listed in the manifest (skip).")(f)
+    return click.option(
+        "--on-bad-scan",
+        type=click.Choice(["fail", "skip"]),
+        default="fail",
+        show_default=True,
+        help="A bad scan stops the run (fail) or is left out and listed in the manifest (skip).",
+    )(f)
 
 
 def json_option(f):
@@ -111,7 +138,9 @@ def main(ctx, store, dataset, root, sequences, config_file, sets):
 @main.command()
 @click.argument("stage")
 @executor_options
-@click.option("--shard", default=None, metavar="I/N", help="Run only slice I of N (0-based) of the units, e.g. for a SLURM array.")
+@click.option(
+    "--shard", default=None, metavar="I/N", help="Run only slice I of N (0-based) of the units, e.g. for a SLURM array."
+)
 @bad_scan_option
 @click.option("-q", "--quiet", is_flag=True, help="No progress output.")
 @with_options
@@ -239,8 +268,14 @@ def gc(opts, dry_run, drop_baselines):
 @main.command()
 @click.argument("stage")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Output folder.")
-@click.option("--format", "fmt", type=click.Choice(["seg", "label"]), default="seg", show_default=True,
-              help="seg: int32 per point; label: SemanticKITTI uint32, value in the high 16 bits.")
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(["seg", "label"]),
+    default="seg",
+    show_default=True,
+    help="seg: int32 per point; label: SemanticKITTI uint32, value in the high 16 bits.",
+)
 @with_options
 def export(opts, stage, out_dir, fmt):
     """Write STAGE's per-point values as one file per scan: OUT/<sequence>/<scan>.seg (or .label).
@@ -258,8 +293,14 @@ def export(opts, stage, out_dir, fmt):
 
 
 @main.command()
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="exports/link", show_default=True,
-              help="Where the pseudo-labels are exported (OUT/<sequence>/<scan>.seg).")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False),
+    default="exports/link",
+    show_default=True,
+    help="Where the pseudo-labels are exported (OUT/<sequence>/<scan>.seg).",
+)
 @click.option("--format", "fmt", type=click.Choice(["seg", "label"]), default="seg", show_default=True)
 @executor_options
 @bad_scan_option
@@ -317,8 +358,12 @@ def synth(opts, n_objects, n_synth, length, seed, spec, as_json):
 
 
 @main.command()
-@click.option("--methods", default="4D-Seg,4D-Seg++,TARL-Seg,TARL-Seg++", show_default=True,
-              help="Comma-separated baselines to run and score.")
+@click.option(
+    "--methods",
+    default="4D-Seg,4D-Seg++,TARL-Seg,TARL-Seg++",
+    show_default=True,
+    help="Comma-separated baselines to run and score.",
+)
 @executor_options
 @json_option
 @with_options
@@ -339,7 +384,11 @@ def compare(opts, methods, spec, as_json):
     with progress_for(as_json) as progress:
         rows, md, pq_path = run_compare(opts, names, spec, progress)
     if as_json:
-        click.echo(json.dumps([{"method": r.method, "online": r.online, **r.scores, "seconds": r.seconds} for r in rows], indent=2))
+        click.echo(
+            json.dumps(
+                [{"method": r.method, "online": r.online, **r.scores, "seconds": r.seconds} for r in rows], indent=2
+            )
+        )
         return
     click.echo(rows_to_markdown(rows), nl=False)
     click.echo(f"written: {md} and {pq_path}", err=True)
@@ -347,13 +396,23 @@ def compare(opts, methods, spec, as_json):
 
 @main.command()
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Dataset root to write.")
-@click.option("--n-sequences", "n_sequences", type=int, default=1, show_default=True, help="Number of sequences (00, 01, …).")
+@click.option(
+    "--n-sequences", "n_sequences", type=int, default=1, show_default=True, help="Number of sequences (00, 01, …)."
+)
 @click.option("--scans", "n_scans", type=int, default=120, show_default=True, help="Scans per sequence (10 Hz).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Same seed, same bytes.")
-@click.option("--trajectory", type=click.Path(dir_okay=False, exists=True), default=None,
-              help="Drive along a KITTI poses.txt (camera frame) instead of a generated street.")
-@click.option("--calib", type=click.Path(dir_okay=False, exists=True), default=None,
-              help="calib.txt with the Tr of --trajectory [default: KITTI's axis convention].")
+@click.option(
+    "--trajectory",
+    type=click.Path(dir_okay=False, exists=True),
+    default=None,
+    help="Drive along a KITTI poses.txt (camera frame) instead of a generated street.",
+)
+@click.option(
+    "--calib",
+    type=click.Path(dir_okay=False, exists=True),
+    default=None,
+    help="calib.txt with the Tr of --trajectory [default: KITTI's axis convention].",
+)
 @click.option("--start", type=int, default=0, show_default=True, help="First row of --trajectory to use.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress output.")
 def simulate(out_dir, n_sequences, n_scans, seed, trajectory, calib, start, quiet):
@@ -378,9 +437,16 @@ def simulate(out_dir, n_sequences, n_scans, seed, trajectory, calib, start, quie
 @main.command()
 @click.argument("stage")
 @click.option("--sequence", default=None, help="Sequence to show [default: the first].")
-@click.option("--scan", "scans", default="0", show_default=True, help="Scan index, or a slice like 0:40:5 for a series.")
-@click.option("--out", "out_path", type=click.Path(dir_okay=False), default=None,
-              help="PNG (a grid for a series) or .gif (animated) to write.")
+@click.option(
+    "--scan", "scans", default="0", show_default=True, help="Scan index, or a slice like 0:40:5 for a series."
+)
+@click.option(
+    "--out",
+    "out_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="PNG (a grid for a series) or .gif (animated) to write.",
+)
 @click.option("--beside-gt", is_flag=True, help="The ground truth in a panel beside each scan.")
 @click.option("--validmap", "show_validmap", is_flag=True, help="Overlay the scan's valid ground cells.")
 @click.option("--boxes", "show_boxes", is_flag=True, help="Overlay placed-object boxes (synth).")
@@ -397,14 +463,21 @@ def view(opts, stage, sequence, scans, out_path, beside_gt, show_validmap, show_
     """
     from .app.view import view as run_view
 
-    for line in run_view(opts, stage, sequence, scans, out_path, beside_gt, show_validmap, show_boxes, extent, rrd, show):
+    for line in run_view(
+        opts, stage, sequence, scans, out_path, beside_gt, show_validmap, show_boxes, extent, rrd, show
+    ):
         click.echo(line)
 
 
 @main.command("eval")
 @click.option("--pred-stage", default=None, help="Score a pipeline stage's per-point output (current configuration).")
-@click.option("--pred", "pred_dir", type=click.Path(file_okay=False), default=None,
-              help="Score a folder of exports: PRED/<sequence>/<scan>.seg or .label.")
+@click.option(
+    "--pred",
+    "pred_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Score a folder of exports: PRED/<sequence>/<scan>.seg or .label.",
+)
 @json_option
 @with_options
 def eval_(opts, pred_stage, pred_dir, as_json):

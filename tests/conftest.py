@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from kitti_tree import write_kitti_tree
 
 REPO = Path(__file__).resolve().parents[1]
@@ -27,8 +26,7 @@ def real_kitti() -> Path:
 
 
 # The default small run: 6 simulated scans, 3-scan windows, two 6-scan synthetic sequences.
-SIM6_SETS = ("aggregate.window=3", "aggregate.stride=3", "synth.n_objects=150", "synth.length=6",
-             "synth.n_sequences=2")
+SIM6_SETS = ("aggregate.window=3", "aggregate.stride=3", "synth.n_objects=150", "synth.length=6", "synth.n_sequences=2")
 
 
 @pytest.fixture(scope="session")
@@ -72,8 +70,9 @@ def run_sft3d(*args: str, cwd: Path | None = None, timeout: float = 300) -> subp
     """The real console entry point in a subprocess."""
     env = dict(os.environ)
     env.pop("COLUMNS", None)
-    return subprocess.run([sys.executable, "-m", "sft3d.cli", *args], capture_output=True, text=True,
-                          cwd=cwd, timeout=timeout, env=env)
+    return subprocess.run(
+        [sys.executable, "-m", "sft3d.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=timeout, env=env
+    )
 
 
 def output_files(artifact_dir: Path) -> dict[str, bytes]:

@@ -45,7 +45,9 @@ def scan_points(rng: np.random.Generator, n_azimuth: int = 720) -> tuple[np.ndar
     return np.hstack([xyz, intensity]).astype(np.float32), labels
 
 
-def write_kitti_tree(root: Path, n_sequences: int = 2, n_scans: int = 3, seed: int = 0, with_labels: bool = True) -> Path:
+def write_kitti_tree(
+    root: Path, n_sequences: int = 2, n_scans: int = 3, seed: int = 0, with_labels: bool = True
+) -> Path:
     rng = np.random.default_rng(seed)
     for s in range(n_sequences):
         d = Path(root) / "sequences" / f"{s:02d}"

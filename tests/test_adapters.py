@@ -83,8 +83,9 @@ def _write_toy_data(root, n_scans=4, seed=0):
     poses = []
     for i in range(n_scans):
         g = np.column_stack([rng.uniform(-20, 20, (4000, 2)), np.full(4000, -1.7)])
-        boxes = [np.column_stack([rng.uniform(c - 0.8, c + 0.8, (400, 2)), rng.uniform(-1.7, 0.0, 400)])
-                 for c in (6.0, -8.0)]
+        boxes = [
+            np.column_stack([rng.uniform(c - 0.8, c + 0.8, (400, 2)), rng.uniform(-1.7, 0.0, 400)]) for c in (6.0, -8.0)
+        ]
         pts = np.concatenate([g] + boxes)
         pts = np.column_stack([pts, rng.uniform(0, 1, len(pts))]).astype(np.float32)
         np.save(seq / f"points_{i:03d}.npy", pts)
@@ -92,7 +93,7 @@ def _write_toy_data(root, n_scans=4, seed=0):
         T[0, 3] = 0.5 * i
         poses.append(T)
         # boxes are static in the world: shift them back into the moving sensor frame
-        pts[len(g):, 0] -= 0.5 * i
+        pts[len(g) :, 0] -= 0.5 * i
         np.save(seq / f"points_{i:03d}.npy", pts)
     np.save(seq / "poses.npy", np.array(poses))
 

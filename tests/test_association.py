@@ -107,7 +107,7 @@ def test_sequences_are_separate_keys():
     assert r["s_assoc_temp"] == 1.0 and r["n_gt"] == 2
 
 
-def _brute(scans, m):
+def _brute(scans, m):  # noqa: C901
     """The definition read literally, with dicts and loops (slow, obviously correct)."""
     from collections import defaultdict
 

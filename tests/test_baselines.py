@@ -7,9 +7,9 @@ import json
 import pyarrow.parquet as pq
 from click.testing import CliRunner
 
-from sft3d.eval.baselines import BASELINES, TARL, baseline_pipeline
-from sft3d.cli import main
 from sft3d.app.project import Options, open_pipeline
+from sft3d.cli import main
+from sft3d.eval.baselines import BASELINES, TARL, baseline_pipeline
 
 
 def test_presets_resolve_to_distinct_artifacts(small_tree, tmp_path):
@@ -26,8 +26,22 @@ def test_presets_resolve_to_distinct_artifacts(small_tree, tmp_path):
 
 def test_compare_runs_every_baseline_into_one_table(small_tree, tmp_path):
     store = tmp_path / "store"
-    args = ["compare", "--root", str(small_tree), "--store", str(store), "--json", "--sequences", "00",
-            "--set", "aggregate.window=2", "--set", "aggregate.stride=1", "--set", "cluster.min_cluster_size=20"]
+    args = [
+        "compare",
+        "--root",
+        str(small_tree),
+        "--store",
+        str(store),
+        "--json",
+        "--sequences",
+        "00",
+        "--set",
+        "aggregate.window=2",
+        "--set",
+        "aggregate.stride=1",
+        "--set",
+        "cluster.min_cluster_size=20",
+    ]
     r = CliRunner().invoke(main, args)
     assert r.exit_code == 0, r.output
     rows = {row["method"]: row for row in json.loads(r.output)}
@@ -44,14 +58,28 @@ def test_compare_runs_every_baseline_into_one_table(small_tree, tmp_path):
 
 
 def test_unknown_baseline(small_tree, tmp_path):
-    r = CliRunner().invoke(main, ["compare", "--root", str(small_tree), "--store", str(tmp_path), "--methods", "3DUIS++"])
+    r = CliRunner().invoke(
+        main, ["compare", "--root", str(small_tree), "--store", str(tmp_path), "--methods", "3DUIS++"]
+    )
     assert r.exit_code == 2 and "unknown baseline '3DUIS++'" in r.output
 
 
 def test_gc_keeps_the_baselines_unless_asked(small_tree, tmp_path):
     store = tmp_path / "store"
-    base = ["--root", str(small_tree), "--store", str(store), "--sequences", "00", "--set", "aggregate.window=2",
-            "--set", "aggregate.stride=1", "--set", "cluster.min_cluster_size=20"]
+    base = [
+        "--root",
+        str(small_tree),
+        "--store",
+        str(store),
+        "--sequences",
+        "00",
+        "--set",
+        "aggregate.window=2",
+        "--set",
+        "aggregate.stride=1",
+        "--set",
+        "cluster.min_cluster_size=20",
+    ]
     assert CliRunner().invoke(main, ["compare", "--methods", "TARL-Seg", *base]).exit_code == 0
     r = CliRunner().invoke(main, ["gc", "--dry-run", *base])
     assert r.exit_code == 0 and "0 item(s)" in r.output

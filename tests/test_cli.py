@@ -55,7 +55,8 @@ def test_every_command_has_help_with_an_example():
 def test_run_status_inspect_export(cli, tmp_path):
     r = cli("status", "--json")
     assert [(s["stage"], s["label"]) for s in json.loads(r.output)] == [
-        (name, "MISSING") for name in ("ground", "aggregate", "cluster", "link", "validmap", "objects", "synth")]
+        (name, "MISSING") for name in ("ground", "aggregate", "cluster", "link", "validmap", "objects", "synth")
+    ]
     cli("run", "ground", "-q")
     st = {s["stage"]: s for s in json.loads(cli("status", "--json").output)}
     assert st["ground"]["state"] == "FRESH" and st["ground"]["done"] == st["ground"]["total"] == 3
@@ -63,7 +64,9 @@ def test_run_status_inspect_export(cli, tmp_path):
 
     info = json.loads(cli("inspect", "ground", "--json").output)
     assert info["complete"] and info["stage"] == "ground"
-    assert {(a["unit"], a["array"]) for a in info["arrays"]} == {(s, n) for s in ("00", "01", "02") for n in ("ground", "offsets")}
+    assert {(a["unit"], a["array"]) for a in info["arrays"]} == {
+        (s, n) for s in ("00", "01", "02") for n in ("ground", "offsets")
+    }
     ground_rows = [a for a in info["arrays"] if a["array"] == "ground"]
     assert all(a["dtype"] == "bool" for a in ground_rows)
     tables = {t["unit"]: t for t in info["tables"]}
@@ -114,20 +117,24 @@ def test_shards_then_commit(cli):
 
 
 def test_group_level_options_work_too(small_tree, tmp_path):
-    r = CliRunner().invoke(main, ["--root", str(small_tree), "--store", str(tmp_path / "s"), "--sequences", "01",
-                                  "run", "ground", "-q"])
+    r = CliRunner().invoke(
+        main, ["--root", str(small_tree), "--store", str(tmp_path / "s"), "--sequences", "01", "run", "ground", "-q"]
+    )
     assert r.exit_code == 0, r.output
     info = json.loads(CliRunner().invoke(main, ["--store", str(tmp_path / "s"), "inspect", "ground", "--json"]).output)
     assert list(info["units"]) == ["01"]
 
 
-@pytest.mark.parametrize("args, message, code", [
-    (["run", "nosuchstage"], "unknown stage 'nosuchstage'", 1),
-    (["run", "ground", "--set", "ground.foo=1"], "unknown parameter ground.foo", 2),
-    (["run", "ground", "--shard", "3/2"], "need 0 <= i < n", 1),
-    (["run", "ground", "--sequences", "42"], "sequence not found", 2),
-    (["export", "ground", "--out", "x"], "ground is MISSING", 1),
-])
+@pytest.mark.parametrize(
+    "args, message, code",
+    [
+        (["run", "nosuchstage"], "unknown stage 'nosuchstage'", 1),
+        (["run", "ground", "--set", "ground.foo=1"], "unknown parameter ground.foo", 2),
+        (["run", "ground", "--shard", "3/2"], "need 0 <= i < n", 1),
+        (["run", "ground", "--sequences", "42"], "sequence not found", 2),
+        (["export", "ground", "--out", "x"], "ground is MISSING", 1),
+    ],
+)
 def test_user_errors_are_one_line(cli, args, message, code):
     r = cli(*args, expect=code)
     assert message in r.output and "Traceback" not in r.output
@@ -141,8 +148,10 @@ def test_no_root_is_a_clear_error(tmp_path):
 
 def test_config_file_drives_the_run(small_tree, tmp_path):
     cfg = tmp_path / "c.toml"
-    cfg.write_text(f'store = "{tmp_path / "cs"}"\n[dataset]\nroot = "{small_tree}"\nsequences = ["02"]\n'
-                   "[ground]\nsensor_height = 1.75\n")
+    cfg.write_text(
+        f'store = "{tmp_path / "cs"}"\n[dataset]\nroot = "{small_tree}"\nsequences = ["02"]\n'
+        "[ground]\nsensor_height = 1.75\n"
+    )
     r = CliRunner().invoke(main, ["run", "ground", "--config", str(cfg), "-q"])
     assert r.exit_code == 0, r.output
     info = json.loads(CliRunner().invoke(main, ["inspect", "ground", "--config", str(cfg), "--json"]).output)
@@ -164,8 +173,15 @@ def test_eval_scores_a_folder_and_a_stage(cli, small_tree, tmp_path):
     _export_ground_truth(small_tree, pred)
     r = cli("eval", "--pred", str(pred), "--json")
     s = json.loads(r.output)
-    assert set(s) >= {"s_assoc_temp", "iou_star", "s_assoc", "s_assoc_temp_filtered", "iou_star_filtered",
-                      "s_assoc_filtered", "n_gt"}
+    assert set(s) >= {
+        "s_assoc_temp",
+        "iou_star",
+        "s_assoc",
+        "s_assoc_temp_filtered",
+        "iou_star_filtered",
+        "s_assoc_filtered",
+        "n_gt",
+    }
     assert s["s_assoc_temp"] == s["iou_star"] == s["s_assoc"] == 1.0
     assert s["n_gt"] == 3 * 6 and s["n_scans"] == 12  # 6 boxes per sequence, ids stable over its scans
     import pyarrow.parquet as pq

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
 from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
 from scipy.spatial.distance import pdist, squareform
 from sklearn.metrics import adjusted_rand_score
 
@@ -31,7 +31,9 @@ def test_mst_weight_and_spanning_against_dense_reference(dims, k, seed):
     assert np.all(np.diff(edges[:, 2]) >= 0)
     g = coo_matrix((np.ones(n - 1), (edges[:, 0].astype(int), edges[:, 1].astype(int))), shape=(n, n))
     assert connected_components(g, directed=False)[0] == 1
-    np.testing.assert_allclose(edges[:, 2], np.linalg.norm(X[edges[:, 0].astype(int)] - X[edges[:, 1].astype(int)], axis=1))
+    np.testing.assert_allclose(
+        edges[:, 2], np.linalg.norm(X[edges[:, 0].astype(int)] - X[edges[:, 1].astype(int)], axis=1)
+    )
     # duplicates only add zero-length edges, so the reference MST is the one of the distinct points
     reference = minimum_spanning_tree(squareform(pdist(np.unique(X, axis=0)))).sum()
     assert edges[:, 2].sum() == pytest.approx(reference, rel=1e-12, abs=1e-9)
@@ -43,8 +45,13 @@ def test_labels_equal_the_hdbscan_library_exact_tree():
     rng = np.random.default_rng(7)
     for trial in range(3):
         X = _blobs(rng, 4, n_blobs=8, spread=0.4)
-        ref = hdbscan.HDBSCAN(min_cluster_size=50, min_samples=1, approx_min_span_tree=False,
-                              gen_min_span_tree=False, leaf_size=100).fit(X).labels_
+        ref = (
+            hdbscan.HDBSCAN(
+                min_cluster_size=50, min_samples=1, approx_min_span_tree=False, gen_min_span_tree=False, leaf_size=100
+            )
+            .fit(X)
+            .labels_
+        )
         ours = hdbscan_from_mst(euclidean_mst(X, k=6), len(X), 50)
         assert adjusted_rand_score(ref, ours) == 1.0
         np.testing.assert_array_equal(ref < 0, ours < 0)

@@ -2,19 +2,17 @@
 
 from __future__ import annotations
 
-import dataclasses
 import threading
-import time
 
 import numpy as np
 import pytest
-
 from conftest import output_files
+from toy_stages import DoubleParams, SourceParams, SourceStage, toy_dataset, toy_stages
+
 from sft3d.errors import PipelineError
 from sft3d.pipeline import ExecutorSpec, Pipeline, Shard, Store
 from sft3d.pipeline.fingerprint import canonical_json, fingerprint
 from sft3d.pipeline.progress import NullProgress
-from toy_stages import DoubleParams, SourceParams, SourceStage, toy_dataset, toy_stages
 
 
 def make(tmp_path, n_items=6, source=None, double=None, stages=None, dataset=None) -> Pipeline:

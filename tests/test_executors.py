@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import pytest
-
 from conftest import output_files
-from sft3d.pipeline import ExecutorSpec
+
 from sft3d.app.project import Options, open_pipeline
+from sft3d.pipeline import ExecutorSpec
 
 pytestmark = pytest.mark.slow  # real worker processes, clusters or kills
 

@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
-
 from conftest import output_files
-from sft3d.stages.ground import GroundParams
+
+from sft3d.app.project import Options, open_pipeline
 from sft3d.io.ragged import RaggedGroup
 from sft3d.ops.ground import ground_confusion, ground_mask, make_patchwork, prf
 from sft3d.pipeline import Shard
-from sft3d.app.project import Options, open_pipeline
+from sft3d.stages.ground import GroundParams
 
 
 def _pipe(root, store, *sets, sequences=None):

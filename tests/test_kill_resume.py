@@ -9,7 +9,6 @@ import sys
 import time
 
 import pytest
-
 from conftest import only_artifact, output_files
 from kitti_tree import write_kitti_tree
 
@@ -41,8 +40,9 @@ def _done_units(store):
 @pytest.mark.parametrize("kill_after_units", [0, 1, 4])
 def test_sigkill_mid_stage_then_rerun_gives_identical_outputs(tree, clean_outputs, tmp_path, kill_after_units):
     store = tmp_path / "store"
-    proc = subprocess.Popen(_cmd(tree, store, "-q"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        _cmd(tree, store, "-q"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
     deadline = time.time() + 120
     if kill_after_units == 0:
         # as soon as the artifact directory exists: inside the first unit
@@ -65,8 +65,9 @@ def test_sigkill_mid_stage_then_rerun_gives_identical_outputs(tree, clean_output
 
 def test_two_concurrent_runs_share_the_store_without_corrupting_it(tree, clean_outputs, tmp_path):
     store = tmp_path / "store"
-    procs = [subprocess.Popen(_cmd(tree, store), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for _ in range(2)]
+    procs = [
+        subprocess.Popen(_cmd(tree, store), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)
+    ]
     outs = [p.communicate(timeout=300) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     art = only_artifact(store, "ground")

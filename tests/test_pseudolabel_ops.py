@@ -8,21 +8,22 @@ import pytest
 
 from sft3d.ops.bev import clip_convex, convex_hull, hull_iou, polygon_area
 from sft3d.ops.linking import hull_links, overlap_links, segment_hulls
-from sft3d.ops.segments import order_by_size
+from sft3d.ops.segments import order_by_size, window_labels
 from sft3d.ops.voxel import elliptic_ego_distance, grid_cells
 from sft3d.ops.windows import nearest_window, window_bounds
-from sft3d.ops.segments import window_labels
 
 
 def test_grid_cells_by_hand():
     # voxel 0.1 m, 5 frames per cell, time scale 0.03
-    xyz = np.array([
-        [0.00, 0.00, 0.00],  # frame 0 → key (0, 0, 0, 0)
-        [0.04, 0.00, 0.00],  # round(0.4) = 0 → same cell
-        [0.06, 0.00, 0.00],  # round(0.6) = 1 → next cell in x
-        [0.02, 0.01, 0.00],  # frame 3 → round(3/5 = 0.6) = 1: other time bin
-        [0.01, 0.00, 0.00],  # frame 2 → round(0.4) = 0: first cell again
-    ])
+    xyz = np.array(
+        [
+            [0.00, 0.00, 0.00],  # frame 0 → key (0, 0, 0, 0)
+            [0.04, 0.00, 0.00],  # round(0.4) = 0 → same cell
+            [0.06, 0.00, 0.00],  # round(0.6) = 1 → next cell in x
+            [0.02, 0.01, 0.00],  # frame 3 → round(3/5 = 0.6) = 1: other time bin
+            [0.01, 0.00, 0.00],  # frame 2 → round(0.4) = 0: first cell again
+        ]
+    )
     frame = np.array([0, 0, 0, 3, 2])
     c = grid_cells(xyz, frame, voxel=0.1, frames_per_cell=5, time_scale=0.03)
     assert len(c.count) == 3
@@ -103,7 +104,9 @@ def test_a_moving_object_links_through_its_own_motion():
     from sft3d.ops.linking import segment_centroids, shifted
 
     # a car 4 × 1.8 m moving 1.5 m per scan along x: hulls of consecutive scans overlap with IoU 0.45
-    before, last, first = (_box_points(x, 0, n=400, size=1.0, seed=s) * [4, 1.8] for x, s in ((0, 1), (0.375, 2), (0.75, 3)))
+    before, last, first = (
+        _box_points(x, 0, n=400, size=1.0, seed=s) * [4, 1.8] for x, s in ((0, 1), (0.375, 2), (0.75, 3))
+    )
     lab = np.ones(400, int)
     a, b = segment_hulls(last, lab, 5), segment_hulls(first, lab, 5)
     assert hull_links(a, b, 0.5) == []

@@ -12,12 +12,12 @@ import time
 
 import numpy as np
 import pytest
+from conftest import only_artifact, output_files
 from sklearn.metrics import adjusted_rand_score
 
-from conftest import only_artifact, output_files
+from sft3d.app.project import Options, open_pipeline
 from sft3d.io.ragged import RaggedGroup
 from sft3d.pipeline import ExecutorSpec
-from sft3d.app.project import Options, open_pipeline
 
 SMALL_WINDOWS = ("aggregate.window=3", "aggregate.stride=3")
 
@@ -52,8 +52,13 @@ def test_default_clustering_equals_the_hdbscan_library_on_the_same_cells(sim6_li
     X = cells["xyzt"]
     X = X[np.hypot(X[:, 0], X[:, 1]) < 25]  # a crop keeps the library's exact run short
     ours = cluster_cells(X, "sft3d", 300)
-    ref = hdbscan.HDBSCAN(min_cluster_size=300, min_samples=1, leaf_size=100, gen_min_span_tree=False,
-                          approx_min_span_tree=False).fit(X).labels_
+    ref = (
+        hdbscan.HDBSCAN(
+            min_cluster_size=300, min_samples=1, leaf_size=100, gen_min_span_tree=False, approx_min_span_tree=False
+        )
+        .fit(X)
+        .labels_
+    )
     assert ours.max() > 5
     assert adjusted_rand_score(ref, ours) >= 0.99
 
@@ -113,8 +118,19 @@ def test_local_processes_give_the_same_clusters(sim6, sim6_linked, tmp_path):
 @pytest.mark.slow
 def test_sigkill_during_clustering_then_rerun_gives_identical_outputs(sim6, sim6_linked, tmp_path):
     store = tmp_path / "store"
-    cmd = [sys.executable, "-m", "sft3d.cli", "run", "cluster", "--root", str(sim6), "--store", str(store),
-           "-q", *[a for s in SMALL_WINDOWS for a in ("--set", s)]]
+    cmd = [
+        sys.executable,
+        "-m",
+        "sft3d.cli",
+        "run",
+        "cluster",
+        "--root",
+        str(sim6),
+        "--store",
+        str(store),
+        "-q",
+        *[a for s in SMALL_WINDOWS for a in ("--set", s)],
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 240
     while time.time() < deadline and not list(store.glob("cluster/*/00/w0000/unit.json")):
@@ -122,8 +138,12 @@ def test_sigkill_during_clustering_then_rerun_gives_identical_outputs(sim6, sim6
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not list(store.glob("cluster/*/manifest.json"))
-    r = subprocess.run(cmd[:-1 - 2 * len(SMALL_WINDOWS)] + [a for s in SMALL_WINDOWS for a in ("--set", s)],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        cmd[: -1 - 2 * len(SMALL_WINDOWS)] + [a for s in SMALL_WINDOWS for a in ("--set", s)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     assert output_files(only_artifact(store, "cluster")) == output_files(sim6_linked.artifact("cluster").path)
 
@@ -161,15 +181,31 @@ def test_pseudolabels_command_runs_exports_and_summarises(sim6, tmp_path):
     from sft3d.cli import main
 
     out = tmp_path / "exp"
-    args = ["pseudolabels", "--dataset", "sim", "--root", str(sim6), "--store", str(tmp_path / "s"), "--out", str(out),
-            "--json", *[a for s in SMALL_WINDOWS for a in ("--set", s)]]
+    args = [
+        "pseudolabels",
+        "--dataset",
+        "sim",
+        "--root",
+        str(sim6),
+        "--store",
+        str(tmp_path / "s"),
+        "--out",
+        str(out),
+        "--json",
+        *[a for s in SMALL_WINDOWS for a in ("--set", s)],
+    ]
     r = CliRunner().invoke(main, args)
     assert r.exit_code == 0, r.output
     summary = json.loads(r.output)
     assert (summary["scans"], summary["windows"]) == (6, 2)
     assert summary["tracks"] == summary["segments"] - summary["links"]
     assert set(summary["stages"]) == {"ground", "aggregate", "cluster", "link"}
-    assert {k: v["units"] for k, v in summary["stages"].items()} == {"ground": 1, "aggregate": 2, "cluster": 2, "link": 1}
+    assert {k: v["units"] for k, v in summary["stages"].items()} == {
+        "ground": 1,
+        "aggregate": 2,
+        "cluster": 2,
+        "link": 1,
+    }
     assert all(v["unit_wall_s"] > 0 for v in summary["stages"].values())
     # the scores are those of `sft3d eval` on the same link artifact, and the exports are its values
     from sft3d.app.evaluation import run_eval

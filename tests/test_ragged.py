@@ -18,7 +18,11 @@ def small_chunks(monkeypatch):
 def _data(seed=0, n=40):
     rng = np.random.default_rng(seed)
     counts = rng.integers(0, 700, n).tolist()
-    return counts, [rng.integers(-5, 100, c).astype(np.int32) for c in counts], [rng.random((c, 4)).astype(np.float32) for c in counts]
+    return (
+        counts,
+        [rng.integers(-5, 100, c).astype(np.int32) for c in counts],
+        [rng.random((c, 4)).astype(np.float32) for c in counts],
+    )
 
 
 def test_writer_and_chunked_reader_round_trip(tmp_path, small_chunks):
@@ -34,8 +38,12 @@ def test_writer_and_chunked_reader_round_trip(tmp_path, small_chunks):
         np.testing.assert_array_equal(g.scan("p", i), pts[i])
     np.testing.assert_array_equal(g["v"], np.concatenate(vals))
     # the same bytes as writing the whole group at once
-    ragged.write_ragged(tmp_path / "b.zarr", {"v": np.concatenate(vals), "p": np.concatenate(pts)},
-                        ragged.offsets_from_counts(counts), {"k": 1})
+    ragged.write_ragged(
+        tmp_path / "b.zarr",
+        {"v": np.concatenate(vals), "p": np.concatenate(pts)},
+        ragged.offsets_from_counts(counts),
+        {"k": 1},
+    )
     for name in ("v", "p", "offsets"):
         np.testing.assert_array_equal(ragged.RaggedGroup(tmp_path / "b.zarr")[name], g[name])
 

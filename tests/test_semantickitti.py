@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from conftest import run_sft3d
+
 from sft3d.data import dataset_ref
 from sft3d.data.semantickitti import SemanticKitti
 from sft3d.errors import InputError
@@ -99,7 +99,17 @@ def _damage(root, case):
     raise AssertionError(case)
 
 
-BAD_CASES = ["bin_size", "label_count", "nan", "empty", "missing_pose_row", "extra_pose_row", "no_poses", "no_tr", "bad_pose"]
+BAD_CASES = [
+    "bin_size",
+    "label_count",
+    "nan",
+    "empty",
+    "missing_pose_row",
+    "extra_pose_row",
+    "no_poses",
+    "no_tr",
+    "bad_pose",
+]
 
 
 @pytest.mark.parametrize("case", BAD_CASES)
@@ -136,7 +146,9 @@ def test_skip_policy_leaves_bad_scans_out_and_lists_them(fresh_tree, tmp_path, c
 
 def test_sequence_level_problems_are_not_skippable(fresh_tree, tmp_path):
     path, _ = _damage(fresh_tree, "missing_pose_row")
-    r = run_sft3d("run", "ground", "--root", str(fresh_tree), "--store", str(tmp_path / "s"), "-q", "--on-bad-scan", "skip")
+    r = run_sft3d(
+        "run", "ground", "--root", str(fresh_tree), "--store", str(tmp_path / "s"), "-q", "--on-bad-scan", "skip"
+    )
     assert r.returncode == 2 and str(path) in r.stderr
 
 

@@ -33,7 +33,9 @@ def test_same_seed_same_bytes_other_seed_other_bytes(sim_root, tmp_path):
         assert (sim_root / rel).read_bytes() == (again / rel).read_bytes(), rel
     other = tmp_path / "other"
     simulate(other, n_sequences=1, n_scans=1, seed=1)
-    assert (other / "sequences/00/velodyne/000000.bin").read_bytes() != (sim_root / "sequences/00/velodyne/000000.bin").read_bytes()
+    assert (other / "sequences/00/velodyne/000000.bin").read_bytes() != (
+        sim_root / "sequences/00/velodyne/000000.bin"
+    ).read_bytes()
 
 
 def test_adapter_reads_it_and_ground_runs_with_patchwork_f1_above_0_9(sim_root, tmp_path):
@@ -83,7 +85,9 @@ def test_points_lie_on_the_surfaces_that_produced_them():
     scene = street_scene(np.random.default_rng([4, 0, 0]), 2)
     sensor = SensorModel()
     renderer = Renderer(sensor)
-    origin = np.array([*scene.ego.xy[0], scene.ground.height_at(scene.ego.xy[:1, 0], scene.ego.xy[:1, 1])[0] + sensor.height])
+    origin = np.array(
+        [*scene.ego.xy[0], scene.ground.height_at(scene.ego.xy[:1, 0], scene.ego.xy[:1, 1])[0] + sensor.height]
+    )
     yaw = float(scene.ego.yaw[0])
     scan = renderer.render(scene, 0.0, origin, yaw, np.random.default_rng(0))
     dirs = renderer.rays.reshape(-1, 3)[scan.ray]
@@ -175,8 +179,21 @@ def test_simulate_command(tmp_path):
 
 def test_follows_a_given_kitti_trajectory(real_kitti, tmp_path):
     seq_dir = real_kitti / "sequences" / "00"
-    r = CliRunner().invoke(main, ["simulate", "--out", str(tmp_path / "d"), "--scans", "3", "--trajectory",
-                                  str(seq_dir / "poses.txt"), "--calib", str(seq_dir / "calib.txt"), "-q"])
+    r = CliRunner().invoke(
+        main,
+        [
+            "simulate",
+            "--out",
+            str(tmp_path / "d"),
+            "--scans",
+            "3",
+            "--trajectory",
+            str(seq_dir / "poses.txt"),
+            "--calib",
+            str(seq_dir / "calib.txt"),
+            "-q",
+        ],
+    )
     assert r.exit_code == 0, r.output
     sim = SemanticKitti(tmp_path / "d").sequence("00")
     real = SemanticKitti(real_kitti).sequence("00")

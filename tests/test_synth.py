@@ -9,14 +9,13 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
-
 from conftest import SIM6_SETS, output_files
+
+from sft3d.app.project import Options, open_pipeline
 from sft3d.cli import main
 from sft3d.io.ragged import RaggedGroup
 from sft3d.ops.boxes import min_area_box, overlaps, points_in_box
 from sft3d.ops.occlusion import ray_cells, visible
-from sft3d.app.project import Options, open_pipeline
-from sft3d.sim.writer import simulate
 
 SETS = ("aggregate.window=3", "aggregate.stride=3", "synth.n_objects=150", "synth.length=6", "synth.n_sequences=2")
 
@@ -105,17 +104,21 @@ def test_ids_are_new_unique_and_stable_over_time(synth_pipe):
 
 
 def test_occlusion_removes_exactly_the_hidden_points():
-    base = np.array([
-        [20.0, 0.0, 0.0],   # behind the pasted point on the same ray → hidden
-        [20.0, 5.0, 0.0],   # another ray → kept
-        [5.0, -3.0, 0.0],   # a base wall in front of a pasted point → kept
-        [10.05, 0.0, 0.0],  # just behind the pasted surface but within the margin → kept
-    ])
-    pasted = np.array([
-        [10.0, 0.0, 0.0],   # in front of base point 0 → kept
-        [15.0, -9.0, 0.0],  # behind the wall (same ray as base point 2) → hidden
-        [10.0, 0.02, 0.0],  # a second point of the same object right beside the first → kept
-    ])
+    base = np.array(
+        [
+            [20.0, 0.0, 0.0],  # behind the pasted point on the same ray → hidden
+            [20.0, 5.0, 0.0],  # another ray → kept
+            [5.0, -3.0, 0.0],  # a base wall in front of a pasted point → kept
+            [10.05, 0.0, 0.0],  # just behind the pasted surface but within the margin → kept
+        ]
+    )
+    pasted = np.array(
+        [
+            [10.0, 0.0, 0.0],  # in front of base point 0 → kept
+            [15.0, -9.0, 0.0],  # behind the wall (same ray as base point 2) → hidden
+            [10.0, 0.02, 0.0],  # a second point of the same object right beside the first → kept
+        ]
+    )
     assert ray_cells(base[[0]])[0] == ray_cells(pasted[[0]])[0] == ray_cells(base[[3]])[0]
     assert ray_cells(base[[2]])[0] == ray_cells(pasted[[1]])[0]
     xyz = np.concatenate([base, pasted])
@@ -136,11 +139,15 @@ def test_same_seed_same_bytes(sim6, synth_pipe, tmp_path):
 
 
 def test_empty_database_and_missing_ground_give_zero_placements_and_a_note(sim6, synth_pipe, tmp_path):
-    empty = open_pipeline(Options(store=str(synth_pipe.store.root), root=str(sim6), sets=SETS + ("objects.min_frames=1000",)))
+    empty = open_pipeline(
+        Options(store=str(synth_pipe.store.root), root=str(sim6), sets=SETS + ("objects.min_frames=1000",))
+    )
     empty.run("synth")
     s = empty.artifact("synth").manifest()["summary"]
     assert s["n_accepted"] == 0 and "the object database is empty" in " ".join(s["notes"])
-    no_ground = open_pipeline(Options(store=str(synth_pipe.store.root), root=str(sim6), sets=SETS + ("validmap.min_points=1000000",)))
+    no_ground = open_pipeline(
+        Options(store=str(synth_pipe.store.root), root=str(sim6), sets=SETS + ("validmap.min_points=1000000",))
+    )
     no_ground.run("synth")
     s = no_ground.artifact("synth").manifest()["summary"]
     assert s["n_accepted"] == 0 and "no base scan of this window has valid ground" in " ".join(s["notes"])
@@ -149,17 +156,46 @@ def test_empty_database_and_missing_ground_give_zero_placements_and_a_note(sim6,
 def test_synth_command_and_export(sim6, synth_pipe, tmp_path):
     store = str(synth_pipe.store.root)
     sets = [a for s in SETS[:2] for a in ("--set", s)]
-    r = CliRunner().invoke(main, ["synth", "--root", str(sim6), "--store", store, "--n-objects", "150", "--n-sequences", "2",
-                                  "--length", "6", "--json", *sets])
+    r = CliRunner().invoke(
+        main,
+        [
+            "synth",
+            "--root",
+            str(sim6),
+            "--store",
+            store,
+            "--n-objects",
+            "150",
+            "--n-sequences",
+            "2",
+            "--length",
+            "6",
+            "--json",
+            *sets,
+        ],
+    )
     assert r.exit_code == 0, r.output
     summary = json.loads(r.output)
     assert summary["n_sequences"] == 2 and summary["n_sampled"] == 300
-    assert summary["n_accepted"] == len(set(_placements(synth_pipe, "s000")["instance"])) + \
-        len(set(_placements(synth_pipe, "s001")["instance"]))
+    assert summary["n_accepted"] == len(set(_placements(synth_pipe, "s000")["instance"])) + len(
+        set(_placements(synth_pipe, "s001")["instance"])
+    )
     assert any("sampled with replacement" in n for n in summary["notes"])
     out = tmp_path / "exp"
-    r = CliRunner().invoke(main, ["export", "synth", "--root", str(sim6), "--store", store, "--out", str(out),
-                                  *[a for s in SETS for a in ("--set", s)]])
+    r = CliRunner().invoke(
+        main,
+        [
+            "export",
+            "synth",
+            "--root",
+            str(sim6),
+            "--store",
+            store,
+            "--out",
+            str(out),
+            *[a for s in SETS for a in ("--set", s)],
+        ],
+    )
     assert r.exit_code == 0, r.output
     from sft3d.data.semantickitti import SemanticKitti
 
@@ -187,8 +223,8 @@ def test_min_area_box_by_hand():
 
 
 def test_synthetic_sequences_read_through_the_dataset_interface(synth_pipe, tmp_path):
-    from sft3d.data.synthetic import SyntheticDataset
     from sft3d.app.evaluation import run_eval
+    from sft3d.data.synthetic import SyntheticDataset
 
     art = synth_pipe.artifact("synth").path
     ds = SyntheticDataset(art)
@@ -200,11 +236,16 @@ def test_synthetic_sequences_read_through_the_dataset_interface(synth_pipe, tmp_
     gt = seq.labels("000003")
     np.testing.assert_array_equal(gt >> 16, np.where(g.scan("synthetic", 3), g.scan("label", 3), 0))
     # the pipeline runs on it, and the pasted objects score as exact ground truth
-    pipe = open_pipeline(Options(store=str(tmp_path), root=str(art), dataset="synthetic",
-                                 sets=("aggregate.window=3", "aggregate.stride=3")))
+    pipe = open_pipeline(
+        Options(
+            store=str(tmp_path), root=str(art), dataset="synthetic", sets=("aggregate.window=3", "aggregate.stride=3")
+        )
+    )
     pipe.run("link")
     s = run_eval(pipe, "link", None).summary()
-    seen = sum(len({i for i, n in zip(r["instance"], r["n_points"]) if n > 0})
-               for r in (_placements(synth_pipe, "s000"), _placements(synth_pipe, "s001")))
+    seen = sum(
+        len({i for i, n in zip(r["instance"], r["n_points"]) if n > 0})
+        for r in (_placements(synth_pipe, "s000"), _placements(synth_pipe, "s001"))
+    )
     assert s["n_gt"] == seen  # every pasted object that kept a point, and nothing else
     assert 0.0 < s["s_assoc_temp"] <= 1.0

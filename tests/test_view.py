@@ -13,8 +13,16 @@ from PIL import Image
 from sft3d.cli import main
 from sft3d.viz.colors import id_colors
 
-SETS = ["--set", "aggregate.window=3", "--set", "aggregate.stride=3", "--set", "synth.n_objects=100",
-        "--set", "synth.length=6"]
+SETS = [
+    "--set",
+    "aggregate.window=3",
+    "--set",
+    "aggregate.stride=3",
+    "--set",
+    "synth.n_objects=100",
+    "--set",
+    "synth.length=6",
+]
 
 
 @pytest.fixture(scope="module")

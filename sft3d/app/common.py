@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -14,8 +14,9 @@ from ..stages.protocols import PointValues
 def require_complete(pipe: Pipeline, stage: str) -> None:
     """Raise one line when ``stage`` is not complete for the current configuration."""
     if not pipe.artifact(stage).is_complete():
-        raise PipelineError(f"{stage} is {pipe.status_of(stage).label()} for the current configuration: "
-                            f"run `sft3d run {stage}` first")
+        raise PipelineError(
+            f"{stage} is {pipe.status_of(stage).label()} for the current configuration: run `sft3d run {stage}` first"
+        )
 
 
 def point_values(pipe: Pipeline, stage: str, verb: str = "export") -> Iterator[tuple[str, str, np.ndarray]]:

@@ -13,8 +13,9 @@ from .evaluation import EVAL_DIR, evaluate_stage
 from .project import Options, open_pipeline
 
 
-def compare(opts: Options, methods: list[str], spec: ExecutorSpec = ExecutorSpec(),
-            progress: Progress | None = None) -> tuple[list[CompareRow], Path, Path]:
+def compare(
+    opts: Options, methods: list[str], spec: ExecutorSpec = ExecutorSpec(), progress: Progress | None = None
+) -> tuple[list[CompareRow], Path, Path]:
     """The rows, and the Markdown and Parquet files they were written to (``<store>/eval/``)."""
     pipe = open_pipeline(opts)
     rows = run_baselines(pipe, methods, spec, tuple(opts.sets), progress or NullProgress())
@@ -22,8 +23,9 @@ def compare(opts: Options, methods: list[str], spec: ExecutorSpec = ExecutorSpec
     return rows, md, pq_path
 
 
-def run_baselines(pipe: Pipeline, names: list[str], spec: ExecutorSpec, sets: tuple[str, ...],
-                  progress: Progress | None = None) -> list[CompareRow]:
+def run_baselines(
+    pipe: Pipeline, names: list[str], spec: ExecutorSpec, sets: tuple[str, ...], progress: Progress | None = None
+) -> list[CompareRow]:
     rows = []
     for name in names:
         if name not in BASELINES:

@@ -12,8 +12,11 @@ def resolved_config(opts: Options) -> dict:
     config file and ``--set`` (validated: a bad value has already raised)."""
     pipe = open_pipeline(opts)
     doc: dict = {"store": str(pipe.store.root)}
-    doc["dataset"] = {"name": pipe.dataset.options.get("preset"), "root": pipe.dataset.identity.get("root"),
-                      "sequences": list(pipe.dataset.identity.get("sequences", []))}
+    doc["dataset"] = {
+        "name": pipe.dataset.options.get("preset"),
+        "root": pipe.dataset.identity.get("root"),
+        "sequences": list(pipe.dataset.identity.get("sequences", [])),
+    }
     for name in pipe.order():
         doc[name] = to_jsonable(pipe.params[name])
     return doc

@@ -7,9 +7,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..eval.rules import rules_for
 from ..errors import ConfigError
-from ..eval.rules import METRIC_KEYS, evaluate, predictions_from_dir, result_rows
+from ..eval.rules import METRIC_KEYS, evaluate, predictions_from_dir, result_rows, rules_for
 from ..io.tables import METRICS_SCHEMA, write_table
 from ..ops.association import AssociationEval
 from ..pipeline import Pipeline

@@ -32,11 +32,11 @@ class Options:
     sets: tuple[str, ...] = field(default_factory=tuple)
     on_bad_scan: str = "fail"
 
-    def with_sets(self, extra: tuple[str, ...]) -> "Options":
+    def with_sets(self, extra: tuple[str, ...]) -> Options:
         """These options with more ``--set`` overrides (applied last, so they win)."""
         return dataclasses.replace(self, sets=tuple(self.sets) + tuple(extra))
 
-    def merged(self, other: "Options") -> "Options":
+    def merged(self, other: Options) -> Options:
         """These options, with gaps filled from ``other`` (group-level options under command-level ones)."""
         return Options(
             store=self.store or other.store,
@@ -58,6 +58,7 @@ def library_versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             out[name] = "not installed"
     import platform
+
     out["python"] = platform.python_version()
     return out
 

@@ -13,8 +13,13 @@ from .evaluation import evaluate_stage
 from .project import Options, open_pipeline
 
 
-def pseudolabels(opts: Options, out_dir: Path, fmt: str = "seg", spec: ExecutorSpec = ExecutorSpec(),
-                 progress: Progress | None = None) -> dict:
+def pseudolabels(
+    opts: Options,
+    out_dir: Path,
+    fmt: str = "seg",
+    spec: ExecutorSpec = ExecutorSpec(),
+    progress: Progress | None = None,
+) -> dict:
     """Run the pseudo-label stages, export ``link`` to ``out_dir`` and return the run's summary
     (with scores when the dataset has labels)."""
     pipe = open_pipeline(opts)

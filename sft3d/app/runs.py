@@ -18,8 +18,13 @@ class Outcome:
     path: Path
 
 
-def run(opts: Options, stage: str, spec: ExecutorSpec = ExecutorSpec(), shard: str | None = None,
-        progress: Progress | None = None) -> list[Outcome]:
+def run(
+    opts: Options,
+    stage: str,
+    spec: ExecutorSpec = ExecutorSpec(),
+    shard: str | None = None,
+    progress: Progress | None = None,
+) -> list[Outcome]:
     """Run ``stage`` and whatever it needs upstream (resuming finished units)."""
     pipe = open_pipeline(opts)
     outcomes = pipe.run(stage, spec, Shard.parse(shard) if shard else None, progress or NullProgress())

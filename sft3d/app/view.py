@@ -8,9 +8,19 @@ from ..errors import ConfigError
 from .project import Options, open_pipeline
 
 
-def view(opts: Options, stage: str, sequence: str | None = None, scans: str = "0", out_path: str | None = None,
-         beside_gt: bool = False, validmap: bool = False, boxes: bool = False, extent: float = 50.0,
-         rrd: str | None = None, show: bool = False) -> list[str]:
+def view(
+    opts: Options,
+    stage: str,
+    sequence: str | None = None,
+    scans: str = "0",
+    out_path: str | None = None,
+    beside_gt: bool = False,
+    validmap: bool = False,
+    boxes: bool = False,
+    extent: float = 50.0,
+    rrd: str | None = None,
+    show: bool = False,
+) -> list[str]:
     """Draw and write what was asked; returns one line per file written."""
     from ..viz.views import build_views, render_gif, render_png, show_open3d, write_rrd
 

@@ -19,10 +19,15 @@ class StageParams(BaseModel):
 
 
 _WHAT = {
-    "int_parsing": "expected an integer", "int_from_float": "expected an integer", "int_type": "expected an integer",
-    "bool_parsing": "expected true or false", "bool_type": "expected true or false",
-    "float_parsing": "expected a number", "float_type": "expected a number",
-    "string_type": "expected a string", "tuple_type": "expected a list",
+    "int_parsing": "expected an integer",
+    "int_from_float": "expected an integer",
+    "int_type": "expected an integer",
+    "bool_parsing": "expected true or false",
+    "bool_type": "expected true or false",
+    "float_parsing": "expected a number",
+    "float_type": "expected a number",
+    "string_type": "expected a string",
+    "tuple_type": "expected a list",
 }
 
 
@@ -47,8 +52,9 @@ def _split_list(value: Any, typ: Any) -> Any:
     return value
 
 
-def build(cls: type[StageParams], base: StageParams | None, changes: dict[str, Any], stage: str,
-          source: str) -> StageParams:
+def build(
+    cls: type[StageParams], base: StageParams | None, changes: dict[str, Any], stage: str, source: str
+) -> StageParams:
     """``cls`` with ``changes`` applied on ``base`` (or the defaults), or a ConfigError naming key, value
     and what is allowed."""
     fields = cls.model_fields

@@ -23,8 +23,13 @@ def _reader(a: Adapter):
     return a.dataset
 
 
-def dataset_ref(adapter_name: str, root: str | Path, sequences: list[str] | None, on_bad_scan: str = "fail",
-                preset: str | None = None) -> DatasetRef:
+def dataset_ref(
+    adapter_name: str,
+    root: str | Path,
+    sequences: list[str] | None,
+    on_bad_scan: str = "fail",
+    preset: str | None = None,
+) -> DatasetRef:
     """Resolve the dataset (absolute root, the actual sequence list) into a ``DatasetRef``; ``preset``
     (default: the adapter's name) picks the dataset's conventions, e.g. its evaluation rules."""
     if on_bad_scan not in BAD_SCAN_POLICIES:
@@ -43,5 +48,18 @@ def preset_ref(name: str, root: str | Path, sequences: list[str] | None, on_bad_
     return dataset_ref(preset(name).adapter.name, root, sequences, on_bad_scan, preset=name)
 
 
-__all__ = ["Adapter", "Dataset", "EvalRules", "Preset", "Sequence", "adapter", "adapters", "dataset_ref",
-           "open_dataset", "preset", "preset_ref", "presets", "register"]
+__all__ = [
+    "Adapter",
+    "Dataset",
+    "EvalRules",
+    "Preset",
+    "Sequence",
+    "adapter",
+    "adapters",
+    "dataset_ref",
+    "open_dataset",
+    "preset",
+    "preset_ref",
+    "presets",
+    "register",
+]

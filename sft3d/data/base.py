@@ -8,9 +8,9 @@ frame of a scan into the sequence frame (the first scan's sensor frame for Seman
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -80,8 +80,9 @@ class Sequence(ABC):
             raise err
         self.skipped.append({"file": err.path, "problem": err.problem})
 
-    def iter_scans(self, scans: list[str] | None = None, with_labels: bool = False
-                   ) -> Iterator[tuple[str, np.ndarray, np.ndarray | None]]:
+    def iter_scans(
+        self, scans: list[str] | None = None, with_labels: bool = False
+    ) -> Iterator[tuple[str, np.ndarray, np.ndarray | None]]:
         """Yield ``(scan, points, labels)``, applying the bad-scan policy to problems found on reading."""
         for scan in scans if scans is not None else self.scan_ids:
             try:

@@ -8,12 +8,20 @@ from .registry import Adapter
 # From the reference configuration (DESIGN.md): Patchwork++ h = 1.84 m, th_seeds 0.5, th_dist 0.25,
 # min_range 2 m, sectors [8, 16, 27, 16]; 80-sweep windows at 20 Hz, z divided by 4, ego radius 2 m.
 ADAPTER = Adapter(
-    name="nuscenes", dataset=None,
-    presets={"nuscenes": {
-        "ground": {"sensor_height": 1.84, "th_seeds": 0.5, "th_dist": 0.25, "min_range": 2.0,
-                   "num_sectors_each_zone": (8, 16, 27, 16)},
-        "aggregate": {"window": 80, "stride": 80, "z_scale": 0.25, "ego_radius": 2.0},
-    }},
+    name="nuscenes",
+    dataset=None,
+    presets={
+        "nuscenes": {
+            "ground": {
+                "sensor_height": 1.84,
+                "th_seeds": 0.5,
+                "th_dist": 0.25,
+                "min_range": 2.0,
+                "num_sectors_each_zone": (8, 16, 27, 16),
+            },
+            "aggregate": {"window": 80, "stride": 80, "z_scale": 0.25, "ego_radius": 2.0},
+        }
+    },
     rules={"*": EvalRules(ignore_classes=(0,), no_instance=(-1,))},  # only −1 is "no instance"
     description="nuScenes (presets and rules only)",
 )

@@ -6,7 +6,8 @@ from .base import EvalRules
 from .registry import Adapter
 
 ADAPTER = Adapter(
-    name="pandaset", dataset=None,
+    name="pandaset",
+    dataset=None,
     presets={"pandaset": {"aggregate": {"ego_radius": 0.0}}},  # points are already in the world frame
     rules={"*": EvalRules(ignore_classes=(), no_instance=())},  # every predicted label counts
     description="PandaSet (presets and rules only)",

@@ -79,8 +79,9 @@ def read_times(path: Path, n: int) -> np.ndarray:
     return t
 
 
-def write_metadata(seq_dir: Path, sensor_poses: np.ndarray, times: np.ndarray, tr: np.ndarray,
-                   calib_lines: tuple[str, ...] = ()) -> None:
+def write_metadata(
+    seq_dir: Path, sensor_poses: np.ndarray, times: np.ndarray, tr: np.ndarray, calib_lines: tuple[str, ...] = ()
+) -> None:
     """poses.txt (camera frame, relative to the first scan), times.txt and calib.txt of a sequence.
 
     sensor_poses: (S, 4, 4) sensor → any common frame; tr: (4, 4) velodyne → camera 0."""
@@ -208,6 +209,9 @@ RULES = EvalRules(ignore_classes=(0, 1, 52, 99), no_instance=(0, -1))
 
 # "sim": the simulator writes this layout with exact labels; the parameters are SemanticKITTI's.
 ADAPTER = Adapter(
-    name="semantickitti", dataset=SemanticKitti, presets={"semantickitti": {}, "sim": {}}, rules={"*": RULES},
+    name="semantickitti",
+    dataset=SemanticKitti,
+    presets={"semantickitti": {}, "sim": {}},
+    rules={"*": RULES},
     description="SemanticKITTI / KITTI odometry folders (and the simulator's output)",
 )

@@ -97,6 +97,9 @@ class SyntheticDataset(Dataset):
 
 
 ADAPTER = Adapter(
-    name="synthetic", dataset=SyntheticDataset, presets={"synthetic": {}}, rules={"*": KITTI_RULES},
+    name="synthetic",
+    dataset=SyntheticDataset,
+    presets={"synthetic": {}},
+    rules={"*": KITTI_RULES},
     description="sft3d's own synthetic sequences (a synth artifact directory)",
 )

@@ -10,17 +10,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..config import apply_overrides, parse_set
-from ..errors import ConfigError
-from .rules import METRIC_KEYS
 from ..pipeline import Pipeline
+from .rules import METRIC_KEYS
 
 # TARL-Seg: 12-scan windows every 4 scans in the last scan's frame, ground removed, full resolution
 # (no grid, no time), HDBSCAN min_cluster_size 20 (min_samples = 20, the library default) on the
 # approximate tree, the 50 largest clusters kept (TARL's clusters_hdbscan).
 TARL = {
     "aggregate": {"window": 12, "stride": 4, "grid": False, "time_scale": 0.0, "frame": "last", "ego_radius": 0.0},
-    "cluster": {"method": "hdbscan-approx", "min_cluster_size": 20, "min_samples": 20, "max_segments": 50,
-                "min_points": 0},
+    "cluster": {
+        "method": "hdbscan-approx",
+        "min_cluster_size": 20,
+        "min_samples": 20,
+        "max_segments": 50,
+        "min_points": 0,
+    },
 }
 
 
@@ -68,12 +72,16 @@ def rows_to_markdown(rows: list[CompareRow]) -> str:
     def f(v):
         return "n/a" if v is None else f"{100 * v:.1f}"
 
-    lines = ["| method | online | S_assoc^temp | IoU* | S_assoc | S_assoc^temp (filtered) | S_assoc (filtered) |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| method | online | S_assoc^temp | IoU* | S_assoc | S_assoc^temp (filtered) | S_assoc (filtered) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         s = r.scores
-        lines.append(f"| {r.method} | {'✓' if r.online else '✗'} | {f(s['s_assoc_temp'])} | {f(s['iou_star'])} | "
-                     f"{f(s['s_assoc'])} | {f(s['s_assoc_temp_filtered'])} | {f(s['s_assoc_filtered'])} |")
+        lines.append(
+            f"| {r.method} | {'✓' if r.online else '✗'} | {f(s['s_assoc_temp'])} | {f(s['iou_star'])} | "
+            f"{f(s['s_assoc'])} | {f(s['s_assoc_temp_filtered'])} | {f(s['s_assoc_filtered'])} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -84,15 +92,15 @@ def write_compare(rows: list[CompareRow], out_dir: Path) -> tuple[Path, Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     md = out_dir / "compare.md"
     md.write_text(rows_to_markdown(rows))
-    table = pa.table({
-        "method": [r.method for r in rows],
-        "online": [r.online for r in rows],
-        **{k: pa.array([r.scores[k] for r in rows], type=pa.float64()) for k in METRIC_KEYS},
-        "n_gt": [r.scores["n_gt"] for r in rows],
-        "fingerprint": [r.fingerprint for r in rows],
-        "seconds": [round(r.seconds, 2) for r in rows],
-    })
+    table = pa.table(
+        {
+            "method": [r.method for r in rows],
+            "online": [r.online for r in rows],
+            **{k: pa.array([r.scores[k] for r in rows], type=pa.float64()) for k in METRIC_KEYS},
+            "n_gt": [r.scores["n_gt"] for r in rows],
+            "fingerprint": [r.fingerprint for r in rows],
+            "seconds": [round(r.seconds, 2) for r in rows],
+        }
+    )
     pq.write_table(table, out_dir / "compare.parquet")
     return md, out_dir / "compare.parquet"
-
-

@@ -4,8 +4,8 @@ files) against a dataset's ground truth, with each dataset's conventions."""
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -16,8 +16,6 @@ from ..ops.labels import class_mask
 
 METRIC_KEYS = ("s_assoc_temp", "iou_star", "s_assoc", "s_assoc_temp_filtered", "iou_star_filtered", "s_assoc_filtered")
 FILTER_POINTS = 50
-
-
 
 
 def ground_truth_ids(labels: np.ndarray) -> np.ndarray:
@@ -64,8 +62,9 @@ def predictions_from_dir(pred_dir: Path, dataset) -> Iterator[tuple[str, str, np
             yield seq_id, scan, read_prediction_file(d / f"{scan}.{fmt}", seq.n_points(scan))
 
 
-def evaluate(dataset, predictions: Iterator[tuple[str, str, np.ndarray]], rules: EvalRules,
-             progress=None) -> AssociationEval:
+def evaluate(
+    dataset, predictions: Iterator[tuple[str, str, np.ndarray]], rules: EvalRules, progress=None
+) -> AssociationEval:
     """Score ``(sequence, scan, (N,) ids)`` predictions against the dataset's labels."""
     acc = AssociationEval(min_points=(0, FILTER_POINTS))
     seqs: dict[str, Sequence] = {}

@@ -52,8 +52,13 @@ class RaggedWriter:
     With ``counts`` the scans' sizes are declared up front (and checked); with ``counts=None`` they are
     whatever ``add`` receives (the arrays grow, offsets are written by ``close``)."""
 
-    def __init__(self, path: Path, counts: list[int] | None, dtypes: dict[str, tuple[Any, tuple[int, ...]]],
-                 attrs: dict[str, Any]):
+    def __init__(
+        self,
+        path: Path,
+        counts: list[int] | None,
+        dtypes: dict[str, tuple[Any, tuple[int, ...]]],
+        attrs: dict[str, Any],
+    ):
         self.growing = counts is None
         self.offsets = offsets_from_counts(counts) if counts is not None else None
         self._counts: list[int] = []
@@ -65,8 +70,9 @@ class RaggedWriter:
         self.arrays = {}
         for name, (dtype, tail) in dtypes.items():
             chunks = (CHUNK_ROWS if self.growing else max(1, min(CHUNK_ROWS, n)),) + tuple(tail)
-            self.arrays[name] = self.group.create_array(name, shape=(n,) + tuple(tail), dtype=dtype, chunks=chunks,
-                                                        compressors=ZstdCodec(level=3))
+            self.arrays[name] = self.group.create_array(
+                name, shape=(n,) + tuple(tail), dtype=dtype, chunks=chunks, compressors=ZstdCodec(level=3)
+            )
         self._buf: dict[str, list[np.ndarray]] = {k: [] for k in dtypes}
         self._buf_rows = 0
         self._written = 0
@@ -97,7 +103,7 @@ class RaggedWriter:
             if take and self.growing:
                 self.arrays[k].append(arr[:take], axis=0)
             elif take:
-                self.arrays[k][self._written:self._written + take] = arr[:take]
+                self.arrays[k][self._written : self._written + take] = arr[:take]
             self._buf[k] = [arr[take:]]
         self._written += take
         self._buf_rows -= take
@@ -156,7 +162,7 @@ class RaggedGroup:
             if k not in cache:
                 if len(cache) >= 2:
                     cache.pop(min(cache))
-                cache[k] = np.asarray(arr[k * size:min((k + 1) * size, arr.shape[0])])
+                cache[k] = np.asarray(arr[k * size : min((k + 1) * size, arr.shape[0])])
             lo, hi = max(a, k * size) - k * size, min(b, (k + 1) * size) - k * size
             parts.append(cache[k][lo:hi])
         return parts[0] if len(parts) == 1 else np.concatenate(parts)

@@ -148,7 +148,9 @@ def write_table(path: Path, rows: dict[str, list], schema: pa.Schema) -> None:
     table = pa.Table.from_pydict(rows, schema=schema)
     no_dict = [f.name for f in schema if pa.types.is_floating(f.type)]
     pq.write_table(
-        table, str(path), compression="zstd",
+        table,
+        str(path),
+        compression="zstd",
         use_dictionary=[f.name for f in schema if f.name not in no_dict],
     )
 

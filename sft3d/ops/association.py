@@ -69,7 +69,7 @@ class Tally:
         self.pred = [_sum_by_id(cat(self.pred, 0), cat(self.pred, 1))]
         self.pairs = [_sum_by_pair(cat(self.pairs, 0), cat(self.pairs, 1), cat(self.pairs, 2))]
 
-    def score(self) -> "Score":
+    def score(self) -> Score:
         self.compact()
         (gt_ids, gt_sizes), (pred_ids, pred_sizes), (pg, pp, pn) = self.gt[0], self.pred[0], self.pairs[0]
         return score_from_sizes(gt_ids, gt_sizes, pred_ids, pred_sizes, pg, pp, pn)
@@ -83,7 +83,7 @@ class Score:
     sum_max_iou: float = 0.0
     n_gt: int = 0
 
-    def __add__(self, other: "Score") -> "Score":
+    def __add__(self, other: Score) -> Score:
         return Score(self.sum_assoc + other.sum_assoc, self.sum_max_iou + other.sum_max_iou, self.n_gt + other.n_gt)
 
     @property
@@ -133,9 +133,15 @@ def scan_tallies(gt: np.ndarray, pred: np.ndarray, pred_valid: np.ndarray, min_p
     for m in min_points:
         keep = g_c > m  # strict, per scan
         pk = keep[pair_gi]
-        out[m] = (g_u[keep].astype(np.int64), g_c[keep].astype(np.int64),
-                  pred_ids.astype(np.int64), pred_sizes.astype(np.int64),
-                  g_u[pair_gi[pk]].astype(np.int64), pair_p[pk].astype(np.int64), pair_n[pk].astype(np.int64))
+        out[m] = (
+            g_u[keep].astype(np.int64),
+            g_c[keep].astype(np.int64),
+            pred_ids.astype(np.int64),
+            pred_sizes.astype(np.int64),
+            g_u[pair_gi[pk]].astype(np.int64),
+            pair_p[pk].astype(np.int64),
+            pair_n[pk].astype(np.int64),
+        )
     return out
 
 
@@ -153,7 +159,9 @@ class AssociationEval:
         if not (len(gt) == len(pred) == len(pred_valid)):
             raise ValueError(f"length mismatch: gt {len(gt)}, pred {len(pred)}, valid {len(pred_valid)}")
         self.n_scans[sequence] = self.n_scans.get(sequence, 0) + 1
-        for m, t in scan_tallies(np.asarray(gt, np.int64), np.asarray(pred, np.int64), pred_valid, self.min_points).items():
+        for m, t in scan_tallies(
+            np.asarray(gt, np.int64), np.asarray(pred, np.int64), pred_valid, self.min_points
+        ).items():
             self.temporal.setdefault((sequence, m), Tally()).add(*t)
             self.scanwise[(sequence, m)] = self.scanwise.get((sequence, m), Score()) + score_from_sizes(*t)
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 
-
 _CELL_OFFSET = 1 << 31
 
 

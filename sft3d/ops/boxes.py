@@ -44,8 +44,10 @@ def box_corners(boxes: np.ndarray) -> np.ndarray:
     local = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=np.float64)
     lx = local[None, :, 0] * hl[:, None]
     ly = local[None, :, 1] * hw[:, None]
-    return np.stack([boxes[:, None, 0] + lx * c[:, None] - ly * s[:, None],
-                     boxes[:, None, 1] + lx * s[:, None] + ly * c[:, None]], axis=-1)
+    return np.stack(
+        [boxes[:, None, 0] + lx * c[:, None] - ly * s[:, None], boxes[:, None, 1] + lx * s[:, None] + ly * c[:, None]],
+        axis=-1,
+    )
 
 
 def overlaps(box: np.ndarray, others: np.ndarray) -> np.ndarray:

@@ -9,8 +9,9 @@ from ..errors import ConfigError
 METHODS = ("sft3d", "hdbscan", "hdbscan-approx", "fast_hdbscan")
 
 
-def cluster_cells(X: np.ndarray, method: str, min_cluster_size: int, min_samples: int = 1, knn: int = 8,
-                  leaf_size: int = 100) -> np.ndarray:
+def cluster_cells(
+    X: np.ndarray, method: str, min_cluster_size: int, min_samples: int = 1, knn: int = 8, leaf_size: int = 100
+) -> np.ndarray:
     """(C,) int64 labels of (C, d) float32 cells: −1 noise, clusters 0..K−1."""
     n = len(X)
     if n == 0:
@@ -19,8 +20,10 @@ def cluster_cells(X: np.ndarray, method: str, min_cluster_size: int, min_samples
         return np.full(n, -1, dtype=np.int64)
     if method == "sft3d":
         if min_samples != 1:
-            raise ConfigError(f"cluster.method sft3d needs cluster.min_samples 1 (got {min_samples}); "
-                              "use method hdbscan for other values")
+            raise ConfigError(
+                f"cluster.method sft3d needs cluster.min_samples 1 (got {min_samples}); "
+                "use method hdbscan for other values"
+            )
         from .emst import euclidean_mst
         from .linkage_tree import hdbscan_from_mst
 
@@ -28,9 +31,14 @@ def cluster_cells(X: np.ndarray, method: str, min_cluster_size: int, min_samples
     if method in ("hdbscan", "hdbscan-approx"):
         import hdbscan
 
-        c = hdbscan.HDBSCAN(min_cluster_size=min_cluster_size, min_samples=min_samples, leaf_size=leaf_size,
-                            gen_min_span_tree=False, core_dist_n_jobs=1,
-                            approx_min_span_tree=(method == "hdbscan-approx"))
+        c = hdbscan.HDBSCAN(
+            min_cluster_size=min_cluster_size,
+            min_samples=min_samples,
+            leaf_size=leaf_size,
+            gen_min_span_tree=False,
+            core_dist_n_jobs=1,
+            approx_min_span_tree=(method == "hdbscan-approx"),
+        )
         return c.fit(X).labels_.astype(np.int64)
     if method == "fast_hdbscan":
         import fast_hdbscan

@@ -166,7 +166,7 @@ def _box_box_dist2(lo, hi, a, b):
 
 
 @njit(cache=True, parallel=True)
-def _leaf_lower_bounds(leaves, X, comp, idx_array, node_start, node_end, lo, hi, node_comp, comp_best, out):
+def _leaf_lower_bounds(leaves, X, comp, idx_array, node_start, node_end, lo, hi, node_comp, comp_best, out):  # noqa: C901
     """For each pure leaf (all its points in one component c), the squared distance from its box to the
     nearest point of another component, searched only up to c's best edge (else that bound)."""
     n_nodes = node_start.shape[0]
@@ -212,8 +212,27 @@ def _leaf_lower_bounds(leaves, X, comp, idx_array, node_start, node_end, lo, hi,
 
 
 @njit(cache=True, parallel=True)
-def _search_tasks(order, task_start, task_end, task_step, X, comp, idx_array, node_start, node_end, lo, hi,
-                  node_comp, comp_best, lower, nf_d, nf_j, task_d, task_u, task_v):
+def _search_tasks(
+    order,
+    task_start,
+    task_end,
+    task_step,
+    X,
+    comp,
+    idx_array,
+    node_start,
+    node_end,
+    lo,
+    hi,
+    node_comp,
+    comp_best,
+    lower,
+    nf_d,
+    nf_j,
+    task_d,
+    task_u,
+    task_v,
+):
     """Search unresolved points, one task per (component, chunk): a task walks its component's points
     (sorted by lower bound) with a stride, tightening its own bound as it finds better edges.
 
@@ -292,7 +311,7 @@ def _relabel(parent, comp):
     return m
 
 
-def euclidean_mst(X: np.ndarray, k: int = 6, workers: int = -1, leaf_size: int = 32) -> np.ndarray:
+def euclidean_mst(X: np.ndarray, k: int = 6, workers: int = -1, leaf_size: int = 32) -> np.ndarray:  # noqa: C901
     """(n − 1, 3) float64 edges [u, v, distance] of the exact Euclidean MST of (n, d) points, by weight.
 
     Ties between equal distances are broken arbitrarily, as in any MST code.
@@ -323,7 +342,7 @@ def euclidean_mst(X: np.ndarray, k: int = 6, workers: int = -1, leaf_size: int =
     first_leaf = (n_nodes - 1) // 2
     point_leaf = np.empty(n, dtype=np.int64)
     for leaf in range(first_leaf, n_nodes):
-        point_leaf[idx_array[node_start[leaf]:node_end[leaf]]] = leaf
+        point_leaf[idx_array[node_start[leaf] : node_end[leaf]]] = leaf
 
     parent = np.arange(n, dtype=np.int64)
     comp = np.arange(n, dtype=np.int64)
@@ -383,8 +402,27 @@ def euclidean_mst(X: np.ndarray, k: int = 6, workers: int = -1, leaf_size: int =
             task_step = np.repeat(chunks, chunks).astype(np.int64)
             nt = len(task_start)
             task_d, task_u, task_v = np.empty(nt), np.empty(nt, dtype=np.int64), np.empty(nt, dtype=np.int64)
-            _search_tasks(order, task_start, task_end, task_step, X, comp, idx_array, node_start, node_end, lo, hi,
-                          node_comp, best_d, lower, nf_d, nf_j, task_d, task_u, task_v)
+            _search_tasks(
+                order,
+                task_start,
+                task_end,
+                task_step,
+                X,
+                comp,
+                idx_array,
+                node_start,
+                node_end,
+                lo,
+                hi,
+                node_comp,
+                best_d,
+                lower,
+                nf_d,
+                nf_j,
+                task_d,
+                task_u,
+                task_v,
+            )
             better = np.flatnonzero(task_u >= 0)
             for t in better[np.argsort(task_d[better], kind="stable")[::-1]]:
                 c = comp[task_u[t]]

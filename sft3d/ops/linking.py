@@ -1,4 +1,4 @@
-""""++" linking: window-local segments → sequence-long tracks, one window boundary at a time."""
+""" "++" linking: window-local segments → sequence-long tracks, one window boundary at a time."""
 
 from __future__ import annotations
 
@@ -61,8 +61,9 @@ def match(iou: np.ndarray, threshold: float) -> list[tuple[int, int, float]]:
     return [(int(r), int(c), float(iou[r, c])) for r, c in zip(rows, cols) if eligible[r, c]]
 
 
-def hull_links(prev: dict[int, Hull], nxt: dict[int, Hull], threshold: float,
-               prev_moved: dict[int, Hull] | None = None) -> list[tuple[int, int, float]]:
+def hull_links(
+    prev: dict[int, Hull], nxt: dict[int, Hull], threshold: float, prev_moved: dict[int, Hull] | None = None
+) -> list[tuple[int, int, float]]:
     """Links (prev id, next id, IoU) between the segments of two consecutive scans in one frame.
 
     ``prev_moved``: the same hulls moved by each segment's own motion; a pair's IoU is then the

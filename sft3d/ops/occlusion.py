@@ -9,7 +9,9 @@ AZIMUTH_STEPS = 2048  # ≈ 0.18°, a little finer than a 64-beam sensor's azimu
 ELEVATION_STEP_DEG = 0.4  # the HDL-64E's vertical spacing is 0.33–0.5°
 
 
-def ray_cells(xyz: np.ndarray, azimuth_steps: int = AZIMUTH_STEPS, elevation_step_deg: float = ELEVATION_STEP_DEG) -> np.ndarray:
+def ray_cells(
+    xyz: np.ndarray, azimuth_steps: int = AZIMUTH_STEPS, elevation_step_deg: float = ELEVATION_STEP_DEG
+) -> np.ndarray:
     """(N,) int64 range-image cell of each (N, 3) sensor-frame point."""
     az = np.arctan2(xyz[:, 1], xyz[:, 0])
     el = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
@@ -18,9 +20,13 @@ def ray_cells(xyz: np.ndarray, azimuth_steps: int = AZIMUTH_STEPS, elevation_ste
     return row * azimuth_steps + col
 
 
-def occlusion_masks(base_xyz: np.ndarray, pasted_xyz: np.ndarray, margin: float = 0.25,
-                    azimuth_steps: int = AZIMUTH_STEPS, elevation_step_deg: float = ELEVATION_STEP_DEG
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def occlusion_masks(
+    base_xyz: np.ndarray,
+    pasted_xyz: np.ndarray,
+    margin: float = 0.25,
+    azimuth_steps: int = AZIMUTH_STEPS,
+    elevation_step_deg: float = ELEVATION_STEP_DEG,
+) -> tuple[np.ndarray, np.ndarray]:
     """(keep_base, keep_pasted): a point is hidden when the other set has a point in its ray cell more
     than ``margin`` metres nearer (the margin keeps a surface from hiding itself)."""
     if len(pasted_xyz) == 0 or len(base_xyz) == 0:
@@ -33,14 +39,19 @@ def occlusion_masks(base_xyz: np.ndarray, pasted_xyz: np.ndarray, margin: float 
     nearest_pasted = np.full(len(cells), np.inf)
     nearest_base = np.full(len(cells), np.inf)
     np.minimum.at(nearest_base, inv[: len(cb)], rb)
-    np.minimum.at(nearest_pasted, inv[len(cb):], rp)
+    np.minimum.at(nearest_pasted, inv[len(cb) :], rp)
     keep_base = rb <= nearest_pasted[inv[: len(cb)]] + margin
-    keep_pasted = rp <= nearest_base[inv[len(cb):]] + margin
+    keep_pasted = rp <= nearest_base[inv[len(cb) :]] + margin
     return keep_base, keep_pasted
 
 
-def visible(xyz: np.ndarray, group: np.ndarray, margin: float = 0.25, azimuth_steps: int = AZIMUTH_STEPS,
-            elevation_step_deg: float = ELEVATION_STEP_DEG) -> np.ndarray:
+def visible(
+    xyz: np.ndarray,
+    group: np.ndarray,
+    margin: float = 0.25,
+    azimuth_steps: int = AZIMUTH_STEPS,
+    elevation_step_deg: float = ELEVATION_STEP_DEG,
+) -> np.ndarray:
     """(N,) bool: a point stays unless a point of another group lies in its ray cell more than
     ``margin`` metres nearer. Group 0 is the base scan, 1.. the pasted objects, so pasted objects hide
     base points and each other, and base geometry hides pasted points; a group never hides itself."""

@@ -63,18 +63,32 @@ def transform_boxes(boxes: np.ndarray, position: np.ndarray, yaw: float, scale: 
 
 def transform_points(xy: np.ndarray, position: np.ndarray, yaw: float, scale: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack([position[0] + scale * (c * xy[:, 0] - s * xy[:, 1]),
-                     position[1] + scale * (s * xy[:, 0] + c * xy[:, 1])], axis=1)
+    return np.stack(
+        [position[0] + scale * (c * xy[:, 0] - s * xy[:, 1]), position[1] + scale * (s * xy[:, 0] + c * xy[:, 1])],
+        axis=1,
+    )
 
 
-def place(snippet_boxes: list[np.ndarray], order: np.ndarray, frames: list[SceneFrame], rng: np.random.Generator,
-          scale_range: tuple[float, float], ego_clearance: float, first_instance: int) -> tuple[list[Placement], dict]:
+def place(  # noqa: C901
+    snippet_boxes: list[np.ndarray],
+    order: np.ndarray,
+    frames: list[SceneFrame],
+    rng: np.random.Generator,
+    scale_range: tuple[float, float],
+    ego_clearance: float,
+    first_instance: int,
+) -> tuple[list[Placement], dict]:
     """Try the snippets in ``order`` (indices into snippet_boxes), accept greedily.
 
     Returns the placements and the count of rejections by reason."""
     L = len(frames)
-    reasons = {"no valid ground": 0, "off valid ground": 0, "overlaps a placed object": 0,
-               "overlaps the base scene": 0, "too close to the sensor": 0}
+    reasons = {
+        "no valid ground": 0,
+        "off valid ground": 0,
+        "overlaps a placed object": 0,
+        "overlaps the base scene": 0,
+        "too close to the sensor": 0,
+    }
     placements: list[Placement] = []
     centers = [f.valid.centers() for f in frames]
     for src in order:

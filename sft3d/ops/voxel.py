@@ -27,7 +27,9 @@ class Cells:
     point_cell: np.ndarray
 
 
-def pack_keys(xyz: np.ndarray, frame: np.ndarray, voxel: float, frames_per_cell: int, z_scale: float = 1.0) -> np.ndarray:
+def pack_keys(
+    xyz: np.ndarray, frame: np.ndarray, voxel: float, frames_per_cell: int, z_scale: float = 1.0
+) -> np.ndarray:
     """(N,) int64 packed cell keys of (N, 3) float64 points (sequence frame) and their frame indices."""
     kx = np.round(xyz[:, 0] / voxel).astype(np.int64) + _OFFSETS[0]
     ky = np.round(xyz[:, 1] / voxel).astype(np.int64) + _OFFSETS[1]
@@ -39,8 +41,14 @@ def pack_keys(xyz: np.ndarray, frame: np.ndarray, voxel: float, frames_per_cell:
     return (((kx << _BITS[1] | ky) << _BITS[2] | kz) << _BITS[3]) | kt
 
 
-def cells_from_keys(keys: np.ndarray, xyz: np.ndarray, frame: np.ndarray, time_scale: float,
-                    z_scale: float = 1.0, origin: np.ndarray | None = None) -> Cells:
+def cells_from_keys(
+    keys: np.ndarray,
+    xyz: np.ndarray,
+    frame: np.ndarray,
+    time_scale: float,
+    z_scale: float = 1.0,
+    origin: np.ndarray | None = None,
+) -> Cells:
     """Cells from packed keys; ``xyz`` (N, 3) may be float32 relative to ``origin`` (added back)."""
     order = np.argsort(keys, kind="stable")  # stable: equal keys keep input order → first point first
     sk = keys[order]
@@ -62,8 +70,9 @@ def cells_from_keys(keys: np.ndarray, xyz: np.ndarray, frame: np.ndarray, time_s
     return Cells(means.astype(np.float32), first, count, point_cell)
 
 
-def point_cells(xyz: np.ndarray, frame: np.ndarray, time_scale: float, z_scale: float = 1.0,
-                origin: np.ndarray | None = None) -> Cells:
+def point_cells(
+    xyz: np.ndarray, frame: np.ndarray, time_scale: float, z_scale: float = 1.0, origin: np.ndarray | None = None
+) -> Cells:
     """No grid: every point is a cell of its own (full-resolution clustering)."""
     n = len(xyz)
     xyzt = np.empty((n, 4), dtype=np.float64)
@@ -76,8 +85,9 @@ def point_cells(xyz: np.ndarray, frame: np.ndarray, time_scale: float, z_scale: 
     return Cells(xyzt.astype(np.float32), idx, np.ones(n, dtype=np.int64), idx)
 
 
-def grid_cells(xyz: np.ndarray, frame: np.ndarray, voxel: float, frames_per_cell: int, time_scale: float,
-               z_scale: float = 1.0) -> Cells:
+def grid_cells(
+    xyz: np.ndarray, frame: np.ndarray, voxel: float, frames_per_cell: int, time_scale: float, z_scale: float = 1.0
+) -> Cells:
     """Group (N, 3) float64 points (sequence frame, metres) with (N,) integer frame indices into cells."""
     keys = pack_keys(xyz, frame, voxel, frames_per_cell, z_scale)
     return cells_from_keys(keys, xyz, frame, time_scale, z_scale)

@@ -8,4 +8,14 @@ from .runner import Pipeline, Shard, StageStatus
 from .stage import DatasetRef, Stage, StageContext
 from .store import Artifact, Store
 
-__all__ = ["Artifact", "DatasetRef", "ExecutorSpec", "Pipeline", "Shard", "Stage", "StageContext", "StageStatus", "Store"]
+__all__ = [
+    "Artifact",
+    "DatasetRef",
+    "ExecutorSpec",
+    "Pipeline",
+    "Shard",
+    "Stage",
+    "StageContext",
+    "StageStatus",
+    "Store",
+]

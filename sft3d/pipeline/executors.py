@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import contextlib
 import os
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any
 
 from ..errors import ConfigError
 
@@ -35,7 +36,7 @@ class ExecutorSpec:
             raise ConfigError(f"--address only applies to the dask and ray executors, not {self.kind!r}")
 
     @classmethod
-    def from_options(cls, kind: str | None, jobs: int, address: str | None) -> "ExecutorSpec":
+    def from_options(cls, kind: str | None, jobs: int, address: str | None) -> ExecutorSpec:
         if kind is None:
             kind = "local" if jobs > 1 else "serial"
         return cls(kind=kind, jobs=jobs, address=address)
@@ -67,7 +68,10 @@ def _dask_backend(spec: ExecutorSpec) -> Iterator[None]:
         client = Client(spec.address)
     else:
         cluster = LocalCluster(
-            n_workers=spec.jobs, threads_per_worker=1, processes=True, dashboard_address=None,
+            n_workers=spec.jobs,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
             env=dict(_WORKER_ENV),
         )
         client = Client(cluster)
@@ -81,7 +85,7 @@ def _dask_backend(spec: ExecutorSpec) -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def _ray_map(spec: ExecutorSpec) -> Iterator[Callable[[Callable[[Any], Any], Iterable[Any]], Iterator[Any]]]:
+def _ray_map(spec: ExecutorSpec) -> Iterator[Callable[[Callable[[Any], Any], Iterable[Any]], Iterator[Any]]]:  # noqa: C901
     """Ray directly: its joblib backend cannot return results as they finish, which progress needs."""
     try:
         import ray
@@ -93,8 +97,12 @@ def _ray_map(spec: ExecutorSpec) -> Iterator[Callable[[Callable[[Any], Any], Ite
         if spec.address:
             ray.init(address=spec.address, log_to_driver=False)
         else:
-            ray.init(num_cpus=spec.jobs, include_dashboard=False, log_to_driver=False,
-                     runtime_env={"env_vars": dict(_WORKER_ENV)})
+            ray.init(
+                num_cpus=spec.jobs,
+                include_dashboard=False,
+                log_to_driver=False,
+                runtime_env={"env_vars": dict(_WORKER_ENV)},
+            )
         started = True
     slots = max(1, int(ray.cluster_resources().get("CPU", spec.jobs)))
     remote = ray.remote(num_cpus=1)(_with_worker_env)
@@ -155,6 +163,7 @@ def executor(spec: ExecutorSpec) -> Iterator[Callable[[Callable[[Any], Any], Ite
         n_jobs = -1
 
     with backend_cm:
+
         def map_unordered(fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[Any]:
             par = joblib.Parallel(n_jobs=n_jobs, return_as="generator_unordered")
             return iter(par(joblib.delayed(_with_worker_env)(fn, t) for t in tasks))

@@ -5,7 +5,8 @@ from __future__ import annotations
 import contextlib
 import sys
 import time
-from typing import Iterator, Protocol
+from collections.abc import Iterator
+from typing import Protocol
 
 
 class Progress(Protocol):
@@ -16,10 +17,17 @@ class Progress(Protocol):
 
 
 class NullProgress:
-    def stage_start(self, stage, total, done, where): pass
-    def unit_done(self, stage, unit, record, computed): pass
-    def stage_end(self, stage, message): pass
-    def message(self, text): pass
+    def stage_start(self, stage, total, done, where):
+        pass
+
+    def unit_done(self, stage, unit, record, computed):
+        pass
+
+    def stage_end(self, stage, message):
+        pass
+
+    def message(self, text):
+        pass
 
 
 class LogProgress:
@@ -59,14 +67,20 @@ class RichProgress:
 
     def __init__(self):
         from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress as RProgress, TextColumn, \
-            TimeElapsedColumn, TimeRemainingColumn
+        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        from rich.progress import Progress as RProgress
 
         self.console = Console(stderr=True)
         self._bar = RProgress(
-            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-            TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), TextColumn("{task.fields[last]}"),
-            console=self.console, transient=False,
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TextColumn("eta"),
+            TimeRemainingColumn(),
+            TextColumn("{task.fields[last]}"),
+            console=self.console,
+            transient=False,
         )
         self._tasks: dict[str, int] = {}
         self._started = False

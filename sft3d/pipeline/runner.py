@@ -7,9 +7,10 @@ import resource
 import shutil
 import socket
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from ..errors import PipelineError
 from .executors import ExecutorSpec, executor
@@ -29,7 +30,7 @@ class Shard:
     count: int
 
     @classmethod
-    def parse(cls, text: str) -> "Shard":
+    def parse(cls, text: str) -> Shard:
         try:
             i, n = (int(x) for x in text.split("/"))
         except ValueError:
@@ -247,11 +248,14 @@ class Pipeline:
             progress.stage_end(name, f"complete → {art.path}")
             return "ran"
         done = len(art.done_units(units))
-        progress.stage_end(name, f"shard {shard.index}/{shard.count} finished; {done}/{len(units)} units done — "
-                                 f"when every shard has finished, commit {name}")
+        progress.stage_end(
+            name,
+            f"shard {shard.index}/{shard.count} finished; {done}/{len(units)} units done — "
+            f"when every shard has finished, commit {name}",
+        )
         return "partial"
 
-    def _run_units(self, stage: Stage, ctx: StageContext, todo: list[str], map_unordered, progress: Progress) -> None:
+    def _run_units(self, stage: Stage, ctx: StageContext, todo: list[str], map_unordered, progress: Progress) -> None:  # noqa: C901
         art = ctx.artifact
         remaining = list(todo)
         while remaining:
@@ -290,7 +294,9 @@ class Pipeline:
                     progress.unit_done(ctx.stage, u, art.unit_record(u), False)
             if remaining:
                 holder = art.lock(remaining[0]).holder()
-                progress.message(f"{ctx.stage}: waiting for {len(remaining)} unit(s) being computed by another run ({holder})")
+                progress.message(
+                    f"{ctx.stage}: waiting for {len(remaining)} unit(s) being computed by another run ({holder})"
+                )
                 while remaining and all(not self._lock_free(art, u) for u in remaining):
                     time.sleep(LOCK_POLL_S)
                     done_now = [u for u in remaining if art.is_unit_done(u)]
@@ -317,7 +323,9 @@ class Pipeline:
         missing = [u for u in units if not art.is_unit_done(u)]
         if missing:
             shown = ", ".join(missing[:8]) + (" …" if len(missing) > 8 else "")
-            raise PipelineError(f"cannot commit {name}: {len(units) - len(missing)}/{len(units)} units done; missing: {shown}")
+            raise PipelineError(
+                f"cannot commit {name}: {len(units) - len(missing)}/{len(units)} units done; missing: {shown}"
+            )
         records = {u: art.unit_record(u) for u in units}
         unit_stats = {u: r.get("stats", {}) for u, r in records.items()}
         skipped = [s for u in units for s in unit_stats[u].get("skipped", [])]
@@ -359,9 +367,9 @@ class Pipeline:
             return st
         current = self.fingerprint_inputs(name)
         same_data = [
-            a for a in self.store.artifacts(name)
-            if (doc := a.fingerprint_doc()) is not None
-            and self.dataset.is_same_data(doc["inputs"].get("dataset", {}))
+            a
+            for a in self.store.artifacts(name)
+            if (doc := a.fingerprint_doc()) is not None and self.dataset.is_same_data(doc["inputs"].get("dataset", {}))
         ]
         if same_data:
             baseline = next((a for a in same_data if a.is_complete()), same_data[0])
@@ -373,7 +381,7 @@ class Pipeline:
     def status(self) -> list[StageStatus]:
         return [self.status_of(n) for n in self.order()]
 
-    def gc(self, dry_run: bool = True, also_keep: Sequence["Pipeline"] = ()) -> list[tuple[Path, int, str]]:
+    def gc(self, dry_run: bool = True, also_keep: Sequence[Pipeline] = ()) -> list[tuple[Path, int, str]]:  # noqa: C901
         """Remove what the current configuration (and the ``also_keep`` ones) does not reach: other
         fingerprints, abandoned temporary units."""
         keep = {p.artifact(n).path for p in (self, *also_keep) for n in p.stages}
@@ -384,7 +392,11 @@ class Pipeline:
                     continue
                 if d not in keep:
                     state = "complete" if (d / "manifest.json").exists() else "partial"
-                    why = f"{state}, not the current configuration" if stage_name in self.stages else f"{state}, unknown stage"
+                    why = (
+                        f"{state}, not the current configuration"
+                        if stage_name in self.stages
+                        else f"{state}, unknown stage"
+                    )
                     found.append((d, dir_size(d), why))
                     continue
                 art = Artifact(self.store.root, stage_name, self.fingerprint(stage_name))

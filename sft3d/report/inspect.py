@@ -29,8 +29,10 @@ def find_artifact(store: Store, stage: str, fp_prefix: str | None, pipeline: Pip
         return candidates[0]
     if not candidates:
         raise PipelineError(f"{store.root / stage}: no {stage} artifacts in this store")
-    raise PipelineError(f"{store.root / stage}: {len(candidates)} artifacts; choose one with --fp "
-                        f"({', '.join(a.short for a in candidates)}) or pass the dataset options")
+    raise PipelineError(
+        f"{store.root / stage}: {len(candidates)} artifacts; choose one with --fp "
+        f"({', '.join(a.short for a in candidates)}) or pass the dataset options"
+    )
 
 
 def _unit_dirs(art: Artifact) -> list[tuple[str, Path]]:

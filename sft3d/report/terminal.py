@@ -51,7 +51,7 @@ def _rows_table(title: str, rows: list[dict], columns: list[str]) -> Table:
     return t
 
 
-def print_inspect(console: Console, info: dict) -> None:
+def print_inspect(console: Console, info: dict) -> None:  # noqa: C901
     manifest = info.get("manifest") or {}
     inputs = info.get("inputs", {})
     head = {
@@ -110,8 +110,13 @@ def print_eval(console: Console, result) -> None:
     for col in ("S_assoc^temp", "IoU*", "S_assoc", "GT instances"):
         t.add_column(col, justify="right")
     t.add_row("unfiltered", f(s["s_assoc_temp"]), f(s["iou_star"]), f(s["s_assoc"]), str(s["n_gt"]))
-    t.add_row("filtered (>50 points)", f(s["s_assoc_temp_filtered"]), f(s["iou_star_filtered"]),
-              f(s["s_assoc_filtered"]), str(s["n_gt_filtered"]))
+    t.add_row(
+        "filtered (>50 points)",
+        f(s["s_assoc_temp_filtered"]),
+        f(s["iou_star_filtered"]),
+        f(s["s_assoc_filtered"]),
+        str(s["n_gt_filtered"]),
+    )
     console.print(t)
     console.print(f"{s['n_scans']} scans; table: {s['table']}")
 
@@ -133,8 +138,10 @@ def print_pseudolabel_summary(console: Console, s: dict) -> None:
         q = Table(title="against ground truth (×100)")
         for col in ("S_assoc^temp", "IoU*", "S_assoc", "GT instances"):
             q.add_column(col, justify="right")
-        q.add_row(*(("n/a" if sc[k] is None else f"{100 * sc[k]:.1f}") for k in ("s_assoc_temp", "iou_star", "s_assoc")),
-                  str(sc["n_gt"]))
+        q.add_row(
+            *(("n/a" if sc[k] is None else f"{100 * sc[k]:.1f}") for k in ("s_assoc_temp", "iou_star", "s_assoc")),
+            str(sc["n_gt"]),
+        )
         console.print(q)
     e = s["exported"]
     console.print(f"exported {e['files']} .{e['format']} files to {e['folder']}/<sequence>/<scan>.{e['format']}")
@@ -143,7 +150,9 @@ def print_pseudolabel_summary(console: Console, s: dict) -> None:
 def synth_summary_lines(summary: dict) -> list[str]:
     lines = [f"note: {note}" for note in summary["notes"]]
     rejected = ", ".join(f"{k} {v}" for k, v in summary["rejected"].items() if v)
-    lines.append(f"synth: {summary['n_accepted']} of {summary['n_sampled']} sampled objects placed in "
-                 f"{summary['n_sequences']} sequence(s); rejected: {rejected or 'none'}")
+    lines.append(
+        f"synth: {summary['n_accepted']} of {summary['n_sampled']} sampled objects placed in "
+        f"{summary['n_sequences']} sequence(s); rejected: {rejected or 'none'}"
+    )
     lines.append(f"synth: {summary['path']}  (sft3d export synth --out DIR writes SemanticKITTI trees)")
     return lines

@@ -50,8 +50,16 @@ class GroundRaster:
         return cls(x_range[0], y_range[0], res, np.full((nx, ny), z), np.full((nx, ny), klass))
 
     @classmethod
-    def street(cls, path: Path, road_center_offset: float, profile: StreetProfile, parking: np.ndarray,
-               rng: np.random.Generator, margin: float = 115.0, res: float = 0.2) -> "GroundRaster":
+    def street(
+        cls,
+        path: Path,
+        road_center_offset: float,
+        profile: StreetProfile,
+        parking: np.ndarray,
+        rng: np.random.Generator,
+        margin: float = 115.0,
+        res: float = 0.2,
+    ) -> GroundRaster:
         """Raster the corridor around ``path``; ``parking`` is a (k, 2) list of [s0, s1) stretches."""
         lo = path.xy.min(0) - margin
         hi = path.xy.max(0) + margin
@@ -100,7 +108,12 @@ class GroundRaster:
         u = fx - i
         v = fy - j
         H = self.height
-        h = (H[i, j] * (1 - u) * (1 - v) + H[i + 1, j] * u * (1 - v) + H[i, j + 1] * (1 - u) * v + H[i + 1, j + 1] * u * v)
+        h = (
+            H[i, j] * (1 - u) * (1 - v)
+            + H[i + 1, j] * u * (1 - v)
+            + H[i, j + 1] * (1 - u) * v
+            + H[i + 1, j + 1] * u * v
+        )
         return np.where(ok, h, np.nan)
 
     def class_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -117,8 +130,9 @@ class GroundRaster:
         win = self.height[i0:i1, j0:j1]
         return float(win.min()), float(win.max())
 
-    def intersect(self, origin: np.ndarray, d: np.ndarray, max_range: float, samples: int = 12,
-                  refine: int = 8) -> np.ndarray:
+    def intersect(
+        self, origin: np.ndarray, d: np.ndarray, max_range: float, samples: int = 12, refine: int = 8
+    ) -> np.ndarray:
         """Range to the ground along world-frame unit rays ``d`` (n, 3) from ``origin``; inf if none.
 
         The ray can only meet the ground between the local minimum and maximum heights: that range
@@ -140,8 +154,10 @@ class GroundRaster:
         ts = t_lo[:, None] + (t_hi - t_lo)[:, None] * np.linspace(0, 1, samples)[None, :]
 
         def f(t, dd=dd):
-            h = self.height_at(origin[0] + t * dd[:, [0]] if t.ndim == 2 else origin[0] + t * dd[:, 0],
-                               origin[1] + t * dd[:, [1]] if t.ndim == 2 else origin[1] + t * dd[:, 1])
+            h = self.height_at(
+                origin[0] + t * dd[:, [0]] if t.ndim == 2 else origin[0] + t * dd[:, 0],
+                origin[1] + t * dd[:, [1]] if t.ndim == 2 else origin[1] + t * dd[:, 1],
+            )
             z = origin[2] + t * (dd[:, [2]] if t.ndim == 2 else dd[:, 2])
             return np.where(np.isnan(h), 1.0, z - h)
 

@@ -60,5 +60,7 @@ def generated_path(rng: np.random.Generator, length: float) -> Path:
     turn = np.deg2rad(rng.uniform(20, 60)) * rng.choice([-1, 1])
     curvature = np.where((s >= bend_start) & (s < bend_start + bend_len), turn / bend_len, 0.0)
     heading = np.concatenate([[0.0], np.cumsum(curvature[:-1] * SAMPLE_STEP)])
-    xy = np.concatenate([[[0.0, 0.0]], np.cumsum(np.stack([np.cos(heading), np.sin(heading)], 1)[:-1] * SAMPLE_STEP, axis=0)])
+    xy = np.concatenate(
+        [[[0.0, 0.0]], np.cumsum(np.stack([np.cos(heading), np.sin(heading)], 1)[:-1] * SAMPLE_STEP, axis=0)]
+    )
     return Path(xy)

@@ -94,7 +94,9 @@ class Renderer:
             if sh.kind == BOX:
                 tk, ck = geometry.box(d, sh.center, sh.yaw, sh.size / 2)
             elif sh.kind == CYLINDER:
-                tk, ck = geometry.cylinder(d, sh.center, sh.size[0], sh.center[2] - sh.size[2] / 2, sh.center[2] + sh.size[2] / 2)
+                tk, ck = geometry.cylinder(
+                    d, sh.center, sh.size[0], sh.center[2] - sh.size[2] / 2, sh.center[2] + sh.size[2] / 2
+                )
             else:
                 tk, ck = geometry.ellipsoid(d, sh.center, sh.size)
             if sh.porosity > 0:

@@ -66,8 +66,11 @@ class Motion:
         """(x, y, yaw) at time t."""
         d = self._travel(t)
         if self.path is None:
-            return (self.start[0] + abs(d) * np.cos(self.heading), self.start[1] + abs(d) * np.sin(self.heading),
-                    self.heading)
+            return (
+                self.start[0] + abs(d) * np.cos(self.heading),
+                self.start[1] + abs(d) * np.sin(self.heading),
+                self.heading,
+            )
         s = self.s0 + d
         x, y = self.path.offset(np.array([s]), self.lateral)[0]
         yaw = float(self.path.heading_at(np.array([s]))[0]) + (np.pi if self.speed < 0 else 0.0)
@@ -94,8 +97,18 @@ class Agent:
         out = []
         for sh in self.shapes:
             lx, ly, lz = sh.center
-            out.append(Shape(sh.kind, np.array([x + c * lx - s * ly, y + s * lx + c * ly, z + lz]), sh.size,
-                             yaw + sh.yaw, sem, self.instance, sh.reflectance, sh.porosity))
+            out.append(
+                Shape(
+                    sh.kind,
+                    np.array([x + c * lx - s * ly, y + s * lx + c * ly, z + lz]),
+                    sh.size,
+                    yaw + sh.yaw,
+                    sem,
+                    self.instance,
+                    sh.reflectance,
+                    sh.porosity,
+                )
+            )
         return out
 
 
@@ -107,8 +120,15 @@ def car_shapes(rng: np.random.Generator) -> list[Shape]:
     clearance = 0.18
     return [
         Shape(BOX, np.array([0.0, 0.0, clearance + body_h / 2]), np.array([L, W, body_h]), 0.0, CAR, 0, refl),
-        Shape(BOX, np.array([-0.08 * L, 0.0, clearance + body_h + cab_h / 2]), np.array([0.55 * L, 0.9 * W, cab_h]),
-              0.0, CAR, 0, refl * 0.6),
+        Shape(
+            BOX,
+            np.array([-0.08 * L, 0.0, clearance + body_h + cab_h / 2]),
+            np.array([0.55 * L, 0.9 * W, cab_h]),
+            0.0,
+            CAR,
+            0,
+            refl * 0.6,
+        ),
     ]
 
 
@@ -168,8 +188,13 @@ class Scene:
 EGO_LATERAL = 1.6  # the ego drives in the right lane: the road centre is this far to its left
 
 
-def street_scene(rng: np.random.Generator, n_scans: int, dt: float = 0.1, ego_track: np.ndarray | None = None,
-                 ego_yaw: np.ndarray | None = None) -> Scene:
+def street_scene(  # noqa: C901
+    rng: np.random.Generator,
+    n_scans: int,
+    dt: float = 0.1,
+    ego_track: np.ndarray | None = None,
+    ego_yaw: np.ndarray | None = None,
+) -> Scene:
     """A residential street around the ego track (generated, or given as (S, 2) positions and yaws)."""
     if ego_track is None:
         speed = rng.uniform(4.0, 8.0)
@@ -185,8 +210,10 @@ def street_scene(rng: np.random.Generator, n_scans: int, dt: float = 0.1, ego_tr
         path = Path(np.vstack([behind, track, ahead]))
         ego_xy, s_ego = track, path.project(track)[0]
     profile = StreetProfile(
-        sidewalk_left=rng.uniform(1.8, 3.2), sidewalk_right=rng.uniform(1.8, 3.0),
-        grade=rng.uniform(-0.015, 0.015), wave_amplitude=rng.uniform(0.1, 0.4),
+        sidewalk_left=rng.uniform(1.8, 3.2),
+        sidewalk_right=rng.uniform(1.8, 3.0),
+        grade=rng.uniform(-0.015, 0.015),
+        wave_amplitude=rng.uniform(0.1, 0.4),
     )
     center = EGO_LATERAL  # road centre line relative to the path (which the ego follows)
     s_lo, s_hi = -120.0, path.length + 120.0
@@ -218,18 +245,47 @@ def street_scene(rng: np.random.Generator, n_scans: int, dt: float = 0.1, ego_tr
             lat = center + side * (edge + setback + depth / 2)
             xy = path.offset(np.array([mid]), lat)[0]
             yaw = float(path.heading_at(np.array([mid]))[0])
-            static.append(Shape(BOX, np.array([*xy, gz(xy) + height / 2 - 0.3]), np.array([length, depth, height]),
-                                yaw, BUILDING, 0, rng.uniform(0.2, 0.5)))
+            static.append(
+                Shape(
+                    BOX,
+                    np.array([*xy, gz(xy) + height / 2 - 0.3]),
+                    np.array([length, depth, height]),
+                    yaw,
+                    BUILDING,
+                    0,
+                    rng.uniform(0.2, 0.5),
+                )
+            )
             front = rng.random()
             if front < 0.25:  # a fence in front of some buildings
                 fxy = path.offset(np.array([mid]), center + side * (edge + 0.3))[0]
-                static.append(Shape(BOX, np.array([*fxy, gz(fxy) + 0.6]), np.array([length, 0.08, 1.2]), yaw,
-                                    FENCE, 0, 0.3, porosity=0.3))
+                static.append(
+                    Shape(
+                        BOX,
+                        np.array([*fxy, gz(fxy) + 0.6]),
+                        np.array([length, 0.08, 1.2]),
+                        yaw,
+                        FENCE,
+                        0,
+                        0.3,
+                        porosity=0.3,
+                    )
+                )
             elif front < 0.55:  # or a hedge
                 hh = rng.uniform(0.8, 2.2)
                 hxy = path.offset(np.array([mid]), center + side * (edge + 0.6))[0]
-                static.append(Shape(BOX, np.array([*hxy, gz(hxy) + hh / 2]), np.array([length * rng.uniform(0.6, 1.0), 0.9, hh]),
-                                    yaw, VEGETATION, 0, rng.uniform(0.3, 0.6), porosity=0.15))
+                static.append(
+                    Shape(
+                        BOX,
+                        np.array([*hxy, gz(hxy) + hh / 2]),
+                        np.array([length * rng.uniform(0.6, 1.0), 0.9, hh]),
+                        yaw,
+                        VEGETATION,
+                        0,
+                        rng.uniform(0.3, 0.6),
+                        porosity=0.15,
+                    )
+                )
             s += length + (rng.uniform(1, 5) if rng.random() < 0.85 else rng.uniform(8, 20))
         # a second row of buildings behind the first: what a real street shows through its gaps
         s = s_lo + rng.uniform(0, 10)
@@ -239,8 +295,17 @@ def street_scene(rng: np.random.Generator, n_scans: int, dt: float = 0.1, ego_tr
             lat = center + side * (edge + rng.uniform(20, 32) + depth / 2)
             xy = path.offset(np.array([mid]), lat)[0]
             yaw = float(path.heading_at(np.array([mid]))[0])
-            static.append(Shape(BOX, np.array([*xy, gz(xy) + height / 2 - 0.5]), np.array([length, depth, height]),
-                                yaw, BUILDING, 0, rng.uniform(0.2, 0.5)))
+            static.append(
+                Shape(
+                    BOX,
+                    np.array([*xy, gz(xy) + height / 2 - 0.5]),
+                    np.array([length, depth, height]),
+                    yaw,
+                    BUILDING,
+                    0,
+                    rng.uniform(0.2, 0.5),
+                )
+            )
             s += length + rng.uniform(1, 8)
         # trees and bushes on the terrain strip, poles and signs at the curb
         s = s_lo + rng.uniform(0, 8)
@@ -250,18 +315,38 @@ def street_scene(rng: np.random.Generator, n_scans: int, dt: float = 0.1, ego_tr
             z = gz(xy)
             if rng.random() < 0.75:
                 trunk_h, r = rng.uniform(1.8, 3.5), rng.uniform(0.12, 0.3)
-                static.append(Shape(CYLINDER, np.array([*xy, z + trunk_h / 2]), np.array([r, r, trunk_h]), 0.0,
-                                    TRUNK, 0, 0.35))
+                static.append(
+                    Shape(CYLINDER, np.array([*xy, z + trunk_h / 2]), np.array([r, r, trunk_h]), 0.0, TRUNK, 0, 0.35)
+                )
                 for _ in range(rng.integers(2, 6)):
                     rad = rng.uniform(1.2, 3.2)
                     off = rng.normal(0, 0.8, 2)
-                    static.append(Shape(ELLIPSOID, np.array([xy[0] + off[0], xy[1] + off[1], z + trunk_h + rad * 0.7]),
-                                        np.array([rad, rad, rad * rng.uniform(0.7, 1.2)]), 0.0, VEGETATION, 0,
-                                        rng.uniform(0.3, 0.6), porosity=0.25))
+                    static.append(
+                        Shape(
+                            ELLIPSOID,
+                            np.array([xy[0] + off[0], xy[1] + off[1], z + trunk_h + rad * 0.7]),
+                            np.array([rad, rad, rad * rng.uniform(0.7, 1.2)]),
+                            0.0,
+                            VEGETATION,
+                            0,
+                            rng.uniform(0.3, 0.6),
+                            porosity=0.25,
+                        )
+                    )
             else:
                 rad = rng.uniform(0.5, 1.4)
-                static.append(Shape(ELLIPSOID, np.array([*xy, z + rad * 0.6]), np.array([rad * 1.4, rad * 1.4, rad]),
-                                    0.0, VEGETATION, 0, rng.uniform(0.3, 0.6), porosity=0.2))
+                static.append(
+                    Shape(
+                        ELLIPSOID,
+                        np.array([*xy, z + rad * 0.6]),
+                        np.array([rad * 1.4, rad * 1.4, rad]),
+                        0.0,
+                        VEGETATION,
+                        0,
+                        rng.uniform(0.3, 0.6),
+                        porosity=0.2,
+                    )
+                )
             s += rng.uniform(3, 9)
         s = s_lo + rng.uniform(0, 20)
         while s < s_hi:
@@ -270,8 +355,17 @@ def street_scene(rng: np.random.Generator, n_scans: int, dt: float = 0.1, ego_tr
             h = rng.uniform(4, 8)
             static.append(Shape(CYLINDER, np.array([*xy, z + h / 2]), np.array([0.1, 0.1, h]), 0.0, POLE, 0, 0.5))
             if rng.random() < 0.3:
-                static.append(Shape(BOX, np.array([*xy, z + h + 0.35]), np.array([0.05, 0.7, 0.7]),
-                                    float(path.heading_at(np.array([s]))[0]), SIGN, 0, 0.9))
+                static.append(
+                    Shape(
+                        BOX,
+                        np.array([*xy, z + h + 0.35]),
+                        np.array([0.05, 0.7, 0.7]),
+                        float(path.heading_at(np.array([s]))[0]),
+                        SIGN,
+                        0,
+                        0.9,
+                    )
+                )
             s += rng.uniform(15, 40)
         # parked cars along the parking strips
         for s0, s1 in parking:
@@ -306,14 +400,22 @@ def street_scene(rng: np.random.Generator, n_scans: int, dt: float = 0.1, ego_tr
     for _ in range(int(3 + path.length / 60)):
         direction = rng.choice([-1, 1])
         lat = center + (-1 if direction > 0 else 1) * (profile.road_half_width - 0.7)
-        agents.append(Agent(next(ids), BICYCLIST, cyclist_shapes(rng),
-                            Motion(path, rng.uniform(s_lo + 40, s_hi - 40), lat, direction * rng.uniform(3, 7))))
+        agents.append(
+            Agent(
+                next(ids),
+                BICYCLIST,
+                cyclist_shapes(rng),
+                Motion(path, rng.uniform(s_lo + 40, s_hi - 40), lat, direction * rng.uniform(3, 7)),
+            )
+        )
     for _ in range(int(8 + path.length / 15)):
         side = rng.choice([-1, 1])
         walk = profile.sidewalk_left if side > 0 else profile.sidewalk_right
         lat = center + side * (profile.curb + rng.uniform(0.4, walk - 0.4))
         speed = 0.0 if rng.random() < 0.3 else rng.choice([-1, 1]) * rng.uniform(0.8, 1.7)
-        agents.append(Agent(next(ids), PERSON, person_shapes(rng), Motion(path, rng.uniform(s_lo + 40, s_hi - 40), lat, speed)))
+        agents.append(
+            Agent(next(ids), PERSON, person_shapes(rng), Motion(path, rng.uniform(s_lo + 40, s_hi - 40), lat, speed))
+        )
     times = dt * np.arange(n_scans)
     for _ in range(int(1 + path.length / 80)):  # people crossing the street, never through the ego
         for _try in range(20):
@@ -327,6 +429,12 @@ def street_scene(rng: np.random.Generator, n_scans: int, dt: float = 0.1, ego_tr
         side = rng.choice([-1, 1])
         start = path.offset(np.array([sc]), center + side * (profile.curb + 0.5))[0]
         heading = float(path.heading_at(np.array([sc]))[0]) - side * np.pi / 2
-        agents.append(Agent(next(ids), PERSON, person_shapes(rng),
-                            Motion(None, speed=speed, t_start=t0, t_stop=t0 + width / speed, start=tuple(start), heading=heading)))
+        agents.append(
+            Agent(
+                next(ids),
+                PERSON,
+                person_shapes(rng),
+                Motion(None, speed=speed, t_start=t0, t_stop=t0 + width / speed, start=tuple(start), heading=heading),
+            )
+        )
     return Scene(ground, static, agents, Ego(times, np.asarray(ego_xy), np.asarray(ego_yaw)), path)

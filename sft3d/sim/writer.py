@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -32,9 +32,10 @@ def read_kitti_trajectory(poses_file: Path, calib_file: Path | None, start: int,
     cam = read_poses(Path(poses_file))
     if start + n_scans > len(cam):
         from ..errors import InputError
+
         raise InputError(poses_file, f"{len(cam)} poses; scans {start}..{start + n_scans - 1} asked for")
     tr = read_calib_tr(Path(calib_file)) if calib_file else SIM_TR
-    velo = np.linalg.inv(tr) @ cam[start:start + n_scans] @ tr
+    velo = np.linalg.inv(tr) @ cam[start : start + n_scans] @ tr
     first = np.linalg.inv(velo[0])
     rel = first @ velo
     return Trajectory(rel[:, :2, 3].copy(), np.arctan2(rel[:, 1, 0], rel[:, 0, 0]))
@@ -50,8 +51,9 @@ def sensor_poses(scene: Scene, sensor: SensorModel) -> np.ndarray:
     return T
 
 
-def render_sequence(scene: Scene, sensor: SensorModel, seed: int, seq_index: int,
-                    on_scan: Callable[[int, ScanResult], None]) -> np.ndarray:
+def render_sequence(
+    scene: Scene, sensor: SensorModel, seed: int, seq_index: int, on_scan: Callable[[int, ScanResult], None]
+) -> np.ndarray:
     """Render every ego pose of the scene; returns the (S, 4, 4) world poses of the sensor."""
     renderer = Renderer(sensor)
     poses = sensor_poses(scene, sensor)
@@ -62,9 +64,16 @@ def render_sequence(scene: Scene, sensor: SensorModel, seed: int, seq_index: int
     return poses
 
 
-def write_sequence(out: Path, seq_id: str, seq_index: int, n_scans: int, seed: int,
-                   trajectory: Trajectory | None = None, sensor: SensorModel | None = None,
-                   progress: Callable[[str, int], None] | None = None) -> Scene:
+def write_sequence(
+    out: Path,
+    seq_id: str,
+    seq_index: int,
+    n_scans: int,
+    seed: int,
+    trajectory: Trajectory | None = None,
+    sensor: SensorModel | None = None,
+    progress: Callable[[str, int], None] | None = None,
+) -> Scene:
     """One sequence: velodyne/*.bin, labels/*.label, poses.txt (camera frame), calib.txt, times.txt."""
     sensor = sensor or SensorModel()
     scene_rng = np.random.default_rng([seed, seq_index, 0])
@@ -85,16 +94,28 @@ def write_sequence(out: Path, seq_id: str, seq_index: int, n_scans: int, seed: i
     from ..data.semantickitti import write_metadata
 
     world = render_sequence(scene, sensor, seed, seq_index, save)
-    write_metadata(d, world, DT * np.arange(n_scans), SIM_TR,
-                   ("P0: 7.188560e+02 0.0 6.071928e+02 0.0 0.0 7.188560e+02 1.852157e+02 0.0 0.0 0.0 1.0 0.0",))
+    write_metadata(
+        d,
+        world,
+        DT * np.arange(n_scans),
+        SIM_TR,
+        ("P0: 7.188560e+02 0.0 6.071928e+02 0.0 0.0 7.188560e+02 1.852157e+02 0.0 0.0 0.0 1.0 0.0",),
+    )
     return scene
 
 
-def simulate(out: Path, n_sequences: int, n_scans: int, seed: int, trajectory: Trajectory | None = None,
-             progress: Callable[[str, int], None] | None = None) -> list[str]:
+def simulate(
+    out: Path,
+    n_sequences: int,
+    n_scans: int,
+    seed: int,
+    trajectory: Trajectory | None = None,
+    progress: Callable[[str, int], None] | None = None,
+) -> list[str]:
     """Write sequences 00, 01, … under ``out`` (SemanticKITTI layout); returns their ids."""
     if n_sequences < 1 or n_scans < 1:
         from ..errors import ConfigError
+
         raise ConfigError("--sequences and --scans must be at least 1")
     ids = [f"{k:02d}" for k in range(n_sequences)]
     for k, seq_id in enumerate(ids):

@@ -13,7 +13,15 @@ from .validmap import ValidMapStage
 
 
 def all_stages() -> dict[str, Stage]:
-    stages = [GroundStage(), AggregateStage(), ClusterStage(), LinkStage(), ValidMapStage(), ObjectsStage(), SynthStage()]
+    stages = [
+        GroundStage(),
+        AggregateStage(),
+        ClusterStage(),
+        LinkStage(),
+        ValidMapStage(),
+        ObjectsStage(),
+        SynthStage(),
+    ]
     return {s.name: s for s in stages}
 
 

@@ -43,6 +43,7 @@ class AggregateParams(StageParams):
     # "sequence": the sequence frame (the reference's); "last": the frame of the window's last scan (TARL)
     frame: Literal["sequence", "last"] = "sequence"
 
+
 POINTS = "points.zarr"
 CELLS = "cells.zarr"
 
@@ -96,29 +97,46 @@ class AggregateStage(Stage):
             rel.append((xyz - origin).astype(np.float32))
             frames.append(frame)
             ground.append(mask)
-            ego_d.append(elliptic_ego_distance(pts[:, :2].astype(np.float64), p.ego_center_x, p.ego_x_scale).astype(np.float32))
+            ego_d.append(
+                elliptic_ego_distance(pts[:, :2].astype(np.float64), p.ego_center_x, p.ego_x_scale).astype(np.float32)
+            )
             counts.append(len(pts))
         if sum(counts) == 0:
             raise InputError(seq.scan_file(scans[start]).parent, f"window {unit} has no points")
         if p.grid:
-            cells = cells_from_keys(np.concatenate(keys), np.concatenate(rel), np.concatenate(frames), p.time_scale,
-                                    p.z_scale, origin)
+            cells = cells_from_keys(
+                np.concatenate(keys), np.concatenate(rel), np.concatenate(frames), p.time_scale, p.z_scale, origin
+            )
         else:
             cells = point_cells(np.concatenate(rel), np.concatenate(frames), p.time_scale, p.z_scale, origin)
         ground_pts = np.concatenate(ground)
         cell_ground = ground_pts[cells.first]  # the reference's rule: the first point decides
-        cell_ego = (np.concatenate(ego_d)[cells.first] < p.ego_radius) if p.ego_radius > 0 else np.zeros(len(cells.first), bool)
+        cell_ego = (
+            (np.concatenate(ego_d)[cells.first] < p.ego_radius)
+            if p.ego_radius > 0
+            else np.zeros(len(cells.first), bool)
+        )
         keep = ~cell_ground
         ng_index = np.full(len(keep), -1, dtype=np.int64)
         ng_index[keep] = np.arange(int(keep.sum()))
         point_cell = ng_index[cells.point_cell].astype(np.int32)
-        attrs = {"stage": self.name, "sequence": seq_id, "window": k, "start": start, "end": end,
-                 "scans": scans[start:end], "fingerprint": ctx.artifact.fp}
+        attrs = {
+            "stage": self.name,
+            "sequence": seq_id,
+            "window": k,
+            "start": start,
+            "end": end,
+            "scans": scans[start:end],
+            "fingerprint": ctx.artifact.fp,
+        }
         write_ragged(out_dir / POINTS, {"cell": point_cell}, offsets_from_counts(counts), attrs)
         n_ng = int(keep.sum())
-        write_ragged(out_dir / CELLS, {"xyzt": cells.xyzt[keep], "ego": cell_ego[keep],
-                                       "n_points": cells.count[keep].astype(np.int32)},
-                     np.array([0, n_ng], dtype=np.int64), attrs)
+        write_ragged(
+            out_dir / CELLS,
+            {"xyzt": cells.xyzt[keep], "ego": cell_ego[keep], "n_points": cells.count[keep].astype(np.int32)},
+            np.array([0, n_ng], dtype=np.int64),
+            attrs,
+        )
         return {
             "n_scans": end - start,
             "n_points": int(sum(counts)),

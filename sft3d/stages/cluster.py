@@ -36,9 +36,14 @@ class ClusterParams(StageParams):
     min_cluster_size: int = Field(300, ge=2)  # cells
     min_samples: int = Field(1, ge=1)
     min_points: int = Field(50, ge=0)  # segments with fewer points over the window become noise (−1)
-    knn: int = Field(6, ge=1)  # neighbours per cell that resolve most of the spanning tree's searches ("sft3d"; measured fastest)
-    max_segments: int = Field(0, ge=0)  # keep only this many largest clusters (by cells) per window; 0 keeps all (TARL: 50)
+    knn: int = Field(
+        6, ge=1
+    )  # neighbours per cell that resolve most of the spanning tree's searches ("sft3d"; measured fastest)
+    max_segments: int = Field(
+        0, ge=0
+    )  # keep only this many largest clusters (by cells) per window; 0 keeps all (TARL: 50)
     leaf_size: int = Field(100, ge=1)  # KD-tree leaf size of the hdbscan library methods, as in the reference
+
 
 SEGMENTS = "segments.zarr"
 SEGMENTS_TABLE = "segments.parquet"
@@ -100,8 +105,11 @@ class ClusterStage(Stage):
             "n_windows": len(unit_stats),
             "n_segments": int(sum(s["n_segments"] for s in unit_stats.values())),
             "n_points": int(sum(s["n_points"] for s in unit_stats.values())),
-            "segment_point_share": round(sum(s["n_segment_points"] for s in unit_stats.values())
-                                         / max(1, sum(s["n_points"] for s in unit_stats.values())), 6),
+            "segment_point_share": round(
+                sum(s["n_segment_points"] for s in unit_stats.values())
+                / max(1, sum(s["n_points"] for s in unit_stats.values())),
+                6,
+            ),
         }
 
     def inspect_extra(self, artifact, units):

@@ -48,8 +48,10 @@ def to_frame(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
 def size_histogram(values: np.ndarray, edges: tuple) -> dict[str, list]:
     """Counts per bin [e_i, e_i+1) (last bin open), as columns for inspect's tables."""
     bounds = list(edges) + [np.inf]
-    labels = [(f"{int(a)}" if b - 1 == a else f"{int(a)}–{int(b) - 1}") if np.isfinite(b) else f"≥ {int(a)}"
-              for a, b in zip(bounds[:-1], bounds[1:])]
+    labels = [
+        (f"{int(a)}" if b - 1 == a else f"{int(a)}–{int(b) - 1}") if np.isfinite(b) else f"≥ {int(a)}"
+        for a, b in zip(bounds[:-1], bounds[1:])
+    ]
     counts = [int(((values >= a) & (values < b)).sum()) for a, b in zip(bounds[:-1], bounds[1:])]
     if len(values) and values.min() < edges[0]:
         labels.insert(0, f"< {int(edges[0])}")

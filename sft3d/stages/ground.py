@@ -19,8 +19,8 @@ from pydantic import Field
 from ..config.model import StageParams
 from ..io.ragged import RaggedGroup, RaggedWriter
 from ..io.tables import SCANS_SCHEMA, read_table, write_table
-from ..ops.labels import GROUND_CLASSES
 from ..ops.ground import ground_confusion, ground_mask, make_patchwork, prf
+from ..ops.labels import GROUND_CLASSES
 from ..pipeline.stage import Reader, Stage, StageContext
 
 
@@ -63,6 +63,7 @@ class GroundParams(StageParams):
     # SemanticKITTI classes counted as ground when scoring against labels.
     ground_classes: tuple[int, ...] = GROUND_CLASSES
 
+
 GROUP = "ground.zarr"
 SCANS_TABLE = "scans.parquet"
 
@@ -98,8 +99,12 @@ class GroundStage(Stage):
         seq = ctx.dataset.sequence(unit)
         pp = make_patchwork(params) if params.stateful else None
         # masks go to disk as they come: a 4,541-scan sequence is 560 M points
-        writer = RaggedWriter(out_dir / GROUP, None, {"ground": (np.bool_, ())},
-                              {"stage": self.name, "sequence": unit, "fingerprint": ctx.artifact.fp})
+        writer = RaggedWriter(
+            out_dir / GROUP,
+            None,
+            {"ground": (np.bool_, ())},
+            {"stage": self.name, "sequence": unit, "fingerprint": ctx.artifact.fp},
+        )
         n_points = n_ground = 0
         rows: dict[str, list] = {f.name: [] for f in SCANS_SCHEMA}
         scans: list[str] = []
@@ -118,8 +123,10 @@ class GroundStage(Stage):
             conf = ground_confusion(mask, labels, params.ground_classes) if labels is not None else (None,) * 3
             if labels is not None:
                 tp_all, fp_all, fn_all = tp_all + conf[0], fp_all + conf[1], fn_all + conf[2]
-            for key, value in zip(("sequence", "scan", "n_points", "n_ground", "tp", "fp", "fn"),
-                                  (unit, scan, len(mask), int(mask.sum()), *conf)):
+            for key, value in zip(
+                ("sequence", "scan", "n_points", "n_ground", "tp", "fp", "fn"),
+                (unit, scan, len(mask), int(mask.sum()), *conf),
+            ):
                 rows[key].append(value)
         writer.group.attrs.update({"scans": scans, "skipped": seq.skipped})  # known only now
         writer.close()
@@ -161,8 +168,12 @@ class GroundStage(Stage):
         if not tables:
             return {}
         t = pa.concat_tables(tables).to_pydict()
-        per_scan = {"sequence": t["sequence"], "scan": t["scan"], "n_points": t["n_points"],
-                    "ground_share": [round(g / n, 4) for g, n in zip(t["n_ground"], t["n_points"])]}
+        per_scan = {
+            "sequence": t["sequence"],
+            "scan": t["scan"],
+            "n_points": t["n_points"],
+            "ground_share": [round(g / n, 4) for g, n in zip(t["n_ground"], t["n_points"])],
+        }
         if any(v is not None for v in t["tp"]):
             scores = [prf(tp, fp, fn) if tp is not None else {} for tp, fp, fn in zip(t["tp"], t["fp"], t["fn"])]
             for k in ("precision", "recall", "f1"):

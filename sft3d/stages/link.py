@@ -35,6 +35,7 @@ class LinkParams(StageParams):
     # False: the plain rule (no motion model).
     motion_compensation: bool = True
 
+
 LABELS = "labels.zarr"
 LINKS_TABLE = "links.parquet"
 
@@ -61,7 +62,7 @@ class LinkStage(Stage):
     def units(self, ctx: StageContext) -> list[str]:
         return list(ctx.dataset.sequence_ids)
 
-    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
+    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:  # noqa: C901
         p: LinkParams = ctx.params
         agg = ctx.upstream_params["aggregate"]
         seq_id = unit
@@ -76,8 +77,12 @@ class LinkStage(Stage):
         def scan_xy(i: int) -> np.ndarray:
             return to_frame(seq.points(scans[i]), seq.pose(scans[i]))[:, :2]
 
-        writer = RaggedWriter(out_dir / LABELS, [seq.n_points(s) for s in scans], {"track": (np.int32, ())},
-                              {"stage": self.name, "sequence": seq_id, "scans": scans, "fingerprint": ctx.artifact.fp})
+        writer = RaggedWriter(
+            out_dir / LABELS,
+            [seq.n_points(s) for s in scans],
+            {"track": (np.int32, ())},
+            {"stage": self.name, "sequence": seq_id, "scans": scans, "fingerprint": ctx.artifact.fp},
+        )
         rows: dict[str, list] = {f.name: [] for f in LINKS_SCHEMA}
         next_track = 1
         n_links = 0
@@ -104,7 +109,9 @@ class LinkStage(Stage):
                     moved = None
                     if p.motion_compensation and last - 1 >= bounds[k - 1][0]:
                         now = segment_centroids(a_xy, a_lab)
-                        before = segment_centroids(scan_xy(last - 1), prev_g.scan("segment", last - 1 - bounds[k - 1][0]))
+                        before = segment_centroids(
+                            scan_xy(last - 1), prev_g.scan("segment", last - 1 - bounds[k - 1][0])
+                        )
                         scale = first - last  # scans between the two boundary scans (1 unless scans were skipped)
                         moved = {i: shifted(h, scale * (now[i] - before[i])) for i, h in a_hulls.items() if i in before}
                     links = hull_links(a_hulls, b_hulls, p.iou_threshold, moved)
@@ -116,8 +123,10 @@ class LinkStage(Stage):
                 if lut[local] == 0:
                     lut[local] = next_track
                     next_track += 1
-                for key, value in zip(("sequence", "window", "segment", "track", "linked", "iou"),
-                                      (seq_id, k, local, int(lut[local]), local in ious, ious.get(local))):
+                for key, value in zip(
+                    ("sequence", "window", "segment", "track", "linked", "iou"),
+                    (seq_id, k, local, int(lut[local]), local in ious, ious.get(local)),
+                ):
                     rows[key].append(value)
             # every scan whose nearest window this is gets its sequence-long ids now
             for s in range(bounds[k][0], bounds[k][1]):
@@ -158,7 +167,10 @@ class LinkStage(Stage):
             per_seq["linked_segments"].append(int(sum(rows["linked"])))
             per_seq["longest_track_scans"].append(int(lengths.max()) if len(lengths) else 0)
         lengths = np.concatenate(lengths_all) if lengths_all else np.zeros(0)
-        return {"tracks_per_sequence": per_seq, "track_lengths_scans": size_histogram(lengths, (1, 2, 6, 11, 21, 41, 81))}
+        return {
+            "tracks_per_sequence": per_seq,
+            "track_lengths_scans": size_histogram(lengths, (1, 2, 6, 11, 21, 41, 81)),
+        }
 
     def scan_values(self, artifact, units):
         reader = LinkReader(artifact)

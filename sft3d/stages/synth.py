@@ -14,13 +14,13 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from ..config.model import StageParams
+from ..data.synthetic import SCANS, SyntheticDataset
 from ..errors import PipelineError
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
 from ..io.tables import PLACEMENTS_SCHEMA, read_table, write_table
 from ..ops.bev import pack_cells, unpack_cells
 from ..ops.occlusion import visible
 from ..ops.placement import SceneFrame, place, transform_points
-from ..data.synthetic import SCANS, SyntheticDataset
 from ..pipeline.stage import Reader, Stage, StageContext
 from .common import sequence_scans, to_frame
 
@@ -40,10 +40,11 @@ class SynthParams(StageParams):
     obstacle_cell: float = Field(0.2, gt=0)  # metres: BEV raster of the base scene's non-ground points
 
     @model_validator(mode="after")
-    def _scales(self) -> "SynthParams":
+    def _scales(self) -> SynthParams:
         if self.scale_min > self.scale_max:
             raise ValueError(f"synth.scale_min ({self.scale_min}) must be ≤ synth.scale_max ({self.scale_max})")
         return self
+
 
 PLACEMENTS_TABLE = "placements.parquet"
 
@@ -75,7 +76,7 @@ class SynthStage(Stage):
     def units(self, ctx: StageContext) -> list[str]:
         return [f"s{k:03d}" for k in range(ctx.params.n_sequences)]
 
-    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
+    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:  # noqa: C901
         p: SynthParams = ctx.params
         k = int(unit[1:])
         rng = np.random.default_rng([p.seed, k])
@@ -96,7 +97,11 @@ class SynthStage(Stage):
             pose = seq.pose(scans[i])
             xyz = to_frame(pts, pose)
             occupied = unpack_cells(np.unique(pack_cells(np.floor(xyz[lab != 0, :2] / p.obstacle_cell))))
-            frames.append(SceneFrame(valid_maps.lookup(i), (occupied + 0.5) * p.obstacle_cell, p.obstacle_cell, pose[:2, 3].copy()))
+            frames.append(
+                SceneFrame(
+                    valid_maps.lookup(i), (occupied + 0.5) * p.obstacle_cell, p.obstacle_cell, pose[:2, 3].copy()
+                )
+            )
             base.append((pts, lab, pose))
 
         db = ctx.input("objects").database(seqs)
@@ -112,7 +117,9 @@ class SynthStage(Stage):
                 notes.append(f"{p.n_objects} objects asked for, the database holds {len(db)}: sampled with replacement")
             order = rng.choice(len(db), size=p.n_objects, replace=replace)
             first_id = int(max(labels.scan("track", i).max(initial=0) for i in range(start, start + length))) + 1
-            placements, reasons = place(db.boxes, order, frames, rng, (p.scale_min, p.scale_max), p.ego_clearance, first_id)
+            placements, reasons = place(
+                db.boxes, order, frames, rng, (p.scale_min, p.scale_max), p.ego_clearance, first_id
+            )
 
         rows = {f.name: [] for f in PLACEMENTS_SCHEMA}
         out_pts, out_lab, out_syn, counts = [], [], [], []
@@ -138,10 +145,13 @@ class SynthStage(Stage):
                 all_pts = np.concatenate([pts] + pasted)
                 all_lab = np.concatenate([lab.astype(np.int32)] + pasted_lab)
                 all_grp = np.concatenate([np.zeros(len(pts), np.int64)] + group)
-                keep = visible(all_pts[:, :3].astype(np.float64), all_grp, p.occlusion_margin) if p.occlusion \
+                keep = (
+                    visible(all_pts[:, :3].astype(np.float64), all_grp, p.occlusion_margin)
+                    if p.occlusion
                     else np.ones(len(all_pts), bool)
+                )
                 hidden_base += int((~keep[: len(pts)]).sum())
-                hidden_pasted += int((~keep[len(pts):]).sum())
+                hidden_pasted += int((~keep[len(pts) :]).sum())
                 kept_grp = all_grp[keep]
                 all_pts, all_lab, syn = all_pts[keep], all_lab[keep], kept_grp > 0
                 n_per_group = np.bincount(kept_grp, minlength=len(placements) + 1)
@@ -151,11 +161,25 @@ class SynthStage(Stage):
             for pl, f, ground_z in info:
                 src_seq, src_obj = db.keys[pl.source]
                 b = pl.boxes[f]
-                values = {"synthetic_sequence": unit, "instance": pl.instance, "source_sequence": src_seq,
-                          "source_object": src_obj, "frame": f, "scan": t, "x": float(pl.position[0]),
-                          "y": float(pl.position[1]), "ground_z": ground_z, "yaw": pl.yaw, "scale": pl.scale,
-                          "box_x": float(b[0]), "box_y": float(b[1]), "box_length": float(b[2]), "box_width": float(b[3]),
-                          "box_yaw": float(b[4]), "n_points": int(n_per_group[pl.instance - placements[0].instance + 1])}
+                values = {
+                    "synthetic_sequence": unit,
+                    "instance": pl.instance,
+                    "source_sequence": src_seq,
+                    "source_object": src_obj,
+                    "frame": f,
+                    "scan": t,
+                    "x": float(pl.position[0]),
+                    "y": float(pl.position[1]),
+                    "ground_z": ground_z,
+                    "yaw": pl.yaw,
+                    "scale": pl.scale,
+                    "box_x": float(b[0]),
+                    "box_y": float(b[1]),
+                    "box_length": float(b[2]),
+                    "box_width": float(b[3]),
+                    "box_yaw": float(b[4]),
+                    "n_points": int(n_per_group[pl.instance - placements[0].instance + 1]),
+                }
                 for key, v in values.items():
                     rows[key].append(v)
             out_pts.append(all_pts)
@@ -165,24 +189,47 @@ class SynthStage(Stage):
 
         if not counts:
             raise PipelineError(f"{unit}: no base scans")
-        attrs = {"stage": self.name, "base_sequence": base_id, "base_scans": scans[start:start + length],
-                 "poses": [b[2].tolist() for b in base], "notes": notes, "fingerprint": ctx.artifact.fp}
-        write_ragged(out_dir / SCANS, {"points": np.concatenate(out_pts), "label": np.concatenate(out_lab),
-                                       "synthetic": np.concatenate(out_syn)}, offsets_from_counts(counts), attrs)
+        attrs = {
+            "stage": self.name,
+            "base_sequence": base_id,
+            "base_scans": scans[start : start + length],
+            "poses": [b[2].tolist() for b in base],
+            "notes": notes,
+            "fingerprint": ctx.artifact.fp,
+        }
+        write_ragged(
+            out_dir / SCANS,
+            {"points": np.concatenate(out_pts), "label": np.concatenate(out_lab), "synthetic": np.concatenate(out_syn)},
+            offsets_from_counts(counts),
+            attrs,
+        )
         write_table(out_dir / PLACEMENTS_TABLE, rows, PLACEMENTS_SCHEMA)
-        return {"base_sequence": base_id, "base_start": start, "n_scans": length, "n_database": len(db),
-                "n_sampled": p.n_objects if len(db) else 0, "n_accepted": len(placements), "rejected": reasons,
-                "notes": notes, "hidden_base_points": hidden_base, "hidden_pasted_points": hidden_pasted,
-                "pasted_points": int(sum(s.sum() for s in out_syn))}
+        return {
+            "base_sequence": base_id,
+            "base_start": start,
+            "n_scans": length,
+            "n_database": len(db),
+            "n_sampled": p.n_objects if len(db) else 0,
+            "n_accepted": len(placements),
+            "rejected": reasons,
+            "notes": notes,
+            "hidden_base_points": hidden_base,
+            "hidden_pasted_points": hidden_pasted,
+            "pasted_points": int(sum(s.sum() for s in out_syn)),
+        }
 
     def summarize(self, ctx, unit_stats):
         rej: dict[str, int] = {}
         for s in unit_stats.values():
             for key, v in s["rejected"].items():
                 rej[key] = rej.get(key, 0) + v
-        return {"n_sequences": len(unit_stats), "n_accepted": sum(s["n_accepted"] for s in unit_stats.values()),
-                "n_sampled": sum(s["n_sampled"] for s in unit_stats.values()), "rejected": rej,
-                "notes": sorted({n for s in unit_stats.values() for n in s["notes"]})}
+        return {
+            "n_sequences": len(unit_stats),
+            "n_accepted": sum(s["n_accepted"] for s in unit_stats.values()),
+            "n_sampled": sum(s["n_sampled"] for s in unit_stats.values()),
+            "rejected": rej,
+            "notes": sorted({n for s in unit_stats.values() for n in s["notes"]}),
+        }
 
     def inspect_extra(self, artifact, units):
         """Placements accepted and rejected, and why, per synthetic sequence."""

@@ -28,6 +28,7 @@ class ValidMapParams(StageParams):
     cell: float = Field(0.5, gt=0)  # metres
     min_points: int = Field(1, ge=1)  # ground points for a cell to be valid
 
+
 GROUP = "validmap.zarr"
 
 
@@ -38,7 +39,7 @@ class ValidMapReader(Reader):
     def group(self, seq_id: str) -> RaggedGroup:
         return RaggedGroup(self.unit_dir(seq_id) / GROUP)
 
-    def maps(self, seq_id: str) -> "SequenceValidMaps":
+    def maps(self, seq_id: str) -> SequenceValidMaps:
         return SequenceValidMaps(self.group(seq_id))
 
 
@@ -77,14 +78,25 @@ class ValidMapStage(Stage):
             cells.append(c)
             heights.append(h)
             counts.append(len(c))
-        write_ragged(out_dir / GROUP, {"cell": np.concatenate(cells), "height": np.concatenate(heights)},
-                     offsets_from_counts(counts),
-                     {"stage": self.name, "sequence": unit, "scans": scans, "cell": p.cell, "fingerprint": ctx.artifact.fp})
+        write_ragged(
+            out_dir / GROUP,
+            {"cell": np.concatenate(cells), "height": np.concatenate(heights)},
+            offsets_from_counts(counts),
+            {"stage": self.name, "sequence": unit, "scans": scans, "cell": p.cell, "fingerprint": ctx.artifact.fp},
+        )
         empty = [scans[i] for i, n in enumerate(counts) if n == 0]
-        return {"n_scans": len(scans), "valid_cells_per_scan": round(float(np.mean(counts)), 1),
-                "valid_area_m2_per_scan": round(float(np.mean(counts)) * p.cell ** 2, 1), "scans_without_ground": empty}
+        return {
+            "n_scans": len(scans),
+            "valid_cells_per_scan": round(float(np.mean(counts)), 1),
+            "valid_area_m2_per_scan": round(float(np.mean(counts)) * p.cell**2, 1),
+            "scans_without_ground": empty,
+        }
 
     def summarize(self, ctx, unit_stats):
-        return {"n_scans": sum(s["n_scans"] for s in unit_stats.values()),
-                "scans_without_ground": sum(len(s["scans_without_ground"]) for s in unit_stats.values()),
-                "valid_area_m2_per_scan": round(float(np.mean([s["valid_area_m2_per_scan"] for s in unit_stats.values()])), 1)}
+        return {
+            "n_scans": sum(s["n_scans"] for s in unit_stats.values()),
+            "scans_without_ground": sum(len(s["scans_without_ground"]) for s in unit_stats.values()),
+            "valid_area_m2_per_scan": round(
+                float(np.mean([s["valid_area_m2_per_scan"] for s in unit_stats.values()])), 1
+            ),
+        }

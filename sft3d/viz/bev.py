@@ -10,8 +10,9 @@ import numpy as np
 from .colors import GROUND_RGB, NOISE_RGBA, id_colors
 
 
-def bev_axes(ax, points: np.ndarray, values: np.ndarray, extent: float = 50.0, title: str = "",
-             point_size: float = 0.3) -> dict[str, int]:
+def bev_axes(
+    ax, points: np.ndarray, values: np.ndarray, extent: float = 50.0, title: str = "", point_size: float = 0.3
+) -> dict[str, int]:
     """Draw one BEV panel. values: (N,) int, 0 = ground, < 0 = noise / none, > 0 = instance id.
     Returns the counts shown in the legend."""
     x, y = points[:, 0], points[:, 1]
@@ -31,16 +32,29 @@ def bev_axes(ax, points: np.ndarray, values: np.ndarray, extent: float = 50.0, t
     x0, y0 = -extent * 0.92, -extent * 0.92
     ax.plot([x0, x0 + bar], [y0, y0], color="k", lw=2)
     ax.text(x0 + bar / 2, y0 + extent * 0.03, f"{bar:g} m", ha="center", fontsize=8)
-    counts = {"instances": int(len(np.unique(v[inst]))), "instance points": int(inst.sum()),
-              "ground points": int(ground.sum()), "other points": int(noise.sum())}
-    legend = (f"{counts['instances']} ids on {counts['instance points']} pts · ground {counts['ground points']}"
-              f" · other {counts['other points']}")
+    counts = {
+        "instances": int(len(np.unique(v[inst]))),
+        "instance points": int(inst.sum()),
+        "ground points": int(ground.sum()),
+        "other points": int(noise.sum()),
+    }
+    legend = (
+        f"{counts['instances']} ids on {counts['instance points']} pts · ground {counts['ground points']}"
+        f" · other {counts['other points']}"
+    )
     ax.set_title(title + ("\n" if title else "") + legend, fontsize=8)
     return counts
 
 
-def save_bev(out: Path, points: np.ndarray, values: np.ndarray, extent: float = 50.0, title: str = "",
-             dpi: int = 110, size: float = 6.0) -> dict[str, int]:
+def save_bev(
+    out: Path,
+    points: np.ndarray,
+    values: np.ndarray,
+    extent: float = 50.0,
+    title: str = "",
+    dpi: int = 110,
+    size: float = 6.0,
+) -> dict[str, int]:
     import matplotlib
 
     matplotlib.use("Agg")

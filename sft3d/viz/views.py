@@ -13,7 +13,6 @@ from ..errors import ConfigError, PipelineError
 from ..ops.labels import GROUND_CLASSES, class_mask
 
 
-
 @dataclass
 class ScanView:
     title: str
@@ -25,7 +24,7 @@ class ScanView:
 
 
 def parse_scans(text: str, n: int) -> list[int]:
-    """"12" → [12]; "0:40:5" → [0, 5, …, 35] (Python slice syntax over the sequence's scans)."""
+    """ "12" → [12]; "0:40:5" → [0, 5, …, 35] (Python slice syntax over the sequence's scans)."""
     try:
         if ":" in text:
             parts = [int(p) if p else None for p in text.split(":")]
@@ -57,8 +56,9 @@ def stage_scans(pipe, stage: str, sequence: str, scans_spec: str) -> tuple[list[
     per-point values of those scans only (a long sequence's values would not fit in memory)."""
     art = pipe.artifact(stage)
     if not art.is_complete():
-        raise PipelineError(f"{stage} is {pipe.status_of(stage).label()} for the current configuration: "
-                            f"run `sft3d run {stage}` first")
+        raise PipelineError(
+            f"{stage} is {pipe.status_of(stage).label()} for the current configuration: run `sft3d run {stage}` first"
+        )
     if not hasattr(pipe.stages[stage], "scan_values"):
         raise PipelineError(f"stage {stage!r} has no per-point output to view")
     units = [u for u in pipe.units(stage) if u.split("/")[0] == sequence]
@@ -70,8 +70,11 @@ def stage_scans(pipe, stage: str, sequence: str, scans_spec: str) -> tuple[list[
         scan_ids = pipe.reader("ground").scans(sequence)
     indices = parse_scans(scans_spec, len(scan_ids))
     wanted = {scan_ids[i]: i for i in indices}
-    values = {wanted[scan]: v for seq, scan, v in pipe.stages[stage].scan_values(art, units)
-              if seq == sequence and scan in wanted}
+    values = {
+        wanted[scan]: v
+        for seq, scan, v in pipe.stages[stage].scan_values(art, units)
+        if seq == sequence and scan in wanted
+    }
     return scan_ids, indices, values
 
 
@@ -80,8 +83,15 @@ def ground_truth_values(labels: np.ndarray) -> np.ndarray:
     return np.where(inst > 0, labels.astype(np.int64), np.where(class_mask(labels, GROUND_CLASSES), 0, -1))
 
 
-def build_views(pipe, stage: str, sequence: str, scans_spec: str, beside_gt: bool = False, validmap: bool = False,
-                boxes: bool = False) -> list[list[ScanView]]:
+def build_views(  # noqa: C901
+    pipe,
+    stage: str,
+    sequence: str,
+    scans_spec: str,
+    beside_gt: bool = False,
+    validmap: bool = False,
+    boxes: bool = False,
+) -> list[list[ScanView]]:
     """Rows of panels (one row per scan; two panels with the ground truth beside)."""
     scan_ids, indices, values = stage_scans(pipe, stage, sequence, scans_spec)
     synth = stage == "synth"
@@ -118,7 +128,9 @@ def build_views(pipe, stage: str, sequence: str, scans_spec: str, beside_gt: boo
             view.validmap, view.cell = _to_sensor(lk.centers(), pose), vm.cell
         if placements is not None:
             sel = [k for k, s in enumerate(placements["scan"]) if s == i]
-            b = np.array([[placements[c][k] for c in ("box_x", "box_y", "box_length", "box_width", "box_yaw")] for k in sel])
+            b = np.array(
+                [[placements[c][k] for c in ("box_x", "box_y", "box_length", "box_width", "box_yaw")] for k in sel]
+            )
             view.boxes = _boxes_to_sensor(b.reshape(-1, 5), pose)
         row = [view]
         if beside_gt:
@@ -134,8 +146,16 @@ def _draw(ax, view: ScanView, extent: float) -> None:
     from .bev import bev_axes
 
     if view.validmap is not None and len(view.validmap):
-        ax.scatter(view.validmap[:, 0], view.validmap[:, 1], s=2, marker="s", c=[(0.75, 0.92, 0.75)],
-                   linewidths=0, rasterized=True, zorder=0)
+        ax.scatter(
+            view.validmap[:, 0],
+            view.validmap[:, 1],
+            s=2,
+            marker="s",
+            c=[(0.75, 0.92, 0.75)],
+            linewidths=0,
+            rasterized=True,
+            zorder=0,
+        )
     bev_axes(ax, view.points, view.values, extent, view.title)
     if view.boxes is not None:
         for c in box_corners(view.boxes):
@@ -152,7 +172,7 @@ def render_png(rows: list[list[ScanView]], out: Path, extent: float = 50.0, pane
     if n_cols == 1 and n_rows > 1:  # a series of single panels: lay it out as a grid
         n_cols = int(np.ceil(np.sqrt(n_rows)))
         flat = [r[0] for r in rows]
-        rows = [flat[k:k + n_cols] for k in range(0, len(flat), n_cols)]
+        rows = [flat[k : k + n_cols] for k in range(0, len(flat), n_cols)]
         n_rows = len(rows)
     fig, axes = plt.subplots(n_rows, n_cols, figsize=(panel * n_cols, panel * n_rows), squeeze=False)
     for r in range(n_rows):
@@ -169,8 +189,9 @@ def render_png(rows: list[list[ScanView]], out: Path, extent: float = 50.0, pane
     return out
 
 
-def render_gif(rows: list[list[ScanView]], out: Path, extent: float = 50.0, panel: float = 4.5, dpi: int = 70,
-               fps: int = 5) -> Path:
+def render_gif(
+    rows: list[list[ScanView]], out: Path, extent: float = 50.0, panel: float = 4.5, dpi: int = 70, fps: int = 5
+) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -214,7 +235,9 @@ def write_rrd(rows: list[list[ScanView]], out: Path) -> Path:
             colors[view.values == 0] = GROUND_RGB
             inst = view.values > 0
             colors[inst] = id_colors(view.values[inst])
-            rr.log(f"{path}/points", rr.Points3D(view.points[:, :3], colors=(colors * 255).astype(np.uint8), radii=0.03))
+            rr.log(
+                f"{path}/points", rr.Points3D(view.points[:, :3], colors=(colors * 255).astype(np.uint8), radii=0.03)
+            )
             if view.boxes is not None and len(view.boxes):
                 half = np.column_stack([view.boxes[:, 2] / 2, view.boxes[:, 3] / 2, np.full(len(view.boxes), 0.8)])
                 centers = np.column_stack([view.boxes[:, :2], np.full(len(view.boxes), -1.0)])
@@ -230,7 +253,9 @@ def show_open3d(rows: list[list[ScanView]]) -> None:
     try:
         import open3d as o3d
     except (ImportError, OSError) as e:
-        raise ConfigError(f"--show needs open3d (pip install 'sft3d[viz]'; on Debian also apt install libusb-1.0-0): {e}") from None
+        raise ConfigError(
+            f"--show needs open3d (pip install 'sft3d[viz]'; on Debian also apt install libusb-1.0-0): {e}"
+        ) from None
     from .colors import GROUND_RGB, id_colors
 
     geoms = []

@@ -27,8 +27,7 @@ GOLDEN = HERE / "digests.json"
 REPO = HERE.parents[1]
 SHARED_KITTI = REPO.parent / "shared" / "data" / "semkitti-seq00-0to5"
 
-SIM_SETS = ("aggregate.window=3", "aggregate.stride=3", "synth.n_objects=150", "synth.length=6",
-            "synth.n_sequences=2")
+SIM_SETS = ("aggregate.window=3", "aggregate.stride=3", "synth.n_objects=150", "synth.length=6", "synth.n_sequences=2")
 REAL_SETS = ("synth.n_objects=150", "synth.length=4", "synth.n_sequences=1")
 # Manifest/unit records hold timings, hosts and paths: only these deterministic parts are compared.
 RECORD_FILES = ("unit.json", "manifest.json", "fingerprint.json")
@@ -86,9 +85,11 @@ def _stats_digest(art_dir: Path) -> dict[str, str]:
     """The deterministic parts of the records: each unit's stats and the stage summary."""
     man = json.loads((art_dir / "manifest.json").read_text())
     stats = {u: r.get("stats", {}) for u, r in sorted(man["units"].items())}
-    return {"units": _h(json.dumps(stats, sort_keys=True).encode()),
-            "summary": _h(json.dumps(man.get("summary", {}), sort_keys=True).encode()),
-            "unit_names": ",".join(sorted(man["units"]))}
+    return {
+        "units": _h(json.dumps(stats, sort_keys=True).encode()),
+        "summary": _h(json.dumps(man.get("summary", {}), sort_keys=True).encode()),
+        "unit_names": ",".join(sorted(man["units"])),
+    }
 
 
 def store_digests(store: Path, stages: list[str], fingerprints: dict[str, str]) -> dict:

@@ -1,0 +1,89 @@
+"""The kernels moved out of the stages (issue 10): exact values on small hand-made inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sft3d.ops.segments import SEGMENT_COLUMNS, keep_largest, segment_rows
+from sft3d.ops.snippets import build_snippet, choose_spans, group_labels, longest_run, track_extents
+from sft3d.ops.validmap import ValidMapLookup, ground_cells
+
+
+def test_keep_largest_keeps_the_n_biggest_clusters_ties_to_the_lower_id():
+    labels = np.array([0, 0, 1, 1, 1, 2, 2, 3, -1])
+    np.testing.assert_array_equal(keep_largest(labels, 2), [0, 0, 1, 1, 1, -1, -1, -1, -1])
+    np.testing.assert_array_equal(keep_largest(labels, 10), labels)
+    np.testing.assert_array_equal(keep_largest(np.full(3, -1), 2), [-1, -1, -1])
+
+
+def test_segment_rows_counts_points_scans_and_first_last_scan():
+    # two scans of 3 points: segment 1 in both, segment 2 in the second only, ground and noise ignored
+    seg = np.array([1, 0, -1, 1, 2, 2])
+    rows = segment_rows("00", 4, seg, np.array([0, 3, 6]), ["000010", "000011"])
+    assert tuple(rows) == SEGMENT_COLUMNS
+    assert rows["segment"] == [1, 2] and rows["n_points"] == [2, 2] and rows["n_scans"] == [2, 1]
+    assert rows["first_scan"] == ["000010", "000011"] and rows["last_scan"] == ["000011", "000011"]
+    assert rows["window"] == [4, 4] and rows["sequence"] == ["00", "00"]
+    assert segment_rows("00", 0, np.zeros(3, np.int64), np.array([0, 3]), ["a"])["segment"] == []
+
+
+def test_ground_cells_and_lookup():
+    xyz = np.array([[0.1, 0.1, 1.0], [0.4, 0.2, 3.0], [1.2, 0.1, 5.0], [-0.2, -0.1, 7.0]])
+    cells, height = ground_cells(xyz, 0.5, min_points=1)
+    got = {tuple(c): h for c, h in zip(cells.tolist(), height.tolist())}
+    assert got == {(0, 0): 2.0, (2, 0): 5.0, (-1, -1): 7.0}
+    cells2, _ = ground_cells(xyz, 0.5, min_points=2)
+    assert cells2.tolist() == [[0, 0]]
+    vm = ValidMapLookup(cells, height, 0.5)
+    valid, h = vm.query(np.array([[0.3, 0.3], [1.1, 0.4], [5.0, 5.0]]))
+    assert valid.tolist() == [True, True, False]
+    assert h[:2].tolist() == [2.0, 5.0] and np.isnan(h[2])
+    np.testing.assert_allclose(sorted(map(tuple, vm.centers())), [(-0.25, -0.25), (0.25, 0.25), (1.25, 0.25)])
+    empty = ValidMapLookup(np.zeros((0, 2), np.int32), np.zeros(0, np.float32), 0.5)
+    assert empty.query(np.zeros((2, 2)))[0].tolist() == [False, False]
+
+
+def test_group_labels_and_longest_run():
+    ids, g = group_labels(np.array([5, 3, 5, 3, 9]))
+    assert ids.tolist() == [3, 5, 9] and g.counts.tolist() == [2, 2, 1]
+    assert sorted(g.rows(1).tolist()) == [0, 2]
+    assert longest_run(np.array([1, 2, 3, 7, 8])) == (0, 3)
+    assert longest_run(np.array([1, 4, 5, 6])) == (1, 4)
+    assert longest_run(np.array([], dtype=np.int64)) == (0, 0)
+
+
+def test_track_extents_and_spans():
+    xy = np.array([[0.0, 0.0], [2.0, 0.0], [5.0, 5.0], [5.0, 6.0], [5.0, 7.0]])
+    ext = track_extents(xy, np.array([1, 1, 2, 2, 2]), min_points=2)
+    assert [(t, c) for t, c, _ in ext] == [(1, 2), (2, 3)]
+    assert ext[0][2] == pytest.approx(2 / np.sqrt(2)) and ext[1][2] == pytest.approx(2 / np.sqrt(2))
+    counts = {
+        1: {0: (5, 1.0), 1: (5, 1.0), 2: (5, 1.0), 5: (5, 1.0)},  # frames 0–2 qualify
+        2: {0: (5, 1.0), 1: (5, 9.0), 2: (5, 1.0)},  # a wall: too long in frame 1
+        3: {4: (5, 1.0)},
+    }  # too short
+    spans, n_extent = choose_spans(counts, min_frames=3, max_extent=6.0)
+    assert spans == {1: (0, 3)} and n_extent == 1
+
+
+def _frame(i, center, n=20, z0=0.0, h=1.5, seed=0):
+    rng = np.random.default_rng(seed + i)
+    obj = np.column_stack(
+        [rng.uniform(-1, 1, n) + center[0], rng.uniform(-0.5, 0.5, n) + center[1], rng.uniform(z0, z0 + h, n)]
+    )
+    return i, obj, np.full(n, 0.5), obj.mean(0), z0
+
+
+def test_build_snippet_puts_points_in_the_object_frame_and_rejects_odd_shapes():
+    frames = [_frame(3, (10.0, 2.0)), _frame(4, (11.0, 2.0))]
+    why, snip = build_snippet(frames, max_extent=6.0, max_height=2.5, min_height=0.5)
+    assert why is None and len(snip.points) == 2
+    first = snip.points[0]
+    assert abs(first[:, 0].min() + first[:, 0].max()) < 1e-5 and abs(first[:, 1].min() + first[:, 1].max()) < 1e-5
+    assert first[:, 2].min() >= 0 and first[:, 3].tolist() == [0.5] * 20
+    assert snip.motion == pytest.approx((frames[1][3][0] - frames[0][3][0], frames[1][3][1] - frames[0][3][1]))
+    assert snip.frames[1]["box_x"] == pytest.approx(1.0, abs=0.2)  # moved 1 m in the object frame
+    assert build_snippet([_frame(0, (0, 0), h=4.0)], 6.0, 2.5, 0.5)[0] == "height"
+    assert build_snippet([_frame(0, (0, 0), h=0.2)], 6.0, 2.5, 0.5)[0] == "flat"
+    assert build_snippet([_frame(0, (0, 0))], 1.0, 2.5, 0.5)[0] == "extent"
