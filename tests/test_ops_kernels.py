@@ -87,3 +87,39 @@ def test_build_snippet_puts_points_in_the_object_frame_and_rejects_odd_shapes():
     assert build_snippet([_frame(0, (0, 0), h=4.0)], 6.0, 2.5, 0.5)[0] == "height"
     assert build_snippet([_frame(0, (0, 0), h=0.2)], 6.0, 2.5, 0.5)[0] == "flat"
     assert build_snippet([_frame(0, (0, 0))], 1.0, 2.5, 0.5)[0] == "extent"
+
+
+def _square(x0, n=50, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(0, 1, (n, 2)) + [x0, 0.0]
+
+
+def test_boundary_links_follow_a_moving_segment_only_with_motion_compensation():
+    from sft3d.ops.linking import boundary_links
+
+    lab = np.ones(50, np.int64)
+    a, before, b = _square(0.0), _square(-1.0, seed=1), _square(2.0, seed=2)  # 1 m per scan, 2 scans on
+    assert boundary_links(a, lab, b, lab, 0.5, 5) == []
+    links = boundary_links(a, lab, b, lab, 0.5, 5, before=(before, lab), steps=2)
+    assert [(x, y) for x, y, _ in links] == [(1, 1)] and links[0][2] > 0.5
+    static = boundary_links(a, lab, _square(0.0, seed=3), lab, 0.5, 5)
+    assert [(x, y) for x, y, _ in static] == [(1, 1)]
+
+
+def test_compose_scan_pastes_an_object_frame_on_the_ground_in_the_sensor_frame():
+    from sft3d.ops.placement import Placement, compose_scan
+
+    base = np.array([[1.0, 0.0, -1.0, 0.3], [2.0, 0.0, -1.0, 0.3]], np.float32)
+    pose = np.eye(4)
+    pose[:3, 3] = [100.0, 50.0, 0.0]  # sensor at (100, 50) in the sequence frame
+    obj = np.array([[0.0, 0.0, 0.5, 0.9], [1.0, 0.0, 1.0, 0.8]], np.float32)  # object frame, z above ground
+    box = np.array([[105.0, 50.0, 2.0, 1.0, 0.0]])
+    pl = Placement(instance=7, source=0, t0=0, position=np.array([105.0, 50.0]), yaw=0.0, scale=1.0, boxes=box)
+    valid = ValidMapLookup(np.array([[210, 100]], np.int32), np.array([-1.5], np.float32), 0.5)
+    out = compose_scan(base, np.array([0, 3]), pose, 0, [pl], lambda s, f: obj, valid, False, 0.25)
+    np.testing.assert_allclose(out.points[:2], base)
+    np.testing.assert_allclose(out.points[2:, :3], [[5.0, 0.0, -1.0], [6.0, 0.0, -0.5]], atol=1e-5)
+    assert out.labels.tolist() == [0, 3, 7, 7] and out.synthetic.tolist() == [False, False, True, True]
+    assert out.pasted[0][1:] == (0, -1.5) and out.n_per_group.tolist() == [2, 2]
+    later = compose_scan(base, np.array([0, 3]), pose, 1, [pl], lambda s, f: obj, valid, False, 0.25)
+    assert len(later.points) == 2 and later.pasted == []  # the snippet has one frame

@@ -80,6 +80,30 @@ def hull_links(
     return [(a_ids[r], b_ids[c], v) for r, c, v in match(iou, threshold)]
 
 
+def boundary_links(
+    a_xy: np.ndarray,
+    a_labels: np.ndarray,
+    b_xy: np.ndarray,
+    b_labels: np.ndarray,
+    threshold: float,
+    min_points: int,
+    before: tuple[np.ndarray, np.ndarray] | None = None,
+    steps: int = 1,
+) -> list[tuple[int, int, float]]:
+    """Links across a window boundary: segments of window k's last scan (``a``) and window k+1's
+    first scan (``b``), BEV points in one frame. ``before``: (xy, labels) of the scan before ``a``; each
+    hull of ``a`` is then also tried moved by its segment's centroid step × ``steps`` (scans between
+    the two boundary scans), so moving objects link too. None: the plain rule."""
+    a_hulls = segment_hulls(a_xy, a_labels, min_points)
+    b_hulls = segment_hulls(b_xy, b_labels, min_points)
+    moved = None
+    if before is not None:
+        now = segment_centroids(a_xy, a_labels)
+        prev = segment_centroids(*before)
+        moved = {i: shifted(h, steps * (now[i] - prev[i])) for i, h in a_hulls.items() if i in prev}
+    return hull_links(a_hulls, b_hulls, threshold, moved)
+
+
 def overlap_links(prev: np.ndarray, nxt: np.ndarray, threshold: float, min_points: int) -> list[tuple[int, int, float]]:
     """Links by point IoU between two labellings of the same points (windows that share scans)."""
     sa = np.unique(prev[prev > 0], return_counts=True)

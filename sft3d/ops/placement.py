@@ -7,11 +7,13 @@ lands on P)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .boxes import overlaps, points_in_box
+from .occlusion import visible
 from .validmap import ValidMapLookup
 
 
@@ -126,3 +128,74 @@ def place(  # noqa: C901
             frames[t0 + f].placed.append(placed[f])
         placements.append(Placement(first_instance + len(placements), int(src), t0, position, yaw, scale, placed))
     return placements, reasons
+
+
+@dataclass
+class ComposedScan:
+    points: np.ndarray  # (N, 4) float32, sensor frame: the base scan's visible points, then the pasted ones
+    labels: np.ndarray  # (N,) int32: base pseudo-labels, pasted instance ids
+    synthetic: np.ndarray  # (N,) bool: pasted
+    pasted: list[tuple[Placement, int, float]]  # (placement, its frame, ground z) of each object in the scan
+    n_per_group: np.ndarray  # visible points per group: 0 = base, g = the g-th placement (1-based)
+    hidden_base: int
+    hidden_pasted: int
+
+
+def compose_scan(
+    points: np.ndarray,
+    labels: np.ndarray,
+    pose: np.ndarray,
+    t: int,
+    placements: list[Placement],
+    object_points: Callable[[int, int], np.ndarray],
+    valid: ValidMapLookup,
+    occlusion: bool,
+    occlusion_margin: float,
+) -> ComposedScan:
+    """Scan ``t`` of a synthetic sequence: the placed objects' frame ``t − t0`` (``object_points(source,
+    frame)``, (n, 4) in the object frame) moved onto the valid ground under their box, into the base
+    scan's sensor frame (``pose``: sensor → sequence frame), and what stays visible."""
+    inv = np.linalg.inv(pose)
+    pasted, pasted_lab, group, info = [], [], [], []
+    for g, pl in enumerate(placements, start=1):
+        f = t - pl.t0
+        if not 0 <= f < len(pl.boxes):
+            continue
+        obj = object_points(pl.source, f)
+        xy = transform_points(obj[:, :2].astype(np.float64), pl.position, pl.yaw, pl.scale)
+        _, gz = valid.query(pl.boxes[f][None, :2])
+        z = gz[0] + pl.scale * obj[:, 2].astype(np.float64)
+        world = np.column_stack([xy, z])
+        sensor = world @ inv[:3, :3].T + inv[:3, 3]
+        pasted.append(np.column_stack([sensor, obj[:, 3]]).astype(np.float32))
+        pasted_lab.append(np.full(len(obj), pl.instance, np.int32))
+        group.append(np.full(len(obj), g, np.int64))
+        info.append((pl, f, float(gz[0])))
+    if not pasted:
+        return ComposedScan(
+            points,
+            labels.astype(np.int32),
+            np.zeros(len(points), bool),
+            info,
+            np.zeros(len(placements) + 1, np.int64),
+            0,
+            0,
+        )
+    all_pts = np.concatenate([points] + pasted)
+    all_lab = np.concatenate([labels.astype(np.int32)] + pasted_lab)
+    all_grp = np.concatenate([np.zeros(len(points), np.int64)] + group)
+    keep = (
+        visible(all_pts[:, :3].astype(np.float64), all_grp, occlusion_margin)
+        if occlusion
+        else np.ones(len(all_pts), bool)
+    )
+    kept_grp = all_grp[keep]
+    return ComposedScan(
+        all_pts[keep],
+        all_lab[keep],
+        kept_grp > 0,
+        info,
+        np.bincount(kept_grp, minlength=len(placements) + 1),
+        int((~keep[: len(points)]).sum()),
+        int((~keep[len(points) :]).sum()),
+    )

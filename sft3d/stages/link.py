@@ -19,7 +19,7 @@ from pydantic import Field
 from ..config.model import StageParams
 from ..io.ragged import RaggedGroup, RaggedWriter
 from ..io.tables import LINKS_SCHEMA, read_table, write_table
-from ..ops.linking import hull_links, overlap_links, segment_centroids, segment_hulls, shifted
+from ..ops.linking import boundary_links, overlap_links
 from ..ops.windows import nearest_window, window_bounds
 from ..pipeline.stage import Reader, Stage, StageContext
 from .common import sequence_scans, size_histogram, to_frame, window_unit
@@ -62,7 +62,7 @@ class LinkStage(Stage):
     def units(self, ctx: StageContext) -> list[str]:
         return list(ctx.dataset.sequence_ids)
 
-    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:  # noqa: C901
+    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
         p: LinkParams = ctx.params
         agg = ctx.upstream_params["aggregate"]
         seq_id = unit
@@ -95,26 +95,7 @@ class LinkStage(Stage):
             lut = np.zeros(n_local + 1, dtype=np.int64)
             ious: dict[int, float] = {}
             if k > 0 and n_local:
-                if overlapping:
-                    s0, s1 = bounds[k][0], bounds[k - 1][1]
-                    a = np.concatenate([prev_g.scan("segment", s - bounds[k - 1][0]) for s in range(s0, s1)])
-                    b = np.concatenate([g.scan("segment", s - bounds[k][0]) for s in range(s0, s1)])
-                    links = overlap_links(a, b, p.iou_threshold, p.min_points)
-                else:
-                    last, first = bounds[k - 1][1] - 1, bounds[k][0]
-                    a_lab = prev_g.scan("segment", last - bounds[k - 1][0])
-                    a_xy = scan_xy(last)
-                    a_hulls = segment_hulls(a_xy, a_lab, p.min_points)
-                    b_hulls = segment_hulls(scan_xy(first), g.scan("segment", 0), p.min_points)
-                    moved = None
-                    if p.motion_compensation and last - 1 >= bounds[k - 1][0]:
-                        now = segment_centroids(a_xy, a_lab)
-                        before = segment_centroids(
-                            scan_xy(last - 1), prev_g.scan("segment", last - 1 - bounds[k - 1][0])
-                        )
-                        scale = first - last  # scans between the two boundary scans (1 unless scans were skipped)
-                        moved = {i: shifted(h, scale * (now[i] - before[i])) for i, h in a_hulls.items() if i in before}
-                    links = hull_links(a_hulls, b_hulls, p.iou_threshold, moved)
+                links = _window_links(p, overlapping, bounds, k, prev_g, g, scan_xy)
                 for a_id, b_id, iou in links:
                     lut[b_id] = prev_lut[a_id]
                     ious[b_id] = iou
@@ -178,3 +159,30 @@ class LinkStage(Stage):
             g = reader.labels(seq_id)
             for i, scan in enumerate(g.attrs["scans"]):
                 yield seq_id, scan, g.scan("track", i)
+
+
+def _window_links(
+    p: LinkParams, overlapping: bool, bounds: list, k: int, prev_g: RaggedGroup, g: RaggedGroup, scan_xy
+) -> list[tuple[int, int, float]]:
+    """Links between windows k − 1 and k: by shared points (overlapping windows) or across the boundary."""
+    if overlapping:
+        s0, s1 = bounds[k][0], bounds[k - 1][1]
+        a = np.concatenate([prev_g.scan("segment", s - bounds[k - 1][0]) for s in range(s0, s1)])
+        b = np.concatenate([g.scan("segment", s - bounds[k][0]) for s in range(s0, s1)])
+        return overlap_links(a, b, p.iou_threshold, p.min_points)
+    else:
+        last, first = bounds[k - 1][1] - 1, bounds[k][0]
+        before = None
+        if p.motion_compensation and last - 1 >= bounds[k - 1][0]:
+            before = (scan_xy(last - 1), prev_g.scan("segment", last - 1 - bounds[k - 1][0]))
+        a_lab = prev_g.scan("segment", last - bounds[k - 1][0])
+        return boundary_links(
+            scan_xy(last),
+            a_lab,
+            scan_xy(first),
+            g.scan("segment", 0),
+            p.iou_threshold,
+            p.min_points,
+            before,
+            first - last,
+        )

@@ -19,8 +19,7 @@ from ..errors import PipelineError
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
 from ..io.tables import PLACEMENTS_SCHEMA, read_table, write_table
 from ..ops.bev import pack_cells, unpack_cells
-from ..ops.occlusion import visible
-from ..ops.placement import SceneFrame, place, transform_points
+from ..ops.placement import SceneFrame, compose_scan, place
 from ..pipeline.stage import Reader, Stage, StageContext
 from .common import sequence_scans, to_frame
 
@@ -76,7 +75,7 @@ class SynthStage(Stage):
     def units(self, ctx: StageContext) -> list[str]:
         return [f"s{k:03d}" for k in range(ctx.params.n_sequences)]
 
-    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:  # noqa: C901
+    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
         p: SynthParams = ctx.params
         k = int(unit[1:])
         rng = np.random.default_rng([p.seed, k])
@@ -125,39 +124,14 @@ class SynthStage(Stage):
         out_pts, out_lab, out_syn, counts = [], [], [], []
         hidden_base = hidden_pasted = 0
         for t, (pts, lab, pose) in enumerate(base):
-            inv = np.linalg.inv(pose)
-            pasted, pasted_lab, group, info = [], [], [], []
-            for g, pl in enumerate(placements, start=1):
-                f = t - pl.t0
-                if not 0 <= f < len(pl.boxes):
-                    continue
-                obj = db.points(pl.source, f)
-                xy = transform_points(obj[:, :2].astype(np.float64), pl.position, pl.yaw, pl.scale)
-                _, gz = frames[t].valid.query(pl.boxes[f][None, :2])
-                z = gz[0] + pl.scale * obj[:, 2].astype(np.float64)
-                world = np.column_stack([xy, z])
-                sensor = world @ inv[:3, :3].T + inv[:3, 3]
-                pasted.append(np.column_stack([sensor, obj[:, 3]]).astype(np.float32))
-                pasted_lab.append(np.full(len(obj), pl.instance, np.int32))
-                group.append(np.full(len(obj), g, np.int64))
-                info.append((pl, f, float(gz[0])))
-            if pasted:
-                all_pts = np.concatenate([pts] + pasted)
-                all_lab = np.concatenate([lab.astype(np.int32)] + pasted_lab)
-                all_grp = np.concatenate([np.zeros(len(pts), np.int64)] + group)
-                keep = (
-                    visible(all_pts[:, :3].astype(np.float64), all_grp, p.occlusion_margin)
-                    if p.occlusion
-                    else np.ones(len(all_pts), bool)
-                )
-                hidden_base += int((~keep[: len(pts)]).sum())
-                hidden_pasted += int((~keep[len(pts) :]).sum())
-                kept_grp = all_grp[keep]
-                all_pts, all_lab, syn = all_pts[keep], all_lab[keep], kept_grp > 0
-                n_per_group = np.bincount(kept_grp, minlength=len(placements) + 1)
-            else:
-                all_pts, all_lab, syn = pts, lab.astype(np.int32), np.zeros(len(pts), bool)
-                n_per_group = np.zeros(len(placements) + 1, np.int64)
+            scan = compose_scan(
+                pts, lab, pose, t, placements, db.points, frames[t].valid, p.occlusion, p.occlusion_margin
+            )
+            hidden_base += scan.hidden_base
+            hidden_pasted += scan.hidden_pasted
+            n_per_group = scan.n_per_group
+            info = scan.pasted
+            all_pts, all_lab, syn = scan.points, scan.labels, scan.synthetic
             for pl, f, ground_z in info:
                 src_seq, src_obj = db.keys[pl.source]
                 b = pl.boxes[f]
