@@ -46,8 +46,19 @@ def test_compare_runs_every_baseline_into_one_table(small_tree, tmp_path):
     assert r.exit_code == 0, r.output
     rows = {row["method"]: row for row in json.loads(r.output)}
     assert list(rows) == ["4D-Seg", "4D-Seg++", "TARL-Seg", "TARL-Seg++"]
-    for row in rows.values():
-        assert 0.0 <= row["s_assoc_temp"] <= 1.0 and row["n_gt"] == 6 and row["online"] is False
+    # each row is exactly the score of its baseline's own artifact, evaluated on its own
+    from sft3d.app.evaluation import evaluate_stage
+
+    pipe = open_pipeline(Options(store=str(store), root=str(small_tree), sequences="00", sets=tuple(args[9::2])))
+    for name, row in rows.items():
+        b = BASELINES[name]
+        bp = baseline_pipeline(pipe, b, tuple(args[9::2]))
+        assert bp.artifact(b.stage).is_complete()
+        expected = evaluate_stage(bp, b.stage).summary()
+        assert {k: row[k] for k in ("s_assoc_temp", "iou_star", "s_assoc", "n_gt")} == {
+            k: expected[k] for k in ("s_assoc_temp", "iou_star", "s_assoc", "n_gt")
+        }
+        assert row["n_gt"] == 6 and row["online"] is False
     # linking changes ids across windows, never the partition of a single scan
     assert rows["4D-Seg"]["s_assoc"] == rows["4D-Seg++"]["s_assoc"]
     assert rows["TARL-Seg"]["s_assoc"] == rows["TARL-Seg++"]["s_assoc"]

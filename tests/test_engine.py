@@ -255,3 +255,13 @@ def test_work_dir_survives_the_unit_commit_resume_and_gc(tmp_path):
     assert pipe.run("source") == {"source": "fresh"}
     assert pipe.gc(dry_run=False) == [] and (work / "checkpoint.pt").exists()
     assert art.unit_record("i01")["stats"]  # the work dir is not taken for a unit
+
+
+def test_results_dirs_are_declared_and_left_alone_by_gc(tmp_path):
+    pipe = make(tmp_path)
+    pipe.run("source")
+    d = pipe.store.results_dir("eval")
+    (d / "x.parquet").write_bytes(b"table")
+    assert pipe.store.results_dirs() == ["eval"] and "eval" not in pipe.store.stage_dirs()
+    assert all("eval" not in str(p) for p, _, _ in pipe.gc(dry_run=False))
+    assert (d / "x.parquet").exists()

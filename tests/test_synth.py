@@ -248,4 +248,15 @@ def test_synthetic_sequences_read_through_the_dataset_interface(synth_pipe, tmp_
         for r in (_placements(synth_pipe, "s000"), _placements(synth_pipe, "s001"))
     )
     assert s["n_gt"] == seen  # every pasted object that kept a point, and nothing else
-    assert 0.0 < s["s_assoc_temp"] <= 1.0
+    assert 0.0 < s["s_assoc_temp"] < 1.0  # pseudo-labels are not perfect
+    # the ground truth's own ids score exactly 1 (labels and evaluation rules agree)
+    from sft3d.eval.rules import evaluate, rules_for
+
+    ds = pipe.dataset.open()
+    truth = (
+        (q, scan, (ds.sequence(q).labels(scan) >> 16).astype(np.int32))
+        for q in ds.sequence_ids
+        for scan in ds.sequence(q).scan_ids
+    )
+    perfect = evaluate(ds, truth, rules_for("synthetic")).scores()
+    assert perfect["s_assoc_temp"] == pytest.approx(1.0) and perfect["iou_star"] == pytest.approx(1.0)

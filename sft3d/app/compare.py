@@ -19,7 +19,7 @@ def compare(
     """The rows, and the Markdown and Parquet files they were written to (``<store>/eval/``)."""
     pipe = open_pipeline(opts)
     rows = run_baselines(pipe, methods, spec, tuple(opts.sets), progress or NullProgress())
-    md, pq_path = write_compare(rows, pipe.store.root / EVAL_DIR)
+    md, pq_path = write_compare(rows, pipe.store.results_dir(EVAL_DIR))
     return rows, md, pq_path
 
 

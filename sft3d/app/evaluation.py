@@ -37,8 +37,7 @@ class EvalResult:
 
 
 def _save(pipe: Pipeline, acc: AssociationEval, source: str, slug: str) -> EvalResult:
-    out = pipe.store.root / EVAL_DIR / f"{slug}.parquet"
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = pipe.store.results_dir(EVAL_DIR) / f"{slug}.parquet"
     write_table(out, result_rows(acc, source, pipe.dataset.identity), METRICS_SCHEMA)
     return EvalResult(acc=acc, source=source, table_path=out)
 

@@ -33,6 +33,7 @@ FINGERPRINT = "fingerprint.json"
 UNIT_RECORD = "unit.json"
 TMP = ".tmp"
 LOCKS = ".locks"
+RESULTS_MARKER = ".results"
 FP_DIGITS = 12
 
 _UNIT_PART = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")
@@ -196,9 +197,31 @@ class Store:
         return [a for _, a in found]
 
     def stage_dirs(self) -> list[str]:
+        """Folders of stage artifacts (not the declared results folders)."""
         if not self.root.is_dir():
             return []
-        return sorted(d.name for d in self.root.iterdir() if d.is_dir() and not d.name.startswith("."))
+        return sorted(
+            d.name
+            for d in self.root.iterdir()
+            if d.is_dir() and not d.name.startswith(".") and not (d / RESULTS_MARKER).exists()
+        )
+
+    def results_dir(self, name: str) -> Path:
+        """``<store>/<name>/``, declared as a folder of results that are not artifacts (e.g. evaluation
+        tables, which depend on a prediction source rather than a fingerprint): created on demand,
+        marked, never taken for a stage and never removed by gc."""
+        check_unit_name(name)
+        d = self.root / name
+        d.mkdir(parents=True, exist_ok=True)
+        marker = d / RESULTS_MARKER
+        if not marker.exists():
+            marker.write_text("results, not artifacts: gc leaves this folder alone\n")
+        return d
+
+    def results_dirs(self) -> list[str]:
+        if not self.root.is_dir():
+            return []
+        return sorted(d.name for d in self.root.iterdir() if (d / RESULTS_MARKER).exists())
 
 
 def same_doc(a: Any, b: Any) -> bool:

@@ -89,5 +89,6 @@ def describe(art: Artifact) -> dict:
         out["manifest"] = {k: v for k, v in manifest.items() if k != "units"}
     stage = all_stages().get(art.stage)
     if stage is not None:
+        out["description"] = stage.description
         out["extra"] = stage.inspect_extra(art, [u for u, _ in units])
     return out

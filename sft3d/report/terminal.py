@@ -55,7 +55,7 @@ def print_inspect(console: Console, info: dict) -> None:  # noqa: C901
     manifest = info.get("manifest") or {}
     inputs = info.get("inputs", {})
     head = {
-        "stage": info["stage"],
+        "stage": info["stage"] + (f" ({info['description']})" if info.get("description") else ""),
         "fingerprint": info["fingerprint"],
         "path": info["path"],
         "state": "complete" if info["complete"] else f"incomplete ({info['units_done']} units done)",
