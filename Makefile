@@ -8,7 +8,7 @@ ROOT ?= data/sim
 STORE ?= artifacts
 JOBS ?= 2
 
-.PHONY: setup test pseudolabels baselines ground sim sim-test train bench clean
+.PHONY: setup test check format pseudolabels baselines ground sim sim-test train bench clean
 
 setup: $(VENV)/.installed
 
@@ -21,6 +21,18 @@ $(VENV)/.installed: pyproject.toml
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+# The static checks CI runs: lint (with a complexity limit), format, types, the import contract.
+check: setup
+	$(BIN)/ruff check sft3d tests benchmarks
+	$(BIN)/ruff format --check sft3d tests benchmarks
+	$(BIN)/mypy
+	$(BIN)/lint-imports
+
+# Fix what the linter and the formatter can fix by themselves.
+format: setup
+	$(BIN)/ruff check --fix sft3d tests benchmarks
+	$(BIN)/ruff format sft3d tests benchmarks
 
 # The main job: pseudo-labels for the default simulated sequence (written first if missing), or
 # `make pseudolabels DATASET=semantickitti ROOT=/path/to/dataset`.
@@ -40,11 +52,11 @@ ground: setup
 
 # A default simulated sequence (git-ignored): 1 sequence of 120 scans.
 sim: setup
-	$(BIN)/sft3d simulate --out data/sim --sequences 1 --scans 120 --seed 0
+	$(BIN)/sft3d simulate --out data/sim --n-sequences 1 --scans 120 --seed 0
 
 # A held-out simulated sequence (another seed, never seen in training), git-ignored.
 sim-test: setup
-	@if [ ! -d data/sim_test/sequences ]; then $(BIN)/sft3d simulate --out data/sim_test --sequences 1 --scans 120 --seed 100; fi
+	@if [ ! -d data/sim_test/sequences ]; then $(BIN)/sft3d simulate --out data/sim_test --n-sequences 1 --scans 120 --seed 100; fi
 
 # The online model on the default simulated data: pseudo-labels → synth → train (tiny) → export, then
 # on the held-out sequence its pseudo-labels and the model's online labels, both scored.

@@ -31,7 +31,7 @@ def main() -> None:
     from rich.table import Table
 
     from sft3d.data.semantickitti import SemanticKitti
-    from sft3d.evaluate import RULES, evaluate, predictions_from_dir
+    from sft3d.eval.rules import evaluate, predictions_from_dir, rules_for
     from sft3d.sim.writer import simulate
 
     with tempfile.TemporaryDirectory() as tmpdir:
@@ -63,14 +63,20 @@ def main() -> None:
         n_points = sum(ds.sequence("00").n_points(s) for s in ds.sequence("00").scan_ids[:8]) / 8
         list(predictions_from_dir(tmp / "pred", ds))[:0]  # warm the page cache of the listing
         t0 = time.perf_counter()
-        acc = evaluate(ds, predictions_from_dir(tmp / "pred", ds), RULES["semantickitti"])
+        acc = evaluate(ds, predictions_from_dir(tmp / "pred", ds), rules_for("semantickitti"))
         scores = acc.scores()
         wall = time.perf_counter() - t0
     t = Table(title=f"sft3d eval: {args.scans} scans × {n_points:.0f} points, one core")
     for col in ("wall s", "ms / scan", "S_assoc^temp", "IoU*", "S_assoc", "S_assoc^temp filt.", "S_assoc filt."):
         t.add_column(col, justify="right")
-    t.add_row(f"{wall:.1f}", f"{1e3 * wall / args.scans:.1f}",
-              *(f"{scores[k]:.4f}" for k in ("s_assoc_temp", "iou_star", "s_assoc", "s_assoc_temp_filtered", "s_assoc_filtered")))
+    t.add_row(
+        f"{wall:.1f}",
+        f"{1e3 * wall / args.scans:.1f}",
+        *(
+            f"{scores[k]:.4f}"
+            for k in ("s_assoc_temp", "iou_star", "s_assoc", "s_assoc_temp_filtered", "s_assoc_filtered")
+        ),
+    )
     Console().print(t)
     print(f"target: 4071 scans in ≤ 120 s → {'met' if wall * 4071 / args.scans <= 120 else 'missed'}")
 

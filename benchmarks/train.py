@@ -59,8 +59,13 @@ def measure_train(root: str, pairs: bool, steps: int, device: str, queue) -> Non
     scans, seq = _scans(Path(root))
     tg = _targets(seq)
     src = CallableSource("bench", len(scans), lambda i: scans[i][0], lambda i: tg[i], lambda i: scans[i][1])
-    cfg = TrainConfig(model=MODEL_PRESETS["tiny"], steps=steps + 2, stage1_fraction=0.0 if pairs else 1.0,
-                      checkpoint_every=10 ** 9, device=device)
+    cfg = TrainConfig(
+        model=MODEL_PRESETS["tiny"],
+        steps=steps + 2,
+        stage1_fraction=0.0 if pairs else 1.0,
+        checkpoint_every=10**9,
+        device=device,
+    )
     tr = Trainer(cfg, [src], [], Path(tempfile.mkdtemp()))
     tr.train_step()
     tr.train_step()  # warm-up: the first steps on new sizes are slow
@@ -94,6 +99,7 @@ def measure_infer(root: str, preset: str, device: str, queue) -> None:
 def _peak_gb(device: str) -> float:
     if device.startswith("cuda"):
         import torch
+
         return torch.cuda.max_memory_allocated() / 1e9
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # KiB → GB
 
@@ -114,8 +120,10 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--steps", type=int, default=12)
     a = ap.parse_args()
-    print(f"# sft3d training benchmark — {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"device {a.device}, {time.strftime('%Y-%m-%d')}")
+    print(
+        f"# sft3d training benchmark — {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"device {a.device}, {time.strftime('%Y-%m-%d')}"
+    )
     single = _run(measure_train, a.root, False, a.steps, a.device)
     pair = _run(measure_train, a.root, True, a.steps, a.device)
     print("\n| training (tiny, 0.3 m) | s / step | peak memory GB |\n|---|---|---|")
@@ -124,10 +132,14 @@ def main() -> None:
     print("\n| inference (online, per scan) | parameters | s / scan | FPS | peak memory GB |\n|---|---|---|---|---|")
     for preset in ("tiny", "paper"):
         r = _run(measure_infer, a.root, preset, a.device)
-        print(f"| sft3d {preset} ({a.device}) | {r['parameters'] / 1e6:.1f} M | {r['s_per_scan']:.3f} | {r['fps']:.2f} | "
-              f"{r['peak_gb']:.2f} |")
-    print(f"| UNIT / SFT3D, paper (GPU) | – | {PAPER_UNIT['s_per_scan']:.2f} | {PAPER_UNIT['fps']:.2f} | "
-          f"{PAPER_UNIT['memory_gb']:.2f} |")
+        print(
+            f"| sft3d {preset} ({a.device}) | {r['parameters'] / 1e6:.1f} M | {r['s_per_scan']:.3f} | {r['fps']:.2f} | "
+            f"{r['peak_gb']:.2f} |"
+        )
+    print(
+        f"| UNIT / SFT3D, paper (GPU) | – | {PAPER_UNIT['s_per_scan']:.2f} | {PAPER_UNIT['fps']:.2f} | "
+        f"{PAPER_UNIT['memory_gb']:.2f} |"
+    )
 
 
 if __name__ == "__main__":

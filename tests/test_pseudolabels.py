@@ -12,22 +12,14 @@ import time
 
 import numpy as np
 import pytest
+from conftest import only_artifact, output_files
 from sklearn.metrics import adjusted_rand_score
 
-from conftest import only_artifact, output_files
+from sft3d.app.project import Options, open_pipeline
 from sft3d.io.ragged import RaggedGroup
 from sft3d.pipeline import ExecutorSpec
-from sft3d.project import Options, open_pipeline
-from sft3d.sim.writer import simulate
 
 SMALL_WINDOWS = ("aggregate.window=3", "aggregate.stride=3")
-
-
-@pytest.fixture(scope="module")
-def sim6(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sim6")
-    simulate(root, n_sequences=1, n_scans=6, seed=3)
-    return root
 
 
 def _pipe(root, store, *sets):
@@ -35,14 +27,13 @@ def _pipe(root, store, *sets):
 
 
 @pytest.fixture(scope="module")
-def sim6_linked(sim6, tmp_path_factory):
-    pipe = _pipe(sim6, tmp_path_factory.mktemp("store"), *SMALL_WINDOWS)
-    pipe.run("link")
-    return pipe
+def sim6_linked(sim6_pipeline):
+    """The shared finished pipeline (its windows are SMALL_WINDOWS)."""
+    return sim6_pipeline
 
 
 def test_real_scans_reach_the_reference_quality(real_kitti, tmp_path):
-    from sft3d.scoring import run_eval
+    from sft3d.app.evaluation import run_eval
 
     pipe = _pipe(real_kitti, tmp_path)
     pipe.run("link")
@@ -61,8 +52,13 @@ def test_default_clustering_equals_the_hdbscan_library_on_the_same_cells(sim6_li
     X = cells["xyzt"]
     X = X[np.hypot(X[:, 0], X[:, 1]) < 25]  # a crop keeps the library's exact run short
     ours = cluster_cells(X, "sft3d", 300)
-    ref = hdbscan.HDBSCAN(min_cluster_size=300, min_samples=1, leaf_size=100, gen_min_span_tree=False,
-                          approx_min_span_tree=False).fit(X).labels_
+    ref = (
+        hdbscan.HDBSCAN(
+            min_cluster_size=300, min_samples=1, leaf_size=100, gen_min_span_tree=False, approx_min_span_tree=False
+        )
+        .fit(X)
+        .labels_
+    )
     assert ours.max() > 5
     assert adjusted_rand_score(ref, ours) >= 0.99
 
@@ -112,16 +108,29 @@ def test_link_export_writes_sequence_long_ids(sim6_linked, tmp_path):
         np.testing.assert_array_equal(read_seg(tmp_path / "00" / f"{i:06d}.seg"), g.scan("track", i))
 
 
+@pytest.mark.slow
 def test_local_processes_give_the_same_clusters(sim6, sim6_linked, tmp_path):
     pipe = _pipe(sim6, tmp_path, *SMALL_WINDOWS)
     pipe.run("cluster", ExecutorSpec("local", jobs=2))
     assert output_files(pipe.artifact("cluster").path) == output_files(sim6_linked.artifact("cluster").path)
 
 
+@pytest.mark.slow
 def test_sigkill_during_clustering_then_rerun_gives_identical_outputs(sim6, sim6_linked, tmp_path):
     store = tmp_path / "store"
-    cmd = [sys.executable, "-m", "sft3d.cli", "run", "cluster", "--root", str(sim6), "--store", str(store),
-           "-q", *[a for s in SMALL_WINDOWS for a in ("--set", s)]]
+    cmd = [
+        sys.executable,
+        "-m",
+        "sft3d.cli",
+        "run",
+        "cluster",
+        "--root",
+        str(sim6),
+        "--store",
+        str(store),
+        "-q",
+        *[a for s in SMALL_WINDOWS for a in ("--set", s)],
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 240
     while time.time() < deadline and not list(store.glob("cluster/*/00/w0000/unit.json")):
@@ -129,8 +138,12 @@ def test_sigkill_during_clustering_then_rerun_gives_identical_outputs(sim6, sim6
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not list(store.glob("cluster/*/manifest.json"))
-    r = subprocess.run(cmd[:-1 - 2 * len(SMALL_WINDOWS)] + [a for s in SMALL_WINDOWS for a in ("--set", s)],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        cmd[: -1 - 2 * len(SMALL_WINDOWS)] + [a for s in SMALL_WINDOWS for a in ("--set", s)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     assert output_files(only_artifact(store, "cluster")) == output_files(sim6_linked.artifact("cluster").path)
 
@@ -168,16 +181,43 @@ def test_pseudolabels_command_runs_exports_and_summarises(sim6, tmp_path):
     from sft3d.cli import main
 
     out = tmp_path / "exp"
-    args = ["pseudolabels", "--dataset", "sim", "--root", str(sim6), "--store", str(tmp_path / "s"), "--out", str(out),
-            "--json", *[a for s in SMALL_WINDOWS for a in ("--set", s)]]
+    args = [
+        "pseudolabels",
+        "--dataset",
+        "sim",
+        "--root",
+        str(sim6),
+        "--store",
+        str(tmp_path / "s"),
+        "--out",
+        str(out),
+        "--json",
+        *[a for s in SMALL_WINDOWS for a in ("--set", s)],
+    ]
     r = CliRunner().invoke(main, args)
     assert r.exit_code == 0, r.output
     summary = json.loads(r.output)
     assert (summary["scans"], summary["windows"]) == (6, 2)
     assert summary["tracks"] == summary["segments"] - summary["links"]
     assert set(summary["stages"]) == {"ground", "aggregate", "cluster", "link"}
-    assert all(v["units"] >= 1 and v["unit_wall_s"] > 0 for v in summary["stages"].values())
-    assert 0.2 < summary["scores"]["s_assoc_temp"] <= 1.0
+    assert {k: v["units"] for k, v in summary["stages"].items()} == {
+        "ground": 1,
+        "aggregate": 2,
+        "cluster": 2,
+        "link": 1,
+    }
+    assert all(v["unit_wall_s"] > 0 for v in summary["stages"].values())
+    # the scores are those of `sft3d eval` on the same link artifact, and the exports are its values
+    from sft3d.app.evaluation import run_eval
+
+    pipe = _pipe(sim6, tmp_path / "s", *SMALL_WINDOWS)
+    expected = run_eval(pipe, "link", None).summary()
+    assert summary["scores"] == {k: expected[k] for k in ("s_assoc_temp", "iou_star", "s_assoc", "n_gt")}
+    assert summary["scores"]["s_assoc_temp"] > 0.2
+    from sft3d.io.export import read_seg
+
+    for seq, scan, v in pipe.stages["link"].scan_values(pipe.artifact("link"), ["00"]):
+        np.testing.assert_array_equal(read_seg(out / seq / f"{scan}.seg"), v)
     assert summary["exported"]["files"] == 6 and len(list(out.glob("00/*.seg"))) == 6
 
 

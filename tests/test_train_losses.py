@@ -91,10 +91,18 @@ def test_mwdo_normalisation():
 
 
 def test_displacement_zero_when_in_one_scan_only():
-    a = L.ScanTargets(masks=torch.zeros(2, 3), ids=torch.tensor([0, 7]), valid=torch.ones(3, dtype=bool),
-                      centroids=torch.tensor([[0.0, 0, 0], [1.0, 2.0, 0.0]]))
-    b = L.ScanTargets(masks=torch.zeros(1, 3), ids=torch.tensor([7]), valid=torch.ones(3, dtype=bool),
-                      centroids=torch.tensor([[4.0, 6.0, 0.0]]))
+    a = L.ScanTargets(
+        masks=torch.zeros(2, 3),
+        ids=torch.tensor([0, 7]),
+        valid=torch.ones(3, dtype=bool),
+        centroids=torch.tensor([[0.0, 0, 0], [1.0, 2.0, 0.0]]),
+    )
+    b = L.ScanTargets(
+        masks=torch.zeros(1, 3),
+        ids=torch.tensor([7]),
+        valid=torch.ones(3, dtype=bool),
+        centroids=torch.tensor([[4.0, 6.0, 0.0]]),
+    )
     assert L.displacements(a, b).tolist() == [0.0, 25.0]
     assert L.displacements(a, None).tolist() == [0.0, 0.0]
 
@@ -118,8 +126,12 @@ def test_consistency_kl_direction_and_stop_gradient():
 def test_scan_loss_normalises_by_min_queries_instances():
     # 3 instances, 2 queries: N = 2; perfect masks for instances 0 and 1 — instance 2 cannot be matched
     masks = torch.tensor([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 1.0]], dtype=torch.float64)
-    tgt = L.ScanTargets(masks=masks, ids=torch.tensor([0, 1, 2]), valid=torch.ones(4, dtype=bool),
-                        centroids=torch.zeros(3, 3, dtype=torch.float64))
+    tgt = L.ScanTargets(
+        masks=masks,
+        ids=torch.tensor([0, 1, 2]),
+        valid=torch.ones(4, dtype=bool),
+        centroids=torch.zeros(3, 3, dtype=torch.float64),
+    )
     logits = torch.tensor([[20.0, -20], [-20, -20], [-20, 20], [-20, 20]], dtype=torch.float64)
     sw = L.LossSwitches(cls=False, mwdo=False)
     loss, terms, q = L.scan_loss([logits], tgt, torch.zeros(3, dtype=torch.float64), sw)

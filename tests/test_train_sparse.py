@@ -212,8 +212,16 @@ def test_keys_round_trip_and_range_checks():
 
 
 def test_voxelize_and_voxel_mean_by_hand():
-    xyz = torch.tensor([[0.1, 0.1, 0.1], [0.4, 0.2, 0.3], [-0.6, 0.0, 1.2],  # batch 0
-                        [10.0, 10.0, 10.0], [10.6, 10.0, 10.0]], dtype=torch.float64)  # batch 1
+    xyz = torch.tensor(
+        [
+            [0.1, 0.1, 0.1],
+            [0.4, 0.2, 0.3],
+            [-0.6, 0.0, 1.2],  # batch 0
+            [10.0, 10.0, 10.0],
+            [10.6, 10.0, 10.0],
+        ],
+        dtype=torch.float64,
+    )  # batch 1
     batch = torch.tensor([0, 0, 0, 1, 1])
     coords, p2v = voxelize(xyz, batch, 0.5)
     # batch 0: floor -> (0,0,0), (0,0,0), (-2,0,2); min (-2,0,0). batch 1: (20,20,20), (21,20,20).
@@ -252,8 +260,9 @@ def _scan_coords(seed: int, batch: int = 0):
     xy = xy[torch.rand(len(xy), generator=g) < 0.9]
     ground = torch.cat([xy, torch.randint(0, 2, (len(xy), 1), generator=g)], 1)
     ox, oy = torch.randint(2, 18, (2,), generator=g).tolist()
-    box = torch.tensor([[ox + i, oy + j, 2 + h] for i in range(8) for j in range(8) for h in range(4)
-                        if i in (0, 7) or j in (0, 7)])
+    box = torch.tensor(
+        [[ox + i, oy + j, 2 + h] for i in range(8) for j in range(8) for h in range(4) if i in (0, 7) or j in (0, 7)]
+    )
     xyz = torch.unique(torch.cat([ground, box]), dim=0)
     return torch.cat([torch.full((len(xyz), 1), batch), xyz], 1)
 
@@ -317,5 +326,4 @@ def test_unet_config_presets_and_checks():
     assert PAPER.out_channels == {16: 256, 8: 256, 4: 128, 2: 96, 1: 96}
     assert TINY.strides == (8, 4, 2, 1)
     with pytest.raises(ValueError):
-        UNetConfig(in_channels=2, stem=8, enc_channels=(16, 32), dec_channels=(16,), enc_blocks=(1, 1),
-                   dec_blocks=(1,))
+        UNetConfig(in_channels=2, stem=8, enc_channels=(16, 32), dec_channels=(16,), enc_blocks=(1, 1), dec_blocks=(1,))

@@ -12,19 +12,27 @@ import sys
 import time
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
 torch = pytest.importorskip("torch")
 
 from conftest import REPO, run_sft3d  # noqa: E402
+
+from sft3d.app.project import Options, open_pipeline  # noqa: E402
 from sft3d.cli import main  # noqa: E402
-from sft3d.project import Options, open_pipeline  # noqa: E402
 from sft3d.sim.writer import simulate  # noqa: E402
 
-SETS = ("aggregate.window=4", "aggregate.stride=4", "synth.n_objects=100", "synth.length=4",
-        "train.steps=6", "train.stage1_fraction=0.5", "train.checkpoint_every=2", "train.lr=1e-3")
+SETS = (
+    "aggregate.window=4",
+    "aggregate.stride=4",
+    "synth.n_objects=100",
+    "synth.length=4",
+    "train.steps=6",
+    "train.stage1_fraction=0.5",
+    "train.checkpoint_every=2",
+    "train.lr=1e-3",
+)
 LOSS_COLUMNS = ("step", "stage", "loss", "dice", "bce", "consistency", "instances", "lr")
 
 
@@ -46,15 +54,16 @@ def sim8(tmp_path_factory):
 def trained(sim8, tmp_path_factory):
     """An uninterrupted run: the reference for resume, and the model for inference tests."""
     store = tmp_path_factory.mktemp("store")
-    res = CliRunner().invoke(main, [*_args(sim8, store), "train", "--json"])
-    assert res.exit_code == 0, res.output
+    # a process of its own, like the killed and resumed runs it is compared with (same threads)
+    res = run_sft3d(*_args(sim8, store), "train", "--json", timeout=400)
+    assert res.returncode == 0, res.stderr
     summary = json.loads(res.stdout)
     pipe = open_pipeline(Options(dataset="sim", root=str(sim8), store=str(store), sets=SETS))
     return pipe, summary
 
 
 def _metrics(pipe):
-    t = pq.read_table(pipe.artifact("train").unit_dir("model") / "metrics.parquet").to_pydict()
+    t = pipe.reader("train").metrics()
     return {k: t[k] for k in LOSS_COLUMNS}
 
 
@@ -102,8 +111,8 @@ def test_kill_and_resume_repeats_the_uninterrupted_run(trained, sim8, tmp_path):
     res = run_sft3d(*_args(sim8, store), "train", timeout=400)
     assert res.returncode == 0, res.stderr
     assert _metrics(pipe) == _metrics(pipe_ref)  # same losses, step for step, bit for bit
-    a = (pipe.artifact("train").unit_dir("model") / "model" / "weights.safetensors").read_bytes()
-    b = (pipe_ref.artifact("train").unit_dir("model") / "model" / "weights.safetensors").read_bytes()
+    a = (pipe.reader("train").model_dir() / "weights.safetensors").read_bytes()
+    b = (pipe_ref.reader("train").model_dir() / "weights.safetensors").read_bytes()
     assert a == b
 
 
@@ -112,11 +121,14 @@ def test_bad_checkpoint_and_config_mismatch_are_one_line_errors(sim8, tmp_path):
     pipe = open_pipeline(Options(dataset="sim", root=str(sim8), store=str(store), sets=SETS))
     pipe.run("synth")
     ckpt = pipe.artifact("train").work_dir("model") / "checkpoint.pt"
-    ckpt.parent.mkdir(parents=True)
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
     ckpt.write_bytes(b"not a checkpoint")
     res = CliRunner().invoke(main, [*_args(sim8, store), "train"])
     assert res.exit_code == 2
-    assert res.output.strip().splitlines()[-1] == f"error: {ckpt}: unreadable checkpoint (UnpicklingError); delete it to start over"
+    assert (
+        res.output.strip().splitlines()[-1]
+        == f"error: {ckpt}: unreadable checkpoint (UnpicklingError); delete it to start over"
+    )
     torch.save({"config_digest": "other", "step": 1}, ckpt)
     res = CliRunner().invoke(main, [*_args(sim8, store), "train"])
     assert res.exit_code == 2
@@ -160,13 +172,15 @@ def test_online_causality(trained, sim8):
     from sft3d.train.online import segment_sequence
 
     pipe, _ = trained
-    model = load_model(pipe.artifact("train").unit_dir("model") / "model")
+    model = load_model(pipe.reader("train").model_dir())
     seq = pipe.dataset.open().sequence("00")
     scans = [(seq.points(s), seq.pose(s)) for s in seq.scan_ids]
     a = list(segment_sequence(model, scans, 10.0))
     rng = np.random.default_rng(0)
     t = 3
-    changed = scans[:t + 1] + [(np.asarray(p[rng.permutation(len(p))][: len(p) // 2]), pose) for p, pose in scans[t + 1:]]
+    changed = scans[: t + 1] + [
+        (np.asarray(p[rng.permutation(len(p))][: len(p) // 2]), pose) for p, pose in scans[t + 1 :]
+    ]
     b = list(segment_sequence(model, changed, 10.0))
     for i in range(t + 1):
         assert np.array_equal(a[i], b[i])
@@ -176,7 +190,10 @@ def test_online_causality(trained, sim8):
 def test_infer_without_model_and_with_a_bad_model(sim8, tmp_path):
     res = CliRunner().invoke(main, [*_args(sim8, tmp_path / "s"), "infer"])
     assert res.exit_code != 0
-    assert res.output.strip() == "error: no trained model: run `sft3d train` first (same store and data) or give --model DIR"
+    assert (
+        res.output.strip()
+        == "error: no trained model: run `sft3d train` first (same store and data) or give --model DIR"
+    )
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "config.json").write_text("{ not json")
@@ -188,7 +205,9 @@ def test_infer_without_model_and_with_a_bad_model(sim8, tmp_path):
 
 def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(sim8, tmp_path):
     store = tmp_path / "store"
-    pipe = open_pipeline(Options(dataset="sim", root=str(sim8), store=str(store), sets=SETS + ("train.checkpoint_every=100",)))
+    pipe = open_pipeline(
+        Options(dataset="sim", root=str(sim8), store=str(store), sets=SETS + ("train.checkpoint_every=100",))
+    )
     pipe.run("synth")  # upstream first, so that the interrupt lands in training
     args = [sys.executable, "-m", "sft3d.cli", *_args(sim8, store, "train.checkpoint_every=100"), "train"]
     proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -8,14 +8,27 @@ frame of a scan into the sequence frame (the first scan's sensor frame for Seman
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
 from ..errors import InputError
 
 BAD_SCAN_POLICIES = ("fail", "skip")
+
+
+@dataclass(frozen=True)
+class EvalRules:
+    """Which points are dropped and which predicted ids mean "no instance".
+
+    Ground truth always comes as SemanticKITTI-style uint32 labels from the adapter: an instance is
+    the full 32-bit label wherever its high 16 bits are non-zero.
+    """
+
+    ignore_classes: tuple[int, ...]
+    no_instance: tuple[int, ...]
 
 
 class Sequence(ABC):
@@ -67,8 +80,9 @@ class Sequence(ABC):
             raise err
         self.skipped.append({"file": err.path, "problem": err.problem})
 
-    def iter_scans(self, scans: list[str] | None = None, with_labels: bool = False
-                   ) -> Iterator[tuple[str, np.ndarray, np.ndarray | None]]:
+    def iter_scans(
+        self, scans: list[str] | None = None, with_labels: bool = False
+    ) -> Iterator[tuple[str, np.ndarray, np.ndarray | None]]:
         """Yield ``(scan, points, labels)``, applying the bad-scan policy to problems found on reading."""
         for scan in scans if scans is not None else self.scan_ids:
             try:

@@ -1,4 +1,4 @@
-""""++" linking: window-local segments → sequence-long tracks, one window boundary at a time."""
+""" "++" linking: window-local segments → sequence-long tracks, one window boundary at a time."""
 
 from __future__ import annotations
 
@@ -61,8 +61,9 @@ def match(iou: np.ndarray, threshold: float) -> list[tuple[int, int, float]]:
     return [(int(r), int(c), float(iou[r, c])) for r, c in zip(rows, cols) if eligible[r, c]]
 
 
-def hull_links(prev: dict[int, Hull], nxt: dict[int, Hull], threshold: float,
-               prev_moved: dict[int, Hull] | None = None) -> list[tuple[int, int, float]]:
+def hull_links(
+    prev: dict[int, Hull], nxt: dict[int, Hull], threshold: float, prev_moved: dict[int, Hull] | None = None
+) -> list[tuple[int, int, float]]:
     """Links (prev id, next id, IoU) between the segments of two consecutive scans in one frame.
 
     ``prev_moved``: the same hulls moved by each segment's own motion; a pair's IoU is then the
@@ -77,6 +78,30 @@ def hull_links(prev: dict[int, Hull], nxt: dict[int, Hull], threshold: float,
                 if box_overlap(ha.lo, ha.hi, hb.lo, hb.hi):
                     iou[i, j] = max(iou[i, j], hull_iou(ha.poly, hb.poly, ha.area, hb.area))
     return [(a_ids[r], b_ids[c], v) for r, c, v in match(iou, threshold)]
+
+
+def boundary_links(
+    a_xy: np.ndarray,
+    a_labels: np.ndarray,
+    b_xy: np.ndarray,
+    b_labels: np.ndarray,
+    threshold: float,
+    min_points: int,
+    before: tuple[np.ndarray, np.ndarray] | None = None,
+    steps: int = 1,
+) -> list[tuple[int, int, float]]:
+    """Links across a window boundary: segments of window k's last scan (``a``) and window k+1's
+    first scan (``b``), BEV points in one frame. ``before``: (xy, labels) of the scan before ``a``; each
+    hull of ``a`` is then also tried moved by its segment's centroid step × ``steps`` (scans between
+    the two boundary scans), so moving objects link too. None: the plain rule."""
+    a_hulls = segment_hulls(a_xy, a_labels, min_points)
+    b_hulls = segment_hulls(b_xy, b_labels, min_points)
+    moved = None
+    if before is not None:
+        now = segment_centroids(a_xy, a_labels)
+        prev = segment_centroids(*before)
+        moved = {i: shifted(h, steps * (now[i] - prev[i])) for i, h in a_hulls.items() if i in prev}
+    return hull_links(a_hulls, b_hulls, threshold, moved)
 
 
 def overlap_links(prev: np.ndarray, nxt: np.ndarray, threshold: float, min_points: int) -> list[tuple[int, int, float]]:

@@ -33,7 +33,7 @@ FINGERPRINT = "fingerprint.json"
 UNIT_RECORD = "unit.json"
 TMP = ".tmp"
 LOCKS = ".locks"
-WORK = ".work"  # per-unit working folders (checkpoints of long units)
+RESULTS_MARKER = ".results"
 FP_DIGITS = 12
 
 _UNIT_PART = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")
@@ -108,9 +108,12 @@ class Artifact:
         return self.path / unit
 
     def work_dir(self, unit: str) -> Path:
-        """A unit's working folder (e.g. training checkpoints): survives a kill, is reused by the
-        resumed run, and ``gc`` leaves it alone while this artifact is current."""
-        return self.path / WORK / unit
+        """``<artifact>/<unit>.work/``, created on demand: a unit's working files (e.g. training
+        checkpoints). Never renamed, never removed by resume or by gc while the artifact is current."""
+        check_unit_name(unit)
+        d = self.path / f"{unit}.work"
+        d.mkdir(parents=True, exist_ok=True)
+        return d
 
     def is_unit_done(self, unit: str) -> bool:
         return (self.unit_dir(unit) / UNIT_RECORD).exists()
@@ -194,9 +197,31 @@ class Store:
         return [a for _, a in found]
 
     def stage_dirs(self) -> list[str]:
+        """Folders of stage artifacts (not the declared results folders)."""
         if not self.root.is_dir():
             return []
-        return sorted(d.name for d in self.root.iterdir() if d.is_dir() and not d.name.startswith("."))
+        return sorted(
+            d.name
+            for d in self.root.iterdir()
+            if d.is_dir() and not d.name.startswith(".") and not (d / RESULTS_MARKER).exists()
+        )
+
+    def results_dir(self, name: str) -> Path:
+        """``<store>/<name>/``, declared as a folder of results that are not artifacts (e.g. evaluation
+        tables, which depend on a prediction source rather than a fingerprint): created on demand,
+        marked, never taken for a stage and never removed by gc."""
+        check_unit_name(name)
+        d = self.root / name
+        d.mkdir(parents=True, exist_ok=True)
+        marker = d / RESULTS_MARKER
+        if not marker.exists():
+            marker.write_text("results, not artifacts: gc leaves this folder alone\n")
+        return d
+
+    def results_dirs(self) -> list[str]:
+        if not self.root.is_dir():
+            return []
+        return sorted(d.name for d in self.root.iterdir() if (d / RESULTS_MARKER).exists())
 
 
 def same_doc(a: Any, b: Any) -> bool:

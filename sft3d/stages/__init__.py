@@ -15,8 +15,17 @@ from .validmap import ValidMapStage
 
 
 def all_stages() -> dict[str, Stage]:
-    stages = [GroundStage(), AggregateStage(), ClusterStage(), LinkStage(), ValidMapStage(), ObjectsStage(), SynthStage(),
-              TrainStage(), InferStage()]
+    stages = [
+        GroundStage(),
+        AggregateStage(),
+        ClusterStage(),
+        LinkStage(),
+        ValidMapStage(),
+        ObjectsStage(),
+        SynthStage(),
+        TrainStage(),
+        InferStage(),
+    ]
     return {s.name: s for s in stages}
 
 

@@ -9,19 +9,55 @@ time_scale —, ``ego`` (C,) bool within the ego filter, ``n_points`` (C,) int32
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
+from pydantic import Field
 
-from ..config import AggregateParams
-from ..errors import ConfigError, InputError
-from ..io.ragged import offsets_from_counts, write_ragged
+from ..config.model import StageParams
+from ..errors import InputError
+from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
 from ..ops.voxel import cells_from_keys, elliptic_ego_distance, pack_keys, point_cells
 from ..ops.windows import window_bounds
-from ..pipeline.stage import Stage, StageContext
+from ..pipeline.stage import Reader, Stage, StageContext
 from .common import ground_group, parse_window_unit, to_frame, window_units
+
+
+class AggregateParams(StageParams):
+    """Windows of scans in the sequence frame, grouped into 4D cells (the reference's grid_sample).
+
+    Every point (ground included) goes into a cell; a cell's ground flag and ego distance are those
+    of its first point, as in the reference."""
+
+    window: int = Field(40, ge=1)  # scans per window
+    stride: int = Field(40, ge=1)  # scans between window starts (< window: overlapping windows)
+    voxel: float = Field(0.05, gt=0)  # metres, x, y and z
+    frames_per_cell: int = Field(5, ge=1)
+    time_scale: float = Field(0.03, ge=0)  # the 4th coordinate is (mean frame index in the window) × time_scale
+    z_scale: float = Field(1.0, gt=0)  # z is multiplied by this before gridding and clustering (nuScenes: 0.25)
+    ego_radius: float = Field(2.2, ge=0)  # metres of elliptic distance (sensor frame); 0 switches the filter off
+    ego_center_x: float = 0.5
+    ego_x_scale: float = Field(0.75, gt=0)
+    # False: no grid, every point is its own cell (TARL-Seg's full-resolution clustering)
+    grid: bool = True
+    # "sequence": the sequence frame (the reference's); "last": the frame of the window's last scan (TARL)
+    frame: Literal["sequence", "last"] = "sequence"
+
 
 POINTS = "points.zarr"
 CELLS = "cells.zarr"
+
+
+class AggregateReader(Reader):
+    """Per window unit: ``points.zarr`` (``cell`` (N,) int32 point → non-ground cell, −1 in ground cells;
+    attrs ``start``, ``end``, ``scans``) and ``cells.zarr`` (the non-ground cells: ``xyzt``, ``ego``,
+    ``n_points``)."""
+
+    def points(self, unit: str) -> RaggedGroup:
+        return RaggedGroup(self.unit_dir(unit) / POINTS)
+
+    def cells(self, unit: str) -> RaggedGroup:
+        return RaggedGroup(self.unit_dir(unit) / CELLS)
 
 
 class AggregateStage(Stage):
@@ -29,6 +65,7 @@ class AggregateStage(Stage):
     upstream = ("ground",)
     code_version = 2
     Params = AggregateParams
+    Reader = AggregateReader
     description = "windows of scans in one frame, grouped into 4D cells"
 
     def units(self, ctx: StageContext) -> list[str]:
@@ -41,8 +78,6 @@ class AggregateStage(Stage):
         scans = list(g.attrs["scans"])
         start, end = window_bounds(len(scans), p.window, p.stride)[k]
         seq = ctx.dataset.sequence(seq_id)
-        if p.frame not in ("sequence", "last"):
-            raise ConfigError(f"aggregate.frame must be sequence or last, got {p.frame!r}")
         # "last": every scan in the frame of the window's last scan (rigid, so clusters are the same)
         to_window = np.linalg.inv(seq.pose(scans[end - 1])) if p.frame == "last" else np.eye(4)
         origin = (to_window @ seq.pose(scans[start]))[:3, 3]
@@ -62,29 +97,46 @@ class AggregateStage(Stage):
             rel.append((xyz - origin).astype(np.float32))
             frames.append(frame)
             ground.append(mask)
-            ego_d.append(elliptic_ego_distance(pts[:, :2].astype(np.float64), p.ego_center_x, p.ego_x_scale).astype(np.float32))
+            ego_d.append(
+                elliptic_ego_distance(pts[:, :2].astype(np.float64), p.ego_center_x, p.ego_x_scale).astype(np.float32)
+            )
             counts.append(len(pts))
         if sum(counts) == 0:
             raise InputError(seq.scan_file(scans[start]).parent, f"window {unit} has no points")
         if p.grid:
-            cells = cells_from_keys(np.concatenate(keys), np.concatenate(rel), np.concatenate(frames), p.time_scale,
-                                    p.z_scale, origin)
+            cells = cells_from_keys(
+                np.concatenate(keys), np.concatenate(rel), np.concatenate(frames), p.time_scale, p.z_scale, origin
+            )
         else:
             cells = point_cells(np.concatenate(rel), np.concatenate(frames), p.time_scale, p.z_scale, origin)
         ground_pts = np.concatenate(ground)
         cell_ground = ground_pts[cells.first]  # the reference's rule: the first point decides
-        cell_ego = (np.concatenate(ego_d)[cells.first] < p.ego_radius) if p.ego_radius > 0 else np.zeros(len(cells.first), bool)
+        cell_ego = (
+            (np.concatenate(ego_d)[cells.first] < p.ego_radius)
+            if p.ego_radius > 0
+            else np.zeros(len(cells.first), bool)
+        )
         keep = ~cell_ground
         ng_index = np.full(len(keep), -1, dtype=np.int64)
         ng_index[keep] = np.arange(int(keep.sum()))
         point_cell = ng_index[cells.point_cell].astype(np.int32)
-        attrs = {"stage": self.name, "sequence": seq_id, "window": k, "start": start, "end": end,
-                 "scans": scans[start:end], "fingerprint": ctx.artifact.fp}
+        attrs = {
+            "stage": self.name,
+            "sequence": seq_id,
+            "window": k,
+            "start": start,
+            "end": end,
+            "scans": scans[start:end],
+            "fingerprint": ctx.artifact.fp,
+        }
         write_ragged(out_dir / POINTS, {"cell": point_cell}, offsets_from_counts(counts), attrs)
         n_ng = int(keep.sum())
-        write_ragged(out_dir / CELLS, {"xyzt": cells.xyzt[keep], "ego": cell_ego[keep],
-                                       "n_points": cells.count[keep].astype(np.int32)},
-                     np.array([0, n_ng], dtype=np.int64), attrs)
+        write_ragged(
+            out_dir / CELLS,
+            {"xyzt": cells.xyzt[keep], "ego": cell_ego[keep], "n_points": cells.count[keep].astype(np.int32)},
+            np.array([0, n_ng], dtype=np.int64),
+            attrs,
+        )
         return {
             "n_scans": end - start,
             "n_points": int(sum(counts)),

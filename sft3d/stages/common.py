@@ -8,18 +8,16 @@ from ..io.ragged import RaggedGroup
 from ..ops.windows import window_bounds
 from ..pipeline.stage import StageContext
 
-GROUND_GROUP = "ground.zarr"
-
 
 def ground_group(ctx: StageContext, seq_id: str) -> RaggedGroup:
-    return RaggedGroup(ctx.upstream_artifact("ground").unit_dir(seq_id) / GROUND_GROUP)
+    return ctx.input("ground").group(seq_id)
 
 
 def sequence_scans(ctx: StageContext, seq_id: str) -> list[str]:
     """The scans of a sequence that the ground stage kept (all usable scans before it has run)."""
-    art = ctx.upstream_artifact("ground")
-    if art.is_unit_done(seq_id):
-        return list(ground_group(ctx, seq_id).attrs["scans"])
+    ground = ctx.input("ground")
+    if ground.has_unit(seq_id):
+        return ground.scans(seq_id)
     return list(ctx.dataset.sequence(seq_id).scan_ids)
 
 
@@ -50,8 +48,10 @@ def to_frame(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
 def size_histogram(values: np.ndarray, edges: tuple) -> dict[str, list]:
     """Counts per bin [e_i, e_i+1) (last bin open), as columns for inspect's tables."""
     bounds = list(edges) + [np.inf]
-    labels = [(f"{int(a)}" if b - 1 == a else f"{int(a)}–{int(b) - 1}") if np.isfinite(b) else f"≥ {int(a)}"
-              for a, b in zip(bounds[:-1], bounds[1:])]
+    labels = [
+        (f"{int(a)}" if b - 1 == a else f"{int(a)}–{int(b) - 1}") if np.isfinite(b) else f"≥ {int(a)}"
+        for a, b in zip(bounds[:-1], bounds[1:])
+    ]
     counts = [int(((values >= a) & (values < b)).sum()) for a, b in zip(bounds[:-1], bounds[1:])]
     if len(values) and values.min() < edges[0]:
         labels.insert(0, f"< {int(edges[0])}")

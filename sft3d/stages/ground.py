@@ -14,15 +14,73 @@ import time
 from pathlib import Path
 
 import numpy as np
+from pydantic import Field
 
-from ..config import GroundParams
+from ..config.model import StageParams
 from ..io.ragged import RaggedGroup, RaggedWriter
 from ..io.tables import SCANS_SCHEMA, read_table, write_table
 from ..ops.ground import ground_confusion, ground_mask, make_patchwork, prf
-from ..pipeline.stage import Stage, StageContext
+from ..ops.labels import GROUND_CLASSES
+from ..pipeline.stage import Reader, Stage, StageContext
+
+
+class GroundParams(StageParams):
+    """Patchwork++ parameters (names as in ``pypatchworkpp.Parameters``; defaults = the library's).
+
+    Distances in metres, angles in degrees; the zone model is centred on the sensor.
+    """
+
+    sensor_height: float = Field(1.723, gt=0)
+    num_iter: int = Field(3, ge=1)
+    num_lpr: int = Field(20, ge=1)
+    num_min_pts: int = Field(10, ge=1)
+    th_seeds: float = 0.125
+    th_dist: float = Field(0.125, gt=0)
+    th_seeds_v: float = 0.25
+    th_dist_v: float = Field(0.1, gt=0)
+    max_range: float = Field(80.0, gt=0)
+    min_range: float = Field(2.7, ge=0)
+    uprightness_thr: float = Field(0.707, ge=0, le=1)
+    adaptive_seed_selection_margin: float = -1.2
+    RNR_ver_angle_thr: float = -15.0
+    RNR_intensity_thr: float = 0.2
+    # Not initialised by the Python binding (reads garbage if left unset), so set explicitly.
+    intensity_thr: float = 0.0
+    max_flatness_storage: int = Field(1000, ge=1)
+    max_elevation_storage: int = Field(1000, ge=1)
+    enable_RNR: bool = True
+    enable_RVPF: bool = True
+    enable_TGR: bool = True
+    num_zones: int = Field(4, ge=1)
+    num_rings_of_interest: int = Field(4, ge=1)
+    num_sectors_each_zone: tuple[int, ...] = (16, 32, 54, 32)
+    num_rings_each_zone: tuple[int, ...] = (2, 4, 4, 4)
+    elevation_thr: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
+    flatness_thr: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
+    # True: one Patchwork++ object per sequence, scans in order, so its thresholds adapt from scan to
+    # scan as in the reference. False: a fresh object per scan (every scan independent of the others).
+    stateful: bool = True
+    # SemanticKITTI classes counted as ground when scoring against labels.
+    ground_classes: tuple[int, ...] = GROUND_CLASSES
+
 
 GROUP = "ground.zarr"
 SCANS_TABLE = "scans.parquet"
+
+
+class GroundReader(Reader):
+    """Per sequence: ``ground.zarr`` (``ground`` (N,) bool, ragged over the kept scans; attrs ``scans``,
+    ``skipped``) and ``scans.parquet`` (one row per scan: points, ground points, confusion counts)."""
+
+    def group(self, seq_id: str) -> RaggedGroup:
+        return RaggedGroup(self.unit_dir(seq_id) / GROUP)
+
+    def scans(self, seq_id: str) -> list[str]:
+        """The scans the stage kept (bad ones skipped), in order."""
+        return list(self.group(seq_id).attrs["scans"])
+
+    def scans_table(self, seq_id: str):
+        return read_table(self.unit_dir(seq_id) / SCANS_TABLE)
 
 
 class GroundStage(Stage):
@@ -30,6 +88,7 @@ class GroundStage(Stage):
     upstream = ()
     code_version = 1
     Params = GroundParams
+    Reader = GroundReader
     description = "Patchwork++ ground segmentation per scan, in the sensor frame"
 
     def units(self, ctx: StageContext) -> list[str]:
@@ -40,8 +99,12 @@ class GroundStage(Stage):
         seq = ctx.dataset.sequence(unit)
         pp = make_patchwork(params) if params.stateful else None
         # masks go to disk as they come: a 4,541-scan sequence is 560 M points
-        writer = RaggedWriter(out_dir / GROUP, None, {"ground": (np.bool_, ())},
-                              {"stage": self.name, "sequence": unit, "fingerprint": ctx.artifact.fp})
+        writer = RaggedWriter(
+            out_dir / GROUP,
+            None,
+            {"ground": (np.bool_, ())},
+            {"stage": self.name, "sequence": unit, "fingerprint": ctx.artifact.fp},
+        )
         n_points = n_ground = 0
         rows: dict[str, list] = {f.name: [] for f in SCANS_SCHEMA}
         scans: list[str] = []
@@ -60,8 +123,10 @@ class GroundStage(Stage):
             conf = ground_confusion(mask, labels, params.ground_classes) if labels is not None else (None,) * 3
             if labels is not None:
                 tp_all, fp_all, fn_all = tp_all + conf[0], fp_all + conf[1], fn_all + conf[2]
-            for key, value in zip(("sequence", "scan", "n_points", "n_ground", "tp", "fp", "fn"),
-                                  (unit, scan, len(mask), int(mask.sum()), *conf)):
+            for key, value in zip(
+                ("sequence", "scan", "n_points", "n_ground", "tp", "fp", "fn"),
+                (unit, scan, len(mask), int(mask.sum()), *conf),
+            ):
                 rows[key].append(value)
         writer.group.attrs.update({"scans": scans, "skipped": seq.skipped})  # known only now
         writer.close()
@@ -98,12 +163,17 @@ class GroundStage(Stage):
         """Per-scan ground share and, with labels, precision / recall / F1."""
         import pyarrow as pa
 
-        tables = [read_table(artifact.unit_dir(u) / SCANS_TABLE) for u in units]
+        reader = GroundReader(artifact)
+        tables = [reader.scans_table(u) for u in units]
         if not tables:
             return {}
         t = pa.concat_tables(tables).to_pydict()
-        per_scan = {"sequence": t["sequence"], "scan": t["scan"], "n_points": t["n_points"],
-                    "ground_share": [round(g / n, 4) for g, n in zip(t["n_ground"], t["n_points"])]}
+        per_scan = {
+            "sequence": t["sequence"],
+            "scan": t["scan"],
+            "n_points": t["n_points"],
+            "ground_share": [round(g / n, 4) for g, n in zip(t["n_ground"], t["n_points"])],
+        }
         if any(v is not None for v in t["tp"]):
             scores = [prf(tp, fp, fn) if tp is not None else {} for tp, fp, fn in zip(t["tp"], t["fp"], t["fn"])]
             for k in ("precision", "recall", "f1"):
@@ -111,7 +181,8 @@ class GroundStage(Stage):
         return {"per_scan": per_scan}
 
     def scan_values(self, artifact, units):
+        reader = GroundReader(artifact)
         for unit in units:
-            g = RaggedGroup(artifact.unit_dir(unit) / GROUP)
+            g = reader.group(unit)
             for i, scan in enumerate(g.attrs["scans"]):
                 yield unit, scan, g.scan("ground", i).astype(np.int32)

@@ -9,15 +9,36 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
+from pydantic import Field
 
-from ..config import InferParams
+from ..config.model import StageParams
 from ..errors import PipelineError
 from ..io.ragged import RaggedGroup, RaggedWriter
-from ..pipeline.stage import Stage, StageContext
+from ..pipeline.stage import Reader, Stage, StageContext
 
 LABELS = "labels.zarr"
+
+
+class InferParams(StageParams):
+    """Online inference with a trained model (``sft3d infer``)."""
+
+    # where the model is (its digest is what counts, so moving the folder keeps the artifact current)
+    UNFINGERPRINTED: ClassVar[tuple[str, ...]] = ("model",)
+
+    model: str = ""  # folder with weights.safetensors + config.json; "": this store's current train artifact
+    model_digest: str = ""  # filled in from the model's files: a new model is a new artifact
+    jump: float = Field(10.0, gt=0)  # metres: a query whose centroid moves further between scans gets a new id
+    device: str = "cpu"
+
+
+class InferReader(Reader):
+    """Per sequence: ``labels.zarr`` (``track`` (N,) int32 over the scans in attrs ``scans``), as ``link``."""
+
+    def labels(self, seq_id: str) -> RaggedGroup:
+        return RaggedGroup(self.unit_dir(seq_id) / LABELS)
 
 
 class InferStage(Stage):
@@ -25,14 +46,13 @@ class InferStage(Stage):
     upstream = ()
     code_version = 1
     Params = InferParams
+    Reader = InferReader
     description = "a trained model's online instance labels"
 
     def units(self, ctx: StageContext) -> list[str]:
         return list(ctx.dataset.sequence_ids)
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
-        import torch
-
         from ..train.modelfile import load_model
         from ..train.online import segment_sequence
 
@@ -41,8 +61,12 @@ class InferStage(Stage):
             raise PipelineError("no model to run: train one first (sft3d train) or give --model DIR")
         model = load_model(Path(p.model), p.device)
         seq = ctx.dataset.sequence(unit)
-        writer = RaggedWriter(out_dir / LABELS, None, {"track": (np.int32, ())},
-                              {"stage": self.name, "sequence": unit, "fingerprint": ctx.artifact.fp})
+        writer = RaggedWriter(
+            out_dir / LABELS,
+            None,
+            {"track": (np.int32, ())},
+            {"stage": self.name, "sequence": unit, "fingerprint": ctx.artifact.fp},
+        )
         scans: list[str] = []
         ids: set[int] = set()
 
@@ -52,21 +76,27 @@ class InferStage(Stage):
                 yield points, seq.pose(scan)
 
         t0 = time.perf_counter()
-        for labels in segment_sequence(model, stream(), p.jump, torch.device(p.device)):
+        for labels in segment_sequence(model, stream(), p.jump, p.device):
             ids.update(np.unique(labels[labels > 0]).tolist())
             writer.add(track=labels)
         writer.group.attrs.update({"scans": scans, "skipped": seq.skipped})  # known only now
         writer.close()
         seconds = time.perf_counter() - t0
-        return {"n_scans": len(scans), "n_ids": len(ids), "skipped": list(seq.skipped),
-                "timing": {"infer_s": round(seconds, 3), "s_per_scan": round(seconds / max(len(scans), 1), 4)}}
+        return {
+            "n_scans": len(scans),
+            "n_ids": len(ids),
+            "skipped": list(seq.skipped),
+            "timing": {"infer_s": round(seconds, 3), "s_per_scan": round(seconds / max(len(scans), 1), 4)},
+        }
 
     def summarize(self, ctx, unit_stats):
-        return {"n_scans": int(sum(s["n_scans"] for s in unit_stats.values())),
-                "n_ids": int(sum(s["n_ids"] for s in unit_stats.values()))}
+        return {
+            "n_scans": int(sum(s["n_scans"] for s in unit_stats.values())),
+            "n_ids": int(sum(s["n_ids"] for s in unit_stats.values())),
+        }
 
     def scan_values(self, artifact, units):
         for seq_id in units:
-            g = RaggedGroup(artifact.unit_dir(seq_id) / LABELS)
+            g = InferReader(artifact).labels(seq_id)
             for i, scan in enumerate(g.attrs["scans"]):
                 yield seq_id, scan, g.scan("track", i)

@@ -14,18 +14,41 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from pydantic import Field
 
-from ..config import LinkParams
+from ..config.model import StageParams
 from ..io.ragged import RaggedGroup, RaggedWriter
 from ..io.tables import LINKS_SCHEMA, read_table, write_table
-from ..ops.linking import hull_links, overlap_links, segment_centroids, segment_hulls, shifted
+from ..ops.linking import boundary_links, overlap_links
 from ..ops.windows import nearest_window, window_bounds
-from ..pipeline.stage import Stage, StageContext
-from .cluster import SEGMENTS
+from ..pipeline.stage import Reader, Stage, StageContext
 from .common import sequence_scans, size_histogram, to_frame, window_unit
+
+
+class LinkParams(StageParams):
+    """Window-local segments → sequence-long ids ("++" linking)."""
+
+    iou_threshold: float = Field(0.5, ge=0, le=1)  # BEV convex-hull IoU (or point IoU with overlapping windows) to link
+    min_points: int = Field(5, ge=0)  # a segment needs this many points in the boundary scan to be linked
+    # Move each hull of window k by its segment's centroid step between the window's last two scans
+    # before comparing it with window k+1's first scan: moving objects then overlap themselves.
+    # False: the plain rule (no motion model).
+    motion_compensation: bool = True
+
 
 LABELS = "labels.zarr"
 LINKS_TABLE = "links.parquet"
+
+
+class LinkReader(Reader):
+    """Per sequence: ``labels.zarr`` (``track`` (N,) int32 sequence-long ids over the kept scans; attrs
+    ``scans``) and ``links.parquet`` (every window-local segment and the track it became)."""
+
+    def labels(self, seq_id: str) -> RaggedGroup:
+        return RaggedGroup(self.unit_dir(seq_id) / LABELS)
+
+    def links(self, seq_id: str) -> dict[str, list]:
+        return read_table(self.unit_dir(seq_id) / LINKS_TABLE).to_pydict()
 
 
 class LinkStage(Stage):
@@ -33,6 +56,7 @@ class LinkStage(Stage):
     upstream = ("cluster",)
     code_version = 2
     Params = LinkParams
+    Reader = LinkReader
     description = "window-local segments linked into sequence-long tracks"
 
     def units(self, ctx: StageContext) -> list[str]:
@@ -42,7 +66,7 @@ class LinkStage(Stage):
         p: LinkParams = ctx.params
         agg = ctx.upstream_params["aggregate"]
         seq_id = unit
-        cluster = ctx.upstream_artifact("cluster")
+        cluster = ctx.input("cluster")
         scans = sequence_scans(ctx, seq_id)
         bounds = window_bounds(len(scans), agg.window, agg.stride)
         wins = [window_unit(seq_id, k) for k in range(len(bounds))]
@@ -53,37 +77,25 @@ class LinkStage(Stage):
         def scan_xy(i: int) -> np.ndarray:
             return to_frame(seq.points(scans[i]), seq.pose(scans[i]))[:, :2]
 
-        writer = RaggedWriter(out_dir / LABELS, [seq.n_points(s) for s in scans], {"track": (np.int32, ())},
-                              {"stage": self.name, "sequence": seq_id, "scans": scans, "fingerprint": ctx.artifact.fp})
+        writer = RaggedWriter(
+            out_dir / LABELS,
+            [seq.n_points(s) for s in scans],
+            {"track": (np.int32, ())},
+            {"stage": self.name, "sequence": seq_id, "scans": scans, "fingerprint": ctx.artifact.fp},
+        )
         rows: dict[str, list] = {f.name: [] for f in LINKS_SCHEMA}
         next_track = 1
         n_links = 0
-        prev_g = prev_lut = None
+        prev_g: RaggedGroup | None = None
+        prev_lut: np.ndarray | None = None
         # windows one after the other, holding only two at a time (a long sequence has >100 windows)
         for k, u in enumerate(wins):
-            g = RaggedGroup(cluster.unit_dir(u) / SEGMENTS)
+            g = cluster.segments(u)
             n_local = max(0, int(g["segment"].max())) if g.offsets[-1] else 0
             lut = np.zeros(n_local + 1, dtype=np.int64)
             ious: dict[int, float] = {}
             if k > 0 and n_local:
-                if overlapping:
-                    s0, s1 = bounds[k][0], bounds[k - 1][1]
-                    a = np.concatenate([prev_g.scan("segment", s - bounds[k - 1][0]) for s in range(s0, s1)])
-                    b = np.concatenate([g.scan("segment", s - bounds[k][0]) for s in range(s0, s1)])
-                    links = overlap_links(a, b, p.iou_threshold, p.min_points)
-                else:
-                    last, first = bounds[k - 1][1] - 1, bounds[k][0]
-                    a_lab = prev_g.scan("segment", last - bounds[k - 1][0])
-                    a_xy = scan_xy(last)
-                    a_hulls = segment_hulls(a_xy, a_lab, p.min_points)
-                    b_hulls = segment_hulls(scan_xy(first), g.scan("segment", 0), p.min_points)
-                    moved = None
-                    if p.motion_compensation and last - 1 >= bounds[k - 1][0]:
-                        now = segment_centroids(a_xy, a_lab)
-                        before = segment_centroids(scan_xy(last - 1), prev_g.scan("segment", last - 1 - bounds[k - 1][0]))
-                        scale = first - last  # scans between the two boundary scans (1 unless scans were skipped)
-                        moved = {i: shifted(h, scale * (now[i] - before[i])) for i, h in a_hulls.items() if i in before}
-                    links = hull_links(a_hulls, b_hulls, p.iou_threshold, moved)
+                links = _window_links(p, overlapping, bounds, k, prev_g, g, scan_xy)
                 for a_id, b_id, iou in links:
                     lut[b_id] = prev_lut[a_id]
                     ious[b_id] = iou
@@ -92,8 +104,10 @@ class LinkStage(Stage):
                 if lut[local] == 0:
                     lut[local] = next_track
                     next_track += 1
-                for key, value in zip(("sequence", "window", "segment", "track", "linked", "iou"),
-                                      (seq_id, k, local, int(lut[local]), local in ious, ious.get(local))):
+                for key, value in zip(
+                    ("sequence", "window", "segment", "track", "linked", "iou"),
+                    (seq_id, k, local, int(lut[local]), local in ious, ious.get(local)),
+                ):
                     rows[key].append(value)
             # every scan whose nearest window this is gets its sequence-long ids now
             for s in range(bounds[k][0], bounds[k][1]):
@@ -116,10 +130,11 @@ class LinkStage(Stage):
 
     def inspect_extra(self, artifact, units):
         """Tracks per sequence, and track lengths in scans."""
+        reader = LinkReader(artifact)
         per_seq = {"sequence": [], "tracks": [], "linked_segments": [], "longest_track_scans": []}
         lengths_all = []
         for seq_id in units:
-            g = RaggedGroup(artifact.unit_dir(seq_id) / LABELS)
+            g = reader.labels(seq_id)
             track = g["track"]
             scan_of = np.repeat(np.arange(g.n_scans), np.diff(g.offsets))
             m = track > 0
@@ -127,16 +142,47 @@ class LinkStage(Stage):
             lengths = np.bincount(pairs // max(g.n_scans, 1))
             lengths = lengths[lengths > 0]
             lengths_all.append(lengths)
-            rows = read_table(artifact.unit_dir(seq_id) / LINKS_TABLE).to_pydict()
+            rows = reader.links(seq_id)
             per_seq["sequence"].append(seq_id)
             per_seq["tracks"].append(int(len(lengths)))
             per_seq["linked_segments"].append(int(sum(rows["linked"])))
             per_seq["longest_track_scans"].append(int(lengths.max()) if len(lengths) else 0)
         lengths = np.concatenate(lengths_all) if lengths_all else np.zeros(0)
-        return {"tracks_per_sequence": per_seq, "track_lengths_scans": size_histogram(lengths, (1, 2, 6, 11, 21, 41, 81))}
+        return {
+            "tracks_per_sequence": per_seq,
+            "track_lengths_scans": size_histogram(lengths, (1, 2, 6, 11, 21, 41, 81)),
+        }
 
     def scan_values(self, artifact, units):
+        reader = LinkReader(artifact)
         for seq_id in units:
-            g = RaggedGroup(artifact.unit_dir(seq_id) / LABELS)
+            g = reader.labels(seq_id)
             for i, scan in enumerate(g.attrs["scans"]):
                 yield seq_id, scan, g.scan("track", i)
+
+
+def _window_links(
+    p: LinkParams, overlapping: bool, bounds: list, k: int, prev_g: RaggedGroup, g: RaggedGroup, scan_xy
+) -> list[tuple[int, int, float]]:
+    """Links between windows k − 1 and k: by shared points (overlapping windows) or across the boundary."""
+    if overlapping:
+        s0, s1 = bounds[k][0], bounds[k - 1][1]
+        a = np.concatenate([prev_g.scan("segment", s - bounds[k - 1][0]) for s in range(s0, s1)])
+        b = np.concatenate([g.scan("segment", s - bounds[k][0]) for s in range(s0, s1)])
+        return overlap_links(a, b, p.iou_threshold, p.min_points)
+    else:
+        last, first = bounds[k - 1][1] - 1, bounds[k][0]
+        before = None
+        if p.motion_compensation and last - 1 >= bounds[k - 1][0]:
+            before = (scan_xy(last - 1), prev_g.scan("segment", last - 1 - bounds[k - 1][0]))
+        a_lab = prev_g.scan("segment", last - bounds[k - 1][0])
+        return boundary_links(
+            scan_xy(last),
+            a_lab,
+            scan_xy(first),
+            g.scan("segment", 0),
+            p.iou_threshold,
+            p.min_points,
+            before,
+            first - last,
+        )

@@ -11,57 +11,57 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from pydantic import Field, model_validator
 
-from ..config import SynthParams
+from ..config.model import StageParams
+from ..data.synthetic import SCANS, SyntheticDataset
 from ..errors import PipelineError
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
 from ..io.tables import PLACEMENTS_SCHEMA, read_table, write_table
 from ..ops.bev import pack_cells, unpack_cells
-from ..ops.occlusion import visible
-from ..ops.placement import SceneFrame, place, transform_points
-from ..pipeline.stage import Stage, StageContext
+from ..ops.placement import SceneFrame, compose_scan, place
+from ..pipeline.stage import Reader, Stage, StageContext
 from .common import sequence_scans, to_frame
-from .link import LABELS
-from .objects import FRAMES_TABLE, OBJECTS_TABLE, POOL
-from .validmap import lookup, read_validmap
 
-SCANS = "scans.zarr"
+
+class SynthParams(StageParams):
+    """Synthetic sequences: database objects pasted into base windows of real (or simulated) scans."""
+
+    n_objects: int = Field(600, ge=0)  # sampled per synthetic sequence (with replacement beyond the database size)
+    n_sequences: int = Field(1, ge=1)
+    length: int = Field(40, ge=1)  # scans per synthetic sequence
+    seed: int = Field(0, ge=0)
+    scale_min: float = Field(0.9, gt=0)
+    scale_max: float = Field(1.1, gt=0)
+    occlusion: bool = True  # range-image line of sight between base and pasted points
+    occlusion_margin: float = Field(0.25, ge=0)  # metres nearer another surface must be to hide a point
+    ego_clearance: float = Field(3.0, ge=0)  # metres kept free around the sensor
+    obstacle_cell: float = Field(0.2, gt=0)  # metres: BEV raster of the base scene's non-ground points
+
+    @model_validator(mode="after")
+    def _scales(self) -> SynthParams:
+        if self.scale_min > self.scale_max:
+            raise ValueError(f"synth.scale_min ({self.scale_min}) must be ≤ synth.scale_max ({self.scale_max})")
+        return self
+
+
 PLACEMENTS_TABLE = "placements.parquet"
 
 
-class Database:
-    """Every object snippet of the objects artifact: per object its frames' boxes and point rows."""
+class SynthReader(Reader):
+    """Per synthetic sequence (``s000`` …): ``scans.zarr`` (``points`` (N, 4) float32 sensor frame,
+    ``label`` (N,) int32 pseudo-labels and pasted ids, ``synthetic`` (N,) bool; attrs ``base_sequence``,
+    ``base_scans``, ``poses``, ``notes``; the format ``data.synthetic`` reads) and ``placements.parquet``."""
 
-    def __init__(self, artifact, sequences: list[str]):
-        self.keys: list[tuple[str, int]] = []
-        self.boxes: list[np.ndarray] = []
-        self.pool_rows: list[np.ndarray] = []
-        self.pools: dict[str, RaggedGroup] = {}
-        for seq_id in sequences:
-            d = artifact.unit_dir(seq_id)
-            objects = read_table(d / OBJECTS_TABLE).column("object").to_numpy()
-            if len(objects) == 0:
-                continue
-            t = read_table(d / FRAMES_TABLE)
-            col = {name: t.column(name).to_numpy() for name in
-                   ("object", "frame", "box_x", "box_y", "box_length", "box_width", "box_yaw", "pool_index")}
-            order = np.lexsort((col["frame"], col["object"]))
-            obj_sorted = col["object"][order]
-            cuts = np.flatnonzero(np.diff(obj_sorted)) + 1
-            boxes = np.stack([col[c] for c in ("box_x", "box_y", "box_length", "box_width", "box_yaw")], 1)[order]
-            rows = col["pool_index"][order]
-            self.pools[seq_id] = RaggedGroup(d / POOL)
-            for ids, b, r in zip(np.split(obj_sorted, cuts), np.split(boxes, cuts), np.split(rows, cuts)):
-                self.keys.append((seq_id, int(ids[0])))
-                self.boxes.append(b.astype(np.float64))
-                self.pool_rows.append(r)
+    def scans(self, unit: str) -> RaggedGroup:
+        return RaggedGroup(self.unit_dir(unit) / SCANS)
 
-    def __len__(self) -> int:
-        return len(self.keys)
+    def placements(self, unit: str) -> dict[str, list]:
+        return read_table(self.unit_dir(unit) / PLACEMENTS_TABLE).to_pydict()
 
-    def points(self, k: int, frame: int) -> np.ndarray:
-        seq_id, _ = self.keys[k]
-        return self.pools[seq_id].scan("xyzi", int(self.pool_rows[k][frame]))
+    def dataset(self, units: list[str] | None = None) -> SyntheticDataset:
+        """The synthetic sequences through the dataset interface."""
+        return SyntheticDataset(self.artifact.path, units)
 
 
 class SynthStage(Stage):
@@ -69,6 +69,7 @@ class SynthStage(Stage):
     upstream = ("objects", "validmap", "link")
     code_version = 1
     Params = SynthParams
+    Reader = SynthReader
     description = "synthetic sequences with pasted objects"
 
     def units(self, ctx: StageContext) -> list[str]:
@@ -84,8 +85,8 @@ class SynthStage(Stage):
         length = min(p.length, len(scans))
         start = int(rng.integers(0, len(scans) - length + 1))
         seq = ctx.dataset.sequence(base_id)
-        labels = RaggedGroup(ctx.upstream_artifact("link").unit_dir(base_id) / LABELS)
-        vm, cell = read_validmap(ctx.upstream_artifact("validmap"), base_id)
+        labels = ctx.input("link").labels(base_id)
+        valid_maps = ctx.input("validmap").maps(base_id)
 
         base = []
         frames = []
@@ -95,10 +96,14 @@ class SynthStage(Stage):
             pose = seq.pose(scans[i])
             xyz = to_frame(pts, pose)
             occupied = unpack_cells(np.unique(pack_cells(np.floor(xyz[lab != 0, :2] / p.obstacle_cell))))
-            frames.append(SceneFrame(lookup(vm, i, cell), (occupied + 0.5) * p.obstacle_cell, p.obstacle_cell, pose[:2, 3].copy()))
+            frames.append(
+                SceneFrame(
+                    valid_maps.lookup(i), (occupied + 0.5) * p.obstacle_cell, p.obstacle_cell, pose[:2, 3].copy()
+                )
+            )
             base.append((pts, lab, pose))
 
-        db = Database(ctx.upstream_artifact("objects"), seqs)
+        db = ctx.input("objects").database(seqs)
         notes = []
         placements, reasons = [], {}
         if len(db) == 0:
@@ -111,50 +116,44 @@ class SynthStage(Stage):
                 notes.append(f"{p.n_objects} objects asked for, the database holds {len(db)}: sampled with replacement")
             order = rng.choice(len(db), size=p.n_objects, replace=replace)
             first_id = int(max(labels.scan("track", i).max(initial=0) for i in range(start, start + length))) + 1
-            placements, reasons = place(db.boxes, order, frames, rng, (p.scale_min, p.scale_max), p.ego_clearance, first_id)
+            placements, reasons = place(
+                db.boxes, order, frames, rng, (p.scale_min, p.scale_max), p.ego_clearance, first_id
+            )
 
         rows = {f.name: [] for f in PLACEMENTS_SCHEMA}
         out_pts, out_lab, out_syn, counts = [], [], [], []
         hidden_base = hidden_pasted = 0
         for t, (pts, lab, pose) in enumerate(base):
-            inv = np.linalg.inv(pose)
-            pasted, pasted_lab, group, info = [], [], [], []
-            for g, pl in enumerate(placements, start=1):
-                f = t - pl.t0
-                if not 0 <= f < len(pl.boxes):
-                    continue
-                obj = db.points(pl.source, f)
-                xy = transform_points(obj[:, :2].astype(np.float64), pl.position, pl.yaw, pl.scale)
-                _, gz = frames[t].valid.query(pl.boxes[f][None, :2])
-                z = gz[0] + pl.scale * obj[:, 2].astype(np.float64)
-                world = np.column_stack([xy, z])
-                sensor = world @ inv[:3, :3].T + inv[:3, 3]
-                pasted.append(np.column_stack([sensor, obj[:, 3]]).astype(np.float32))
-                pasted_lab.append(np.full(len(obj), pl.instance, np.int32))
-                group.append(np.full(len(obj), g, np.int64))
-                info.append((pl, f, float(gz[0])))
-            if pasted:
-                all_pts = np.concatenate([pts] + pasted)
-                all_lab = np.concatenate([lab.astype(np.int32)] + pasted_lab)
-                all_grp = np.concatenate([np.zeros(len(pts), np.int64)] + group)
-                keep = visible(all_pts[:, :3].astype(np.float64), all_grp, p.occlusion_margin) if p.occlusion \
-                    else np.ones(len(all_pts), bool)
-                hidden_base += int((~keep[: len(pts)]).sum())
-                hidden_pasted += int((~keep[len(pts):]).sum())
-                kept_grp = all_grp[keep]
-                all_pts, all_lab, syn = all_pts[keep], all_lab[keep], kept_grp > 0
-                n_per_group = np.bincount(kept_grp, minlength=len(placements) + 1)
-            else:
-                all_pts, all_lab, syn = pts, lab.astype(np.int32), np.zeros(len(pts), bool)
-                n_per_group = np.zeros(len(placements) + 1, np.int64)
-            for pl, f, gz in info:
+            scan = compose_scan(
+                pts, lab, pose, t, placements, db.points, frames[t].valid, p.occlusion, p.occlusion_margin
+            )
+            hidden_base += scan.hidden_base
+            hidden_pasted += scan.hidden_pasted
+            n_per_group = scan.n_per_group
+            info = scan.pasted
+            all_pts, all_lab, syn = scan.points, scan.labels, scan.synthetic
+            for pl, f, ground_z in info:
                 src_seq, src_obj = db.keys[pl.source]
                 b = pl.boxes[f]
-                values = {"synthetic_sequence": unit, "instance": pl.instance, "source_sequence": src_seq,
-                          "source_object": src_obj, "frame": f, "scan": t, "x": float(pl.position[0]),
-                          "y": float(pl.position[1]), "ground_z": gz, "yaw": pl.yaw, "scale": pl.scale,
-                          "box_x": float(b[0]), "box_y": float(b[1]), "box_length": float(b[2]), "box_width": float(b[3]),
-                          "box_yaw": float(b[4]), "n_points": int(n_per_group[pl.instance - placements[0].instance + 1])}
+                values = {
+                    "synthetic_sequence": unit,
+                    "instance": pl.instance,
+                    "source_sequence": src_seq,
+                    "source_object": src_obj,
+                    "frame": f,
+                    "scan": t,
+                    "x": float(pl.position[0]),
+                    "y": float(pl.position[1]),
+                    "ground_z": ground_z,
+                    "yaw": pl.yaw,
+                    "scale": pl.scale,
+                    "box_x": float(b[0]),
+                    "box_y": float(b[1]),
+                    "box_length": float(b[2]),
+                    "box_width": float(b[3]),
+                    "box_yaw": float(b[4]),
+                    "n_points": int(n_per_group[pl.instance - placements[0].instance + 1]),
+                }
                 for key, v in values.items():
                     rows[key].append(v)
             out_pts.append(all_pts)
@@ -164,24 +163,47 @@ class SynthStage(Stage):
 
         if not counts:
             raise PipelineError(f"{unit}: no base scans")
-        attrs = {"stage": self.name, "base_sequence": base_id, "base_scans": scans[start:start + length],
-                 "poses": [b[2].tolist() for b in base], "notes": notes, "fingerprint": ctx.artifact.fp}
-        write_ragged(out_dir / SCANS, {"points": np.concatenate(out_pts), "label": np.concatenate(out_lab),
-                                       "synthetic": np.concatenate(out_syn)}, offsets_from_counts(counts), attrs)
+        attrs = {
+            "stage": self.name,
+            "base_sequence": base_id,
+            "base_scans": scans[start : start + length],
+            "poses": [b[2].tolist() for b in base],
+            "notes": notes,
+            "fingerprint": ctx.artifact.fp,
+        }
+        write_ragged(
+            out_dir / SCANS,
+            {"points": np.concatenate(out_pts), "label": np.concatenate(out_lab), "synthetic": np.concatenate(out_syn)},
+            offsets_from_counts(counts),
+            attrs,
+        )
         write_table(out_dir / PLACEMENTS_TABLE, rows, PLACEMENTS_SCHEMA)
-        return {"base_sequence": base_id, "base_start": start, "n_scans": length, "n_database": len(db),
-                "n_sampled": p.n_objects if len(db) else 0, "n_accepted": len(placements), "rejected": reasons,
-                "notes": notes, "hidden_base_points": hidden_base, "hidden_pasted_points": hidden_pasted,
-                "pasted_points": int(sum(s.sum() for s in out_syn))}
+        return {
+            "base_sequence": base_id,
+            "base_start": start,
+            "n_scans": length,
+            "n_database": len(db),
+            "n_sampled": p.n_objects if len(db) else 0,
+            "n_accepted": len(placements),
+            "rejected": reasons,
+            "notes": notes,
+            "hidden_base_points": hidden_base,
+            "hidden_pasted_points": hidden_pasted,
+            "pasted_points": int(sum(s.sum() for s in out_syn)),
+        }
 
     def summarize(self, ctx, unit_stats):
         rej: dict[str, int] = {}
         for s in unit_stats.values():
             for key, v in s["rejected"].items():
                 rej[key] = rej.get(key, 0) + v
-        return {"n_sequences": len(unit_stats), "n_accepted": sum(s["n_accepted"] for s in unit_stats.values()),
-                "n_sampled": sum(s["n_sampled"] for s in unit_stats.values()), "rejected": rej,
-                "notes": sorted({n for s in unit_stats.values() for n in s["notes"]})}
+        return {
+            "n_sequences": len(unit_stats),
+            "n_accepted": sum(s["n_accepted"] for s in unit_stats.values()),
+            "n_sampled": sum(s["n_sampled"] for s in unit_stats.values()),
+            "rejected": rej,
+            "notes": sorted({n for s in unit_stats.values() for n in s["notes"]}),
+        }
 
     def inspect_extra(self, artifact, units):
         """Placements accepted and rejected, and why, per synthetic sequence."""
@@ -201,7 +223,7 @@ class SynthStage(Stage):
 
     def scan_values(self, artifact, units):
         for unit in units:
-            g = RaggedGroup(artifact.unit_dir(unit) / SCANS)
+            g = SynthReader(artifact).scans(unit)
             for i in range(g.n_scans):
                 yield unit, f"{i:06d}", g.scan("label", i)
 
@@ -210,10 +232,9 @@ class SynthStage(Stage):
         truth of the pasted objects, semantic 10, instance in the high bits; base points 0 = unlabeled),
         poses.txt (camera frame, relative to the first scan), calib.txt (the base sequence's Tr), times.txt."""
         from ..data.semantickitti import read_calib_tr, write_metadata
-        from ..data.synthetic import SyntheticDataset
         from ..sim.writer import SIM_TR
 
-        synthetic = SyntheticDataset(ctx.artifact.path, units)
+        synthetic = SynthReader(ctx.artifact).dataset(units)
         n = 0
         for unit in units:
             seq = synthetic.sequence(unit)

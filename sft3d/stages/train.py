@@ -9,23 +9,68 @@ the last one; ``gc`` keeps the working folder of the current configuration.
 
 from __future__ import annotations
 
-import dataclasses
+import functools
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import Field
 
-from ..config import TrainParams
-from ..data.synthetic import SyntheticDataset
-from ..io.ragged import RaggedGroup
+from ..config.model import StageParams
 from ..io.tables import TRAIN_METRICS_SCHEMA, read_table, write_table
-from ..pipeline.stage import Stage, StageContext
-from .link import LABELS
+from ..pipeline.stage import Reader, Stage, StageContext
 
 UNIT = "model"
+MODEL_DIR = "model"
 METRICS_TABLE = "metrics.parquet"
 LOSS_PLOT = "loss.png"
+
+
+class TrainParams(StageParams):
+    """The online segmenter's training (``sft3d train``); formulas in DESIGN.md, "Training".
+
+    ``preset``: "tiny" (CPU: 0.3 m voxels, 16-32-48-64 U-Net, 100 queries, 3 decoder layers) or
+    "paper" (GPU: 0.15 m, Res16UNet34C-sized, 300 queries × 128-d, bf16 autocast on CUDA)."""
+
+    preset: Literal["tiny", "paper"] = "tiny"
+    steps: int = Field(1000, ge=1)  # optimisation steps over both stages
+    stage1_fraction: float = Field(0.3, ge=0, le=1)  # share of the steps on single augmented scans; the rest on pairs
+    batch_single: int = Field(0, ge=0)  # scans per stage-1 step; 0: the preset's (tiny 1, paper 3)
+    batch_pair: int = Field(0, ge=0)  # pairs per stage-2 step; 0: the preset's (tiny 1, paper 4)
+    # 0: the preset's. paper 1e-4 (the paper's); tiny 1e-3, because a CPU run has ~1,000 steps, not
+    # epochs: after 120 single-scan steps on simulated pseudo-labels, mean Dice 0.992 at 1e-4, 0.904 at 1e-3
+    lr: float = Field(0.0, ge=0)
+    weight_decay: float = Field(1e-2, ge=0)
+    pcss: bool = True  # mix the synth stage's synthetic sequences into stage 2
+    synthetic_ratio: float = Field(0.5, ge=0, le=1)  # share of stage-2 pairs drawn from synthetic sequences
+    fts_max_gap: int = Field(4, ge=1)  # FTS: k uniform in 1..max_gap (1: adjacent scans only)
+    fts_reverse: bool = True  # FTS: reversed order with p = 0.5
+    fts_fixed_gap: int = Field(0, ge=0)  # > 0: always this gap
+    cls: bool = True  # DWL confidence weights
+    mwdo: bool = True  # DWL motion weights
+    consistency: bool = True  # time-consistency KL
+    alpha: float = Field(0.6, ge=0, le=1)
+    eps: float = Field(0.1, ge=0, le=1)
+    beta: float = Field(0.2, gt=0)
+    seed: int = 0
+    checkpoint_every: int = Field(100, ge=1)  # steps between checkpoints in the working folder
+    device: str = "cpu"  # "cuda" where a GPU exists (part of the fingerprint: it changes the weights)
+
+
+class TrainReader(Reader):
+    """``model/model/`` (the exported model: ``weights.safetensors``, ``config.json``),
+    ``model/metrics.parquet`` (one row per step) and ``model/loss.png``."""
+
+    def model_dir(self) -> Path:
+        return self.unit_dir(UNIT) / MODEL_DIR
+
+    def metrics(self) -> dict[str, list]:
+        return read_table(self.unit_dir(UNIT) / METRICS_TABLE).to_pydict()
+
+
 PRESET_BATCHES = {"tiny": (1, 1), "paper": (3, 4)}
 PRESET_LR = {"tiny": 1e-3, "paper": 1e-4}
 
@@ -39,46 +84,68 @@ def train_config(p: TrainParams):
 
     b1, b2 = PRESET_BATCHES[p.preset]
     return TrainConfig(
-        model=MODEL_PRESETS[p.preset], steps=p.steps, stage1_fraction=p.stage1_fraction,
-        batch_single=p.batch_single or b1, batch_pair=p.batch_pair or b2, lr=p.lr or PRESET_LR[p.preset], weight_decay=p.weight_decay,
+        model=MODEL_PRESETS[p.preset],
+        steps=p.steps,
+        stage1_fraction=p.stage1_fraction,
+        batch_single=p.batch_single or b1,
+        batch_pair=p.batch_pair or b2,
+        lr=p.lr or PRESET_LR[p.preset],
+        weight_decay=p.weight_decay,
         synthetic_ratio=p.synthetic_ratio if p.pcss else 0.0,
         fts=FtsConfig(max_gap=p.fts_max_gap, reverse_p=0.5 if p.fts_reverse else 0.0, fixed_gap=p.fts_fixed_gap),
         losses=LossSwitches(cls=p.cls, mwdo=p.mwdo, consistency=p.consistency, alpha=p.alpha, eps=p.eps, beta=p.beta),
-        seed=p.seed, checkpoint_every=p.checkpoint_every, device=p.device)
+        seed=p.seed,
+        checkpoint_every=p.checkpoint_every,
+        device=p.device,
+    )
 
 
-def real_sources(ctx: StageContext) -> list:
+class SequenceSource:
+    """A training source over a dataset sequence: its scans, their poses, and per-scan targets."""
+
+    def __init__(self, name: str, seq: Any, scans: list[str], targets: Callable[[int], np.ndarray]):
+        self.name = name
+        self.seq = seq
+        self.scans = scans
+        self.n_scans = len(scans)
+        self._targets = targets
+
+    def points(self, i: int) -> np.ndarray:
+        return self.seq.points(self.scans[i])
+
+    def targets(self, i: int) -> np.ndarray:
+        return self._targets(i).astype(np.int64)
+
+    def pose(self, i: int) -> np.ndarray:
+        return self.seq.pose(self.scans[i])
+
+
+def real_sources(ctx: StageContext) -> list[SequenceSource]:
     """One source per sequence: the dataset's scans, the link stage's sequence-long ids as targets."""
-    from ..train.data import CallableSource
-
-    link = ctx.upstream_artifact("link")
+    link = ctx.input("link")
     out = []
     for seq_id in ctx.dataset.sequence_ids:
-        seq = ctx.dataset.sequence(seq_id)
-        g = RaggedGroup(link.unit_dir(seq_id) / LABELS)
-        scans = list(g.attrs["scans"])
-        out.append(CallableSource(
-            name=seq_id, n_scans=len(scans),
-            points_fn=lambda i, seq=seq, scans=scans: seq.points(scans[i]),
-            targets_fn=lambda i, g=g: g.scan("track", i).astype(np.int64),
-            pose_fn=lambda i, seq=seq, scans=scans: seq.pose(scans[i])))
+        g = link.labels(seq_id)
+        out.append(
+            SequenceSource(
+                seq_id, ctx.dataset.sequence(seq_id), list(g.attrs["scans"]), functools.partial(g.scan, "track")
+            )
+        )
     return out
 
 
-def synthetic_sources(ctx: StageContext) -> list:
-    """One source per synthetic sequence of the synth stage (pasted objects + base pseudo-labels)."""
-    from ..train.data import CallableSource
+def _pseudo_labels(seq: Any, scans: list[str], i: int) -> np.ndarray:
+    return seq.pseudo_labels(scans[i])
 
-    ds = SyntheticDataset(ctx.upstream_artifact("synth").path)
+
+def synthetic_sources(ctx: StageContext) -> list[SequenceSource]:
+    """One source per synthetic sequence of the synth stage (pasted objects + base pseudo-labels)."""
+    ds = ctx.input("synth").dataset()
     out = []
     for seq_id in ds.sequence_ids:
         seq = ds.sequence(seq_id)
-        scans = seq.scan_ids
-        out.append(CallableSource(
-            name=f"synth/{seq_id}", n_scans=len(scans),
-            points_fn=lambda i, seq=seq, scans=scans: seq.points(scans[i]),
-            targets_fn=lambda i, seq=seq, scans=scans: seq.pseudo_labels(scans[i]).astype(np.int64),
-            pose_fn=lambda i, seq=seq, scans=scans: seq.pose(scans[i])))
+        scans = list(seq.scan_ids)
+        out.append(SequenceSource(f"synth/{seq_id}", seq, scans, functools.partial(_pseudo_labels, seq, scans)))
     return out
 
 
@@ -92,9 +159,15 @@ class StepBar:
         self.t0 = time.perf_counter()
         if sys.stderr.isatty():
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-            self.bar = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(),
-                                TextColumn("loss {task.fields[loss]:.3f} · {task.fields[rate]:.2f} steps/s"),
-                                TimeRemainingColumn(), transient=True)
+
+            self.bar = Progress(
+                TextColumn("train"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("loss {task.fields[loss]:.3f} · {task.fields[rate]:.2f} steps/s"),
+                TimeRemainingColumn(),
+                transient=True,
+            )
             self.task = self.bar.add_task("train", total=total, loss=float("nan"), rate=0.0)
             self.bar.start()
         self.first_step: int | None = None
@@ -106,8 +179,11 @@ class StepBar:
         if self.bar is not None:
             self.bar.update(self.task, completed=step, loss=row["loss"], rate=rate)
         elif step == self.first_step + 1 or step % 50 == 0 or step == total:
-            print(f"[{time.strftime('%H:%M:%S')}] train: step {step}/{total} loss {row['loss']:.4f} "
-                  f"({rate:.2f} steps/s)", file=sys.stderr, flush=True)
+            print(
+                f"[{time.strftime('%H:%M:%S')}] train: step {step}/{total} loss {row['loss']:.4f} ({rate:.2f} steps/s)",
+                file=sys.stderr,
+                flush=True,
+            )
 
     def close(self) -> None:
         if self.bar is not None:
@@ -120,6 +196,7 @@ class TrainStage(Stage):
     upstream = ("link", "synth")
     code_version = 1
     Params = TrainParams
+    Reader = TrainReader
     description = "the online segmenter, trained on pseudo-labels and synthetic sequences"
     in_process = True
 
@@ -138,11 +215,11 @@ class TrainStage(Stage):
         bar = StepBar(p.steps)
         t0 = time.perf_counter()
         try:
-            trainer = Trainer(cfg, real, synth, ctx.artifact.work_dir(unit), on_step=bar)
+            trainer = Trainer(cfg, real, synth, ctx.work_dir(unit), on_step=bar)
             rows = trainer.run()
         finally:
             bar.close()
-        save_model(trainer.model, out_dir / "model", dataclasses.asdict(p))
+        save_model(trainer.model, out_dir / MODEL_DIR, p.model_dump())
         write_table(out_dir / METRICS_TABLE, rows, TRAIN_METRICS_SCHEMA)
         plot_losses(rows, out_dir / LOSS_PLOT)
         loss = np.asarray(rows["loss"], dtype=np.float64)
@@ -154,8 +231,10 @@ class TrainStage(Stage):
             "final_loss": float(loss[-tail:].mean()) if len(loss) else None,
             "real_sequences": len(real),
             "synthetic_sequences": len(synth),
-            "timing": {"train_s": round(time.perf_counter() - t0, 2),
-                       "step_s_mean": float(np.mean(rows["seconds"])) if rows["seconds"] else None},
+            "timing": {
+                "train_s": round(time.perf_counter() - t0, 2),
+                "step_s_mean": float(np.mean(rows["seconds"])) if rows["seconds"] else None,
+            },
         }
 
     def summarize(self, ctx, unit_stats):
@@ -165,7 +244,7 @@ class TrainStage(Stage):
         """The loss curve, in tenths of the run."""
         if UNIT not in units:
             return {}
-        t = read_table(artifact.unit_dir(UNIT) / METRICS_TABLE).to_pydict()
+        t = TrainReader(artifact).metrics()
         n = len(t["step"])
         if not n:
             return {}
@@ -181,6 +260,7 @@ class TrainStage(Stage):
 
 def plot_losses(rows: dict, path: Path) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -191,7 +271,7 @@ def plot_losses(rows: dict, path: Path) -> None:
         if len(v) and np.any(v):
             k = max(1, len(v) // 50)
             smooth = np.convolve(v, np.ones(k) / k, mode="valid")
-            ax.plot(steps[k - 1:], smooth, label=key)
+            ax.plot(steps[k - 1 :], smooth, label=key)
     ax.set_xlabel("step")
     ax.set_yscale("log")
     ax.legend()

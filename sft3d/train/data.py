@@ -7,8 +7,9 @@ the readers the engine hands it. Label values: ground 0 (one target mask), ignor
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -80,8 +81,9 @@ def augment(xyz: np.ndarray, rng: np.random.Generator, scale: tuple[float, float
     return (xyz.astype(np.float64) @ rot.T).astype(np.float32)
 
 
-def make_input(points: np.ndarray, pose: np.ndarray, labels: np.ndarray | None = None,
-               rng: np.random.Generator | None = None) -> ScanInput:
+def make_input(
+    points: np.ndarray, pose: np.ndarray, labels: np.ndarray | None = None, rng: np.random.Generator | None = None
+) -> ScanInput:
     """Features of one scan; augmented when ``rng`` is given."""
     xyz = points[:, :3].astype(np.float32)
     if rng is not None:

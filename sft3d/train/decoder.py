@@ -49,11 +49,11 @@ class DecoderLayer(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(d, cfg.ffn), nn.ReLU(), nn.Linear(cfg.ffn, d))
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
 
-    def forward(self, q: torch.Tensor, q_pos: torch.Tensor, keys: torch.Tensor, k_pos: torch.Tensor,
-                blocked: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, q: torch.Tensor, q_pos: torch.Tensor, keys: torch.Tensor, k_pos: torch.Tensor, blocked: torch.Tensor
+    ) -> torch.Tensor:
         """``q`` (Q, D); ``keys`` (M, D); ``blocked`` (Q, M) bool, True where a query may not look."""
-        q2, _ = self.cross((q + q_pos)[None], (keys + k_pos)[None], keys[None], attn_mask=blocked,
-                           need_weights=False)
+        q2, _ = self.cross((q + q_pos)[None], (keys + k_pos)[None], keys[None], attn_mask=blocked, need_weights=False)
         q = self.norm1(q + q2[0])
         qq = (q + q_pos)[None]
         q2, _ = self.self_attn(qq, qq, q[None], need_weights=False)
@@ -82,7 +82,9 @@ class MaskDecoder(nn.Module):
         d = cfg.d_model
         self.query_feat = nn.Parameter(torch.randn(cfg.n_queries, d) * 0.02)
         self.query_pos = nn.Parameter(torch.randn(cfg.n_queries, d) * 0.02)
-        self.level_proj = nn.ModuleDict({str(s): nn.Linear(level_channels[s], d) for s in sorted(set(cfg.layer_strides))})
+        self.level_proj = nn.ModuleDict(
+            {str(s): nn.Linear(level_channels[s], d) for s in sorted(set(cfg.layer_strides))}
+        )
         self.pos = PositionMLP(d, cfg.pos_scale)
         self.mask_proj = nn.Linear(mask_channels, d)
         self.mask_pos = PositionMLP(d, cfg.pos_scale) if cfg.mask_pos else None
@@ -98,9 +100,15 @@ class MaskDecoder(nn.Module):
         """(M_1, Q) mask logits."""
         return mask_feats @ self.mask_embed(self.out_norm(q)).T
 
-    def forward(self, mask_feats: torch.Tensor, mask_xyz: torch.Tensor, level_feats: dict[int, torch.Tensor],
-                level_xyz: dict[int, torch.Tensor], parent: dict[int, torch.Tensor],
-                queries: torch.Tensor | None = None) -> tuple[list[torch.Tensor], torch.Tensor]:
+    def forward(
+        self,
+        mask_feats: torch.Tensor,
+        mask_xyz: torch.Tensor,
+        level_feats: dict[int, torch.Tensor],
+        level_xyz: dict[int, torch.Tensor],
+        parent: dict[int, torch.Tensor],
+        queries: torch.Tensor | None = None,
+    ) -> tuple[list[torch.Tensor], torch.Tensor]:
         """One scan.
 
         ``mask_feats`` (M_1, C_1) stride-1 features and ``mask_xyz`` (M_1, 3) their positions (metres);

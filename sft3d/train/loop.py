@@ -16,9 +16,9 @@ import math
 import os
 import signal
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -73,9 +73,12 @@ def scan_targets(inp: ScanInput, p2v: torch.Tensor, n_voxels: int, raw_xyz: np.n
     valid = vt.voxel_instance >= 0
     masks = np.zeros((len(vt.ids), n_voxels), dtype=np.float32)
     masks[vt.voxel_instance[valid], np.flatnonzero(valid)] = 1.0
-    return ScanTargets(masks=torch.as_tensor(masks, device=device), ids=torch.as_tensor(vt.ids, device=device),
-                       valid=torch.as_tensor(valid, device=device),
-                       centroids=torch.as_tensor(vt.centroids, dtype=torch.float32, device=device))
+    return ScanTargets(
+        masks=torch.as_tensor(masks, device=device),
+        ids=torch.as_tensor(vt.ids, device=device),
+        valid=torch.as_tensor(valid, device=device),
+        centroids=torch.as_tensor(vt.centroids, dtype=torch.float32, device=device),
+    )
 
 
 class Trainer:
@@ -83,8 +86,14 @@ class Trainer:
 
     ``work_dir`` holds ``checkpoint.pt``; ``on_step(step, total, row)`` reports progress."""
 
-    def __init__(self, cfg: TrainConfig, real: list[ScanSource], synthetic: list[ScanSource], work_dir: Path,
-                 on_step: Callable[[int, int, dict], None] | None = None):
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        real: Sequence[ScanSource],
+        synthetic: Sequence[ScanSource],
+        work_dir: Path,
+        on_step: Callable[[int, int, dict], None] | None = None,
+    ):
         if not real and not synthetic:
             raise ValueError("nothing to train on: no sequences")
         self.cfg = cfg
@@ -108,9 +117,17 @@ class Trainer:
     def save_checkpoint(self) -> None:
         self.work_dir.mkdir(parents=True, exist_ok=True)
         tmp = self.checkpoint_path.with_suffix(".pt.tmp")
-        torch.save({"config_digest": self.cfg.digest(), "step": self.step, "model": self.model.state_dict(),
-                    "optimizer": self.opt.state_dict(), "rows": self.rows,
-                    "torch_rng": torch.get_rng_state()}, tmp)
+        torch.save(
+            {
+                "config_digest": self.cfg.digest(),
+                "step": self.step,
+                "model": self.model.state_dict(),
+                "optimizer": self.opt.state_dict(),
+                "rows": self.rows,
+                "torch_rng": torch.get_rng_state(),
+            },
+            tmp,
+        )
         os.replace(tmp, self.checkpoint_path)
 
     def load_checkpoint(self) -> bool:
@@ -132,8 +149,9 @@ class Trainer:
         return True
 
     # --- one step -----------------------------------------------------------------------------
-    def _inputs(self, sample_scans: list[tuple[int, int]], augment_rng: np.random.Generator | None
-                ) -> tuple[list[ScanInput], list[np.ndarray]]:
+    def _inputs(
+        self, sample_scans: list[tuple[int, int]], augment_rng: np.random.Generator | None
+    ) -> tuple[list[ScanInput], list[np.ndarray]]:
         inputs, raw = [], []
         for src, i in sample_scans:
             source = self.sources[src]
@@ -145,8 +163,10 @@ class Trainer:
     def _forward(self, inputs: list[ScanInput], raw: list[np.ndarray], queries=None):
         vb: VoxelBatch = self.model.batch(inputs, self.device)
         preds = self.model(vb, queries)
-        targets = [scan_targets(inp, vb.point_to_voxel[b], vb.bounds[1][b + 1] - vb.bounds[1][b], raw[b], self.device)
-                   for b, inp in enumerate(inputs)]
+        targets = [
+            scan_targets(inp, vb.point_to_voxel[b], vb.bounds[1][b + 1] - vb.bounds[1][b], raw[b], self.device)
+            for b, inp in enumerate(inputs)
+        ]
         return preds, targets
 
     def _step_loss(self, samples: list[Sample], stage: int) -> tuple[torch.Tensor, dict]:
@@ -202,8 +222,9 @@ class Trainer:
             real, synth, ratio = self.real_lengths, [], 0.0
         else:
             real, synth, ratio = [], self.synth_lengths, 1.0
-        samples = draw_step(cfg.seed, self.step, pairs, cfg.batch_pair if pairs else cfg.batch_single,
-                            real, synth, ratio, cfg.fts)
+        samples = draw_step(
+            cfg.seed, self.step, pairs, cfg.batch_pair if pairs else cfg.batch_single, real, synth, ratio, cfg.fts
+        )
         lr = self._set_lr()
         self.model.train()
         self.opt.zero_grad(set_to_none=True)
@@ -211,8 +232,14 @@ class Trainer:
             loss, terms = self._step_loss(samples, stage)
         loss.backward()
         self.opt.step()
-        row = {"step": self.step, "stage": stage, "loss": float(loss.detach()), **terms, "lr": lr,
-               "seconds": time.perf_counter() - t0}
+        row = {
+            "step": self.step,
+            "stage": stage,
+            "loss": float(loss.detach()),
+            **terms,
+            "lr": lr,
+            "seconds": time.perf_counter() - t0,
+        }
         for c in METRIC_COLUMNS:
             self.rows[c].append(row[c])
         self.step += 1

@@ -69,8 +69,9 @@ def confidence_weights(prob: torch.Tensor, targets: torch.Tensor, sw: LossSwitch
     return torch.where(targets > 0.5, w_pos, torch.ones_like(targets))
 
 
-def matched_mask_losses(logits: torch.Tensor, targets: torch.Tensor, sw: LossSwitches
-                        ) -> tuple[torch.Tensor, torch.Tensor]:
+def matched_mask_losses(
+    logits: torch.Tensor, targets: torch.Tensor, sw: LossSwitches
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Per matched pair (K rows, in the matching's order): Dice and BCE, each (K,).
 
     ``logits`` (K, M) are the matched queries' logits, ``targets`` (K, M)."""
@@ -102,8 +103,9 @@ def query_distribution(logits: torch.Tensor, targets: torch.Tensor) -> torch.Ten
     return F.log_softmax(mean, dim=1)
 
 
-def consistency_kl(logits_t: torch.Tensor, targets_t: torch.Tensor,
-                   logits_u: torch.Tensor, targets_u: torch.Tensor) -> torch.Tensor:
+def consistency_kl(
+    logits_t: torch.Tensor, targets_t: torch.Tensor, logits_u: torch.Tensor, targets_u: torch.Tensor
+) -> torch.Tensor:
     """(K,) KL(H^t ‖ H^u) per instance present in both scans, with stop-gradient on scan t.
 
     Rows of ``targets_t`` and ``targets_u`` are the same instances in the same order."""
@@ -137,8 +139,9 @@ def displacements(a: ScanTargets, b: ScanTargets | None) -> torch.Tensor:
     return torch.where(has, d, out)
 
 
-def scan_loss(layer_logits: list[torch.Tensor], tgt: ScanTargets, disp_sq: torch.Tensor, sw: LossSwitches
-              ) -> tuple[torch.Tensor, dict[str, float], np.ndarray]:
+def scan_loss(
+    layer_logits: list[torch.Tensor], tgt: ScanTargets, disp_sq: torch.Tensor, sw: LossSwitches
+) -> tuple[torch.Tensor, dict[str, float], np.ndarray]:
     """Mask loss of one scan summed over decoder layers, each layer matched on its own.
 
     ``layer_logits``: (M, Q) per layer (the last is the final prediction). Returns the loss, its terms
@@ -168,8 +171,14 @@ def scan_loss(layer_logits: list[torch.Tensor], tgt: ScanTargets, disp_sq: torch
     return total, {"dice": dice_sum, "bce": bce_sum}, q_final
 
 
-def pair_consistency(logits_t: torch.Tensor, tgt_t: ScanTargets, logits_u: torch.Tensor, tgt_u: ScanTargets,
-                     disp_sq_u: torch.Tensor, sw: LossSwitches) -> torch.Tensor:
+def pair_consistency(
+    logits_t: torch.Tensor,
+    tgt_t: ScanTargets,
+    logits_u: torch.Tensor,
+    tgt_u: ScanTargets,
+    disp_sq_u: torch.Tensor,
+    sw: LossSwitches,
+) -> torch.Tensor:
     """(1/N) Σ_o A_norm,o · KL(H_o^t ‖ H_o^u) over the instances of scan u that are also in scan t.
 
     A_norm and N are scan u's (the scan whose mask losses the term joins)."""

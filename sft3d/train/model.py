@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -28,19 +29,28 @@ class ModelConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
-        unet = UNetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["unet"].items()})
-        dec = DecoderConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["decoder"].items()})
-        return cls(voxel=float(d["voxel"]), unet=unet, decoder=dec)
+    def from_dict(cls, d: dict) -> ModelConfig:
+        def tuples(values: dict) -> dict[str, Any]:
+            return {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+
+        return cls(
+            voxel=float(d["voxel"]), unet=UNetConfig(**tuples(d["unet"])), decoder=DecoderConfig(**tuples(d["decoder"]))
+        )
 
 
 MODEL_PRESETS = {
     # CPU: 0.3 m voxels, 16-32-48-64, one block per level, 100 queries, 3 layers at strides 8 and 4
-    "tiny": ModelConfig(voxel=0.3, unet=TINY, decoder=DecoderConfig(n_queries=100, d_model=64, n_heads=4, ffn=128,
-                                                                   layer_strides=(8, 4, 8))),
+    "tiny": ModelConfig(
+        voxel=0.3,
+        unet=TINY,
+        decoder=DecoderConfig(n_queries=100, d_model=64, n_heads=4, ffn=128, layer_strides=(8, 4, 8)),
+    ),
     # GPU: 0.15 m as UNIT's code, Res16UNet34C-sized U-Net, 300 queries × 128-d
-    "paper": ModelConfig(voxel=0.15, unet=PAPER, decoder=DecoderConfig(n_queries=300, d_model=128, n_heads=8, ffn=1024,
-                                                                      layer_strides=(16, 8, 4, 2) * 3)),
+    "paper": ModelConfig(
+        voxel=0.15,
+        unet=PAPER,
+        decoder=DecoderConfig(n_queries=300, d_model=128, n_heads=8, ffn=1024, layer_strides=(16, 8, 4, 2) * 3),
+    ),
 }
 
 
@@ -78,9 +88,14 @@ def voxel_batch(scans: list[ScanInput], voxel: float, n_levels: int, device: tor
         col = geom.coords_at(s)[:, 0].contiguous()
         bounds[s] = torch.searchsorted(col, torch.arange(len(scans) + 1, device=device)).tolist()
     starts = np.concatenate([[0], np.cumsum(sizes)])
-    p2v_items = [p2v[starts[b]:starts[b + 1]] - bounds[1][b] for b in range(len(scans))]
-    return VoxelBatch(geometry=geom, feats=voxel_mean(feats, p2v, m), xyz=voxel_mean(xyz, p2v, m),
-                      point_to_voxel=p2v_items, bounds=bounds)
+    p2v_items = [p2v[starts[b] : starts[b + 1]] - bounds[1][b] for b in range(len(scans))]
+    return VoxelBatch(
+        geometry=geom,
+        feats=voxel_mean(feats, p2v, m),
+        xyz=voxel_mean(xyz, p2v, m),
+        point_to_voxel=p2v_items,
+        bounds=bounds,
+    )
 
 
 @dataclass
@@ -141,5 +156,14 @@ def n_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-__all__ = ["MODEL_PRESETS", "ModelConfig", "OnlineSegmenter", "ScanPrediction", "VoxelBatch", "build_model",
-           "n_parameters", "PAPER", "TINY"]
+__all__ = [
+    "MODEL_PRESETS",
+    "ModelConfig",
+    "OnlineSegmenter",
+    "ScanPrediction",
+    "VoxelBatch",
+    "build_model",
+    "n_parameters",
+    "PAPER",
+    "TINY",
+]

@@ -21,7 +21,7 @@ CONFIG = "config.json"
 FORMAT = "sft3d-model/1"
 
 
-def save_model(model: "OnlineSegmenter", out_dir: Path, train_params: dict) -> None:
+def save_model(model: OnlineSegmenter, out_dir: Path, train_params: dict) -> None:
     from safetensors.torch import save_file
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -44,7 +44,7 @@ def read_model_config(model_dir: Path) -> dict:
     return doc
 
 
-def load_model(model_dir: Path, device: "str | torch.device" = "cpu") -> "OnlineSegmenter":
+def load_model(model_dir: Path, device: str | torch.device = "cpu") -> OnlineSegmenter:
     """The model in ``model_dir``, in eval mode on ``device``; one-line errors for damaged files."""
     import torch
     from safetensors import SafetensorError
@@ -67,8 +67,11 @@ def load_model(model_dir: Path, device: "str | torch.device" = "cpu") -> "Online
     model = build_model(cfg)
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
-        raise InputError(wpath, f"weights do not fit the configuration ({len(missing)} missing, "
-                                f"{len(unexpected)} unexpected tensors, e.g. {(missing + unexpected)[0]})")
+        raise InputError(
+            wpath,
+            f"weights do not fit the configuration ({len(missing)} missing, "
+            f"{len(unexpected)} unexpected tensors, e.g. {(missing + unexpected)[0]})",
+        )
     return model.to(torch.device(device)).eval()
 
 

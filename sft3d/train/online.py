@@ -8,7 +8,7 @@ a new id when it jumps further (10 m SemanticKITTI / PandaSet, 5 m nuScenes)."""
 
 from __future__ import annotations
 
-from typing import Iterable, Iterator
+from collections.abc import Iterable, Iterator
 
 import numpy as np
 import torch
@@ -49,8 +49,12 @@ class QueryTracker:
 
 
 @torch.no_grad()
-def segment_sequence(model: OnlineSegmenter, scans: Iterable[tuple[np.ndarray, np.ndarray]], jump: float,
-                     device: torch.device | str = "cpu") -> Iterator[np.ndarray]:
+def segment_sequence(
+    model: OnlineSegmenter,
+    scans: Iterable[tuple[np.ndarray, np.ndarray]],
+    jump: float,
+    device: torch.device | str = "cpu",
+) -> Iterator[np.ndarray]:
     """Yield (N,) int32 labels per scan of ``scans`` = ((N, 4) points in the sensor frame, (4, 4) pose)."""
     device = torch.device(device)
     model.eval()

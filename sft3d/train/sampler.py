@@ -51,8 +51,16 @@ def draw_pair(rng: np.random.Generator, n_scans: int, fts: FtsConfig) -> tuple[i
     return t, t + k
 
 
-def draw_step(seed: int, step: int, pairs: bool, batch: int, real_lengths: list[int], synth_lengths: list[int],
-              synthetic_ratio: float, fts: FtsConfig) -> list[Sample]:
+def draw_step(
+    seed: int,
+    step: int,
+    pairs: bool,
+    batch: int,
+    real_lengths: list[int],
+    synth_lengths: list[int],
+    synthetic_ratio: float,
+    fts: FtsConfig,
+) -> list[Sample]:
     """The samples of one step. Sources are numbered real first, then synthetic; each sample is
     synthetic with probability ``synthetic_ratio`` (when synthetic sources exist), its sequence drawn
     in proportion to its length (every scan equally likely)."""
@@ -65,6 +73,7 @@ def draw_step(seed: int, step: int, pairs: bool, batch: int, real_lengths: list[
         if usable.sum() == 0:
             raise ValueError("no sequence long enough for scan pairs")
         src = int(rng.choice(len(lengths), p=usable / usable.sum()))
+        scans: tuple[int, ...]
         if pairs:
             scans = draw_pair(rng, lengths[src], fts)
         else:

@@ -62,9 +62,9 @@ BATCH_BITS = 63 - 3 * SPATIAL_BITS  # 9 bits: batch items 0 .. 511 (the sign bit
 MAX_COORD = (1 << SPATIAL_BITS) - 1
 MAX_BATCH = (1 << BATCH_BITS) - 1
 
-SUBM_OFFSETS: tuple[tuple[int, int, int], ...] = tuple(itertools.product((-1, 0, 1), repeat=3))
+SUBM_OFFSETS: tuple[tuple[int, ...], ...] = tuple(itertools.product((-1, 0, 1), repeat=3))
 """The 27 offsets (dx, dy, dz) of the submanifold 3x3x3 kernel, in weight order (centre = 13)."""
-STRIDE_OFFSETS: tuple[tuple[int, int, int], ...] = tuple(itertools.product((0, 1), repeat=3))
+STRIDE_OFFSETS: tuple[tuple[int, ...], ...] = tuple(itertools.product((0, 1), repeat=3))
 """The 8 offsets (ox, oy, oz) of the kernel-2 stride-2 down/up convs, in weight order."""
 SUBM_CENTRE = 13
 
@@ -78,8 +78,10 @@ def _pack(batch: Tensor, x: Tensor, y: Tensor, z: Tensor) -> Tensor:
 
 def _check_coords(coords: Tensor) -> None:
     if not isinstance(coords, Tensor) or coords.dtype != torch.int64 or coords.ndim != 2 or coords.shape[1] != 4:
-        raise ValueError(f"coordinates must be an (N, 4) int64 tensor [batch, x, y, z], got "
-                         f"{getattr(coords, 'dtype', type(coords))} {tuple(getattr(coords, 'shape', ()))}")
+        raise ValueError(
+            f"coordinates must be an (N, 4) int64 tensor [batch, x, y, z], got "
+            f"{getattr(coords, 'dtype', type(coords))} {tuple(getattr(coords, 'shape', ()))}"
+        )
     if coords.shape[0] == 0:
         return
     lo = coords.amin(0).tolist()
@@ -102,8 +104,7 @@ def pack_keys(coords: Tensor) -> Tensor:
 def unpack_keys(keys: Tensor) -> Tensor:
     """(N, 4) int64 coordinates ``[batch, x, y, z]`` of (N,) int64 keys (inverse of :func:`pack_keys`)."""
     b = SPATIAL_BITS
-    return torch.stack([keys >> (3 * b), (keys >> (2 * b)) & MAX_COORD, (keys >> b) & MAX_COORD,
-                        keys & MAX_COORD], 1)
+    return torch.stack([keys >> (3 * b), (keys >> (2 * b)) & MAX_COORD, (keys >> b) & MAX_COORD, keys & MAX_COORD], 1)
 
 
 # ------------------------------------------------------------------------------------ voxelisation
@@ -149,8 +150,10 @@ def voxel_mean(values: Tensor, point_to_voxel: Tensor, num_voxels: int) -> Tenso
     (N,) int64 rows in ``0 .. num_voxels - 1``); voxels without points get 0. Differentiable in
     ``values``."""
     if values.ndim != 2 or point_to_voxel.shape != (values.shape[0],):
-        raise ValueError(f"values must be (N, C) and point_to_voxel (N,), got {tuple(values.shape)} "
-                         f"and {tuple(point_to_voxel.shape)}")
+        raise ValueError(
+            f"values must be (N, C) and point_to_voxel (N,), got {tuple(values.shape)} "
+            f"and {tuple(point_to_voxel.shape)}"
+        )
     sums = values.new_zeros((num_voxels, values.shape[1])).index_add_(0, point_to_voxel, values.contiguous())
     counts = torch.bincount(point_to_voxel, minlength=num_voxels).to(values.dtype).clamp_min_(1)
     return sums / counts[:, None]

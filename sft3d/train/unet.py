@@ -51,8 +51,14 @@ class UNetConfig:
         for name in ("dec_channels", "enc_blocks", "dec_blocks"):
             if len(getattr(self, name)) != n:
                 raise ValueError(f"{name} must have {n} entries like enc_channels, got {getattr(self, name)}")
-        values = (self.in_channels, self.stem, *self.enc_channels, *self.dec_channels,
-                  *self.enc_blocks, *self.dec_blocks)
+        values = (
+            self.in_channels,
+            self.stem,
+            *self.enc_channels,
+            *self.dec_channels,
+            *self.enc_blocks,
+            *self.dec_blocks,
+        )
         if any(int(v) != v or v < 1 for v in values):
             raise ValueError(f"channel and block counts must be positive integers: {self}")
 
@@ -74,12 +80,24 @@ class UNetConfig:
         return ch
 
 
-TINY = UNetConfig(in_channels=2, stem=16, enc_channels=(32, 48, 64), dec_channels=(48, 32, 16),
-                  enc_blocks=(1, 1, 1), dec_blocks=(1, 1, 1))
+TINY = UNetConfig(
+    in_channels=2,
+    stem=16,
+    enc_channels=(32, 48, 64),
+    dec_channels=(48, 32, 16),
+    enc_blocks=(1, 1, 1),
+    dec_blocks=(1, 1, 1),
+)
 """Strides 1, 2, 4, 8; 0.71 M parameters."""
 
-PAPER = UNetConfig(in_channels=2, stem=32, enc_channels=(32, 64, 128, 256), dec_channels=(256, 128, 96, 96),
-                   enc_blocks=(2, 3, 4, 6), dec_blocks=(2, 2, 2, 2))
+PAPER = UNetConfig(
+    in_channels=2,
+    stem=32,
+    enc_channels=(32, 64, 128, 256),
+    dec_channels=(256, 128, 96, 96),
+    enc_blocks=(2, 3, 4, 6),
+    dec_blocks=(2, 2, 2, 2),
+)
 """MinkowskiEngine's Res16UNet34C (INIT_DIM 32, PLANES (32, 64, 128, 256, 256, 128, 96, 96), LAYERS
 (2, 3, 4, 6, 2, 2, 2, 2)), strides 1 .. 16; 37.8 M parameters. ``in_channels`` as TINY; change it with
 ``dataclasses.replace``."""
@@ -97,8 +115,9 @@ class BasicBlock(nn.Module):
         self.conv2 = SubMConv3d(out_channels, out_channels)
         self.bn2 = nn.BatchNorm1d(out_channels, momentum=bn_momentum)
         if in_channels != out_channels:
-            self.proj = nn.Sequential(nn.Linear(in_channels, out_channels, bias=False),
-                                      nn.BatchNorm1d(out_channels, momentum=bn_momentum))
+            self.proj = nn.Sequential(
+                nn.Linear(in_channels, out_channels, bias=False), nn.BatchNorm1d(out_channels, momentum=bn_momentum)
+            )
         else:
             self.proj = None
 
@@ -204,7 +223,9 @@ class SparseUNet(nn.Module):
         if geometry.num_levels < cfg.num_levels:
             raise ValueError(f"the geometry has {geometry.num_levels} levels, the network needs {cfg.num_levels}")
         if feats.ndim != 2 or feats.shape != (geometry.num_voxels(0), cfg.in_channels):
-            raise ValueError(f"features must be ({geometry.num_voxels(0)}, {cfg.in_channels}), got {tuple(feats.shape)}")
+            raise ValueError(
+                f"features must be ({geometry.num_voxels(0)}, {cfg.in_channels}), got {tuple(feats.shape)}"
+            )
         x = self.stem(feats, geometry, 0)
         skips = [x]
         for i in range(n):

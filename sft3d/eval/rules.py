@@ -4,40 +4,18 @@ files) against a dataset's ground truth, with each dataset's conventions."""
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
-from .errors import InputError
-from .ops.association import AssociationEval
-from .ops.labels import class_mask
+from ..data.base import EvalRules, Sequence
+from ..errors import InputError
+from ..ops.association import AssociationEval
+from ..ops.labels import class_mask
 
 METRIC_KEYS = ("s_assoc_temp", "iou_star", "s_assoc", "s_assoc_temp_filtered", "iou_star_filtered", "s_assoc_filtered")
 FILTER_POINTS = 50
-
-
-@dataclass(frozen=True)
-class EvalRules:
-    """Which points are dropped and which predicted ids mean "no instance".
-
-    Ground truth always comes as SemanticKITTI-style uint32 labels from the adapter: an instance is
-    the full 32-bit label wherever its high 16 bits are non-zero.
-    """
-
-    ignore_classes: tuple[int, ...]
-    no_instance: tuple[int, ...]
-
-
-RULES = {
-    # learning_map → 0: unlabeled, outlier, other-structure, other-object
-    "semantickitti": EvalRules(ignore_classes=(0, 1, 52, 99), no_instance=(0, -1)),
-    "sim": EvalRules(ignore_classes=(0, 1, 52, 99), no_instance=(0, -1)),
-    "synthetic": EvalRules(ignore_classes=(0, 1, 52, 99), no_instance=(0, -1)),
-    "nuscenes": EvalRules(ignore_classes=(0,), no_instance=(-1,)),
-    "pandaset": EvalRules(ignore_classes=(), no_instance=()),
-}
 
 
 def ground_truth_ids(labels: np.ndarray) -> np.ndarray:
@@ -84,11 +62,12 @@ def predictions_from_dir(pred_dir: Path, dataset) -> Iterator[tuple[str, str, np
             yield seq_id, scan, read_prediction_file(d / f"{scan}.{fmt}", seq.n_points(scan))
 
 
-def evaluate(dataset, predictions: Iterator[tuple[str, str, np.ndarray]], rules: EvalRules,
-             progress=None) -> AssociationEval:
+def evaluate(
+    dataset, predictions: Iterator[tuple[str, str, np.ndarray]], rules: EvalRules, progress=None
+) -> AssociationEval:
     """Score ``(sequence, scan, (N,) ids)`` predictions against the dataset's labels."""
     acc = AssociationEval(min_points=(0, FILTER_POINTS))
-    seqs: dict[str, object] = {}
+    seqs: dict[str, Sequence] = {}
     for seq_id, scan, pred in predictions:
         seq = seqs.get(seq_id) or seqs.setdefault(seq_id, dataset.sequence(seq_id))
         if not seq.has_labels:
@@ -116,3 +95,10 @@ def result_rows(acc: AssociationEval, source: str, dataset_identity: dict) -> di
     rows["dataset_root"] = [dataset_identity.get("root", "")] * n
     rows["evaluated_at"] = [time.time()] * n
     return rows
+
+
+def rules_for(preset: str | None) -> EvalRules:
+    """The evaluation rules of a dataset preset (declared by its adapter in ``sft3d/data/``)."""
+    from ..data.registry import preset as find_preset
+
+    return find_preset(preset or "semantickitti").rules

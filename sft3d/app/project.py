@@ -8,11 +8,11 @@ from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
 
-from .config import FileConfig, load_config_file, parse_set, resolve_params
-from .data import dataset_ref
-from .errors import ConfigError
-from .pipeline import Pipeline, Store
-from .stages import all_stages
+from ..config import FileConfig, load_config_file, parse_set, resolve_params
+from ..data import preset_ref
+from ..errors import ConfigError
+from ..pipeline import Pipeline, Store
+from ..stages import all_stages
 
 DEFAULT_STORE = "artifacts"
 DEFAULT_DATASET = "semantickitti"
@@ -32,7 +32,11 @@ class Options:
     sets: tuple[str, ...] = field(default_factory=tuple)
     on_bad_scan: str = "fail"
 
-    def merged(self, other: "Options") -> "Options":
+    def with_sets(self, extra: tuple[str, ...]) -> Options:
+        """These options with more ``--set`` overrides (applied last, so they win)."""
+        return dataclasses.replace(self, sets=tuple(self.sets) + tuple(extra))
+
+    def merged(self, other: Options) -> Options:
         """These options, with gaps filled from ``other`` (group-level options under command-level ones)."""
         return Options(
             store=self.store or other.store,
@@ -54,6 +58,7 @@ def library_versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             out[name] = "not installed"
     import platform
+
     out["python"] = platform.python_version()
     return out
 
@@ -76,8 +81,7 @@ def open_pipeline(opts: Options) -> Pipeline:
         seqs = cfg.dataset.get("sequences")
         sequences = [str(s) for s in seqs] if seqs else None
     params = resolve_params(dataset, cfg, parse_set(opts.sets))
-    adapter = dataset if dataset != "sim" else "semantickitti"  # simulated data is written as SemanticKITTI
-    ref = dataset_ref(adapter, root, sequences, on_bad_scan=opts.on_bad_scan, preset=dataset)
+    ref = preset_ref(dataset, root, sequences, on_bad_scan=opts.on_bad_scan)
     pipe = Pipeline(Store(store_path(opts, cfg)), all_stages(), params, ref, versions=dict(library_versions()))
     return with_infer_model(pipe)
 
@@ -92,8 +96,8 @@ def with_infer_model(pipe: Pipeline) -> Pipeline:
         if not train.is_complete():
             return pipe  # nothing to run yet; `sft3d infer` says so
         model = str(train.unit_dir("model") / "model")
-    from .train.modelfile import model_digest  # torch-free module level: only hashlib/json at import
+    from ..train.modelfile import model_digest  # importing it does not import torch
 
     path = Path(model).resolve()
-    pipe.params["infer"] = dataclasses.replace(p, model=str(path), model_digest=model_digest(path))
+    pipe.params["infer"] = p.model_copy(update={"model": str(path), "model_digest": model_digest(path)})
     return pipe

@@ -1,46 +1,56 @@
-"""Workflows of ``sft3d train`` and ``sft3d infer``: run the stage, then say what came out."""
+"""``sft3d train``, ``sft3d infer`` and ``sft3d export train``: run the stage, say what came out."""
 
 from __future__ import annotations
 
 import shutil
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-from .errors import PipelineError
-from .pipeline import ExecutorSpec, Pipeline
-from .pipeline.progress import Progress
+from ..errors import PipelineError
+from ..pipeline import ExecutorSpec, Pipeline
+from ..pipeline.progress import Progress
+from .common import require_complete
+from .project import Options, open_pipeline
 
 MODEL_FILES = ("weights.safetensors", "config.json")
 
 
-def train_model(pipe: Pipeline, progress: Progress, spec: ExecutorSpec = ExecutorSpec()) -> dict:
+def train(opts: Options, progress: Progress, spec: ExecutorSpec = ExecutorSpec()) -> dict:
     """Run ``train`` (and whatever it needs: pseudo-labels, synthetic sequences); its summary."""
+    pipe = open_pipeline(opts)
     pipe.run("train", spec, None, progress)
     art = pipe.artifact("train")
     summary = dict(art.manifest()["summary"])
-    summary["model"] = str(art.unit_dir("model") / "model")
+    summary["model"] = str(pipe.reader("train").model_dir())
     summary["artifact"] = str(art.path)
     return summary
 
 
 def export_model(pipe: Pipeline, out: Path) -> int:
     """Copy the current ``train`` artifact's model (weights + config) into ``out``; files written."""
-    art = pipe.artifact("train")
-    if not art.is_complete():
-        raise PipelineError(f"train is {pipe.status_of('train').label()} for the current configuration: "
-                            "run `sft3d train` first")
+    require_complete(pipe, "train")
     out.mkdir(parents=True, exist_ok=True)
-    src = art.unit_dir("model") / "model"
+    src = pipe.reader("train").model_dir()
     for name in MODEL_FILES:
         shutil.copyfile(src / name, out / name)
     return len(MODEL_FILES)
 
 
-def infer_sequences(pipe: Pipeline, progress: Progress, spec: ExecutorSpec = ExecutorSpec()) -> dict:
-    """Run ``infer`` over the dataset; its summary, with the scores when the dataset has labels."""
+@dataclass
+class InferResult:
+    summary: dict[str, Any]
+    eval: Any = None  # an EvalResult when the dataset has labels
+    extra: dict = field(default_factory=dict)
+
+
+def infer(opts: Options, progress: Progress, spec: ExecutorSpec = ExecutorSpec()) -> InferResult:
+    """Run ``infer`` over the dataset; its summary, and the scores when the dataset has labels."""
+    pipe = open_pipeline(opts)
     p = pipe.params["infer"]
     if not p.model_digest:
         raise PipelineError("no trained model: run `sft3d train` first (same store and data) or give --model DIR")
-    from .train.modelfile import read_model_config
+    from ..train.modelfile import read_model_config
 
     read_model_config(Path(p.model))  # a broken model folder fails here, before any unit starts
     pipe.run("infer", spec, None, progress)
@@ -48,8 +58,10 @@ def infer_sequences(pipe: Pipeline, progress: Progress, spec: ExecutorSpec = Exe
     summary = dict(art.manifest()["summary"])
     summary.update({"model": p.model, "artifact": str(art.path)})
     dataset = pipe.dataset.open()
+    result = InferResult(summary)
     if all(dataset.sequence(s).has_labels for s in dataset.sequence_ids):
-        from .scoring import run_eval
+        from .evaluation import evaluate_stage
 
-        summary["scores"] = run_eval(pipe, "infer", None).summary()
-    return summary
+        result.eval = evaluate_stage(pipe, "infer")
+        summary["scores"] = result.eval.summary()
+    return result

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .errors import PipelineError
-from .pipeline import Artifact, Pipeline, Store
-from .pipeline.store import LOCKS, TMP, UNIT_RECORD
-from .stages import all_stages
+from ..errors import PipelineError
+from ..pipeline import Artifact, Pipeline, Store
+from ..pipeline.store import LOCKS, TMP, UNIT_RECORD
+from ..stages import all_stages
 
 
 def find_artifact(store: Store, stage: str, fp_prefix: str | None, pipeline: Pipeline | None) -> Artifact:
@@ -29,8 +29,10 @@ def find_artifact(store: Store, stage: str, fp_prefix: str | None, pipeline: Pip
         return candidates[0]
     if not candidates:
         raise PipelineError(f"{store.root / stage}: no {stage} artifacts in this store")
-    raise PipelineError(f"{store.root / stage}: {len(candidates)} artifacts; choose one with --fp "
-                        f"({', '.join(a.short for a in candidates)}) or pass the dataset options")
+    raise PipelineError(
+        f"{store.root / stage}: {len(candidates)} artifacts; choose one with --fp "
+        f"({', '.join(a.short for a in candidates)}) or pass the dataset options"
+    )
 
 
 def _unit_dirs(art: Artifact) -> list[tuple[str, Path]]:
@@ -87,5 +89,6 @@ def describe(art: Artifact) -> dict:
         out["manifest"] = {k: v for k, v in manifest.items() if k != "units"}
     stage = all_stages().get(art.stage)
     if stage is not None:
+        out["description"] = stage.description
         out["extra"] = stage.inspect_extra(art, [u for u, _ in units])
     return out
