@@ -92,6 +92,7 @@ def test_train_writes_model_metrics_and_plot(trained):
     assert work.is_file()
 
 
+@pytest.mark.slow
 def test_kill_and_resume_repeats_the_uninterrupted_run(trained, sim8, tmp_path):
     pipe_ref, _ = trained
     store = tmp_path / "store"
@@ -203,6 +204,7 @@ def test_infer_without_model_and_with_a_bad_model(sim8, tmp_path):
     assert res.output.strip().startswith(f"error: {bad / 'config.json'}: not valid JSON")
 
 
+@pytest.mark.slow
 def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(sim8, tmp_path):
     store = tmp_path / "store"
     pipe = open_pipeline(
