@@ -167,7 +167,8 @@ def test_infer_online_export_and_eval(trained, sim8, tmp_path):
     assert all(np.array_equal(a[2], b[2]) for a, b in zip(values, other))
 
 
-def test_online_causality(trained, sim8):
+@pytest.mark.parametrize("carry", ["chain", "hop"])
+def test_online_causality(trained, sim8, carry):
     """Changing the scans after t leaves every label of scans ≤ t unchanged."""
     from sft3d.train.modelfile import load_model
     from sft3d.train.online import segment_sequence
@@ -176,16 +177,45 @@ def test_online_causality(trained, sim8):
     model = load_model(pipe.reader("train").model_dir())
     seq = pipe.dataset.open().sequence("00")
     scans = [(seq.points(s), seq.pose(s)) for s in seq.scan_ids]
-    a = list(segment_sequence(model, scans, 10.0))
+    a = list(segment_sequence(model, scans, 10.0, carry=carry))
     rng = np.random.default_rng(0)
     t = 3
     changed = scans[: t + 1] + [
         (np.asarray(p[rng.permutation(len(p))][: len(p) // 2]), pose) for p, pose in scans[t + 1 :]
     ]
-    b = list(segment_sequence(model, changed, 10.0))
+    b = list(segment_sequence(model, changed, 10.0, carry=carry))
     for i in range(t + 1):
         assert np.array_equal(a[i], b[i])
     assert any(len(a[i]) != len(b[i]) for i in range(t + 1, len(scans)))
+
+
+def test_hop_and_chain_hand_over(trained):
+    """Scans 0 and 1 see the same queries either way (learned, then scan 0's from the learned ones);
+    from scan 2 on, "chain" feeds scan 1's carried output and "hop" scan 1's output from the learned
+    queries, so the labels may differ."""
+    import torch
+
+    from sft3d.train.data import make_input
+    from sft3d.train.modelfile import load_model
+    from sft3d.train.online import segment_sequence
+
+    pipe, _ = trained
+    model = load_model(pipe.reader("train").model_dir())
+    seq = pipe.dataset.open().sequence("00")
+    scans = [(seq.points(s), seq.pose(s)) for s in seq.scan_ids[:4]]
+    chain = list(segment_sequence(model, scans, 10.0, carry="chain"))
+    hop = list(segment_sequence(model, scans, 10.0, carry="hop"))
+    assert np.array_equal(chain[0], hop[0]) and np.array_equal(chain[1], hop[1])
+    # hop on scan 2 is exactly the pair (scan 1 from the learned queries → scan 2)
+    with torch.no_grad():
+        vb1 = model.batch([make_input(*scans[1])], torch.device("cpu"))
+        q1 = model(vb1)[0].queries
+        vb2 = model.batch([make_input(*scans[2])], torch.device("cpu"))
+        logits = model(vb2, [q1])[0].layers[-1]
+    pq = logits.argmax(1)[vb2.point_to_voxel[0]].numpy()
+    # same partition of the points into queries (ids are renumbered by the tracker)
+    pairs = np.unique(np.stack([pq, hop[2]], 1), axis=0)
+    assert len(pairs) == len(np.unique(pq)) == len(np.unique(hop[2]))
 
 
 def test_infer_without_model_and_with_a_bad_model(sim8, tmp_path):

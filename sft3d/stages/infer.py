@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 import numpy as np
 from pydantic import Field
@@ -31,6 +31,9 @@ class InferParams(StageParams):
     model: str = ""  # folder with weights.safetensors + config.json; "": this store's current train artifact
     model_digest: str = ""  # filled in from the model's files: a new model is a new artifact
     jump: float = Field(10.0, gt=0)  # metres: a query whose centroid moves further between scans gets a new id
+    # "chain": scan t's output queries feed scan t+1 over the whole sequence (the paper's rule);
+    # "hop": scan t+1 gets scan t's queries decoded from the learned ones (what training shows)
+    carry: Literal["chain", "hop"] = "chain"
     device: str = "cpu"
 
 
@@ -76,7 +79,7 @@ class InferStage(Stage):
                 yield points, seq.pose(scan)
 
         t0 = time.perf_counter()
-        for labels in segment_sequence(model, stream(), p.jump, p.device):
+        for labels in segment_sequence(model, stream(), p.jump, p.device, p.carry):
             ids.update(np.unique(labels[labels > 0]).tolist())
             writer.add(track=labels)
         writer.group.attrs.update({"scans": scans, "skipped": seq.skipped})  # known only now

@@ -41,7 +41,7 @@ class TrainParams(StageParams):
     batch_single: int = Field(0, ge=0)  # scans per stage-1 step; 0: the preset's (tiny 1, paper 3)
     batch_pair: int = Field(0, ge=0)  # pairs per stage-2 step; 0: the preset's (tiny 1, paper 4)
     # 0: the preset's. paper 1e-4 (the paper's); tiny 1e-3, because a CPU run has ~1,000 steps, not
-    # epochs: after 120 single-scan steps on simulated pseudo-labels, mean Dice 0.992 at 1e-4, 0.904 at 1e-3
+    # epochs (measured before the collapse fixes below: after 120 steps mean Dice 0.992 at 1e-4, 0.904 at 1e-3)
     lr: float = Field(0.0, ge=0)
     weight_decay: float = Field(1e-2, ge=0)
     pcss: bool = True  # mix the synth stage's synthetic sequences into stage 2
@@ -55,6 +55,10 @@ class TrainParams(StageParams):
     alpha: float = Field(0.6, ge=0, le=1)
     eps: float = Field(0.1, ge=0, le=1)
     beta: float = Field(0.2, gt=0)
+    # instances (not ground) with fewer stride-1 voxels are left out of the loss, their voxels ignored.
+    # Pseudo-labels have 118–175 ids per scan, half of them < 20 voxels at 0.3 m, more than the 100
+    # queries: Hungarian then leaves the large masks (ground) unmatched and the masks collapse
+    min_voxels: int = Field(20, ge=0)
     seed: int = 0
     checkpoint_every: int = Field(100, ge=1)  # steps between checkpoints in the working folder
     device: str = "cpu"  # "cuda" where a GPU exists (part of the fingerprint: it changes the weights)
@@ -94,6 +98,7 @@ def train_config(p: TrainParams):
         synthetic_ratio=p.synthetic_ratio if p.pcss else 0.0,
         fts=FtsConfig(max_gap=p.fts_max_gap, reverse_p=0.5 if p.fts_reverse else 0.0, fixed_gap=p.fts_fixed_gap),
         losses=LossSwitches(cls=p.cls, mwdo=p.mwdo, consistency=p.consistency, alpha=p.alpha, eps=p.eps, beta=p.beta),
+        min_voxels=p.min_voxels,
         seed=p.seed,
         checkpoint_every=p.checkpoint_every,
         device=p.device,

@@ -8,6 +8,7 @@ online model). No class head: every query is a mask; ground is one of them.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -80,8 +81,8 @@ class MaskDecoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         d = cfg.d_model
-        self.query_feat = nn.Parameter(torch.randn(cfg.n_queries, d) * 0.02)
-        self.query_pos = nn.Parameter(torch.randn(cfg.n_queries, d) * 0.02)
+        self.query_feat = nn.Parameter(torch.randn(cfg.n_queries, d))
+        self.query_pos = nn.Parameter(torch.randn(cfg.n_queries, d))
         self.level_proj = nn.ModuleDict(
             {str(s): nn.Linear(level_channels[s], d) for s in sorted(set(cfg.layer_strides))}
         )
@@ -91,6 +92,10 @@ class MaskDecoder(nn.Module):
         self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in cfg.layer_strides)
         self.out_norm = nn.LayerNorm(d)
         self.mask_embed = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, d))
+        # mask-logit bias at the prior of a voxel belonging to one of Q masks (as a focal-loss prior):
+        # starting at 0, the BCE of the many negatives first drives every logit far below 0, where the
+        # sigmoid saturates and the Dice of small masks has no gradient left (measured: a collapse)
+        self.mask_bias = nn.Parameter(torch.tensor(-math.log(cfg.n_queries - 1.0)))
 
     def initial_queries(self) -> torch.Tensor:
         """(Q, D) the learned queries a sequence starts from."""
@@ -98,7 +103,7 @@ class MaskDecoder(nn.Module):
 
     def predict(self, q: torch.Tensor, mask_feats: torch.Tensor) -> torch.Tensor:
         """(M_1, Q) mask logits."""
-        return mask_feats @ self.mask_embed(self.out_norm(q)).T
+        return mask_feats @ self.mask_embed(self.out_norm(q)).T + self.mask_bias
 
     def forward(
         self,

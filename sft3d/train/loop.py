@@ -45,6 +45,7 @@ class TrainConfig:
     synthetic_ratio: float = 0.5  # share of stage-2 samples drawn from synthetic sequences (when any)
     fts: FtsConfig = field(default_factory=FtsConfig)
     losses: LossSwitches = field(default_factory=LossSwitches)
+    min_voxels: int = 0  # instances (not ground) with fewer voxels are left out of the loss, voxels ignored
     seed: int = 0
     checkpoint_every: int = 100
     device: str = "cpu"
@@ -67,9 +68,18 @@ def cosine_factor(step: int, start: int, length: int) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * min(max(step - start, 0), length) / length))
 
 
-def scan_targets(inp: ScanInput, p2v: torch.Tensor, n_voxels: int, raw_xyz: np.ndarray, device) -> ScanTargets:
-    """Voxel-level targets of one scan as tensors (centroids in the sequence frame, unaugmented)."""
+def scan_targets(
+    inp: ScanInput, p2v: torch.Tensor, n_voxels: int, raw_xyz: np.ndarray, device, min_voxels: int = 0
+) -> ScanTargets:
+    """Voxel-level targets of one scan as tensors (centroids in the sequence frame, unaugmented);
+    instances other than ground with fewer than ``min_voxels`` voxels are dropped (their voxels ignored)."""
     vt = voxel_targets(p2v.cpu().numpy(), inp.labels, n_voxels, to_sequence_frame(raw_xyz, inp.pose))
+    if min_voxels > 0 and len(vt.ids):
+        size = np.bincount(vt.voxel_instance[vt.voxel_instance >= 0], minlength=len(vt.ids))
+        keep = (size >= min_voxels) | (vt.ids == 0)
+        remap = np.where(keep, np.cumsum(keep) - 1, -1)
+        inst = np.where(vt.voxel_instance >= 0, remap[np.maximum(vt.voxel_instance, 0)], -1)
+        vt = type(vt)(ids=vt.ids[keep], voxel_instance=inst, centroids=vt.centroids[keep])
     valid = vt.voxel_instance >= 0
     masks = np.zeros((len(vt.ids), n_voxels), dtype=np.float32)
     masks[vt.voxel_instance[valid], np.flatnonzero(valid)] = 1.0
@@ -164,7 +174,14 @@ class Trainer:
         vb: VoxelBatch = self.model.batch(inputs, self.device)
         preds = self.model(vb, queries)
         targets = [
-            scan_targets(inp, vb.point_to_voxel[b], vb.bounds[1][b + 1] - vb.bounds[1][b], raw[b], self.device)
+            scan_targets(
+                inp,
+                vb.point_to_voxel[b],
+                vb.bounds[1][b + 1] - vb.bounds[1][b],
+                raw[b],
+                self.device,
+                self.cfg.min_voxels,
+            )
             for b, inp in enumerate(inputs)
         ]
         return preds, targets

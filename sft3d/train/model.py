@@ -16,7 +16,7 @@ from torch import nn
 from .data import ScanInput
 from .decoder import DecoderConfig, MaskDecoder
 from .sparse import Geometry, voxel_mean, voxelize
-from .unet import PAPER, TINY, SparseUNet, UNetConfig
+from .unet import PAPER, TINY, SparseUNet, UNetConfig, UNetOutput
 
 
 @dataclass(frozen=True)
@@ -125,7 +125,16 @@ class OnlineSegmenter(nn.Module):
     def forward(self, vb: VoxelBatch, queries: list[torch.Tensor | None] | None = None) -> list[ScanPrediction]:
         """Predictions for each scan of the batch; ``queries[b]`` (Q, D) are scan b's input queries
         (None: the learned ones)."""
-        out = self.backbone(vb.feats, vb.geometry)
+        return self.decode(vb, self.encode(vb), queries)
+
+    def encode(self, vb: VoxelBatch) -> UNetOutput:
+        """The backbone's features of a batch (what ``decode`` reads; decode twice, encode once)."""
+        return self.backbone(vb.feats, vb.geometry)
+
+    def decode(
+        self, vb: VoxelBatch, out: UNetOutput, queries: list[torch.Tensor | None] | None = None
+    ) -> list[ScanPrediction]:
+        """The decoder over encoded features, one scan of the batch at a time."""
         geom = vb.geometry
         strides = self.decoder.level_proj_strides()
         # voxel centres at the attended strides: means of their stride-1 voxels' point means

@@ -4,7 +4,13 @@ scan t's labels depend only on scans ≤ t.
 Labels: point id = the query with the highest mask logit; the query most frequent on the sequence's
 first scan is ground (0) for the whole sequence; each other query keeps one id while its centroid
 (sequence frame) moves at most ``jump`` metres from one scan where it has points to the next, and gets
-a new id when it jumps further (10 m SemanticKITTI / PandaSet, 5 m nuScenes)."""
+a new id when it jumps further (10 m SemanticKITTI / PandaSet, 5 m nuScenes).
+
+Query hand-over (``carry``): "chain" — scan t's output queries are scan t+1's input queries, over the
+whole sequence (the paper's rule); "hop" — scan t+1's input queries are the output queries of scan t
+decoded from the learned queries, so every scan sees exactly what stage-2 training showed the model
+(one hop from the learned queries); it costs a second decoder pass per scan, not a second backbone
+pass. Both are causal: scan t's labels depend on scans ≤ t only."""
 
 from __future__ import annotations
 
@@ -48,14 +54,20 @@ class QueryTracker:
         return lut[inv]
 
 
+CARRY_MODES = ("chain", "hop")
+
+
 @torch.no_grad()
 def segment_sequence(
     model: OnlineSegmenter,
     scans: Iterable[tuple[np.ndarray, np.ndarray]],
     jump: float,
     device: torch.device | str = "cpu",
+    carry: str = "chain",
 ) -> Iterator[np.ndarray]:
     """Yield (N,) int32 labels per scan of ``scans`` = ((N, 4) points in the sensor frame, (4, 4) pose)."""
+    if carry not in CARRY_MODES:
+        raise ValueError(f"carry must be one of {CARRY_MODES}, got {carry!r}")
     device = torch.device(device)
     model.eval()
     tracker = QueryTracker(jump)
@@ -64,8 +76,12 @@ def segment_sequence(
         inp = make_input(points, pose)
         vb = model.batch([inp], device)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
-            pred = model(vb, [queries])[0]
-        queries = pred.queries
+            feats = model.encode(vb)
+            pred = model.decode(vb, feats, [queries])[0]
+            if carry == "hop" and queries is not None:
+                queries = model.decode(vb, feats, [None])[0].queries
+            else:
+                queries = pred.queries
         voxel_query = pred.layers[-1].float().argmax(1)
         point_query = voxel_query[vb.point_to_voxel[0]].cpu().numpy()
         yield tracker.assign(point_query, to_sequence_frame(points[:, :3], pose))
