@@ -1,10 +1,11 @@
 """Stage ``train``: the online segmenter trained on the pipeline's pseudo-labels (``link``) and, with
 PCSS, the ``synth`` stage's synthetic sequences. One unit, ``model``; torch is imported inside it.
 
-Writes ``model/weights.safetensors`` + ``model/config.json`` (the exported model), ``metrics.parquet``
-(one row per step: stage, loss terms, lr, seconds) and ``loss.png``. Checkpoints go to the artifact's
-working folder ``.work/model/`` every ``train.checkpoint_every`` steps, so a killed run resumes from
-the last one; ``gc`` keeps the working folder of the current configuration.
+Writes, in the unit ``model/``: ``model/weights.safetensors`` + ``model/config.json`` (the model that
+``sft3d export train`` copies), ``metrics.parquet`` (one row per step: stage, loss terms, lr, seconds)
+and ``loss.png``. Checkpoints go to the unit's working folder ``model.work/`` every
+``train.checkpoint_every`` steps, so a killed run resumes from the last one; ``gc`` keeps the working
+folder of the current configuration.
 """
 
 from __future__ import annotations
@@ -198,6 +199,7 @@ class StepBar:
 class TrainStage(Stage):
     name = "train"
     # synth is an input even when PCSS is off (then unused): the graph is static, and synth is cheap
+    # (benchmarks/synth.py: 0.06 s per synthetic scan)
     upstream = ("link", "synth")
     code_version = 1
     Params = TrainParams
