@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..io.ragged import RaggedGroup
+from ..ops.frames import to_frame  # noqa: F401  (re-exported for the stages)
 from ..ops.windows import window_bounds
 from ..pipeline.stage import StageContext
 
@@ -37,12 +38,6 @@ def window_units(ctx: StageContext, window: int, stride: int) -> list[str]:
 def parse_window_unit(unit: str) -> tuple[str, int]:
     seq_id, w = unit.split("/")
     return seq_id, int(w[1:])
-
-
-def to_frame(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """(N, 3) float64: (N, ≥3) sensor-frame points moved by a (4, 4) pose."""
-    xyz = points[:, :3].astype(np.float64)
-    return xyz @ pose[:3, :3].T + pose[:3, 3]
 
 
 def size_histogram(values: np.ndarray, edges: tuple) -> dict[str, list]:

@@ -95,8 +95,12 @@ def voxel_majority(point_to_voxel: np.ndarray, labels: np.ndarray, n_voxels: int
     """(M,) int64 the most frequent label of each voxel's points (ties: the smallest label)."""
     if len(labels) == 0:
         return np.full(n_voxels, -1, dtype=np.int64)
-    pairs = np.stack([point_to_voxel.astype(np.int64), labels.astype(np.int64)], axis=1)
-    uniq, counts = np.unique(pairs, axis=0, return_counts=True)  # sorted by voxel, then label
+    # one int64 key per (voxel, label), ordered as the pair: a 1-D unique, far cheaper than axis=0
+    lab = labels.astype(np.int64)
+    lo = int(lab.min())
+    span = int(lab.max()) - lo + 1
+    keys, counts = np.unique(point_to_voxel.astype(np.int64) * span + (lab - lo), return_counts=True)
+    uniq = np.stack([keys // span, keys % span + lo], axis=1)
     order = np.lexsort((uniq[:, 1], -counts, uniq[:, 0]))
     uniq = uniq[order]
     first = np.ones(len(uniq), dtype=bool)
@@ -134,8 +138,3 @@ def voxel_targets(point_to_voxel: np.ndarray, labels: np.ndarray, n_voxels: int,
         for d in range(3):
             cent[:, d] = np.bincount(pt_inst[m], weights=xyz_seq[m, d], minlength=len(ids)) / np.maximum(counts, 1)
     return VoxelTargets(ids=ids, voxel_instance=inst, centroids=cent)
-
-
-def to_sequence_frame(xyz: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """(N, 3) float64 points moved by a (4, 4) pose."""
-    return xyz.astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]

@@ -24,7 +24,8 @@ import numpy as np
 import torch
 
 from ..errors import InputError
-from .data import ScanInput, ScanSource, make_input, to_sequence_frame, voxel_targets
+from ..ops.frames import to_frame
+from .data import ScanInput, ScanSource, make_input, voxel_targets
 from .losses import LossSwitches, ScanTargets, displacements, pair_consistency, scan_loss
 from .model import ModelConfig, OnlineSegmenter, VoxelBatch, build_model
 from .sampler import FtsConfig, Sample, draw_step, step_rng
@@ -73,7 +74,7 @@ def scan_targets(
 ) -> ScanTargets:
     """Voxel-level targets of one scan as tensors (centroids in the sequence frame, unaugmented);
     instances other than ground with fewer than ``min_voxels`` voxels are dropped (their voxels ignored)."""
-    vt = voxel_targets(p2v.cpu().numpy(), inp.labels, n_voxels, to_sequence_frame(raw_xyz, inp.pose))
+    vt = voxel_targets(p2v.cpu().numpy(), inp.labels, n_voxels, to_frame(raw_xyz, inp.pose))
     if min_voxels > 0 and len(vt.ids):
         size = np.bincount(vt.voxel_instance[vt.voxel_instance >= 0], minlength=len(vt.ids))
         keep = (size >= min_voxels) | (vt.ids == 0)

@@ -19,7 +19,8 @@ from collections.abc import Iterable, Iterator
 import numpy as np
 import torch
 
-from .data import make_input, to_sequence_frame
+from ..ops.frames import to_frame
+from .data import make_input
 from .model import OnlineSegmenter
 
 
@@ -84,4 +85,4 @@ def segment_sequence(
                 queries = pred.queries
         voxel_query = pred.layers[-1].float().argmax(1)
         point_query = voxel_query[vb.point_to_voxel[0]].cpu().numpy()
-        yield tracker.assign(point_query, to_sequence_frame(points[:, :3], pose))
+        yield tracker.assign(point_query, to_frame(points[:, :3], pose))
