@@ -9,7 +9,10 @@ that per-run costs weigh as little as in a real sequence of thousands of scans. 
 Patchwork++ and the stage back to back (alternating which goes first); the ratio is the median of
 the per-repeat ratios, so that a slow moment of a shared machine slows both sides of one pair. The
 stage is split into Patchwork++'s own calls inside it (from its unit record) and everything else;
-CPU time is the process's. Target: the stage within 1.2× of bare Patchwork++.
+CPU time is the process's. Target: the stage within 1.2× of bare Patchwork++. A third row runs the
+same Patchwork++ loop reading each scan's files from disk first (what a plain script pays), so the
+price of the store itself (validation, scoring, Zarr/Parquet, digests, manifest) shows apart from
+reading the data.
 
 The stage runs in this process with its imports warm: starting `sft3d` costs a fixed time per
 command on top (the last line measures it on a complete store), which a real sequence of thousands
@@ -43,6 +46,19 @@ def bare_patchwork(scans: list[np.ndarray]) -> tuple[float, float]:
     pp = make_patchwork(GroundParams())
     t0, c0 = time.perf_counter(), time.process_time()
     for pts in scans:
+        pp.estimateGround(pts)
+        pp.getGroundIndices()
+    return time.perf_counter() - t0, time.process_time() - c0
+
+
+def bare_patchwork_reading(bins: list[Path], labels: list[Path]) -> tuple[float, float]:
+    """(wall s, CPU s) of the same loop reading each scan's .bin and .label from disk first: what a
+    plain script pays before any store, validation or digest."""
+    pp = make_patchwork(GroundParams())
+    t0, c0 = time.perf_counter(), time.process_time()
+    for b, lab in zip(bins, labels):
+        pts = np.fromfile(b, dtype=np.float32).reshape(-1, 4)
+        np.fromfile(lab, dtype=np.uint32)
         pp.estimateGround(pts)
         pp.getGroundIndices()
     return time.perf_counter() - t0, time.process_time() - c0
@@ -100,14 +116,19 @@ def main() -> None:
         ds = pipe.dataset.open()
         scans = [seq.points(s) for seq in map(ds.sequence, ds.sequence_ids) for s in seq.scan_ids]
         n = len(scans)
+        seq_dir = root / "sequences" / "00"
+        bins = sorted((seq_dir / "velodyne").glob("*.bin"))
+        labels = [seq_dir / "labels" / f"{b.stem}.label" for b in bins]
         sft3d_stage(root, Path(tmp) / "warmup")  # imports, page cache
-        bare, ours = [], []
+        bare, reading, ours = [], [], []
         for r in range(args.repeats):
             if r % 2:
                 ours.append(sft3d_stage(root, Path(tmp) / f"run{r}"))
+                reading.append(bare_patchwork_reading(bins, labels))
                 bare.append(bare_patchwork(scans))
             else:
                 bare.append(bare_patchwork(scans))
+                reading.append(bare_patchwork_reading(bins, labels))
                 ours.append(sft3d_stage(root, Path(tmp) / f"run{r}"))
         start = statistics.median(startup_s(root, Path(tmp) / "warmup") for _ in range(3))
 
@@ -123,6 +144,14 @@ def main() -> None:
     t.add_row(
         "bare pypatchworkpp (in memory)", f"{ms(b[0] for b in bare):.2f}", f"{ms(b[1] for b in bare):.2f}", "1", "1"
     )
+    read_ratios = [o["wall"] / b[0] for o, b in zip(ours, reading)]
+    t.add_row(
+        "bare pypatchworkpp reading .bin + .label",
+        f"{ms(b[0] for b in reading):.2f}",
+        f"{ms(b[1] for b in reading):.2f}",
+        f"{statistics.median(b[0] / a[0] for a, b in zip(bare, reading)):.3f}",
+        f"{statistics.median(b[1] / a[1] for a, b in zip(bare, reading)):.3f}",
+    )
     t.add_row(
         "sft3d run ground (I/O + store)",
         f"{ms(o['wall'] for o in ours):.2f}",
@@ -137,6 +166,10 @@ def main() -> None:
     print(
         f"overhead: {100 * (ratio - 1):+.1f} % (per-repeat ratios {min(ratios):.3f}–{max(ratios):.3f}; "
         f"target ≤ {TARGET}×: {'met' if ratio <= TARGET else 'NOT met'})"
+    )
+    print(
+        f"against the reading script: {100 * (statistics.median(read_ratios) - 1):+.1f} % "
+        "(the store, validation, scoring and digests alone)"
     )
     print(f"starting the command (`sft3d run ground` on a complete store): {start:.2f} s, once per command")
 
