@@ -1,7 +1,7 @@
 """Scale-out, measured: the pseudo-label stages (ground → aggregate → cluster → link) on one fixed
 simulated multi-sequence dataset with every executor, in one run: wall time, speed-up and efficiency.
 
-    python benchmarks/scaling.py [--sequences 4] [--scans 40] [--window 20] [--root DIR]
+    python benchmarks/scaling.py [--sequences 4] [--scans 40] [--window 20] [--root DIR] [--only dask,ray]
 
 Each configuration runs in its own process on a fresh store (imports, cluster start-up and every
 stage included: what `sft3d run link` costs). Every worker runs one thread (NUMBA_NUM_THREADS=1, as
@@ -106,6 +106,9 @@ def main() -> None:
     ap.add_argument("--scans", type=int, default=40, help="scans per sequence")
     ap.add_argument("--window", type=int, default=20, help="aggregate.window = aggregate.stride (scans)")
     ap.add_argument("--root", type=Path, help="a simulated dataset to use instead of simulating one")
+    ap.add_argument(
+        "--only", help="executor kinds to run, e.g. 'dask,ray' (the one-thread serial baseline always runs)"
+    )
     ap.add_argument("--worker", nargs=5, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
@@ -129,7 +132,9 @@ def main() -> None:
                 f"simulated {args.sequences} × {args.scans} scans in {time.perf_counter() - t0:.0f} s", file=sys.stderr
             )
         results = []
-        for k, (label, kind, jobs, env) in enumerate(CONFIGS):
+        kinds = set(args.only.split(",")) if args.only else {c[1] for c in CONFIGS}
+        configs = [c for i, c in enumerate(CONFIGS) if i == 0 or c[1] in kinds]
+        for k, (label, kind, jobs, env) in enumerate(configs):
             res = _run(kind, jobs, env, root, tmp / f"store{k}", args.window)
             print(f"{label}: {res['wall_s']:.1f} s", file=sys.stderr)
             results.append((label, jobs, res))

@@ -1,11 +1,15 @@
 """``sft3d experiment`` end to end: a two-variant experiment at a minimal budget on tiny simulated data
 (train → infer on held-out sequences → eval, two seeds), its tables checked against ``sft3d eval`` on
-each run's predictions, resumed from the store; and the one-line errors of bad names and bad TOML."""
+each run's predictions, resumed from the store (after a finished run and after kill -9); and the one-line errors of bad names and bad TOML."""
 
 from __future__ import annotations
 
 import json
 import shlex
+import signal
+import subprocess
+import sys
+import time
 
 import pyarrow.parquet as pq
 import pytest
@@ -234,3 +238,32 @@ def test_efficiency_table_from_the_runs_records(data, ran):
     assert 0 < row["train_peak_gb"] < 64 and 0 < row["infer_peak_gb"] < 64
     md = (data / "out" / "cost.md").read_text()
     assert "| sft3d tiny | cpu |" in md and "| UNIT / SFT3D (paper, GPU) | GPU |" in md and "0.49 | 2.01 | 4.16 |" in md
+
+
+def test_killed_experiment_resumes_where_it_stopped(data, ran, tmp_path):
+    """kill -9 of `sft3d experiment` once its first run is done and the second is training: the same
+    command again trains only what was not finished, and the tables equal an uninterrupted run's."""
+    args = _args(data, "--steps", str(STEPS))
+    args[args.index("--store") + 1] = str(tmp_path / "store")
+    args[args.index("--out") + 1] = str(tmp_path / "out")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sft3d.cli", *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+    )
+    assert proc.stderr is not None
+    seen = []
+    for line in proc.stderr:
+        seen.append(line)
+        if "two / plain / seed 1: train (" in line:  # seed 0 trained, inferred and scored
+            time.sleep(2)  # inside the second run's training
+            proc.kill()
+            break
+    proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL, "".join(seen)
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 0, res.output
+    assert "two / plain / seed 0: train (" not in res.output  # finished before the kill: reused
+    assert "two / plain / seed 1: train (" in res.output and "two / PCSS / seed 1: train (" in res.output
+    keys = ("variant", "seed", "train_fp", "pred_fp", *METRIC_KEYS)
+    resumed = pq.read_table(tmp_path / "out" / "two.runs.parquet").to_pylist()
+    uninterrupted = pq.read_table(data / "out" / "two.runs.parquet").to_pylist()
+    assert [[r[k] for k in keys] for r in resumed] == [[r[k] for k in keys] for r in uninterrupted]

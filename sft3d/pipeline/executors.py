@@ -1,7 +1,9 @@
 """Where units run: in this process, in local worker processes, or on a Dask or Ray cluster.
 
-Local processes and Dask go through joblib backends, Ray through its own task API (its joblib
-backend cannot yield results as they finish); the engine sees one interface: an unordered map.
+Local processes go through joblib's loky backend, Dask and Ray through their own task APIs with one
+task per free worker (Ray's joblib backend cannot yield results as they finish; Dask's sends every
+task to the one worker it scattered their function to); the engine sees one interface: an
+unordered map.
 """
 
 from __future__ import annotations
@@ -136,29 +138,92 @@ def _with_worker_env(fn: Callable[[Any], Any], task: Any) -> Any:
         release_memory()
 
 
+def _in_flight(
+    tasks: Iterable[Any],
+    slots: int,
+    submit: Callable[[Any], Any],
+    first_done: Callable[[list], tuple[Any, list]],
+    result: Callable[[Any], Any],
+    cancel: Callable[[Any], None],
+) -> Iterator[Any]:
+    """Keep at most ``slots`` tasks running and yield each result as it finishes.
+
+    Tasks are pulled lazily, one free slot at a time, so the caller's per-task work (taking the
+    unit's lock) happens only when a task is really about to run. ``first_done(pending)`` blocks
+    until one handle is done: (that handle, the others); ``result`` re-raises a task's exception,
+    after which the tasks still in flight are cancelled."""
+    pending: list = []
+    it = iter(tasks)
+    exhausted = False
+    while True:
+        while not exhausted and len(pending) < slots:
+            try:
+                pending.append(submit(next(it)))
+            except StopIteration:
+                exhausted = True
+        if not pending:
+            return
+        done, pending = first_done(pending)
+        try:
+            yield result(done)
+        except BaseException:
+            for handle in pending:
+                cancel(handle)
+            raise
+
+
 @contextlib.contextmanager
-def _dask_backend(spec: ExecutorSpec) -> Iterator[None]:
+def _dask_map(spec: ExecutorSpec) -> Iterator[Callable[[Callable[[Any], Any], Iterable[Any]], Iterator[Any]]]:
+    """Dask futures directly, one task per free worker thread, the unit function broadcast to every
+    worker. (joblib's dask backend scatters any argument over 1 kB, the stage's function included,
+    to one worker and lets data locality send the tasks there: two local workers ran the cluster
+    stage barely faster than one, measured in benchmarks/scaling.py.)"""
     try:
-        from dask.distributed import Client, LocalCluster
+        from dask.distributed import Client, LocalCluster, wait
     except ImportError as e:  # pragma: no cover - depends on the optional extra
         raise ConfigError("the dask executor needs the 'cluster' extra: pip install 'sft3d[cluster]'") from e
-    import joblib
 
     cluster = None
     if spec.address:
         client = Client(spec.address)
     else:
-        cluster = LocalCluster(
-            n_workers=spec.jobs,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=None,
-            env=dict(_WORKER_ENV),
-        )
+        import dask
+
+        # Dask starts its workers with MALLOC_TRIM_THRESHOLD_=65536, which also switches off glibc's
+        # adaptive mmap threshold: every array over 128 kB is then mmapped and faulted in afresh
+        # (measured: a cluster window 50 % slower than in a plain process). Workers hand memory
+        # back after each unit instead (release_memory).
+        spawn_env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}))
+        spawn_env.pop("MALLOC_TRIM_THRESHOLD_", None)
+        with dask.config.set({"distributed.nanny.pre-spawn-environ": spawn_env}):
+            cluster = LocalCluster(
+                n_workers=spec.jobs,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+                env=dict(_WORKER_ENV),
+            )
         client = Client(cluster)
+    slots = max(1, sum(client.nthreads().values()))
+
+    def first_done(pending: list) -> tuple[Any, list]:
+        done = wait(pending, return_when="FIRST_COMPLETED").done
+        first = next(f for f in pending if f in done)
+        return first, [f for f in pending if f is not first]
+
+    def map_unordered(fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[Any]:
+        [fn_on_workers] = client.scatter([fn], broadcast=True, hash=False)
+        return _in_flight(
+            tasks,
+            slots,
+            lambda t: client.submit(_with_worker_env, fn_on_workers, t, pure=False),
+            first_done,
+            lambda f: f.result(),
+            lambda f: f.cancel(),
+        )
+
     try:
-        with joblib.parallel_config(backend="dask"):
-            yield
+        yield map_unordered
     finally:
         client.close()
         if cluster is not None:
@@ -166,7 +231,7 @@ def _dask_backend(spec: ExecutorSpec) -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def _ray_map(spec: ExecutorSpec) -> Iterator[Callable[[Callable[[Any], Any], Iterable[Any]], Iterator[Any]]]:  # noqa: C901
+def _ray_map(spec: ExecutorSpec) -> Iterator[Callable[[Callable[[Any], Any], Iterable[Any]], Iterator[Any]]]:
     """Ray directly: its joblib backend cannot return results as they finish, which progress needs."""
     try:
         import ray
@@ -188,28 +253,19 @@ def _ray_map(spec: ExecutorSpec) -> Iterator[Callable[[Callable[[Any], Any], Ite
     slots = max(1, int(ray.cluster_resources().get("CPU", spec.jobs)))
     remote = ray.remote(num_cpus=1)(_with_worker_env)
 
+    def first_done(pending: list) -> tuple[Any, list]:
+        ready, rest = ray.wait(pending, num_returns=1)
+        return ready[0], rest
+
+    def result(ref: Any) -> Any:
+        try:
+            return ray.get(ref)
+        except ray.exceptions.RayTaskError as err:
+            cause = getattr(err, "cause", None)
+            raise (cause if isinstance(cause, BaseException) else err) from None
+
     def map_unordered(fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[Any]:
-        pending: list = []
-        it = iter(tasks)
-        exhausted = False
-        while True:
-            # Pull tasks lazily, one free slot at a time, so the caller's per-task work (locks)
-            # happens only when a task is really about to run.
-            while not exhausted and len(pending) < slots:
-                try:
-                    pending.append(remote.remote(fn, next(it)))
-                except StopIteration:
-                    exhausted = True
-            if not pending:
-                return
-            ready, pending = ray.wait(pending, num_returns=1)
-            try:
-                yield ray.get(ready[0])
-            except ray.exceptions.RayTaskError as err:
-                for ref in pending:
-                    ray.cancel(ref)
-                cause = getattr(err, "cause", None)
-                raise (cause if isinstance(cause, BaseException) else err) from None
+        return _in_flight(tasks, slots, lambda t: remote.remote(fn, t), first_done, result, ray.cancel)
 
     try:
         yield map_unordered
@@ -229,24 +285,17 @@ def executor(spec: ExecutorSpec) -> Iterator[Callable[[Callable[[Any], Any], Ite
         yield lambda fn, tasks: (fn(t) for t in tasks)
         return
 
-    if spec.kind == "ray":
-        with _ray_map(spec) as map_unordered:
+    if spec.kind in ("ray", "dask"):
+        with (_ray_map if spec.kind == "ray" else _dask_map)(spec) as map_unordered:
             yield map_unordered
         return
 
     import joblib
 
-    if spec.kind == "local":
-        backend_cm = joblib.parallel_config(backend="loky", inner_max_num_threads=1)
-        n_jobs = spec.jobs
-    else:
-        backend_cm = _dask_backend(spec)
-        n_jobs = -1
-
-    with backend_cm:
+    with joblib.parallel_config(backend="loky", inner_max_num_threads=1):
 
         def map_unordered(fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[Any]:
-            par = joblib.Parallel(n_jobs=n_jobs, return_as="generator_unordered")
+            par = joblib.Parallel(n_jobs=spec.jobs, return_as="generator_unordered")
             return iter(par(joblib.delayed(_with_worker_env)(fn, t) for t in tasks))
 
         yield map_unordered
