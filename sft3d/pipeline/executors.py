@@ -98,6 +98,32 @@ def _malloc_trim() -> Callable[[int], int] | None:
 
 _trim = _malloc_trim()
 
+M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter number
+HEAP_UP_TO = 64 << 20
+
+
+def keep_scan_arrays_on_the_heap() -> None:
+    """glibc: serve allocations up to 64 MB from the heap instead of fresh mmaps (once per process).
+
+    glibc's mmap threshold adapts upwards only as mmapped chunks are freed, and a process that also
+    frees bigger ones (zarr's and the stage's buffers) keeps it low: every buffer Patchwork++
+    allocates for a 124k-point scan was then a fresh mmap, faulted in page by page — its calls ran
+    15–40 % slower inside the ground stage than in a plain loop (measured, benchmarks/ground.py;
+    fixed with this threshold: 19.6–23.6 → 15.6 ms per scan). Freed heap still goes back to the
+    system after each unit (``release_memory``)."""
+    global _heap_set
+    if _heap_set:
+        return
+    _heap_set = True
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.mallopt(M_MMAP_THRESHOLD, HEAP_UP_TO)
+    except (OSError, AttributeError):  # not glibc: nothing to tune
+        pass
+
+
+_heap_set = False
+
 
 def release_memory() -> None:
     """Hand the memory a finished unit freed back to the system (run in workers after each unit).
