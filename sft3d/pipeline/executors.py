@@ -1,9 +1,9 @@
 """Where units run: in this process, in local worker processes, or on a Dask or Ray cluster.
 
 Local processes go through joblib's loky backend, Dask and Ray through their own task APIs with one
-task per free worker (Ray's joblib backend cannot yield results as they finish; Dask's sends every
-task to the one worker it scattered their function to); the engine sees one interface: an
-unordered map.
+task per free worker (Ray's joblib backend cannot yield results as they finish; Dask's dispatches
+tasks ahead of free workers, so their units' locks were taken early); the engine sees one interface:
+an unordered map.
 """
 
 from __future__ import annotations
@@ -109,7 +109,7 @@ def keep_scan_arrays_on_the_heap() -> None:
     frees bigger ones (zarr's and the stage's buffers) keeps it low: every buffer Patchwork++
     allocates for a 124k-point scan was then a fresh mmap, faulted in page by page — its calls ran
     15–40 % slower inside the ground stage than in a plain loop (measured, benchmarks/ground.py;
-    fixed with this threshold: 19.6–23.6 → 15.6 ms per scan). Freed heap still goes back to the
+    with this threshold: 19.6–23.6 → 16.3 ms per scan). Freed heap still goes back to the
     system after each unit (``release_memory``)."""
     global _heap_set
     if _heap_set:
@@ -201,9 +201,8 @@ def _in_flight(
 @contextlib.contextmanager
 def _dask_map(spec: ExecutorSpec) -> Iterator[Callable[[Callable[[Any], Any], Iterable[Any]], Iterator[Any]]]:
     """Dask futures directly, one task per free worker thread, the unit function broadcast to every
-    worker. (joblib's dask backend scatters any argument over 1 kB, the stage's function included,
-    to one worker and lets data locality send the tasks there: two local workers ran the cluster
-    stage barely faster than one, measured in benchmarks/scaling.py.)"""
+    worker once per map (joblib's dask backend dispatched tasks ahead of free workers and scattered
+    the stage's function, like any argument over 1 kB, to a single worker)."""
     try:
         from dask.distributed import Client, LocalCluster, wait
     except ImportError as e:  # pragma: no cover - depends on the optional extra
