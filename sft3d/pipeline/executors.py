@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
+import functools
 import gc
 import os
 import signal
@@ -102,27 +103,22 @@ M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter number
 HEAP_UP_TO = 64 << 20
 
 
+@functools.cache
 def keep_scan_arrays_on_the_heap() -> None:
-    """glibc: serve allocations up to 64 MB from the heap instead of fresh mmaps (once per process).
+    """glibc: serve allocations up to 64 MB from the heap instead of fresh mmaps (once per process
+    that runs units: the serial run's, every worker).
 
     glibc's mmap threshold adapts upwards only as mmapped chunks are freed, and a process that also
-    frees bigger ones (zarr's and the stage's buffers) keeps it low: every buffer Patchwork++
+    frees bigger ones (zarr's and the stages' buffers) keeps it low: every buffer Patchwork++
     allocates for a 124k-point scan was then a fresh mmap, faulted in page by page — its calls ran
     15–40 % slower inside the ground stage than in a plain loop (measured, benchmarks/ground.py;
-    with this threshold: 19.6–23.6 → 16.3 ms per scan). Freed heap still goes back to the
-    system after each unit (``release_memory``)."""
-    global _heap_set
-    if _heap_set:
-        return
-    _heap_set = True
+    with this threshold: 19.6–23.6 → 16.3 ms per scan). Freed heap still goes back to the system
+    after each unit (``release_memory``)."""
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
         libc.mallopt(M_MMAP_THRESHOLD, HEAP_UP_TO)
     except (OSError, AttributeError):  # not glibc: nothing to tune
         pass
-
-
-_heap_set = False
 
 
 def release_memory() -> None:
@@ -158,10 +154,17 @@ def _with_worker_env(fn: Callable[[Any], Any], task: Any) -> Any:
     die_with_parent()
     _ignore_ctrl_c()
     _allow_loky_growth()
+    keep_scan_arrays_on_the_heap()
     try:
         return fn(task)
     finally:
         release_memory()
+
+
+def map_here(fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[Any]:
+    """The serial map: the tasks one after the other in this process (tuned as a worker would be)."""
+    keep_scan_arrays_on_the_heap()
+    return (fn(t) for t in tasks)
 
 
 def _in_flight(
@@ -307,7 +310,7 @@ def executor(spec: ExecutorSpec) -> Iterator[Callable[[Callable[[Any], Any], Ite
     task is re-raised in the caller with its original type.
     """
     if spec.kind == "serial":
-        yield lambda fn, tasks: (fn(t) for t in tasks)
+        yield map_here
         return
 
     if spec.kind in ("ray", "dask"):

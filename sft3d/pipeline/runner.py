@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import PipelineError
-from .executors import ExecutorSpec, executor
+from .executors import ExecutorSpec, executor, map_here
 from .fingerprint import fingerprint, to_jsonable
 from .progress import NullProgress, Progress
 from .stage import DatasetRef, Stage, StageContext
@@ -540,7 +540,7 @@ class _RunExecutor:
 
     def map_for(self, stage: Stage) -> MapUnordered:
         if stage.in_process or self.spec.kind == "serial":
-            return lambda fn, tasks: (fn(t) for t in tasks)
+            return map_here
         if self._map is None:
             self._map = self._stack.enter_context(executor(self.spec))
         return self._map

@@ -22,7 +22,6 @@ from ..io.ragged import RaggedGroup, RaggedWriter
 from ..io.tables import SCANS_SCHEMA, read_table, write_table
 from ..ops.ground import UNSCORED_CLASSES, ground_confusion, make_segmenter, prf
 from ..ops.labels import GROUND_CLASSES
-from ..pipeline.executors import keep_scan_arrays_on_the_heap
 from ..pipeline.stage import Reader, Stage, StageContext
 
 
@@ -104,7 +103,6 @@ class GroundStage(Stage):
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
         params: GroundParams = ctx.params
-        keep_scan_arrays_on_the_heap()
         seq = ctx.dataset.sequence(unit)
         segment = make_segmenter(params) if params.stateful else None
         # masks go to disk as they come: a 4,541-scan sequence is 560 M points
