@@ -27,6 +27,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -41,8 +42,9 @@ from sft3d.stages.ground import GroundParams
 TARGET = 1.2
 
 
-def bare_patchwork(scans: list[np.ndarray]) -> tuple[float, float]:
-    """(wall s, CPU s) of one Patchwork++ object over the scans in order (data already in memory)."""
+def bare_patchwork(scans: Iterable[np.ndarray]) -> tuple[float, float]:
+    """(wall s, CPU s) of one Patchwork++ object over the scans in order, including whatever producing
+    them costs (a list: data already in memory; ``read_scans``: reading the files)."""
     pp = make_patchwork(GroundParams())
     t0, c0 = time.perf_counter(), time.process_time()
     for pts in scans:
@@ -51,17 +53,12 @@ def bare_patchwork(scans: list[np.ndarray]) -> tuple[float, float]:
     return time.perf_counter() - t0, time.process_time() - c0
 
 
-def bare_patchwork_reading(bins: list[Path], labels: list[Path]) -> tuple[float, float]:
-    """(wall s, CPU s) of the same loop reading each scan's .bin and .label from disk first: what a
-    plain script pays before any store, validation or digest."""
-    pp = make_patchwork(GroundParams())
-    t0, c0 = time.perf_counter(), time.process_time()
+def read_scans(bins: list[Path], labels: list[Path]) -> Iterator[np.ndarray]:
+    """Each scan's points read from its .bin, its .label read too: what a plain script pays before any
+    store, validation or digest."""
     for b, lab in zip(bins, labels):
-        pts = np.fromfile(b, dtype=np.float32).reshape(-1, 4)
         np.fromfile(lab, dtype=np.uint32)
-        pp.estimateGround(pts)
-        pp.getGroundIndices()
-    return time.perf_counter() - t0, time.process_time() - c0
+        yield np.fromfile(b, dtype=np.float32).reshape(-1, 4)
 
 
 def sft3d_stage(root: Path, store: Path) -> dict[str, float]:
@@ -124,11 +121,11 @@ def main() -> None:
         for r in range(args.repeats):
             if r % 2:
                 ours.append(sft3d_stage(root, Path(tmp) / f"run{r}"))
-                reading.append(bare_patchwork_reading(bins, labels))
+                reading.append(bare_patchwork(read_scans(bins, labels)))
                 bare.append(bare_patchwork(scans))
             else:
                 bare.append(bare_patchwork(scans))
-                reading.append(bare_patchwork_reading(bins, labels))
+                reading.append(bare_patchwork(read_scans(bins, labels)))
                 ours.append(sft3d_stage(root, Path(tmp) / f"run{r}"))
         start = statistics.median(startup_s(root, Path(tmp) / "warmup") for _ in range(3))
 
