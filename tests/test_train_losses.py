@@ -105,6 +105,14 @@ def test_displacement_zero_when_in_one_scan_only():
     )
     assert L.displacements(a, b).tolist() == [0.0, 25.0]
     assert L.displacements(a, None).tolist() == [0.0, 0.0]
+    # ground (id 0) in both scans, its centroid 5 m further on (the sensor moved): still static
+    b_ground = L.ScanTargets(
+        masks=torch.zeros(2, 3),
+        ids=torch.tensor([0, 7]),
+        valid=torch.ones(3, dtype=bool),
+        centroids=torch.tensor([[3.0, 4.0, 0.0], [1.0, 3.0, 0.0]]),
+    )
+    assert L.displacements(a, b_ground).tolist() == [0.0, 1.0]
 
 
 def test_consistency_kl_direction_and_stop_gradient():
@@ -247,3 +255,115 @@ def test_a_stage2_step_over_a_chain_sees_every_scan_once(tmp_path):
     assert terms["consistency"] > 0
     loss.backward()
     assert sum(float(p.grad.abs().sum()) for p in trainer.model.parameters() if p.grad is not None) > 0
+
+
+def test_burn_in_leads_up_to_the_sample_in_its_direction():
+    from sft3d.train.sampler import draw_lead
+
+    rng = np.random.default_rng(2)
+    fts = FtsConfig(burn_in=4)
+    assert draw_lead(rng, (10, 12), 50, FtsConfig()) == ()  # no burn-in: nothing drawn
+    leads = [draw_lead(rng, (10, 12), 50, fts) for _ in range(2000)]
+    lengths = np.bincount([len(x) for x in leads], minlength=5)
+    assert set(np.flatnonzero(lengths)) == {0, 1, 2, 3, 4}
+    assert lengths / len(leads) == pytest.approx([0.2] * 5, abs=0.03)
+    assert all(x == tuple(range(10 - len(x), 10)) for x in leads)  # forward: the scans just before
+    back = {draw_lead(rng, (20, 17), 50, fts) for _ in range(200)}
+    assert back == {(), (21,), (22, 21), (23, 22, 21), (24, 23, 22, 21)}  # backward: counting down
+    # at a sequence's ends the burn-in is cut short
+    assert {len(draw_lead(rng, (1, 3), 50, fts)) for _ in range(200)} == {0, 1}
+    assert {draw_lead(rng, (49, 47), 50, fts) for _ in range(50)} == {()}
+    # a step's samples carry their burn-in, drawn after the pair (the first pair is the one drawn
+    # without burn-in); without burn-in nothing changes
+    with_lead = [s for step in range(40) for s in draw_step(0, step, True, 2, [50], [], 0.0, fts)]
+    plain = [s for step in range(40) for s in draw_step(0, step, True, 2, [50], [], 0.0, FtsConfig())]
+    assert [s.scans for s in with_lead[::2]] == [s.scans for s in plain[::2]]
+    assert all(s.lead == () for s in plain) and any(s.lead for s in with_lead)
+    for s in with_lead:
+        step = 1 if s.scans[-1] > s.scans[0] else -1
+        assert s.lead == tuple(range(s.scans[0] - step * len(s.lead), s.scans[0], step))
+
+
+def _toy_scans(n: int, seed: int = 0):
+    """(points, labels) of ``n`` scans: flat ground and two boxes moving 0.5 m per scan."""
+    rng = np.random.default_rng(seed)
+    scans = []
+    for t in range(n):
+        ground = np.column_stack([rng.uniform(-20, 20, (3000, 2)), np.zeros(3000), rng.uniform(0, 1, 3000)])
+        boxes = [
+            np.column_stack(
+                [
+                    rng.uniform(0, 2, 400) + c + 0.5 * t,
+                    rng.uniform(0, 2, 400),
+                    rng.uniform(0, 1.5, 400),
+                    rng.uniform(0, 1, 400),
+                ]
+            )
+            for c in (-8.0, 6.0)
+        ]
+        pts = np.concatenate([ground, *boxes]).astype(np.float32)
+        lab = np.concatenate([np.zeros(3000), np.full(400, 1), np.full(400, 2)]).astype(np.int32)
+        scans.append((pts, lab))
+    return scans
+
+
+def test_burn_in_hands_the_pair_what_a_chain_would_and_stays_out_of_the_loss(tmp_path):
+    """A pair (1, 2) after the burn-in scan 0 starts from exactly the queries that scan 1 gets in the
+    chain (0, 1, 2) — carried, refreshed, re-seeded as inference does — and only the pair's scans are
+    in the loss."""
+    from sft3d.train.data import CallableSource
+    from sft3d.train.loop import TrainConfig, Trainer
+    from sft3d.train.model import MODEL_PRESETS, with_decoder_style
+    from sft3d.train.sampler import Sample
+
+    scans = _toy_scans(3)
+    src = CallableSource("toy", 3, lambda i: scans[i][0], lambda i: scans[i][1], lambda i: np.eye(4))
+    cfg = TrainConfig(
+        model=with_decoder_style(MODEL_PRESETS["tiny"], "local"),
+        steps=2,
+        stage1_fraction=0.0,
+        min_voxels=0,
+        fts=FtsConfig(chain=3, burn_in=1),
+    )
+    trainer = Trainer(cfg, [src], [], tmp_path)
+    with torch.no_grad():
+        hand = trainer._burned_in(Sample(source=0, scans=(1, 2), lead=(0,)))
+        led, _ = trainer._forward(*trainer._inputs([(0, 1)], None), [hand])
+        hand_chain = trainer._burned_in(Sample(source=0, scans=(0, 1, 2)))
+        trainer._forward(*trainer._inputs([(0, 0)], None), [hand_chain])
+        chained, _ = trainer._forward(*trainer._inputs([(0, 1)], None), [hand_chain])
+        fresh, _ = trainer._forward(*trainer._inputs([(0, 1)], None))
+    assert torch.equal(led[0].layers[-1], chained[0].layers[-1])
+    assert not torch.equal(led[0].layers[-1], fresh[0].layers[-1])
+    loss, terms = trainer._step_loss([Sample(source=0, scans=(1, 2), lead=(0,))], stage=2)
+    assert terms["instances"] == 6  # ground + 2 boxes in each of the pair's 2 scans, none of scan 0's
+    loss.backward()
+    assert sum(float(p.grad.abs().sum()) for p in trainer.model.parameters() if p.grad is not None) > 0
+
+
+def test_hand_over_reseeds_empty_slots_on_the_next_scan_but_never_ground():
+    from sft3d.train.model import MODEL_PRESETS, build_model
+    from sft3d.train.online import HandOver
+
+    torch.manual_seed(0)
+    model = build_model(MODEL_PRESETS["tiny"])
+    q_n = model.decoder.cfg.n_queries
+    hand = HandOver(model)
+    assert hand.inputs(np.eye(4)) == (None, None)  # the first scan: the model's initial queries
+    # 10 voxels: slot 5 owns 6 of them (most points: ground), slots 0 (global), 7 and 8 the rest
+    logits = torch.full((10, q_n), -5.0)
+    owner = [5, 5, 5, 5, 5, 5, 0, 7, 8, 8]
+    logits[torch.arange(10), owner] = 5.0
+    queries = torch.randn(q_n, 2 * model.decoder.cfg.d_model + 3)
+    hand.update(logits, queries, np.eye(4), torch.arange(10))
+    assert hand.ground == 5
+    assert set(hand.dead.tolist()) == set(range(1, q_n)) - {5, 7, 8}
+    # next scan: ground's slot owns nothing, yet it is kept; the global slot too
+    logits2 = torch.full((4, q_n), -5.0)
+    logits2[torch.arange(4), [7, 7, 8, 9]] = 5.0
+    hand.update(logits2, queries, np.eye(4), torch.arange(4))
+    assert hand.ground == 5 and 5 not in hand.dead.tolist() and 0 not in hand.dead.tolist()
+    assert 9 not in hand.dead.tolist() and 3 in hand.dead.tolist()
+    q_in, dead = hand.inputs(np.eye(4))
+    assert torch.equal(q_in[:, :-3][:, : model.decoder.cfg.d_model], queries[:, : model.decoder.cfg.d_model])
+    assert torch.equal(dead, hand.dead)

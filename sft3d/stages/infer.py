@@ -34,8 +34,8 @@ class InferParams(StageParams):
     # "chain": scan t's output queries feed scan t+1 over the whole sequence (the paper's rule);
     # "hop": scan t+1 gets scan t's queries decoded from the learned ones (what training shows)
     carry: Literal["chain", "hop"] = "chain"
-    # FPS-seeded models: a query slot that owns no voxel of a scan starts over, for the next scan, on
-    # the coarse voxels farthest from the other queries (objects entering the scans get queries), new id
+    # FPS-seeded models: a query slot (not ground's) that owns no voxel of a scan starts over on the next
+    # scan, on its coarse voxels farthest from the other queries (objects entering get queries), new id
     reseed: bool = True
     device: str = "cpu"
 
@@ -50,7 +50,9 @@ class InferReader(Reader):
 class InferStage(Stage):
     name = "infer"
     upstream = ()
-    code_version = 1
+    # 2: a slot that owned no voxel is re-seeded on the next scan (was: on its own scan, then carried),
+    # the ground slot never
+    code_version = 2
     Params = InferParams
     Reader = InferReader
     description = "a trained model's online instance labels"

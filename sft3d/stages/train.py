@@ -56,6 +56,10 @@ class TrainParams(StageParams):
     # scans per stage-2 sample, each scan's queries carried into the next (2: the paper's pairs; more:
     # sft3d's extension, chains whose every gap is drawn as FTS draws k, so training sees several hops)
     fts_chain: int = Field(2, ge=2)
+    # stage 2: before each pair (or chain), up to this many scans (uniform 0..burn_in) that precede it in
+    # its direction of travel run without gradient as inference runs a sequence (carry, re-seeding), so
+    # the pair starts from the queries inference would hand it (sft3d's extension; 0: fresh queries)
+    burn_in: int = Field(0, ge=0)
     cls: bool = True  # DWL confidence weights
     mwdo: bool = True  # DWL motion weights
     consistency: bool = True  # time-consistency KL
@@ -110,6 +114,7 @@ def train_config(p: TrainParams):
             reverse_p=0.5 if p.fts_reverse else 0.0,
             fixed_gap=p.fts_fixed_gap,
             chain=p.fts_chain,
+            burn_in=p.burn_in,
         ),
         losses=LossSwitches(cls=p.cls, mwdo=p.mwdo, consistency=p.consistency, alpha=p.alpha, eps=p.eps, beta=p.beta),
         min_voxels=p.min_voxels,
@@ -215,7 +220,8 @@ class TrainStage(Stage):
     # (benchmarks/synth.py: 0.06 s per synthetic scan)
     upstream = ("link", "synth")
     # 2: the "local" decoder style (FPS-seeded queries with centres, locality, carry refresh)
-    code_version = 2
+    # 3: stage 2 hands queries over as inference does (re-seeding, ground slot kept); ground static in MWDO
+    code_version = 3
     Params = TrainParams
     Reader = TrainReader
     description = "the online segmenter, trained on pseudo-labels and synthetic sequences"

@@ -228,13 +228,16 @@ class MaskDecoder(nn.Module):
         level_xyz: dict[int, torch.Tensor],
         parent: dict[int, torch.Tensor],
         queries: torch.Tensor | None = None,
+        reseed: torch.Tensor | None = None,
     ) -> tuple[list[torch.Tensor], torch.Tensor]:
         """One scan.
 
         ``mask_feats`` (M_1, C_1) stride-1 features and ``mask_xyz`` (M_1, 3) their positions (metres);
         ``level_feats[s]`` (M_s, C_s) and ``level_xyz[s]``
         (M_s, 3) metres (voxel centres, sensor frame) at each attended stride; ``parent[s]`` (M_1,);
-        ``queries`` (Q, 2D + 3) content ‖ position embedding ‖ centre, or None for the initial ones.
+        ``queries`` (Q, 2D + 3) content ‖ position embedding ‖ centre, or None for the initial ones;
+        ``reseed`` (S,) rows of carried ``queries`` that start over on this scan as fresh FPS seeds (no
+        refresh: what the first scan of a sequence, and so training, gives them).
         Returns the mask logits before the first layer and after every layer (each (M_1, Q); the last is
         the prediction) and the output queries (Q, 2D + 3): the centre is the final mask's, and, with
         ``locality``, the position embedding is the centre's."""
@@ -243,14 +246,17 @@ class MaskDecoder(nn.Module):
             mf = mf + self.mask_pos(mask_xyz)
         keys = {s: self.level_proj[str(s)](level_feats[s]) for s in self.level_proj_strides()}
         k_pos = {s: self.pos(level_xyz[s]) for s in keys}
+        s0 = max(keys)
         if queries is None and self.cfg.query_init == "fps":
-            s0 = max(keys)
             idx = farthest_points(level_xyz[s0].detach(), self.cfg.n_queries - self.n_global)
             queries = self.initial_queries(keys[s0][idx], k_pos[s0][idx], level_xyz[s0][idx].detach())
         elif queries is None:
             queries = self.initial_queries()
-        elif self.cfg.carry_refresh:
-            queries = self.refreshed(queries, keys, level_xyz)
+        else:
+            if self.cfg.carry_refresh:
+                queries = self.refreshed(queries, keys, level_xyz)
+            if reseed is not None and len(reseed):
+                queries = self.reseeded(queries, reseed, keys[s0], k_pos[s0], level_xyz[s0])
         d = self.cfg.d_model
         q, q_pos, centres = queries[:, :d], queries[:, d : 2 * d], queries[:, 2 * d :]
         outputs = [self.predict(q, mf, mask_xyz, centres)]
@@ -281,28 +287,28 @@ class MaskDecoder(nn.Module):
         content[known] = content[known] + self.refresh(keys[s0][nearest])
         return torch.cat([content, queries[:, d:]], dim=1)
 
-    def reseed(
+    def reseeded(
         self,
         queries: torch.Tensor,
         slots: torch.Tensor,
-        level_feats: dict[int, torch.Tensor],
-        level_xyz: dict[int, torch.Tensor],
+        keys: torch.Tensor,
+        k_pos: torch.Tensor,
+        xyz: torch.Tensor,
     ) -> torch.Tensor:
-        """``queries`` (Q, 2D + 3) with the rows ``slots`` (S,) replaced by fresh FPS seeds of this scan:
-        voxels of the coarsest attended stride farthest from the other queries' centres (a query
-        whose object left the scan starts over on what entered it; the caller gives it a new id)."""
-        if len(slots) == 0:
+        """``queries`` (Q, 2D + 3) with the rows ``slots`` (S,) replaced by fresh FPS seeds of this scan
+        (content = key, position = its embedding, centre = the voxel): the voxels of the coarsest
+        attended stride (``keys``, ``k_pos`` (M, D), ``xyz`` (M, 3) metres) farthest from the other
+        queries' centres — a query whose object left the scans starts over on what entered them (the
+        caller gives it a new id)."""
+        if len(slots) == 0 or xyz.shape[0] == 0:
             return queries
-        s0 = max(self.level_proj_strides())
-        xyz = level_xyz[s0].detach()
         d = self.cfg.d_model
         keep = torch.ones(queries.shape[0], dtype=torch.bool, device=queries.device)
         keep[slots] = False
         centres = queries[keep, 2 * d :]
         centres = centres[~torch.isnan(centres[:, 0])]
-        idx = farthest_points(xyz, len(slots), centres)
-        keys = self.level_proj[str(s0)](level_feats[s0][idx])
-        seeds = torch.cat([keys, self.pos(xyz[idx]), xyz[idx]], dim=1).to(queries.dtype)
+        idx = farthest_points(xyz.detach(), len(slots), centres.detach())
+        seeds = torch.cat([keys[idx], k_pos[idx], xyz[idx].detach()], dim=1).to(queries.dtype)
         out = queries.clone()
         out[slots] = seeds
         return out

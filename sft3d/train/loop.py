@@ -28,6 +28,7 @@ from ..ops.frames import to_frame
 from .data import ScanInput, ScanSource, make_input, voxel_targets
 from .losses import LossSwitches, ScanTargets, displacements, pair_consistency, scan_loss
 from .model import ModelConfig, OnlineSegmenter, VoxelBatch, build_model
+from .online import HandOver
 from .sampler import FtsConfig, Sample, draw_step, step_rng
 
 CHECKPOINT = "checkpoint.pt"
@@ -171,9 +172,17 @@ class Trainer:
             raw.append(pts[:, :3])
         return inputs, raw
 
-    def _forward(self, inputs: list[ScanInput], raw: list[np.ndarray], queries=None):
+    def _forward(self, inputs: list[ScanInput], raw: list[np.ndarray], hand: list[HandOver] | None = None):
+        """Predictions and targets of a batch of scans; with ``hand`` (one per scan), each scan's input
+        queries come from its hand-over, which then takes the scan's output."""
         vb: VoxelBatch = self.model.batch(inputs, self.device)
-        preds = self.model(vb, queries)
+        if hand:
+            handed = [h.inputs(a.pose) for h, a in zip(hand, inputs)]
+            preds = self.model(vb, [q for q, _ in handed], [r for _, r in handed])
+        else:
+            preds = self.model(vb)
+        for b, h in enumerate(hand or ()):
+            h.update(preds[b].layers[-1], preds[b].queries, inputs[b].pose, vb.point_to_voxel[b])
         targets = [
             scan_targets(
                 inp,
@@ -201,17 +210,15 @@ class Trainer:
                 terms["bce"] += tm["bce"]
                 terms["instances"] += len(t.ids)
             return total / len(samples), terms
-        # stage 2: a pair (or chain) per sample, each scan's output queries carried into the next scan
+        # stage 2: a pair (or chain) per sample, each scan's output queries carried into the next scan as
+        # inference hands them over (HandOver), after the sample's burn-in scans (no gradient)
+        hand = [self._burned_in(s) for s in samples]
         n_hops = min(len(s.scans) for s in samples)
         steps = []
-        carried = None
         for j in range(n_hops):
             inp, raw = self._inputs([(s.source, s.scans[j]) for s in samples], None)
-            preds, tg = self._forward(inp, raw, carried)  # auto-regressive from the second scan on
+            preds, tg = self._forward(inp, raw, hand)  # auto-regressive from the second scan on
             steps.append((inp, preds, tg))
-            if j + 1 < n_hops:
-                nxt = [self.sources[s.source].pose(s.scans[j + 1]) for s in samples]
-                carried = [self.model.carry(p.queries, a.pose, pose) for p, a, pose in zip(preds, inp, nxt)]
         total = steps[0][1][0].layers[-1].sum() * 0.0
         for b in range(len(samples)):
             for j in range(n_hops):
@@ -232,6 +239,20 @@ class Trainer:
                     total = total + cons
                     terms["consistency"] += float(cons.detach())
         return total / len(samples), terms
+
+    def _burned_in(self, sample: Sample) -> HandOver:
+        """A hand-over that has run the sample's burn-in scans (one at a time, no gradient), as
+        inference would have run them before the sample's first scan."""
+        hand = HandOver(self.model)
+        with torch.no_grad():
+            for i in sample.lead:
+                source = self.sources[sample.source]
+                inp = make_input(source.points(i), source.pose(i))
+                vb = self.model.batch([inp], self.device)
+                queries, dead = hand.inputs(inp.pose)
+                pred = self.model(vb, [queries], [dead])[0]
+                hand.update(pred.layers[-1], pred.queries, inp.pose, vb.point_to_voxel[0])
+        return hand
 
     def _set_lr(self) -> float:
         s1 = self.cfg.stage1_steps

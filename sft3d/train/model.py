@@ -151,10 +151,15 @@ class OnlineSegmenter(nn.Module):
     def batch(self, scans: list[ScanInput], device: torch.device) -> VoxelBatch:
         return voxel_batch(scans, self.cfg.voxel, self.n_levels, device)
 
-    def forward(self, vb: VoxelBatch, queries: list[torch.Tensor | None] | None = None) -> list[ScanPrediction]:
+    def forward(
+        self,
+        vb: VoxelBatch,
+        queries: list[torch.Tensor | None] | None = None,
+        reseed: list[torch.Tensor | None] | None = None,
+    ) -> list[ScanPrediction]:
         """Predictions for each scan of the batch; ``queries[b]`` (Q, 2D + 3) are scan b's input queries
-        (None: the learned ones)."""
-        return self.decode(vb, self.encode(vb), queries)
+        (None: the initial ones), ``reseed[b]`` (S,) the rows of them that start over on scan b."""
+        return self.decode(vb, self.encode(vb), queries, reseed)
 
     def carry(self, queries: torch.Tensor, pose_from: np.ndarray, pose_to: np.ndarray) -> torch.Tensor:
         """Scan a's output queries as scan b's input: ``pose_from`` / ``pose_to`` (4, 4) sensor → sequence
@@ -162,19 +167,16 @@ class OnlineSegmenter(nn.Module):
         rel = np.linalg.inv(np.asarray(pose_to, dtype=np.float64)) @ np.asarray(pose_from, dtype=np.float64)
         return self.decoder.carry(queries, torch.as_tensor(rel, device=queries.device))
 
-    def reseed(self, vb: VoxelBatch, out: UNetOutput, queries: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
-        """Scan 0 of ``vb``'s output queries with the rows ``slots`` re-seeded on that scan (see
-        :meth:`MaskDecoder.reseed`); for FPS-seeded models only."""
-        s0 = max(self.decoder.level_proj_strides())
-        lo, hi = vb.bounds[s0][0], vb.bounds[s0][1]
-        return self.decoder.reseed(queries, slots, {s0: out.feats[s0][lo:hi]}, {s0: vb.centres(s0)[lo:hi]})
-
     def encode(self, vb: VoxelBatch) -> UNetOutput:
         """The backbone's features of a batch (what ``decode`` reads; decode twice, encode once)."""
         return self.backbone(vb.feats, vb.geometry)
 
     def decode(
-        self, vb: VoxelBatch, out: UNetOutput, queries: list[torch.Tensor | None] | None = None
+        self,
+        vb: VoxelBatch,
+        out: UNetOutput,
+        queries: list[torch.Tensor | None] | None = None,
+        reseed: list[torch.Tensor | None] | None = None,
     ) -> list[ScanPrediction]:
         """The decoder over encoded features, one scan of the batch at a time."""
         geom = vb.geometry
@@ -189,7 +191,8 @@ class OnlineSegmenter(nn.Module):
                 lv_xyz[s] = vb.centres(s)[lo:hi]
                 parent[s] = geom.parent[s][lo1:hi1] - lo
             q_in = None if queries is None else queries[b]
-            layers, q_out = self.decoder(out.feats[1][lo1:hi1], vb.xyz[lo1:hi1], lv_feats, lv_xyz, parent, q_in)
+            slots = None if reseed is None else reseed[b]
+            layers, q_out = self.decoder(out.feats[1][lo1:hi1], vb.xyz[lo1:hi1], lv_feats, lv_xyz, parent, q_in, slots)
             preds.append(ScanPrediction(layers=layers, queries=q_out))
         return preds
 

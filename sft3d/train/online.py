@@ -12,7 +12,12 @@ decoded from the learned queries, so every scan sees exactly what stage-2 traini
 (one hop from the learned queries); it costs a second decoder pass per scan, not a second backbone
 pass, and needs learned queries (FPS-seeded slots mean other places on every scan). Both are causal:
 scan t's labels depend on scans ≤ t only. Carried queries' centres move into the next scan's sensor
-frame with the two poses."""
+frame with the two poses.
+
+Re-seeding (FPS-seeded models, ``reseed``): a slot that owns no voxel of scan t — neither a global slot
+nor the ground slot — starts over on scan t+1 as a fresh seed of scan t+1 (its coarse voxel farthest
+from the other queries' centres), so an object entering the scans is decoded on the scan it enters,
+and gets a new id. :class:`HandOver` holds this rule; stage 2 of training runs the same one."""
 
 from __future__ import annotations
 
@@ -66,6 +71,47 @@ class QueryTracker:
 CARRY_MODES = ("chain", "hop")
 
 
+class HandOver:
+    """A sequence's queries from one scan to the next as the online model runs — what inference does
+    over a whole sequence and what stage 2 of training does over its burn-in scans and its pairs, so
+    that training shows the model the queries inference gives it.
+
+    After each scan (:meth:`update`): its output queries are kept, and the FPS-seeded slots that own
+    no voxel of it (not the global slots, not the ground slot: the query most frequent on the first
+    scan's points) are marked to start over. Before the next scan (:meth:`inputs`): the kept queries
+    move into its sensor frame, and the marked slots are re-seeded on it by the decoder."""
+
+    def __init__(self, model: OnlineSegmenter, reseed: bool = True):
+        self.model = model
+        self.reseed = reseed and model.decoder.cfg.query_init == "fps"
+        self.queries: torch.Tensor | None = None
+        self.pose: np.ndarray | None = None
+        self.ground: int | None = None
+        self.dead: torch.Tensor | None = None
+
+    def inputs(self, pose: np.ndarray) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """(input queries (Q, 2D + 3), slots to re-seed (S,)) of the scan at ``pose`` (4, 4) sensor →
+        sequence frame; (None, None) before the first scan (the model's initial queries)."""
+        if self.queries is None:
+            return None, None
+        return self.model.carry(self.queries, self.pose, pose), self.dead
+
+    def update(self, logits: torch.Tensor, queries: torch.Tensor, pose: np.ndarray, point_to_voxel: torch.Tensor):
+        """Take a decoded scan: final mask ``logits`` (M, Q), output ``queries`` (Q, 2D + 3), its
+        ``pose`` and ``point_to_voxel`` (N,). Returns (M,) the query of each voxel (argmax)."""
+        voxel_query = logits.detach().float().argmax(1)
+        n_q = logits.shape[1]
+        if self.ground is None:
+            self.ground = int(torch.bincount(voxel_query[point_to_voxel], minlength=n_q).argmax())
+        self.queries, self.pose = queries, pose
+        if self.reseed:
+            owned = torch.bincount(voxel_query, minlength=n_q)
+            owned[: self.model.decoder.n_global] = 1
+            owned[self.ground] = 1
+            self.dead = torch.nonzero(owned == 0).squeeze(1)
+        return voxel_query
+
+
 @torch.no_grad()
 def segment_sequence(
     model: OnlineSegmenter,
@@ -84,30 +130,20 @@ def segment_sequence(
     device = torch.device(device)
     model.eval()
     tracker = QueryTracker(jump)
-    queries = None
-    prev_pose = None
+    hand = HandOver(model, reseed)
     for points, pose in scans:
         inp = make_input(points, pose)
         vb = model.batch([inp], device)
         # every module call under the same autocast as training (bf16 on CUDA: carried queries are bf16)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
-            if queries is not None:
-                queries = model.carry(queries, prev_pose, pose)
+            queries, dead = hand.inputs(pose)
             feats = model.encode(vb)
-            pred = model.decode(vb, feats, [queries])[0]
+            pred = model.decode(vb, feats, [queries], [dead])[0]
+            out_queries = pred.queries
             if carry == "hop" and queries is not None:
-                queries = model.decode(vb, feats, [None])[0].queries
-            else:
-                queries = pred.queries
-            voxel_query = pred.layers[-1].float().argmax(1)
-            dead = torch.zeros(0, dtype=torch.long, device=voxel_query.device)
-            if reseed and model.decoder.cfg.query_init == "fps":
-                owned = torch.bincount(voxel_query, minlength=queries.shape[0])
-                owned[: model.decoder.n_global] = 1
-                dead = torch.nonzero(owned == 0).squeeze(1)
-                queries = model.reseed(vb, feats, queries, dead)
-        prev_pose = pose
+                out_queries = model.decode(vb, feats, [None])[0].queries
+            voxel_query = hand.update(pred.layers[-1], out_queries, pose, vb.point_to_voxel[0])
+        if dead is not None:
+            tracker.release(dead.tolist())  # re-seeded on this scan: what they find gets new ids
         point_query = voxel_query[vb.point_to_voxel[0]].cpu().numpy()
-        labels = tracker.assign(point_query, to_frame(points[:, :3], pose))
-        tracker.release(dead.tolist())
-        yield labels
+        yield tracker.assign(point_query, to_frame(points[:, :3], pose))
