@@ -9,7 +9,9 @@ that per-run costs weigh as little as in a real sequence of thousands of scans. 
 Patchwork++ and the stage back to back (alternating which goes first); the ratio is the median of
 the per-repeat ratios, so that a slow moment of a shared machine slows both sides of one pair. The
 stage is split into Patchwork++'s own calls inside it (from its unit record) and everything else;
-CPU time is the process's. Target: the stage within 1.2× of bare Patchwork++. A third row runs the
+CPU time is the process's; page faults (minor, per scan) are counted because memory handed back to
+the system and faulted in again slows Patchwork++ and shows in that count whatever else the machine
+runs (the stage's run includes its one-off costs: store, first unit). Target: the stage within 1.2× of bare Patchwork++. A third row runs the
 same Patchwork++ loop reading each scan's files from disk first (what a plain script pays), so the
 price of the store itself (validation, scoring, Zarr/Parquet, digests, manifest) shows apart from
 reading the data.
@@ -22,6 +24,7 @@ of scans does not notice.
 from __future__ import annotations
 
 import argparse
+import resource
 import statistics
 import subprocess
 import sys
@@ -42,15 +45,21 @@ from sft3d.stages.ground import GroundParams
 TARGET = 1.2
 
 
-def bare_patchwork(scans: Iterable[np.ndarray]) -> tuple[float, float]:
-    """(wall s, CPU s) of one Patchwork++ object over the scans in order, including whatever producing
-    them costs (a list: data already in memory; ``read_scans``: reading the files)."""
+def minor_faults() -> int:
+    """This process's minor page faults so far: memory handed back and faulted in again shows here,
+    whatever else runs on the machine (timings do not)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
+def bare_patchwork(scans: Iterable[np.ndarray]) -> tuple[float, float, int]:
+    """(wall s, CPU s, minor page faults) of one Patchwork++ object over the scans in order, including
+    whatever producing them costs (a list: data already in memory; ``read_scans``: reading the files)."""
     pp = make_patchwork(GroundParams())
-    t0, c0 = time.perf_counter(), time.process_time()
+    t0, c0, f0 = time.perf_counter(), time.process_time(), minor_faults()
     for pts in scans:
         pp.estimateGround(pts)
         pp.getGroundIndices()
-    return time.perf_counter() - t0, time.process_time() - c0
+    return time.perf_counter() - t0, time.process_time() - c0, minor_faults() - f0
 
 
 def read_scans(bins: list[Path], labels: list[Path]) -> Iterator[np.ndarray]:
@@ -64,14 +73,15 @@ def read_scans(bins: list[Path], labels: list[Path]) -> Iterator[np.ndarray]:
 def sft3d_stage(root: Path, store: Path) -> dict[str, float]:
     """`sft3d run ground` on a fresh store, in process (imports already warm): wall and CPU seconds,
     and from the unit records the seconds spent in Patchwork++ and in hashing the files."""
-    t0, c0 = time.perf_counter(), time.process_time()
+    t0, c0, f0 = time.perf_counter(), time.process_time(), minor_faults()
     pipe = open_pipeline(Options(store=str(store), root=str(root)))
     pipe.run("ground")
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    wall, cpu, faults = time.perf_counter() - t0, time.process_time() - c0, minor_faults() - f0
     units = pipe.artifact("ground").manifest()["units"].values()
     return {
         "wall": wall,
         "cpu": cpu,
+        "faults": faults,
         "patchwork": sum(u["timing"]["patchwork_s"] for u in units),
         "digest": sum(u["timing"].get("digest_s", 0.0) for u in units),
     }
@@ -136,10 +146,20 @@ def main() -> None:
     cpu_ratios = [o["cpu"] / b[1] for o, b in zip(ours, bare)]
     ratio = statistics.median(ratios)
     t = Table(title=f"ground: {n} scans (the scans of {args.root.name} cycled), median of {args.repeats} runs")
-    for col in ("configuration", "wall ms / scan", "CPU ms / scan", "vs bare (wall)", "vs bare (CPU)"):
+
+    def faults(values) -> str:
+        return f"{statistics.median(values) / n:.0f}"
+
+    cols = ("configuration", "wall ms / scan", "CPU ms / scan", "vs bare (wall)", "vs bare (CPU)", "page faults / scan")
+    for col in cols:
         t.add_column(col, justify="right" if col != "configuration" else "left")
     t.add_row(
-        "bare pypatchworkpp (in memory)", f"{ms(b[0] for b in bare):.2f}", f"{ms(b[1] for b in bare):.2f}", "1", "1"
+        "bare pypatchworkpp (in memory)",
+        f"{ms(b[0] for b in bare):.2f}",
+        f"{ms(b[1] for b in bare):.2f}",
+        "1",
+        "1",
+        faults(b[2] for b in bare),
     )
     read_ratios = [o["wall"] / b[0] for o, b in zip(ours, reading)]
     t.add_row(
@@ -148,6 +168,7 @@ def main() -> None:
         f"{ms(b[1] for b in reading):.2f}",
         f"{statistics.median(b[0] / a[0] for a, b in zip(bare, reading)):.3f}",
         f"{statistics.median(b[1] / a[1] for a, b in zip(bare, reading)):.3f}",
+        faults(b[2] for b in reading),
     )
     t.add_row(
         "sft3d run ground (I/O + store)",
@@ -155,6 +176,7 @@ def main() -> None:
         f"{ms(o['cpu'] for o in ours):.2f}",
         f"{ratio:.3f}",
         f"{statistics.median(cpu_ratios):.3f}",
+        faults(o["faults"] for o in ours),
     )
     t.add_row("  of which Patchwork++ calls", f"{ms(o['patchwork'] for o in ours):.2f}", "", "", "")
     t.add_row("  of which the rest", f"{ms(o['wall'] - o['patchwork'] for o in ours):.2f}", "", "", "")

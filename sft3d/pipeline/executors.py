@@ -99,7 +99,7 @@ def _malloc_trim() -> Callable[[int], int] | None:
 
 _trim = _malloc_trim()
 
-M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter number
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameter numbers
 HEAP_UP_TO = 64 << 20
 
 
@@ -112,11 +112,16 @@ def keep_scan_arrays_on_the_heap() -> None:
     frees bigger ones (zarr's and the stages' buffers) keeps it low: every buffer Patchwork++
     allocates for a 124k-point scan was then a fresh mmap, faulted in page by page — its calls ran
     15–40 % slower inside the ground stage than in a plain loop (measured, benchmarks/ground.py;
-    with this threshold: 19.6–23.6 → 16.3 ms per scan). Freed heap still goes back to the system
+    with this threshold: 19.6–23.6 → 16.3 ms per scan). Setting the threshold stops glibc's adaptation
+    of the trim threshold too, which then stays at 128 KB: the heap's free top was handed back after
+    every scan and faulted in again on the next (325 minor page faults per scan inside the stage, 0 in
+    the plain loop: benchmarks/ground.py's faults column), so it is raised as glibc would (twice the
+    mmap threshold): 15 faults per scan. Freed heap still goes back to the system
     after each unit (``release_memory``)."""
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
         libc.mallopt(M_MMAP_THRESHOLD, HEAP_UP_TO)
+        libc.mallopt(M_TRIM_THRESHOLD, 2 * HEAP_UP_TO)
     except (OSError, AttributeError):  # not glibc: nothing to tune
         pass
 
