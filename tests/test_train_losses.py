@@ -333,8 +333,10 @@ def test_burn_in_hands_the_pair_what_a_chain_would_and_stays_out_of_the_loss(tmp
         trainer._forward(*trainer._inputs([(0, 0)], None), [hand_chain])
         chained, _ = trainer._forward(*trainer._inputs([(0, 1)], None), [hand_chain])
         fresh, _ = trainer._forward(*trainer._inputs([(0, 1)], None))
+    assert hand.dead is not None and len(hand.dead) > 0  # scan 1 re-seeds slots that scan 0 left empty
     assert torch.equal(led[0].layers[-1], chained[0].layers[-1])
     assert not torch.equal(led[0].layers[-1], fresh[0].layers[-1])
+    assert not trainer._burned_in(Sample(source=0, scans=(1, 2), lead=(0,))).queries.requires_grad
     loss, terms = trainer._step_loss([Sample(source=0, scans=(1, 2), lead=(0,))], stage=2)
     assert terms["instances"] == 6  # ground + 2 boxes in each of the pair's 2 scans, none of scan 0's
     loss.backward()

@@ -242,8 +242,12 @@ class Trainer:
 
     def _burned_in(self, sample: Sample) -> HandOver:
         """A hand-over that has run the sample's burn-in scans (one at a time, no gradient), as
-        inference would have run them before the sample's first scan."""
+        inference would have run them before the sample's first scan (re-seeding on, as inference's
+        default). The model stays in training mode, so batch norm normalises each burn-in scan by its
+        own statistics, as it does the pair's scans (and its running statistics see these scans too)."""
         hand = HandOver(self.model)
+        if not sample.lead:
+            return hand
         with torch.no_grad():
             for i in sample.lead:
                 source = self.sources[sample.source]
@@ -252,6 +256,8 @@ class Trainer:
                 queries, dead = hand.inputs(inp.pose)
                 pred = self.model(vb, [queries], [dead])[0]
                 hand.update(pred.layers[-1], pred.queries, inp.pose, vb.point_to_voxel[0])
+        # weights cast to bf16 under no_grad must not be reused, without their graph, by the pair's pass
+        torch.clear_autocast_cache()
         return hand
 
     def _set_lr(self) -> float:
