@@ -105,14 +105,15 @@ def test_displacement_zero_when_in_one_scan_only():
     )
     assert L.displacements(a, b).tolist() == [0.0, 25.0]
     assert L.displacements(a, None).tolist() == [0.0, 0.0]
-    # ground (id 0) in both scans, its centroid 5 m further on (the sensor moved): still static
+    # ground (id 0) in both scans, its centroid 5 m further on (the sensor moved): it counts, as any
+    # instance (static ground took every point: losses.displacements)
     b_ground = L.ScanTargets(
         masks=torch.zeros(2, 3),
         ids=torch.tensor([0, 7]),
         valid=torch.ones(3, dtype=bool),
         centroids=torch.tensor([[3.0, 4.0, 0.0], [1.0, 3.0, 0.0]]),
     )
-    assert L.displacements(a, b_ground).tolist() == [0.0, 1.0]
+    assert L.displacements(a, b_ground).tolist() == [25.0, 1.0]
 
 
 def test_consistency_kl_direction_and_stop_gradient():

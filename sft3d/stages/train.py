@@ -221,7 +221,8 @@ class TrainStage(Stage):
     upstream = ("link", "synth")
     # 2: the "local" decoder style (FPS-seeded queries with centres, locality, carry refresh)
     # 3: stage 2 hands queries over as inference does (re-seeding, ground slot kept); ground static in MWDO
-    code_version = 3
+    # 4: ground back to its measured displacement in MWDO (static ground took every point)
+    code_version = 4
     Params = TrainParams
     Reader = TrainReader
     description = "the online segmenter, trained on pseudo-labels and synthetic sequences"

@@ -130,14 +130,15 @@ class ScanTargets:
 def displacements(a: ScanTargets, b: ScanTargets | None) -> torch.Tensor:
     """(K_a,) squared displacement of each of a's instances to the same id in b (0 if absent there).
 
-    Ground (id 0) gets 0, as a static object: its centroid moves with the sensor's own field of view
-    (4–8 m per second in the simulator), which MWDO would otherwise read as the fastest object of
-    the scan (20–45 % of A_norm)."""
+    Ground (id 0) counts like any instance: its centroid moves with the sensor's field of view (4–8 m
+    per second in the simulator), so MWDO gives it 20–45 % of A_norm. Treating ground as static was
+    tried and measured (``make train`` with burn-in 4, 2026-12-15): with its weight at β/Σ the ground
+    mask lost what kept it off the objects and took 96 % of the points; S_assoc^temp 0.0003."""
     out = torch.zeros(len(a.ids), dtype=a.centroids.dtype, device=a.centroids.device)
     if b is None or len(b.ids) == 0 or len(a.ids) == 0:
         return out
     match = a.ids[:, None] == b.ids[None, :]
-    has = match.any(1) & (a.ids != 0)
+    has = match.any(1)
     j = match.float().argmax(1)
     d = ((a.centroids - b.centroids[j]) ** 2).sum(1)
     return torch.where(has, d, out)
