@@ -370,3 +370,29 @@ def test_hand_over_reseeds_empty_slots_on_the_next_scan_but_never_ground():
     q_in, dead = hand.inputs(np.eye(4))
     assert torch.equal(q_in[:, :-3][:, : model.decoder.cfg.d_model], queries[:, : model.decoder.cfg.d_model])
     assert torch.equal(dead, hand.dead)
+
+
+def test_match_radius_keeps_instances_off_far_queries():
+    """An instance at x ≈ 0.5 m: query 1's mask fits it best, but its centre is 50 m away. With a 5 m
+    radius it goes to query 0 (centre at 0), with every centre far it stays unmatched (no loss), and a
+    query without a centre (the scan-wide slot) is at any distance."""
+    xyz = torch.tensor([[0.0, 0, 0], [1.0, 0, 0], [20.0, 0, 0], [21.0, 0, 0]])
+    tgt = L.ScanTargets(
+        masks=torch.tensor([[1.0, 1.0, 0.0, 0.0]]),
+        ids=torch.tensor([3]),
+        valid=torch.ones(4, dtype=bool),
+        centroids=torch.zeros(1, 3),
+        xyz=xyz,
+    )
+    logits = [torch.tensor([[0.0, 4.0], [0.0, 4.0], [0.0, -4.0], [0.0, -4.0]])]
+    disp = torch.zeros(1)
+    near_far = [torch.tensor([[0.0, 0, 0], [50.0, 0, 0]])]
+    sw = L.LossSwitches(match_radius=5.0)
+    assert L.scan_loss(logits, tgt, disp, L.LossSwitches(), near_far)[2].tolist() == [1]  # no radius
+    assert L.scan_loss(logits, tgt, disp, sw)[2].tolist() == [1]  # no centres given: no radius
+    assert L.scan_loss(logits, tgt, disp, sw, near_far)[2].tolist() == [0]
+    both_far = [torch.tensor([[30.0, 0, 0], [50.0, 0, 0]])]
+    loss, terms, matched = L.scan_loss(logits, tgt, disp, sw, both_far)
+    assert matched.tolist() == [-1] and float(loss) == 0.0 and terms["dice"] == 0.0
+    no_centre = [torch.tensor([[30.0, 0, 0], [float("nan")] * 3])]
+    assert L.scan_loss(logits, tgt, disp, sw, no_centre)[2].tolist() == [1]

@@ -60,6 +60,10 @@ class TrainParams(StageParams):
     # its direction of travel run without gradient as inference runs a sequence (carry, re-seeding), so
     # the pair starts from the queries inference would hand it (sft3d's extension; 0: fresh queries)
     burn_in: int = Field(0, ge=0)
+    # stage 2, metres: an instance is matched only to a query whose centre is within this distance of
+    # its centroid (the scan-wide slot: any); 0: Hungarian over all queries (the paper's). Handed-over
+    # queries can all be far from an object, and matching one anyway teaches every query to reach far
+    match_radius: float = Field(0.0, ge=0)
     cls: bool = True  # DWL confidence weights
     mwdo: bool = True  # DWL motion weights
     consistency: bool = True  # time-consistency KL
@@ -116,7 +120,15 @@ def train_config(p: TrainParams):
             chain=p.fts_chain,
             burn_in=p.burn_in,
         ),
-        losses=LossSwitches(cls=p.cls, mwdo=p.mwdo, consistency=p.consistency, alpha=p.alpha, eps=p.eps, beta=p.beta),
+        losses=LossSwitches(
+            cls=p.cls,
+            mwdo=p.mwdo,
+            consistency=p.consistency,
+            alpha=p.alpha,
+            eps=p.eps,
+            beta=p.beta,
+            match_radius=p.match_radius,
+        ),
         min_voxels=p.min_voxels,
         seed=p.seed,
         checkpoint_every=p.checkpoint_every,

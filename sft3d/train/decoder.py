@@ -229,7 +229,7 @@ class MaskDecoder(nn.Module):
         parent: dict[int, torch.Tensor],
         queries: torch.Tensor | None = None,
         reseed: torch.Tensor | None = None,
-    ) -> tuple[list[torch.Tensor], torch.Tensor]:
+    ) -> tuple[list[torch.Tensor], torch.Tensor, list[torch.Tensor]]:
         """One scan.
 
         ``mask_feats`` (M_1, C_1) stride-1 features and ``mask_xyz`` (M_1, 3) their positions (metres);
@@ -239,8 +239,9 @@ class MaskDecoder(nn.Module):
         ``reseed`` (S,) rows of carried ``queries`` that start over on this scan as fresh FPS seeds (no
         refresh: what the first scan of a sequence, and so training, gives them).
         Returns the mask logits before the first layer and after every layer (each (M_1, Q); the last is
-        the prediction) and the output queries (Q, 2D + 3): the centre is the final mask's, and, with
-        ``locality``, the position embedding is the centre's."""
+        the prediction), the output queries (Q, 2D + 3): the centre is the final mask's, and, with
+        ``locality``, the position embedding is the centre's; and the centres (Q, 3) each of those
+        logits was computed from (NaN: none; no gradient)."""
         mf = self.mask_proj(mask_feats)
         if self.cfg.mask_pos:
             mf = mf + self.mask_pos(mask_xyz)
@@ -260,8 +261,10 @@ class MaskDecoder(nn.Module):
         d = self.cfg.d_model
         q, q_pos, centres = queries[:, :d], queries[:, d : 2 * d], queries[:, 2 * d :]
         outputs = [self.predict(q, mf, mask_xyz, centres)]
+        used = [centres.detach()]
         for layer, s in zip(self.layers, self.cfg.layer_strides):
             centres = self.mask_centres(outputs[-1], mask_xyz)
+            used.append(centres)
             q_pos = self.centre_positions(centres, q_pos)
             blocked = pooled_blocked(outputs[-1], parent[s], keys[s].shape[0])
             blocked = torch.repeat_interleave(blocked[None], self.cfg.n_heads, dim=0)
@@ -269,7 +272,7 @@ class MaskDecoder(nn.Module):
             outputs.append(self.predict(q, mf, mask_xyz, centres))
         centres = self.mask_centres(outputs[-1], mask_xyz)
         q_pos = self.centre_positions(centres, q_pos)
-        return outputs, torch.cat([q, q_pos, centres], dim=1)
+        return outputs, torch.cat([q, q_pos, centres], dim=1), used
 
     def refreshed(
         self, queries: torch.Tensor, keys: dict[int, torch.Tensor], level_xyz: dict[int, torch.Tensor]

@@ -71,10 +71,17 @@ def cosine_factor(step: int, start: int, length: int) -> float:
 
 
 def scan_targets(
-    inp: ScanInput, p2v: torch.Tensor, n_voxels: int, raw_xyz: np.ndarray, device, min_voxels: int = 0
+    inp: ScanInput,
+    p2v: torch.Tensor,
+    n_voxels: int,
+    raw_xyz: np.ndarray,
+    device,
+    min_voxels: int = 0,
+    voxel_xyz: torch.Tensor | None = None,
 ) -> ScanTargets:
-    """Voxel-level targets of one scan as tensors (centroids in the sequence frame, unaugmented);
-    instances other than ground with fewer than ``min_voxels`` voxels are dropped (their voxels ignored)."""
+    """Voxel-level targets of one scan as tensors (centroids in the sequence frame, unaugmented;
+    ``voxel_xyz`` (M, 3) the voxels' positions as the model sees them); instances other than ground
+    with fewer than ``min_voxels`` voxels are dropped (their voxels ignored)."""
     vt = voxel_targets(p2v.cpu().numpy(), inp.labels, n_voxels, to_frame(raw_xyz, inp.pose))
     if min_voxels > 0 and len(vt.ids):
         size = np.bincount(vt.voxel_instance[vt.voxel_instance >= 0], minlength=len(vt.ids))
@@ -90,6 +97,7 @@ def scan_targets(
         ids=torch.as_tensor(vt.ids, device=device),
         valid=torch.as_tensor(valid, device=device),
         centroids=torch.as_tensor(vt.centroids, dtype=torch.float32, device=device),
+        xyz=voxel_xyz,
     )
 
 
@@ -191,6 +199,7 @@ class Trainer:
                 raw[b],
                 self.device,
                 self.cfg.min_voxels,
+                vb.xyz[vb.bounds[1][b] : vb.bounds[1][b + 1]],
             )
             for b, inp in enumerate(inputs)
         ]
@@ -226,7 +235,7 @@ class Trainer:
                 # the motion weights of a scan look at its neighbour in the chain (the next one for
                 # the first scan, the previous one otherwise), as the pair's two scans look at each other
                 other = steps[j + 1 if j == 0 else j - 1][2][b]
-                loss, tm, _ = scan_loss(pred.layers, tgt, displacements(tgt, other), sw)
+                loss, tm, _ = scan_loss(pred.layers, tgt, displacements(tgt, other), sw, pred.centres)
                 total = total + loss
                 terms["dice"] += tm["dice"]
                 terms["bce"] += tm["bce"]

@@ -38,6 +38,13 @@ class LossSwitches:
     alpha: float = 0.6
     eps: float = 0.1
     beta: float = 0.2  # m², added to every instance's squared displacement
+    # metres; > 0: an instance is matched only to a query whose centre is within this distance of the
+    # instance's centroid (queries without a centre: at any distance); instances no query is near stay
+    # unmatched. The trainer applies it in stage 2, where carried queries may all be far from an object
+    match_radius: float = 0.0
+
+
+FAR_COST = 1e4  # added to the cost of pairs beyond the match radius (finite: the assignment stays defined)
 
 
 def pairwise_cost(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
@@ -119,12 +126,14 @@ class ScanTargets:
     """One scan's targets at voxel level.
 
     ``masks`` (K, M) float; ``ids`` (K,) int64 instance ids (shared between the scans of a pair);
-    ``valid`` (M,) bool; ``centroids`` (K, 3) float metres in a frame common to the pair."""
+    ``valid`` (M,) bool; ``centroids`` (K, 3) float metres in a frame common to the pair; ``xyz``
+    (M, 3) the voxels' positions in the scan's sensor frame (metres), where the query centres are."""
 
     masks: torch.Tensor
     ids: torch.Tensor
     valid: torch.Tensor
     centroids: torch.Tensor
+    xyz: torch.Tensor | None = None
 
 
 def displacements(a: ScanTargets, b: ScanTargets | None) -> torch.Tensor:
@@ -144,13 +153,28 @@ def displacements(a: ScanTargets, b: ScanTargets | None) -> torch.Tensor:
     return torch.where(has, d, out)
 
 
+def far_pairs(centres: torch.Tensor, targets: torch.Tensor, xyz: torch.Tensor, radius: float) -> torch.Tensor:
+    """(Q, K) bool: query centre (``centres`` (Q, 3) metres, NaN: none, never far) more than ``radius``
+    metres from the centroid of instance k (``targets`` (K, M) over voxels at ``xyz`` (M, 3))."""
+    size = targets.sum(1, keepdim=True).clamp(min=1.0)
+    centroid = (targets @ xyz.to(targets.dtype)) / size
+    known = ~torch.isnan(centres[:, 0])
+    dist = torch.cdist(torch.nan_to_num(centres).to(centroid.dtype), centroid)
+    return (dist > radius) & known[:, None]
+
+
 def scan_loss(
-    layer_logits: list[torch.Tensor], tgt: ScanTargets, disp_sq: torch.Tensor, sw: LossSwitches
+    layer_logits: list[torch.Tensor],
+    tgt: ScanTargets,
+    disp_sq: torch.Tensor,
+    sw: LossSwitches,
+    centres: list[torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict[str, float], np.ndarray]:
     """Mask loss of one scan summed over decoder layers, each layer matched on its own.
 
-    ``layer_logits``: (M, Q) per layer (the last is the final prediction). Returns the loss, its terms
-    (floats, summed over layers), and the final layer's matched query of each instance (K,) (−1 if none)."""
+    ``layer_logits``: (M, Q) per layer (the last is the final prediction). With ``centres`` (Q, 3) per
+    layer, ``tgt.xyz`` and ``sw.match_radius`` > 0, pairs farther apart stay unmatched. Returns the loss, its terms (floats, summed over layers), and the final layer's matched
+    query of each instance (K,) (−1 if none)."""
     valid = tgt.valid
     targets = tgt.masks[:, valid]
     k_inst = targets.shape[0]
@@ -159,12 +183,24 @@ def scan_loss(
     if k_inst == 0:
         return zero, {"dice": 0.0, "bce": 0.0}, q_final
     a_norm = motion_weights(disp_sq, sw)
+    gate = sw.match_radius > 0 and centres is not None and tgt.xyz is not None
     total = zero
     dice_sum = bce_sum = 0.0
     for li, logits in enumerate(layer_logits):
         lg = logits[valid]
-        q_idx, k_idx = hungarian(pairwise_cost(lg.detach(), targets))
+        cost = pairwise_cost(lg.detach(), targets)
+        far = None
+        if gate:
+            assert centres is not None and tgt.xyz is not None
+            far = far_pairs(centres[li], targets, tgt.xyz[valid], sw.match_radius)
+            cost = cost + FAR_COST * far.to(cost.dtype)
+        q_idx, k_idx = hungarian(cost)
         n = min(lg.shape[1], k_inst)
+        if far is not None:  # pairs the radius rules out are no match
+            near = ~far[q_idx, k_idx].cpu().numpy()
+            q_idx, k_idx = q_idx[near], k_idx[near]
+            if len(k_idx) == 0:
+                continue
         qi = torch.as_tensor(q_idx, device=lg.device)
         ki = torch.as_tensor(k_idx, device=lg.device)
         dice, bce = matched_mask_losses(lg[:, qi].T, targets[ki], sw)

@@ -130,10 +130,12 @@ def voxel_batch(scans: list[ScanInput], voxel: float, n_levels: int, device: tor
 class ScanPrediction:
     """The decoder's output for one scan: ``layers`` (M_1, Q) mask logits before the first decoder layer
     and after each (the last is the prediction), ``queries`` (Q, 2D + 3) output queries
-    (content ‖ position embedding ‖ centre, see :class:`MaskDecoder`)."""
+    (content ‖ position embedding ‖ centre, see :class:`MaskDecoder`), ``centres`` (Q, 3) per entry of
+    ``layers``: the query centres (metres, sensor frame; NaN: none) those logits were computed from."""
 
     layers: list[torch.Tensor]
     queries: torch.Tensor
+    centres: list[torch.Tensor]
 
 
 class OnlineSegmenter(nn.Module):
@@ -192,8 +194,10 @@ class OnlineSegmenter(nn.Module):
                 parent[s] = geom.parent[s][lo1:hi1] - lo
             q_in = None if queries is None else queries[b]
             slots = None if reseed is None else reseed[b]
-            layers, q_out = self.decoder(out.feats[1][lo1:hi1], vb.xyz[lo1:hi1], lv_feats, lv_xyz, parent, q_in, slots)
-            preds.append(ScanPrediction(layers=layers, queries=q_out))
+            layers, q_out, centres = self.decoder(
+                out.feats[1][lo1:hi1], vb.xyz[lo1:hi1], lv_feats, lv_xyz, parent, q_in, slots
+            )
+            preds.append(ScanPrediction(layers=layers, queries=q_out, centres=centres))
         return preds
 
 
