@@ -325,6 +325,7 @@ def test_burn_in_hands_the_pair_what_a_chain_would_and_stays_out_of_the_loss(tmp
         stage1_fraction=0.0,
         min_voxels=0,
         fts=FtsConfig(chain=3, burn_in=1),
+        reseed=True,
     )
     trainer = Trainer(cfg, [src], [], tmp_path)
     with torch.no_grad():

@@ -60,6 +60,10 @@ class TrainParams(StageParams):
     # its direction of travel run without gradient as inference runs a sequence (carry, re-seeding), so
     # the pair starts from the queries inference would hand it (sft3d's extension; 0: fresh queries)
     burn_in: int = Field(0, ge=0)
+    # stage 2: slots that owned no voxel of a scan are re-seeded on the next, as `infer.reseed` does
+    # (sft3d's; false: carried queries as they are, the paper's pairs). Measured (make train, 2026-12-15):
+    # on, with or without burn-in, the learned locality collapsed (median weight 2.3 → 0.005 per metre)
+    reseed: bool = False
     # stage 2, metres: an instance is matched only to a query whose centre is within this distance of
     # its centroid (the scan-wide slot: any); 0: Hungarian over all queries (the paper's). Handed-over
     # queries can all be far from an object, and matching one anyway teaches every query to reach far
@@ -130,6 +134,7 @@ def train_config(p: TrainParams):
             match_radius=p.match_radius,
         ),
         min_voxels=p.min_voxels,
+        reseed=p.reseed,
         seed=p.seed,
         checkpoint_every=p.checkpoint_every,
         device=p.device,
@@ -234,7 +239,8 @@ class TrainStage(Stage):
     # 2: the "local" decoder style (FPS-seeded queries with centres, locality, carry refresh)
     # 3: stage 2 hands queries over as inference does (re-seeding, ground slot kept); ground static in MWDO
     # 4: ground back to its measured displacement in MWDO (static ground took every point)
-    code_version = 4
+    # 5: stage-2 re-seeding only with train.reseed (off: code_version 2's pairs again)
+    code_version = 5
     Params = TrainParams
     Reader = TrainReader
     description = "the online segmenter, trained on pseudo-labels and synthetic sequences"

@@ -48,6 +48,9 @@ class TrainConfig:
     fts: FtsConfig = field(default_factory=FtsConfig)
     losses: LossSwitches = field(default_factory=LossSwitches)
     min_voxels: int = 0  # instances (not ground) with fewer voxels are left out of the loss, voxels ignored
+    # stage 2: re-seed, from one scan to the next, the slots that owned no voxel (inference's rule); False:
+    # carried queries as they are (the paper's pairs)
+    reseed: bool = False
     seed: int = 0
     checkpoint_every: int = 100
     device: str = "cpu"
@@ -251,10 +254,10 @@ class Trainer:
 
     def _burned_in(self, sample: Sample) -> HandOver:
         """A hand-over that has run the sample's burn-in scans (one at a time, no gradient), as
-        inference would have run them before the sample's first scan (re-seeding on, as inference's
-        default). The model stays in training mode, so batch norm normalises each burn-in scan by its
+        inference would have run them before the sample's first scan (re-seeding as ``cfg.reseed``
+        says). The model stays in training mode, so batch norm normalises each burn-in scan by its
         own statistics, as it does the pair's scans (and its running statistics see these scans too)."""
-        hand = HandOver(self.model)
+        hand = HandOver(self.model, self.cfg.reseed)
         if not sample.lead:
             return hand
         with torch.no_grad():
