@@ -115,34 +115,14 @@ def test_reseed_replaces_only_the_given_slots_far_from_the_others():
     q[1, 2 * d :] = torch.tensor([0.0, 0, 0])
     q[2, 2 * d :] = torch.tensor([1.0, 0, 0])
     xyz = torch.tensor([[0.0, 0, 0], [0.5, 0, 0], [30.0, 0, 0], [15.0, 0, 0]])
-    keys, k_pos = torch.randn(4, d), torch.randn(4, d)
-    out = dec.reseeded(q, torch.tensor([3]), keys, k_pos, xyz)
+    feats = torch.randn(4, 5)
+    with torch.no_grad():
+        out = dec.reseed(q, torch.tensor([3]), {2: feats}, {2: xyz})
+        key = dec.level_proj["2"](feats[2:3])
     assert torch.allclose(out[:3], q[:3], equal_nan=True)  # the other slots untouched
     # the seed: the voxel farthest from the live centres (0, 0, 0) and (1, 0, 0) — x = 30
     assert torch.allclose(out[3, 2 * d :], xyz[2])
-    assert torch.equal(out[3, :d], keys[2]) and torch.equal(out[3, d : 2 * d], k_pos[2])
-
-
-def test_reseeded_slots_skip_the_carry_refresh():
-    """A carried query is refreshed with the key at its centre; a slot re-seeded on the same scan is
-    a fresh seed (content = its key), as on a sequence's first scan — not key + refresh(key)."""
-    torch.manual_seed(0)
-    dec = _decoder(locality=True, query_init="fps", global_queries=1, carry_refresh=True)
-    d = 8
-    xyz = torch.tensor([[0.0, 0, 0], [10.0, 0, 0], [20.0, 0, 0], [40.0, 0, 0]])
-    feats = torch.randn(4, 5)
-    q = torch.randn(4, 2 * d + 3)
-    q[0, 2 * d :] = float("nan")
-    q[1:, 2 * d :] = xyz[:3]
-    seen = {}
-    with torch.no_grad():
-        dec.layers[0].register_forward_pre_hook(lambda mod, args: seen.update(q=args[0].clone()))
-        dec(torch.randn(4, 3), xyz, {2: feats}, {2: xyz}, {2: torch.arange(4)}, q, torch.tensor([2]))
-        keys = dec.level_proj["2"](feats)
-    # slot 1: carried and refreshed with the key at its centre (voxel 0); slot 2: the voxel farthest
-    # from the centres of slots 1 and 3 (x = 0 and 20) is x = 40, its key unchanged
-    assert torch.allclose(seen["q"][1], q[1, :d] + keys[0], atol=1e-6)
-    assert torch.allclose(seen["q"][2], keys[3], atol=1e-6)
+    assert torch.allclose(out[3, :d], key[0]) and torch.allclose(out[3, d : 2 * d], dec.pos(xyz[2:3])[0])
 
 
 def test_carry_refresh_adds_the_key_nearest_the_carried_centre():

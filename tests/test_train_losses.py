@@ -335,7 +335,7 @@ def test_burn_in_hands_the_pair_what_a_chain_would_and_stays_out_of_the_loss(tmp
         trainer._forward(*trainer._inputs([(0, 0)], None), [hand_chain])
         chained, _ = trainer._forward(*trainer._inputs([(0, 1)], None), [hand_chain])
         fresh, _ = trainer._forward(*trainer._inputs([(0, 1)], None))
-    assert hand.dead is not None and len(hand.dead) > 0  # scan 1 re-seeds slots that scan 0 left empty
+    assert len(hand.dead) > 0  # slots that scan 0 left empty were re-seeded on it
     assert torch.equal(led[0].layers[-1], chained[0].layers[-1])
     assert not torch.equal(led[0].layers[-1], fresh[0].layers[-1])
     assert not trainer._burned_in(Sample(source=0, scans=(1, 2), lead=(0,))).queries.requires_grad
@@ -345,32 +345,42 @@ def test_burn_in_hands_the_pair_what_a_chain_would_and_stays_out_of_the_loss(tmp
     assert sum(float(p.grad.abs().sum()) for p in trainer.model.parameters() if p.grad is not None) > 0
 
 
-def test_hand_over_reseeds_empty_slots_on_the_next_scan_but_never_ground():
+def test_hand_over_reseeds_empty_slots_but_never_ground():
     from sft3d.train.model import MODEL_PRESETS, build_model
     from sft3d.train.online import HandOver
 
     torch.manual_seed(0)
     model = build_model(MODEL_PRESETS["tiny"])
-    q_n = model.decoder.cfg.n_queries
+    q_n, d = model.decoder.cfg.n_queries, model.decoder.cfg.d_model
     hand = HandOver(model)
-    assert hand.inputs(np.eye(4)) == (None, None)  # the first scan: the model's initial queries
+    assert hand.inputs(np.eye(4)) is None  # the first scan: the model's initial queries
+    seen = []
+
+    def reseed(queries, slots):  # stands for OnlineSegmenter.reseed: marks the re-seeded rows
+        seen.append(slots.tolist())
+        out = queries.clone()
+        out[slots, :d] = -1.0
+        return out
+
     # 10 voxels: slot 5 owns 6 of them (most points: ground), slots 0 (global), 7 and 8 the rest
     logits = torch.full((10, q_n), -5.0)
-    owner = [5, 5, 5, 5, 5, 5, 0, 7, 8, 8]
-    logits[torch.arange(10), owner] = 5.0
-    queries = torch.randn(q_n, 2 * model.decoder.cfg.d_model + 3)
-    hand.update(logits, queries, np.eye(4), torch.arange(10))
+    logits[torch.arange(10), [5, 5, 5, 5, 5, 5, 0, 7, 8, 8]] = 5.0
+    queries = torch.randn(q_n, 2 * d + 3)
+    hand.update(logits, queries, np.eye(4), torch.arange(10), reseed)
     assert hand.ground == 5
-    assert set(hand.dead.tolist()) == set(range(1, q_n)) - {5, 7, 8}
+    assert set(hand.dead) == set(seen[0]) == set(range(1, q_n)) - {5, 7, 8}
     # next scan: ground's slot owns nothing, yet it is kept; the global slot too
     logits2 = torch.full((4, q_n), -5.0)
     logits2[torch.arange(4), [7, 7, 8, 9]] = 5.0
-    hand.update(logits2, queries, np.eye(4), torch.arange(4))
-    assert hand.ground == 5 and 5 not in hand.dead.tolist() and 0 not in hand.dead.tolist()
-    assert 9 not in hand.dead.tolist() and 3 in hand.dead.tolist()
-    q_in, dead = hand.inputs(np.eye(4))
-    assert torch.equal(q_in[:, :-3][:, : model.decoder.cfg.d_model], queries[:, : model.decoder.cfg.d_model])
-    assert torch.equal(dead, hand.dead)
+    hand.update(logits2, queries, np.eye(4), torch.arange(4), reseed)
+    assert hand.ground == 5 and 5 not in hand.dead and 0 not in hand.dead
+    assert 9 not in hand.dead and 3 in hand.dead
+    q_in = hand.inputs(np.eye(4))  # carried (identity pose): re-seeded rows as reseed left them
+    assert torch.equal(q_in[3, :d], torch.full((d,), -1.0)) and torch.equal(q_in[9, :d], queries[9, :d])
+    # without re-seeding nothing is touched
+    plain = HandOver(model, reseed=False)
+    plain.update(logits, queries, np.eye(4), torch.arange(10), reseed)
+    assert plain.dead == [] and torch.equal(plain.queries, queries)
 
 
 def test_match_radius_keeps_instances_off_far_queries():

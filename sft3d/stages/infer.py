@@ -34,7 +34,7 @@ class InferParams(StageParams):
     # "chain": scan t's output queries feed scan t+1 over the whole sequence (the paper's rule);
     # "hop": scan t+1 gets scan t's queries decoded from the learned ones (what training shows)
     carry: Literal["chain", "hop"] = "chain"
-    # FPS-seeded models: a query slot (not ground's) that owns no voxel of a scan starts over on the next
+    # FPS-seeded models: a query slot (not ground's) that owns no voxel of a scan starts over, for the next
     # scan, on its coarse voxels farthest from the other queries (objects entering get queries), new id
     reseed: bool = True
     device: str = "cpu"
@@ -50,9 +50,11 @@ class InferReader(Reader):
 class InferStage(Stage):
     name = "infer"
     upstream = ()
-    # 2: a slot that owned no voxel is re-seeded on the next scan (was: on its own scan, then carried),
-    # the ground slot never
-    code_version = 2
+    # 2: a slot that owned no voxel was re-seeded on the next scan (no better: 0.201 against 0.212
+    # S_assoc^temp held-out — projecting all keys instead of the picked ones alone moved the score by
+    # 0.014, so such differences are rounding); 3: version 1's rule again (its scores to the bit), the
+    # ground slot never re-seeded
+    code_version = 3
     Params = InferParams
     Reader = InferReader
     description = "a trained model's online instance labels"

@@ -228,16 +228,13 @@ class MaskDecoder(nn.Module):
         level_xyz: dict[int, torch.Tensor],
         parent: dict[int, torch.Tensor],
         queries: torch.Tensor | None = None,
-        reseed: torch.Tensor | None = None,
     ) -> tuple[list[torch.Tensor], torch.Tensor, list[torch.Tensor]]:
         """One scan.
 
         ``mask_feats`` (M_1, C_1) stride-1 features and ``mask_xyz`` (M_1, 3) their positions (metres);
         ``level_feats[s]`` (M_s, C_s) and ``level_xyz[s]``
         (M_s, 3) metres (voxel centres, sensor frame) at each attended stride; ``parent[s]`` (M_1,);
-        ``queries`` (Q, 2D + 3) content ‖ position embedding ‖ centre, or None for the initial ones;
-        ``reseed`` (S,) rows of carried ``queries`` that start over on this scan as fresh FPS seeds (no
-        refresh: what the first scan of a sequence, and so training, gives them).
+        ``queries`` (Q, 2D + 3) content ‖ position embedding ‖ centre, or None for the initial ones.
         Returns the mask logits before the first layer and after every layer (each (M_1, Q); the last is
         the prediction), the output queries (Q, 2D + 3): the centre is the final mask's, and, with
         ``locality``, the position embedding is the centre's; and the centres (Q, 3) each of those
@@ -253,11 +250,8 @@ class MaskDecoder(nn.Module):
             queries = self.initial_queries(keys[s0][idx], k_pos[s0][idx], level_xyz[s0][idx].detach())
         elif queries is None:
             queries = self.initial_queries()
-        else:
-            if self.cfg.carry_refresh:
-                queries = self.refreshed(queries, keys, level_xyz)
-            if reseed is not None and len(reseed):
-                queries = self.reseeded(queries, reseed, keys[s0], k_pos[s0], level_xyz[s0])
+        elif self.cfg.carry_refresh:
+            queries = self.refreshed(queries, keys, level_xyz)
         d = self.cfg.d_model
         q, q_pos, centres = queries[:, :d], queries[:, d : 2 * d], queries[:, 2 * d :]
         outputs = [self.predict(q, mf, mask_xyz, centres)]
@@ -290,28 +284,28 @@ class MaskDecoder(nn.Module):
         content[known] = content[known] + self.refresh(keys[s0][nearest])
         return torch.cat([content, queries[:, d:]], dim=1)
 
-    def reseeded(
+    def reseed(
         self,
         queries: torch.Tensor,
         slots: torch.Tensor,
-        keys: torch.Tensor,
-        k_pos: torch.Tensor,
-        xyz: torch.Tensor,
+        level_feats: dict[int, torch.Tensor],
+        level_xyz: dict[int, torch.Tensor],
     ) -> torch.Tensor:
-        """``queries`` (Q, 2D + 3) with the rows ``slots`` (S,) replaced by fresh FPS seeds of this scan
-        (content = key, position = its embedding, centre = the voxel): the voxels of the coarsest
-        attended stride (``keys``, ``k_pos`` (M, D), ``xyz`` (M, 3) metres) farthest from the other
-        queries' centres — a query whose object left the scans starts over on what entered them (the
-        caller gives it a new id)."""
-        if len(slots) == 0 or xyz.shape[0] == 0:
+        """``queries`` (Q, 2D + 3) with the rows ``slots`` (S,) replaced by fresh FPS seeds of this scan:
+        voxels of the coarsest attended stride farthest from the other queries' centres (a query
+        whose object left the scan starts over on what entered it; the caller gives it a new id)."""
+        if len(slots) == 0:
             return queries
+        s0 = max(self.level_proj_strides())
+        xyz = level_xyz[s0].detach()
         d = self.cfg.d_model
         keep = torch.ones(queries.shape[0], dtype=torch.bool, device=queries.device)
         keep[slots] = False
         centres = queries[keep, 2 * d :]
         centres = centres[~torch.isnan(centres[:, 0])]
-        idx = farthest_points(xyz.detach(), len(slots), centres.detach())
-        seeds = torch.cat([keys[idx], k_pos[idx], xyz[idx].detach()], dim=1).to(queries.dtype)
+        idx = farthest_points(xyz, len(slots), centres)
+        keys = self.level_proj[str(s0)](level_feats[s0][idx])
+        seeds = torch.cat([keys, self.pos(xyz[idx]), xyz[idx]], dim=1).to(queries.dtype)
         out = queries.clone()
         out[slots] = seeds
         return out

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -187,13 +188,11 @@ class Trainer:
         """Predictions and targets of a batch of scans; with ``hand`` (one per scan), each scan's input
         queries come from its hand-over, which then takes the scan's output."""
         vb: VoxelBatch = self.model.batch(inputs, self.device)
-        if hand:
-            handed = [h.inputs(a.pose) for h, a in zip(hand, inputs)]
-            preds = self.model(vb, [q for q, _ in handed], [r for _, r in handed])
-        else:
-            preds = self.model(vb)
+        feats = self.model.encode(vb)
+        preds = self.model.decode(vb, feats, [h.inputs(a.pose) for h, a in zip(hand, inputs)] if hand else None)
         for b, h in enumerate(hand or ()):
-            h.update(preds[b].layers[-1], preds[b].queries, inputs[b].pose, vb.point_to_voxel[b])
+            reseed = functools.partial(self.model.reseed, vb, feats, b=b)
+            h.update(preds[b].layers[-1], preds[b].queries, inputs[b].pose, vb.point_to_voxel[b], reseed)
         targets = [
             scan_targets(
                 inp,
@@ -265,9 +264,10 @@ class Trainer:
                 source = self.sources[sample.source]
                 inp = make_input(source.points(i), source.pose(i))
                 vb = self.model.batch([inp], self.device)
-                queries, dead = hand.inputs(inp.pose)
-                pred = self.model(vb, [queries], [dead])[0]
-                hand.update(pred.layers[-1], pred.queries, inp.pose, vb.point_to_voxel[0])
+                feats = self.model.encode(vb)
+                pred = self.model.decode(vb, feats, [hand.inputs(inp.pose)])[0]
+                reseed = functools.partial(self.model.reseed, vb, feats)
+                hand.update(pred.layers[-1], pred.queries, inp.pose, vb.point_to_voxel[0], reseed)
         # weights cast to bf16 under no_grad must not be reused, without their graph, by the pair's pass
         torch.clear_autocast_cache()
         return hand

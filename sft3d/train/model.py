@@ -153,21 +153,25 @@ class OnlineSegmenter(nn.Module):
     def batch(self, scans: list[ScanInput], device: torch.device) -> VoxelBatch:
         return voxel_batch(scans, self.cfg.voxel, self.n_levels, device)
 
-    def forward(
-        self,
-        vb: VoxelBatch,
-        queries: list[torch.Tensor | None] | None = None,
-        reseed: list[torch.Tensor | None] | None = None,
-    ) -> list[ScanPrediction]:
+    def forward(self, vb: VoxelBatch, queries: list[torch.Tensor | None] | None = None) -> list[ScanPrediction]:
         """Predictions for each scan of the batch; ``queries[b]`` (Q, 2D + 3) are scan b's input queries
-        (None: the initial ones), ``reseed[b]`` (S,) the rows of them that start over on scan b."""
-        return self.decode(vb, self.encode(vb), queries, reseed)
+        (None: the initial ones)."""
+        return self.decode(vb, self.encode(vb), queries)
 
     def carry(self, queries: torch.Tensor, pose_from: np.ndarray, pose_to: np.ndarray) -> torch.Tensor:
         """Scan a's output queries as scan b's input: ``pose_from`` / ``pose_to`` (4, 4) sensor → sequence
         frame of scans a and b; the queries' centres move into b's sensor frame."""
         rel = np.linalg.inv(np.asarray(pose_to, dtype=np.float64)) @ np.asarray(pose_from, dtype=np.float64)
         return self.decoder.carry(queries, torch.as_tensor(rel, device=queries.device))
+
+    def reseed(
+        self, vb: VoxelBatch, out: UNetOutput, queries: torch.Tensor, slots: torch.Tensor, b: int = 0
+    ) -> torch.Tensor:
+        """Scan b of ``vb``'s output ``queries`` (Q, 2D + 3) with the rows ``slots`` (S,) re-seeded on
+        that scan's coarsest attended voxels (see :meth:`MaskDecoder.reseed`); FPS-seeded models."""
+        s0 = max(self.decoder.level_proj_strides())
+        lo, hi = vb.bounds[s0][b], vb.bounds[s0][b + 1]
+        return self.decoder.reseed(queries, slots, {s0: out.feats[s0][lo:hi]}, {s0: vb.centres(s0)[lo:hi]})
 
     def encode(self, vb: VoxelBatch) -> UNetOutput:
         """The backbone's features of a batch (what ``decode`` reads; decode twice, encode once)."""
@@ -178,7 +182,6 @@ class OnlineSegmenter(nn.Module):
         vb: VoxelBatch,
         out: UNetOutput,
         queries: list[torch.Tensor | None] | None = None,
-        reseed: list[torch.Tensor | None] | None = None,
     ) -> list[ScanPrediction]:
         """The decoder over encoded features, one scan of the batch at a time."""
         geom = vb.geometry
@@ -193,9 +196,8 @@ class OnlineSegmenter(nn.Module):
                 lv_xyz[s] = vb.centres(s)[lo:hi]
                 parent[s] = geom.parent[s][lo1:hi1] - lo
             q_in = None if queries is None else queries[b]
-            slots = None if reseed is None else reseed[b]
             layers, q_out, centres = self.decoder(
-                out.feats[1][lo1:hi1], vb.xyz[lo1:hi1], lv_feats, lv_xyz, parent, q_in, slots
+                out.feats[1][lo1:hi1], vb.xyz[lo1:hi1], lv_feats, lv_xyz, parent, q_in
             )
             preds.append(ScanPrediction(layers=layers, queries=q_out, centres=centres))
         return preds

@@ -15,13 +15,14 @@ scan t's labels depend on scans ≤ t only. Carried queries' centres move into t
 frame with the two poses.
 
 Re-seeding (FPS-seeded models, ``reseed``): a slot that owns no voxel of scan t — neither a global slot
-nor the ground slot — starts over on scan t+1 as a fresh seed of scan t+1 (its coarse voxel farthest
-from the other queries' centres), so an object entering the scans is decoded on the scan it enters,
-and gets a new id. :class:`HandOver` holds this rule; stage 2 of training runs the same one."""
+nor the ground slot — starts over on scan t itself, on its coarse voxel farthest from the other
+queries' centres, and is carried into scan t+1 like the others, with a new id from then on.
+:class:`HandOver` holds this rule; stage 2 of training runs it too with ``train.reseed``."""
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+import functools
+from collections.abc import Callable, Iterable, Iterator
 
 import numpy as np
 import torch
@@ -73,13 +74,12 @@ CARRY_MODES = ("chain", "hop")
 
 class HandOver:
     """A sequence's queries from one scan to the next as the online model runs — what inference does
-    over a whole sequence and what stage 2 of training does over its burn-in scans and its pairs, so
-    that training shows the model the queries inference gives it.
+    over a whole sequence, and what stage 2 of training does over its burn-in scans and its pairs.
 
-    After each scan (:meth:`update`): its output queries are kept, and the FPS-seeded slots that own
-    no voxel of it (not the global slots, not the ground slot: the query most frequent on the first
-    scan's points) are marked to start over. Before the next scan (:meth:`inputs`): the kept queries
-    move into its sensor frame, and the marked slots are re-seeded on it by the decoder."""
+    After each scan (:meth:`update`): its output queries are kept, and, with ``reseed``, the
+    FPS-seeded slots that own no voxel of it (not the global slots, not the ground slot: the query
+    most frequent on the first scan's points) start over on it. Before the next scan
+    (:meth:`inputs`): the kept queries move into its sensor frame."""
 
     def __init__(self, model: OnlineSegmenter, reseed: bool = True):
         self.model = model
@@ -87,28 +87,40 @@ class HandOver:
         self.queries: torch.Tensor | None = None
         self.pose: np.ndarray | None = None
         self.ground: int | None = None
-        self.dead: torch.Tensor | None = None
+        self.dead: list[int] = []  # the slots re-seeded on the last scan
 
-    def inputs(self, pose: np.ndarray) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """(input queries (Q, 2D + 3), slots to re-seed (S,)) of the scan at ``pose`` (4, 4) sensor →
-        sequence frame; (None, None) before the first scan (the model's initial queries)."""
+    def inputs(self, pose: np.ndarray) -> torch.Tensor | None:
+        """Input queries (Q, 2D + 3) of the scan at ``pose`` (4, 4) sensor → sequence frame; None before
+        the first scan (the model's initial queries)."""
         if self.queries is None:
-            return None, None
-        return self.model.carry(self.queries, self.pose, pose), self.dead
+            return None
+        return self.model.carry(self.queries, self.pose, pose)
 
-    def update(self, logits: torch.Tensor, queries: torch.Tensor, pose: np.ndarray, point_to_voxel: torch.Tensor):
+    def update(
+        self,
+        logits: torch.Tensor,
+        queries: torch.Tensor,
+        pose: np.ndarray,
+        point_to_voxel: torch.Tensor,
+        reseed_on_scan: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+    ) -> torch.Tensor:
         """Take a decoded scan: final mask ``logits`` (M, Q), output ``queries`` (Q, 2D + 3), its
-        ``pose`` and ``point_to_voxel`` (N,). Returns (M,) the query of each voxel (argmax)."""
+        ``pose`` and ``point_to_voxel`` (N,); ``reseed_on_scan(queries, slots)`` re-seeds slots on this
+        scan (:meth:`OnlineSegmenter.reseed`). Returns (M,) the query of each voxel (argmax)."""
         voxel_query = logits.detach().float().argmax(1)
         n_q = logits.shape[1]
         if self.ground is None:
             self.ground = int(torch.bincount(voxel_query[point_to_voxel], minlength=n_q).argmax())
-        self.queries, self.pose = queries, pose
-        if self.reseed:
+        self.dead = []
+        if self.reseed and reseed_on_scan is not None:
             owned = torch.bincount(voxel_query, minlength=n_q)
             owned[: self.model.decoder.n_global] = 1
             owned[self.ground] = 1
-            self.dead = torch.nonzero(owned == 0).squeeze(1)
+            dead = torch.nonzero(owned == 0).squeeze(1)
+            if len(dead):
+                queries = reseed_on_scan(queries, dead)
+                self.dead = dead.tolist()
+        self.queries, self.pose = queries, pose
         return voxel_query
 
 
@@ -136,14 +148,16 @@ def segment_sequence(
         vb = model.batch([inp], device)
         # every module call under the same autocast as training (bf16 on CUDA: carried queries are bf16)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
-            queries, dead = hand.inputs(pose)
+            queries = hand.inputs(pose)
             feats = model.encode(vb)
-            pred = model.decode(vb, feats, [queries], [dead])[0]
+            pred = model.decode(vb, feats, [queries])[0]
             out_queries = pred.queries
             if carry == "hop" and queries is not None:
                 out_queries = model.decode(vb, feats, [None])[0].queries
-            voxel_query = hand.update(pred.layers[-1], out_queries, pose, vb.point_to_voxel[0])
-        if dead is not None:
-            tracker.release(dead.tolist())  # re-seeded on this scan: what they find gets new ids
+            voxel_query = hand.update(
+                pred.layers[-1], out_queries, pose, vb.point_to_voxel[0], functools.partial(model.reseed, vb, feats)
+            )
         point_query = voxel_query[vb.point_to_voxel[0]].cpu().numpy()
-        yield tracker.assign(point_query, to_frame(points[:, :3], pose))
+        labels = tracker.assign(point_query, to_frame(points[:, :3], pose))
+        tracker.release(hand.dead)  # re-seeded on this scan (they owned none of it): new ids from the next
+        yield labels
