@@ -60,9 +60,10 @@ class TrainParams(StageParams):
     # its direction of travel run without gradient as inference runs a sequence (carry, re-seeding), so
     # the pair starts from the queries inference would hand it (sft3d's extension; 0: fresh queries)
     burn_in: int = Field(0, ge=0)
-    # stage 2: slots that owned no voxel of a scan are re-seeded on the next, as `infer.reseed` does
-    # (sft3d's; false: carried queries as they are, the paper's pairs). Measured (make train, 2026-12-15):
-    # on, with or without burn-in, the learned locality collapsed (median weight 2.3 → 0.005 per metre)
+    # stage 2: slots that owned no voxel of a scan start over for the next, as `infer.reseed` does
+    # (sft3d's; false: carried queries as they are, the paper's pairs). Measured (make train, 2026-12-15,
+    # re-seeding then on the next scan itself): on, with or without burn-in, the learned locality
+    # collapsed (median weight 2.3 → 0.005 per metre) and S_assoc^temp fell to 0.004–0.008
     reseed: bool = False
     # stage 2, metres: an instance is matched only to a query whose centre is within this distance of
     # its centroid (the scan-wide slot: any); 0: Hungarian over all queries (the paper's). Handed-over
@@ -240,7 +241,8 @@ class TrainStage(Stage):
     # 3: stage 2 hands queries over as inference does (re-seeding, ground slot kept); ground static in MWDO
     # 4: ground back to its measured displacement in MWDO (static ground took every point)
     # 5: stage-2 re-seeding only with train.reseed (off: code_version 2's pairs again)
-    code_version = 5
+    # 6: train.reseed re-seeds on the scan a slot emptied (inference's rule, infer code_version 3)
+    code_version = 6
     Params = TrainParams
     Reader = TrainReader
     description = "the online segmenter, trained on pseudo-labels and synthetic sequences"

@@ -173,8 +173,9 @@ def scan_loss(
     """Mask loss of one scan summed over decoder layers, each layer matched on its own.
 
     ``layer_logits``: (M, Q) per layer (the last is the final prediction). With ``centres`` (Q, 3) per
-    layer, ``tgt.xyz`` and ``sw.match_radius`` > 0, pairs farther apart stay unmatched. Returns the loss, its terms (floats, summed over layers), and the final layer's matched
-    query of each instance (K,) (−1 if none)."""
+    layer, ``tgt.xyz`` and ``sw.match_radius`` > 0, pairs farther apart stay unmatched. Returns the
+    loss, its terms (floats, summed over layers), and the final layer's matched query of each instance
+    (K,) (−1 if none)."""
     valid = tgt.valid
     targets = tgt.masks[:, valid]
     k_inst = targets.shape[0]
