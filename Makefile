@@ -38,7 +38,7 @@ check: setup
 	$(BIN)/ruff check sft3d tests benchmarks
 	$(BIN)/ruff format --check sft3d tests benchmarks
 	$(BIN)/mypy
-	$(BIN)/lint-imports --no-logo
+	@out=$$($(BIN)/lint-imports --no-logo 2>&1) || { echo "$$out"; exit 1; }; echo "import contracts: all kept"
 
 # Fix what the linter and the formatter can fix by themselves.
 format: setup

@@ -222,24 +222,7 @@ def test_a_stage2_step_over_a_chain_sees_every_scan_once(tmp_path):
     from sft3d.train.model import MODEL_PRESETS, with_decoder_style
     from sft3d.train.sampler import Sample
 
-    rng = np.random.default_rng(0)
-    scans = []
-    for t in range(3):  # two boxes moving 0.5 m per scan on flat ground
-        ground = np.column_stack([rng.uniform(-20, 20, (3000, 2)), np.zeros(3000), rng.uniform(0, 1, 3000)])
-        boxes = [
-            np.column_stack(
-                [
-                    rng.uniform(0, 2, 400) + c + 0.5 * t,
-                    rng.uniform(0, 2, 400),
-                    rng.uniform(0, 1.5, 400),
-                    rng.uniform(0, 1, 400),
-                ]
-            )
-            for c in (-8.0, 6.0)
-        ]
-        pts = np.concatenate([ground, *boxes]).astype(np.float32)
-        lab = np.concatenate([np.zeros(3000), np.full(400, 1), np.full(400, 2)]).astype(np.int32)
-        scans.append((pts, lab))
+    scans = _toy_scans(3)  # two boxes moving 0.5 m per scan on flat ground
     src = CallableSource("toy", 3, lambda i: scans[i][0], lambda i: scans[i][1], lambda i: np.eye(4))
     cfg = TrainConfig(
         model=with_decoder_style(MODEL_PRESETS["tiny"], "local"),

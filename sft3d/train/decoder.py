@@ -244,8 +244,8 @@ class MaskDecoder(nn.Module):
             mf = mf + self.mask_pos(mask_xyz)
         keys = {s: self.level_proj[str(s)](level_feats[s]) for s in self.level_proj_strides()}
         k_pos = {s: self.pos(level_xyz[s]) for s in keys}
-        s0 = max(keys)
         if queries is None and self.cfg.query_init == "fps":
+            s0 = max(keys)
             idx = farthest_points(level_xyz[s0].detach(), self.cfg.n_queries - self.n_global)
             queries = self.initial_queries(keys[s0][idx], k_pos[s0][idx], level_xyz[s0][idx].detach())
         elif queries is None:

@@ -259,9 +259,9 @@ class Trainer:
         hand = HandOver(self.model, self.cfg.reseed)
         if not sample.lead:
             return hand
+        source = self.sources[sample.source]
         with torch.no_grad():
             for i in sample.lead:
-                source = self.sources[sample.source]
                 inp = make_input(source.points(i), source.pose(i))
                 vb = self.model.batch([inp], self.device)
                 feats = self.model.encode(vb)
