@@ -390,3 +390,91 @@ def test_match_radius_keeps_instances_off_far_queries():
     assert matched.tolist() == [-1] and float(loss) == 0.0 and terms["dice"] == 0.0
     no_centre = [torch.tensor([[30.0, 0, 0], [float("nan")] * 3])]
     assert L.scan_loss(logits, tgt, disp, sw, no_centre)[2].tolist() == [1]
+
+
+def test_assign_keeps_carried_queries_and_matches_the_rest():
+    # the hand-made case of test_hungarian_hand_made_case (free optimum q2→k0, q0→k1); instance 1
+    # keeps query 2, so instance 0 gets the cheapest of the queries nobody keeps: q0 (4) over q1 (5)
+    cost = torch.tensor([[4.0, 2.0], [5.0, 6.0], [1.0, 3.0]])
+    q, k = L.assign(cost, np.array([-1, 2]))
+    assert list(k) == [0, 1] and list(q) == [0, 2]
+    q, k = L.assign(cost, np.array([-1, -1]))  # nothing kept: Hungarian
+    assert list(q) == [2, 0]
+    q, k = L.assign(cost, np.array([1, 0]))  # everything kept, even against the cost
+    assert list(q) == [1, 0]
+
+
+def test_kept_queries_follow_ids_across_scans():
+    def targets(ids):
+        n = len(ids)
+        return L.ScanTargets(
+            masks=torch.eye(n), ids=torch.tensor(ids), valid=torch.ones(n, dtype=bool), centroids=torch.zeros(n, 3)
+        )
+
+    prev, cur = targets([0, 4, 7, 9]), targets([9, 0, 5, 7])
+    # previous scan: ground → q3, id 4 → q1, id 7 unmatched, id 9 → q0; id 5 is new
+    kept = L.kept_queries(prev, np.array([3, 1, -1, 0]), cur)
+    assert kept.tolist() == [0, 3, -1, -1]
+
+
+def test_scan_loss_keeps_the_kept_query_at_every_layer():
+    """One instance, two queries, two layers whose masks fit the instance with query 1: Hungarian
+    picks query 1 at both layers; kept on query 0, the loss is query 0's mask loss at both layers."""
+    tgt = L.ScanTargets(
+        masks=torch.tensor([[1.0, 1.0, 0.0]], dtype=torch.float64),
+        ids=torch.tensor([5]),
+        valid=torch.ones(3, dtype=bool),
+        centroids=torch.zeros(1, 3, dtype=torch.float64),
+    )
+    layers = [
+        torch.tensor([[-1.0, 6.0], [0.5, 6.0], [1.0, -6.0]], dtype=torch.float64),
+        torch.tensor([[2.0, 3.0], [-2.0, 3.0], [0.0, -3.0]], dtype=torch.float64),
+    ]
+    sw = L.LossSwitches(cls=False, mwdo=False)
+    disp = torch.zeros(1, dtype=torch.float64)
+    assert L.scan_loss(layers, tgt, disp, sw)[2].tolist() == [1]
+    loss, terms, q = L.scan_loss(layers, tgt, disp, sw, kept=np.array([0]))
+    assert q.tolist() == [0]
+    expected = sum(float(sum(L.matched_mask_losses(lg[:, [0]].T, tgt.masks, sw))) for lg in layers)
+    assert loss.item() == pytest.approx(expected, rel=1e-12)
+
+
+def test_track_match_keeps_the_first_scans_queries_in_a_real_step(tmp_path):
+    """A real stage-2 step on a pair with ``track_match``: the second scan's instances (all in the first
+    too) are matched to the queries the first scan's final layer matched them to; all are in the loss."""
+    from sft3d.train.data import CallableSource
+    from sft3d.train.loop import TrainConfig, Trainer
+    from sft3d.train.model import MODEL_PRESETS, with_decoder_style
+    from sft3d.train.sampler import Sample
+
+    scans = _toy_scans(2)
+    src = CallableSource("toy", 2, lambda i: scans[i][0], lambda i: scans[i][1], lambda i: np.eye(4))
+    seen = []
+    real = L.scan_loss
+
+    def recording(layers, tgt, disp, sw, centres=None, kept=None):  # the real loss, its matches kept
+        out = real(layers, tgt, disp, sw, centres, kept)
+        seen.append((tgt.ids.tolist(), kept, out[2]))
+        return out
+
+    cfg = TrainConfig(
+        model=with_decoder_style(MODEL_PRESETS["tiny"], "local"),
+        steps=2,
+        stage1_fraction=0.0,
+        min_voxels=0,
+        losses=L.LossSwitches(track_match=True),
+    )
+    trainer = Trainer(cfg, [src], [], tmp_path)
+    import sft3d.train.loop as loop
+
+    loop.scan_loss = recording
+    try:
+        loss, terms = trainer._step_loss([Sample(source=0, scans=(0, 1))], stage=2)
+    finally:
+        loop.scan_loss = real
+    (ids0, kept0, q0), (ids1, kept1, q1) = seen
+    assert kept0 is None and ids0 == ids1 == [0, 1, 2]  # ground + 2 boxes in both scans
+    assert (q0 >= 0).all() and kept1.tolist() == q0.tolist() and q1.tolist() == q0.tolist()
+    assert terms["instances"] == 6
+    loss.backward()
+    assert sum(float(p.grad.abs().sum()) for p in trainer.model.parameters() if p.grad is not None) > 0

@@ -69,6 +69,10 @@ class TrainParams(StageParams):
     # its centroid (the scan-wide slot: any); 0: Hungarian over all queries (the paper's). Handed-over
     # queries can all be far from an object, and matching one anyway teaches every query to reach far
     match_radius: float = Field(0.0, ge=0)
+    # stage 2: an instance the previous scan of its pair (or chain) also has keeps the query it was
+    # matched to there, at every decoder layer; Hungarian matches the rest (sft3d's, as MOTR's track
+    # queries). false: each scan matched on its own (the paper's)
+    track_match: bool = False
     cls: bool = True  # DWL confidence weights
     mwdo: bool = True  # DWL motion weights
     consistency: bool = True  # time-consistency KL
@@ -133,6 +137,7 @@ def train_config(p: TrainParams):
             eps=p.eps,
             beta=p.beta,
             match_radius=p.match_radius,
+            track_match=p.track_match,
         ),
         min_voxels=p.min_voxels,
         reseed=p.reseed,

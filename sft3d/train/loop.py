@@ -27,7 +27,7 @@ import torch
 from ..errors import InputError
 from ..ops.frames import to_frame
 from .data import ScanInput, ScanSource, make_input, voxel_targets
-from .losses import LossSwitches, ScanTargets, displacements, pair_consistency, scan_loss
+from .losses import LossSwitches, ScanTargets, displacements, kept_queries, pair_consistency, scan_loss
 from .model import ModelConfig, OnlineSegmenter, VoxelBatch, build_model
 from .online import HandOver
 from .sampler import FtsConfig, Sample, draw_step, step_rng
@@ -229,15 +229,21 @@ class Trainer:
         for j in range(n_hops):
             inp, raw = self._inputs([(s.source, s.scans[j]) for s in samples], None)
             preds, tg = self._forward(inp, raw, hand)  # auto-regressive from the second scan on
-            steps.append((inp, preds, tg))
+            # the slots each hand-over re-seeded after this scan: they carry no object into the next
+            steps.append((inp, preds, tg, [list(h.dead) for h in hand]))
         total = steps[0][1][0].layers[-1].sum() * 0.0
         for b in range(len(samples)):
+            matched = None  # the previous scan's final-layer query of each of its instances
             for j in range(n_hops):
                 pred, tgt = steps[j][1][b], steps[j][2][b]
                 # the motion weights of a scan look at its neighbour in the chain (the next one for
                 # the first scan, the previous one otherwise), as the pair's two scans look at each other
                 other = steps[j + 1 if j == 0 else j - 1][2][b]
-                loss, tm, _ = scan_loss(pred.layers, tgt, displacements(tgt, other), sw, pred.centres)
+                kept = None
+                if sw.track_match and matched is not None:
+                    kept = kept_queries(steps[j - 1][2][b], matched, tgt)
+                    kept[np.isin(kept, steps[j - 1][3][b])] = -1
+                loss, tm, matched = scan_loss(pred.layers, tgt, displacements(tgt, other), sw, pred.centres, kept)
                 total = total + loss
                 terms["dice"] += tm["dice"]
                 terms["bce"] += tm["bce"]

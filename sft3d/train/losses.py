@@ -42,6 +42,11 @@ class LossSwitches:
     # instance's centroid (queries without a centre: at any distance); instances no query is near stay
     # unmatched. The trainer applies it in stage 2, where carried queries may all be far from an object
     match_radius: float = 0.0
+    # stage 2 (sft3d's, after MOTR / TrackFormer's track queries): an instance that the previous scan of
+    # the pair or chain also has keeps, at every decoder layer, the query its final layer was matched
+    # to there; Hungarian matches only the other instances to the other queries. False: every scan
+    # matched on its own (the paper's), so the carried query of an object can be trained toward another
+    track_match: bool = False
 
 
 FAR_COST = 1e4  # added to the cost of pairs beyond the match radius (finite: the assignment stays defined)
@@ -66,6 +71,29 @@ def hungarian(cost: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
     q, k = linear_sum_assignment(cost.detach().cpu().double().numpy())
     order = np.argsort(k, kind="stable")
     return q[order], k[order]
+
+
+def assign(cost: torch.Tensor, kept: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(query indices, instance indices) sorted by instance: instance k keeps query ``kept[k]`` where
+    that is ≥ 0 (``kept`` (K,) int64), the rest by :func:`hungarian` over the queries nobody keeps."""
+    if kept is None or not (kept >= 0).any():
+        return hungarian(cost)
+    fixed_k = np.flatnonzero(kept >= 0)
+    free_k = np.flatnonzero(kept < 0)
+    free_q = np.setdiff1d(np.arange(cost.shape[0]), kept[fixed_k])
+    q_idx, k_idx = kept[fixed_k], fixed_k
+    if len(free_k) and len(free_q):
+        fq, fk = hungarian(cost[torch.as_tensor(free_q, device=cost.device)][:, torch.as_tensor(free_k, device=cost.device)])
+        q_idx, k_idx = np.concatenate([q_idx, free_q[fq]]), np.concatenate([k_idx, free_k[fk]])
+    order = np.argsort(k_idx, kind="stable")
+    return q_idx[order], k_idx[order]
+
+
+def kept_queries(prev: ScanTargets, prev_query: np.ndarray, cur: ScanTargets) -> np.ndarray:
+    """(K_cur,) int64: for each instance of ``cur``, the query ``prev_query`` (K_prev,) gave the same id
+    in ``prev`` (−1 where ``prev`` has no such instance or matched it to none)."""
+    lut = {int(i): int(q) for i, q in zip(prev.ids.tolist(), prev_query.tolist()) if q >= 0}
+    return np.array([lut.get(int(i), -1) for i in cur.ids.tolist()], dtype=np.int64)
 
 
 def confidence_weights(prob: torch.Tensor, targets: torch.Tensor, sw: LossSwitches) -> torch.Tensor:
@@ -169,11 +197,13 @@ def scan_loss(
     disp_sq: torch.Tensor,
     sw: LossSwitches,
     centres: list[torch.Tensor] | None = None,
+    kept: np.ndarray | None = None,
 ) -> tuple[torch.Tensor, dict[str, float], np.ndarray]:
     """Mask loss of one scan summed over decoder layers, each layer matched on its own.
 
     ``layer_logits``: (M, Q) per layer (the last is the final prediction). With ``centres`` (Q, 3) per
-    layer, ``tgt.xyz`` and ``sw.match_radius`` > 0, pairs farther apart stay unmatched. Returns the
+    layer, ``tgt.xyz`` and ``sw.match_radius`` > 0, pairs farther apart stay unmatched. ``kept`` (K,):
+    a query an instance keeps at every layer (−1: matched by Hungarian; see :func:`assign`). Returns the
     loss, its terms (floats, summed over layers), and the final layer's matched query of each instance
     (K,) (−1 if none)."""
     valid = tgt.valid
@@ -195,10 +225,12 @@ def scan_loss(
             assert centres is not None and tgt.xyz is not None
             far = far_pairs(centres[li], targets, tgt.xyz[valid], sw.match_radius)
             cost = cost + FAR_COST * far.to(cost.dtype)
-        q_idx, k_idx = hungarian(cost)
+        q_idx, k_idx = assign(cost, kept)
         n = min(lg.shape[1], k_inst)
-        if far is not None:  # pairs the radius rules out are no match
+        if far is not None:  # pairs the radius rules out are no match (a kept query stays matched)
             near = ~far[q_idx, k_idx].cpu().numpy()
+            if kept is not None:
+                near |= kept[k_idx] >= 0
             q_idx, k_idx = q_idx[near], k_idx[near]
             if len(k_idx) == 0:
                 continue
