@@ -83,7 +83,9 @@ def assign(cost: torch.Tensor, kept: np.ndarray | None = None) -> tuple[np.ndarr
     free_q = np.setdiff1d(np.arange(cost.shape[0]), kept[fixed_k])
     q_idx, k_idx = kept[fixed_k], fixed_k
     if len(free_k) and len(free_q):
-        fq, fk = hungarian(cost[torch.as_tensor(free_q, device=cost.device)][:, torch.as_tensor(free_k, device=cost.device)])
+        fq, fk = hungarian(
+            cost[torch.as_tensor(free_q, device=cost.device)][:, torch.as_tensor(free_k, device=cost.device)]
+        )
         q_idx, k_idx = np.concatenate([q_idx, free_q[fq]]), np.concatenate([k_idx, free_k[fk]])
     order = np.argsort(k_idx, kind="stable")
     return q_idx[order], k_idx[order]
