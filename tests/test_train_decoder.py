@@ -151,3 +151,33 @@ def test_tracker_gives_released_slots_new_ids():
     assert tr.assign(np.array([0, 0, 1, 1]), xyz).tolist() == [0, 0, 1, 1]  # same place: same id
     tr.release([1])
     assert tr.assign(np.array([0, 0, 1, 1]), xyz).tolist() == [0, 0, 2, 2]  # re-seeded: a new id
+
+
+def test_linking_tracker_keeps_an_object_handed_to_another_query():
+    """Scan 0: query 0 ground, query 1 a 2 m box at x = 0, query 2 a box at x = 20. Scan 1: the first
+    box (moved 0.2 m) is owned by query 3, and query 1 now owns points 40 m away. "link" keeps the box's
+    id through the hand-over, and query 1 — its id taken by the link — gets a new one; the query rule
+    gives the handed-over box a new id instead."""
+    from sft3d.train.online import LinkingTracker, QueryTracker
+
+    rng = np.random.default_rng(0)
+
+    def box(x, n=50):
+        return np.column_stack([rng.uniform(x, x + 2, n), rng.uniform(0, 2, n), np.zeros(n)])
+
+    ground = np.column_stack([rng.uniform(-30, 30, (300, 2)), np.zeros(300)])
+    scan0 = np.concatenate([ground, box(0.0), box(20.0)])
+    q0 = np.repeat([0, 1, 2], [300, 50, 50])
+    scan1 = np.concatenate([ground, box(0.2), box(20.0), box(40.0)])
+    q1 = np.repeat([0, 3, 2, 1], [300, 50, 50, 50])
+    link, query = LinkingTracker(jump=10.0), QueryTracker(jump=10.0)
+    for tr in (link, query):
+        first = tr.assign(q0, scan0)
+        assert np.unique(first[:300]).tolist() == [0] and first[300] == 1 and first[350] == 2
+    linked, plain = link.assign(q1, scan1), query.assign(q1, scan1)
+    assert np.unique(linked[:300]).tolist() == [0]
+    assert np.unique(linked[300:350]).tolist() == [1]  # the box keeps its id on its new query
+    assert np.unique(linked[350:400]).tolist() == [2]  # the other box: linked, its own id anyway
+    assert np.unique(linked[400:]).tolist() == [3]  # query 1's new points: a new id
+    assert np.unique(plain[400:]).tolist() == [3]  # the query rule: query 1 jumped 40 m, a new id
+    assert np.unique(plain[300:350]).tolist() == [4]  # and the box on its new query another

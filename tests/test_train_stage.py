@@ -165,6 +165,19 @@ def test_infer_online_export_and_eval(trained, sim8, tmp_path):
     assert p3.fingerprint("infer") == p2.fingerprint("infer")
     other = list(p3.stages["infer"].scan_values(p3.artifact("infer"), p3.units("infer")))
     assert all(np.array_equal(a[2], b[2]) for a, b in zip(values, other))
+    # ids linked scan to scan: the same segments on every scan (one id rule renames the other's)
+    res = CliRunner().invoke(main, [*_args(sim8, pipe.store.root), "infer", "--set", "infer.ids=link", "--json"])
+    assert res.exit_code == 0, res.output
+    p4 = open_pipeline(
+        Options(dataset="sim", root=str(sim8), store=str(pipe.store.root), sets=SETS + ("infer.ids=link",))
+    )
+    linked = list(p4.stages["infer"].scan_values(p4.artifact("infer"), p4.units("infer")))
+    for (_, _, a), (_, _, b) in zip(values, linked):
+        assert np.array_equal(a == 0, b == 0)
+        pairs = np.unique(np.stack([a, b], 1), axis=0)
+        assert len(pairs) == len(np.unique(a)) == len(np.unique(b))
+    bad = CliRunner().invoke(main, [*_args(sim8, pipe.store.root), "infer", "--set", "infer.ids=nearest"])
+    assert bad.exit_code != 0 and "infer.ids" in bad.output
 
 
 def _unit_model():
@@ -175,10 +188,10 @@ def _unit_model():
     return build_model(with_decoder_style(MODEL_PRESETS["tiny"], "unit")).eval()
 
 
-@pytest.mark.parametrize("carry", ["chain", "hop"])
-def test_online_causality(trained, sim8, carry):
+@pytest.mark.parametrize("carry,ids", [("chain", "query"), ("hop", "query"), ("chain", "link")])
+def test_online_causality(trained, sim8, carry, ids):
     """Changing the scans after t leaves every label of scans ≤ t unchanged (the trained tiny model
-    for "chain", a learned-query model for "hop")."""
+    for "chain", a learned-query model for "hop"; ids by query or linked scan to scan)."""
     from sft3d.train.modelfile import load_model
     from sft3d.train.online import segment_sequence
 
@@ -186,13 +199,13 @@ def test_online_causality(trained, sim8, carry):
     model = load_model(pipe.reader("train").model_dir()) if carry == "chain" else _unit_model()
     seq = pipe.dataset.open().sequence("00")
     scans = [(seq.points(s), seq.pose(s)) for s in seq.scan_ids]
-    a = list(segment_sequence(model, scans, 10.0, carry=carry))
+    a = list(segment_sequence(model, scans, 10.0, carry=carry, ids=ids))
     rng = np.random.default_rng(0)
     t = 3
     changed = scans[: t + 1] + [
         (np.asarray(p[rng.permutation(len(p))][: len(p) // 2]), pose) for p, pose in scans[t + 1 :]
     ]
-    b = list(segment_sequence(model, changed, 10.0, carry=carry))
+    b = list(segment_sequence(model, changed, 10.0, carry=carry, ids=ids))
     for i in range(t + 1):
         assert np.array_equal(a[i], b[i])
     assert any(len(a[i]) != len(b[i]) for i in range(t + 1, len(scans)))

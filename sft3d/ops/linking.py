@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .bev import box_overlap, convex_hull, hull_iou, polygon_area
+from .bev import convex_hull, hull_iou, polygon_area
 
 
 @dataclass
@@ -72,13 +72,23 @@ def hull_links(
     larger of the two, so moving objects can link without static ones losing anything."""
     a_ids, b_ids = sorted(prev), sorted(nxt)
     iou = np.zeros((len(a_ids), len(b_ids)))
+    if not b_ids:
+        return []
+    # boxes first, all of b at once: hulls are clipped only where the boxes allow an IoU above the
+    # threshold (hull ∩ ≤ box ∩, and I / (A + B − I) grows with I), so the links are the same
+    b_lo = np.array([nxt[b].lo for b in b_ids])
+    b_hi = np.array([nxt[b].hi for b in b_ids])
+    b_area = np.array([nxt[b].area for b in b_ids])
     for i, a in enumerate(a_ids):
         candidates = [prev[a]] + ([prev_moved[a]] if prev_moved and a in prev_moved else [])
-        for j, b in enumerate(b_ids):
-            hb = nxt[b]
-            for ha in candidates:
-                if box_overlap(ha.lo, ha.hi, hb.lo, hb.hi):
-                    iou[i, j] = max(iou[i, j], hull_iou(ha.poly, hb.poly, ha.area, hb.area))
+        for ha in candidates:
+            side = np.clip(np.minimum(ha.hi, b_hi) - np.maximum(ha.lo, b_lo), 0.0, None)
+            inter = np.minimum(side[:, 0] * side[:, 1], np.minimum(ha.area, b_area))
+            union = ha.area + b_area - inter
+            bound = np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+            for j in np.flatnonzero(bound > threshold).tolist():
+                hb = nxt[b_ids[j]]
+                iou[i, j] = max(iou[i, j], hull_iou(ha.poly, hb.poly, ha.area, hb.area))
     return [(a_ids[r], b_ids[c], v) for r, c, v in match(iou, threshold)]
 
 

@@ -37,6 +37,10 @@ class InferParams(StageParams):
     # FPS-seeded models: a query slot (not ground's) that owns no voxel of a scan starts over, for the next
     # scan, on its coarse voxels farthest from the other queries (objects entering get queries), new id
     reseed: bool = True
+    # "query": a query's id while its centroid does not jump (the paper's); "link": segments linked to
+    # the previous scan's by BEV hull IoU first (as "++" links windows), the query's id as fallback
+    ids: Literal["query", "link"] = "query"
+    link_iou: float = Field(0.3, gt=0, lt=1)  # "link": the least BEV hull IoU that links two segments
     device: str = "cpu"
 
 
@@ -86,7 +90,7 @@ class InferStage(Stage):
                 yield points, seq.pose(scan)
 
         t0 = time.perf_counter()
-        for labels in segment_sequence(model, stream(), p.jump, p.device, p.carry, p.reseed):
+        for labels in segment_sequence(model, stream(), p.jump, p.device, p.carry, p.reseed, p.ids, p.link_iou):
             ids.update(np.unique(labels[labels > 0]).tolist())
             writer.add(track=labels)
         writer.group.attrs.update({"scans": scans, "skipped": seq.skipped})  # known only now

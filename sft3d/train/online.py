@@ -17,7 +17,14 @@ frame with the two poses.
 Re-seeding (FPS-seeded models, ``reseed``): a slot that owns no voxel of scan t — neither a global slot
 nor the ground slot — starts over on scan t itself, on its coarse voxel farthest from the other
 queries' centres, and is carried into scan t+1 like the others, with a new id from then on.
-:class:`HandOver` holds this rule; stage 2 of training runs it too with ``train.reseed``."""
+:class:`HandOver` holds this rule; stage 2 of training runs it too with ``train.reseed``.
+
+Ids (``ids``): "query" — a query's id, as above (the paper's rule); "link" (sft3d's) — each scan's
+segments (a query's points) are first linked to the previous scan's by the IoU of their BEV convex
+hulls, one to one, with each previous segment also tried moved by its own last step, as the "++" rule
+links windows (:func:`~sft3d.ops.linking.boundary_links`); a segment left unlinked keeps its query's
+id when no linked segment took it and its centroid did not jump, else gets a new id. An object handed
+from one query to another then keeps its id (the hand-over does that on about one scan in eight)."""
 
 from __future__ import annotations
 
@@ -28,6 +35,7 @@ import numpy as np
 import torch
 
 from ..ops.frames import to_frame
+from ..ops.linking import boundary_links
 from .data import make_input
 from .model import OnlineSegmenter
 
@@ -69,7 +77,54 @@ class QueryTracker:
         return lut[inv]
 
 
+class LinkingTracker(QueryTracker):
+    """Query slots → sequence-long ids, segments linked scan to scan by BEV hull IoU first (``ids``
+    "link" in the module's docstring); the query's own id is the fallback."""
+
+    def __init__(self, jump: float, iou: float = 0.3, min_points: int = 5):
+        super().__init__(jump)
+        self.iou = iou
+        self.min_points = min_points
+        self.recent: list[tuple[np.ndarray, np.ndarray]] = []  # (BEV (N, 2), labels (N,)) of the last 2 scans
+
+    def assign(self, point_query: np.ndarray, xyz_seq: np.ndarray) -> np.ndarray:
+        if self.ground_query is None:
+            self.ground_query = int(np.bincount(point_query).argmax())
+        xy = np.ascontiguousarray(xyz_seq[:, :2])
+        slot = point_query.astype(np.int64) + 1  # segment labels: slot + 1, ground 0
+        slot[point_query == self.ground_query] = 0
+        linked: dict[int, int] = {}  # slot + 1 → id
+        if self.recent:
+            before = self.recent[0] if len(self.recent) == 2 else None
+            for prev_id, b, _ in boundary_links(*self.recent[-1], xy, slot, self.iou, self.min_points, before):
+                linked[b] = prev_id
+        queries, inv, counts = np.unique(point_query, return_inverse=True, return_counts=True)
+        cent = np.stack([np.bincount(inv, weights=xyz_seq[:, d], minlength=len(queries)) for d in range(3)], 1)
+        cent /= counts[:, None]
+        taken = set(linked.values())
+        lut = np.zeros(len(queries), dtype=np.int32)
+        for j, q in enumerate(queries.tolist()):
+            if q == self.ground_query:
+                continue
+            new = linked.get(q + 1)
+            if new is None:
+                own, prev = self.ids.get(q), self.centroids.get(q)
+                if own is not None and own not in taken and float(np.linalg.norm(cent[j] - prev)) <= self.jump:
+                    new = own
+                else:
+                    new = self.next_id
+                    self.next_id += 1
+                taken.add(new)
+            self.ids[q] = new
+            self.centroids[q] = cent[j]
+            lut[j] = new
+        labels = lut[inv]
+        self.recent = (self.recent + [(xy, labels)])[-2:]
+        return labels
+
+
 CARRY_MODES = ("chain", "hop")
+ID_RULES = ("query", "link")
 
 
 class HandOver:
@@ -132,16 +187,20 @@ def segment_sequence(
     device: torch.device | str = "cpu",
     carry: str = "chain",
     reseed: bool = True,
+    ids: str = "query",
+    link_iou: float = 0.3,
 ) -> Iterator[np.ndarray]:
     """Yield (N,) int32 labels per scan of ``scans`` = ((N, 4) points in the sensor frame, (4, 4) pose)."""
     if carry not in CARRY_MODES:
         raise ValueError(f"carry must be one of {CARRY_MODES}, got {carry!r}")
+    if ids not in ID_RULES:
+        raise ValueError(f"ids must be one of {ID_RULES}, got {ids!r}")
     if carry == "hop" and model.decoder.cfg.query_init != "learned":
         # FPS-seeded slots stand for other places on every scan: hop would renumber every object
         raise ValueError("carry 'hop' needs learned queries (train.decoder=unit); this model seeds them by FPS")
     device = torch.device(device)
     model.eval()
-    tracker = QueryTracker(jump)
+    tracker = QueryTracker(jump) if ids == "query" else LinkingTracker(jump, link_iou)
     hand = HandOver(model, reseed)
     for points, pose in scans:
         inp = make_input(points, pose)
