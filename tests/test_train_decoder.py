@@ -181,3 +181,35 @@ def test_linking_tracker_keeps_an_object_handed_to_another_query():
     assert np.unique(linked[400:]).tolist() == [3]  # query 1's new points: a new id
     assert np.unique(plain[400:]).tolist() == [3]  # the query rule: query 1 jumped 40 m, a new id
     assert np.unique(plain[300:350]).tolist() == [4]  # and the box on its new query another
+
+
+def test_query_parts_split_a_mask_into_its_connected_patches():
+    """Query 1 owns two patches 10 m apart (the one with more points is its main part), query 2 one
+    patch, query 0 is ground; voxels 0.3 m apart connect within 1 m, across queries they do not."""
+    from sft3d.train.online import query_parts
+
+    line = lambda x0, n: np.column_stack([x0 + 0.3 * np.arange(n), np.zeros(n), np.zeros(n)])  # noqa: E731
+    xyz = np.concatenate([line(0, 5), line(10, 3), line(1.5, 4) + [0, 0.5, 0], line(-5, 6)])
+    vq = np.repeat([1, 1, 2, 0], [5, 3, 4, 6])
+    weight = np.concatenate([np.ones(5), np.full(3, 4.0), np.ones(4), np.ones(6)])  # the far patch: 12 points
+    parts = query_parts(vq, xyz, weight, 1.0, ground=0)
+    assert parts[:5].tolist() == [1] * 5  # the lighter patch of query 1 (5 points) split off
+    assert parts[5:8].tolist() == [0] * 3  # the heavier (12 points) keeps the query
+    assert parts[8:12].tolist() == [0] * 4  # query 2: touches query 1's first patch, stays whole
+    assert parts[12:].tolist() == [0] * 6  # ground is never split
+    assert (query_parts(vq, xyz, weight, 20.0, ground=0) == 0).all()  # one patch each within 20 m
+
+
+def test_a_split_off_part_gets_its_own_id_and_keeps_it():
+    from sft3d.train.online import LinkingTracker
+
+    rng = np.random.default_rng(1)
+    pts = lambda x: np.column_stack([rng.uniform(x, x + 2, 60), rng.uniform(0, 2, 60), np.zeros(60)])  # noqa: E731
+    ground = np.column_stack([rng.uniform(-30, 30, (400, 2)), np.zeros(400)])
+    tr = LinkingTracker(jump=10.0)
+    q = np.repeat([0, 1, 1], [400, 60, 60])
+    part = np.repeat([0, 0, 1], [400, 60, 60])
+    ids = [tr.assign(q, np.concatenate([ground, pts(0), pts(15)]), part) for _ in range(3)]
+    for lab in ids:
+        assert np.unique(lab[:400]).tolist() == [0]
+        assert np.unique(lab[400:460]).tolist() == [1] and np.unique(lab[460:]).tolist() == [2]

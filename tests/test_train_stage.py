@@ -176,8 +176,20 @@ def test_infer_online_export_and_eval(trained, sim8, tmp_path):
         assert np.array_equal(a == 0, b == 0)
         pairs = np.unique(np.stack([a, b], 1), axis=0)
         assert len(pairs) == len(np.unique(a)) == len(np.unique(b))
-    bad = CliRunner().invoke(main, [*_args(sim8, pipe.store.root), "infer", "--set", "infer.ids=nearest"])
-    assert bad.exit_code != 0 and "infer.ids" in bad.output
+    # masks split into their connected parts: every segment lies inside one of the query rule's
+    sets = ("infer.ids=link", "infer.split=1.0")
+    res = CliRunner().invoke(main, [*_args(sim8, pipe.store.root), "infer", "--set", sets[0], "--set", sets[1]])
+    assert res.exit_code == 0, res.output
+    p5 = open_pipeline(Options(dataset="sim", root=str(sim8), store=str(pipe.store.root), sets=SETS + sets))
+    split = list(p5.stages["infer"].scan_values(p5.artifact("infer"), p5.units("infer")))
+    for (_, _, a), (_, _, b) in zip(values, split):
+        assert np.array_equal(a == 0, b == 0)
+        pairs = np.unique(np.stack([a, b], 1), axis=0)
+        assert len(pairs) == len(np.unique(b)) >= len(np.unique(a))
+    assert sum(len(np.unique(b)) for _, _, b in split) > sum(len(np.unique(a)) for _, _, a in values)
+    for bad_set, says in (("infer.ids=nearest", "infer.ids"), ("infer.split=1.0", "infer.split needs infer.ids=link")):
+        bad = CliRunner().invoke(main, [*_args(sim8, pipe.store.root), "infer", "--set", bad_set])
+        assert bad.exit_code != 0 and says in bad.output, bad.output
 
 
 def _unit_model():
@@ -199,13 +211,14 @@ def test_online_causality(trained, sim8, carry, ids):
     model = load_model(pipe.reader("train").model_dir()) if carry == "chain" else _unit_model()
     seq = pipe.dataset.open().sequence("00")
     scans = [(seq.points(s), seq.pose(s)) for s in seq.scan_ids]
-    a = list(segment_sequence(model, scans, 10.0, carry=carry, ids=ids))
+    split = 1.0 if ids == "link" else 0.0  # masks split into their connected parts, linked
+    a = list(segment_sequence(model, scans, 10.0, carry=carry, ids=ids, split=split))
     rng = np.random.default_rng(0)
     t = 3
     changed = scans[: t + 1] + [
         (np.asarray(p[rng.permutation(len(p))][: len(p) // 2]), pose) for p, pose in scans[t + 1 :]
     ]
-    b = list(segment_sequence(model, changed, 10.0, carry=carry, ids=ids))
+    b = list(segment_sequence(model, changed, 10.0, carry=carry, ids=ids, split=split))
     for i in range(t + 1):
         assert np.array_equal(a[i], b[i])
     assert any(len(a[i]) != len(b[i]) for i in range(t + 1, len(scans)))

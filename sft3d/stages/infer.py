@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import ClassVar, Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from ..config.model import StageParams
 from ..errors import PipelineError
@@ -41,7 +41,16 @@ class InferParams(StageParams):
     # the previous scan's by BEV hull IoU first (as "++" links windows), the query's id as fallback
     ids: Literal["query", "link"] = "query"
     link_iou: float = Field(0.3, gt=0, lt=1)  # "link": the least BEV hull IoU that links two segments
+    # metres, with ids "link"; > 0: a query's voxels split into the parts connected within this distance,
+    # the heaviest keeps the query, each other is a segment of its own (0: one segment per query)
+    split: float = Field(0.0, ge=0)
     device: str = "cpu"
+
+    @model_validator(mode="after")
+    def _split_needs_links(self) -> InferParams:
+        if self.split > 0 and self.ids != "link":
+            raise ValueError("infer.split needs infer.ids=link: the parts split off a mask have no query to keep an id")
+        return self
 
 
 class InferReader(Reader):
@@ -90,7 +99,9 @@ class InferStage(Stage):
                 yield points, seq.pose(scan)
 
         t0 = time.perf_counter()
-        for labels in segment_sequence(model, stream(), p.jump, p.device, p.carry, p.reseed, p.ids, p.link_iou):
+        for labels in segment_sequence(
+            model, stream(), p.jump, p.device, p.carry, p.reseed, p.ids, p.link_iou, p.split
+        ):
             ids.update(np.unique(labels[labels > 0]).tolist())
             writer.add(track=labels)
         writer.group.attrs.update({"scans": scans, "skipped": seq.skipped})  # known only now

@@ -77,9 +77,13 @@ class QueryTracker:
         return lut[inv]
 
 
+PART_BASE = 1 << 30  # segment labels of the parts split off a query's mask (the main parts are query + 1)
+
+
 class LinkingTracker(QueryTracker):
-    """Query slots → sequence-long ids, segments linked scan to scan by BEV hull IoU first (``ids``
-    "link" in the module's docstring); the query's own id is the fallback."""
+    """Segments → sequence-long ids, linked scan to scan by BEV hull IoU first (``ids`` "link" in the
+    module's docstring); a query's main part falls back on the query's own id, a part split off it
+    (``split``) on a new one."""
 
     def __init__(self, jump: float, iou: float = 0.3, min_points: int = 5):
         super().__init__(jump)
@@ -87,40 +91,83 @@ class LinkingTracker(QueryTracker):
         self.min_points = min_points
         self.recent: list[tuple[np.ndarray, np.ndarray]] = []  # (BEV (N, 2), labels (N,)) of the last 2 scans
 
-    def assign(self, point_query: np.ndarray, xyz_seq: np.ndarray) -> np.ndarray:
+    def assign(self, point_query: np.ndarray, xyz_seq: np.ndarray, point_part: np.ndarray | None = None) -> np.ndarray:
+        """(N,) int32 labels from each point's query (N,), the points in the sequence frame (N, 3) and
+        (``split``) each point's part of its query's mask (N,): 0 the main part, k ≥ 1 the scan's k-th
+        part split off a mask."""
         if self.ground_query is None:
             self.ground_query = int(np.bincount(point_query).argmax())
         xy = np.ascontiguousarray(xyz_seq[:, :2])
-        slot = point_query.astype(np.int64) + 1  # segment labels: slot + 1, ground 0
-        slot[point_query == self.ground_query] = 0
-        linked: dict[int, int] = {}  # slot + 1 → id
+        seg = point_query.astype(np.int64) + 1
+        if point_part is not None:
+            seg = np.where(point_part > 0, PART_BASE + point_part, seg)
+        seg[point_query == self.ground_query] = 0
+        linked: dict[int, int] = {}  # segment → the previous scan's id
         if self.recent:
             before = self.recent[0] if len(self.recent) == 2 else None
-            for prev_id, b, _ in boundary_links(*self.recent[-1], xy, slot, self.iou, self.min_points, before):
+            for prev_id, b, _ in boundary_links(*self.recent[-1], xy, seg, self.iou, self.min_points, before):
                 linked[b] = prev_id
-        queries, inv, counts = np.unique(point_query, return_inverse=True, return_counts=True)
-        cent = np.stack([np.bincount(inv, weights=xyz_seq[:, d], minlength=len(queries)) for d in range(3)], 1)
+        segs, inv, counts = np.unique(seg, return_inverse=True, return_counts=True)
+        cent = np.stack([np.bincount(inv, weights=xyz_seq[:, d], minlength=len(segs)) for d in range(3)], 1)
         cent /= counts[:, None]
         taken = set(linked.values())
-        lut = np.zeros(len(queries), dtype=np.int32)
-        for j, q in enumerate(queries.tolist()):
-            if q == self.ground_query:
+        lut = np.zeros(len(segs), dtype=np.int32)
+        for j, sg in enumerate(segs.tolist()):
+            if sg == 0:
                 continue
-            new = linked.get(q + 1)
+            q = sg - 1 if sg < PART_BASE else None
+            new = linked.get(sg)
             if new is None:
-                own, prev = self.ids.get(q), self.centroids.get(q)
-                if own is not None and own not in taken and float(np.linalg.norm(cent[j] - prev)) <= self.jump:
+                own = self.ids.get(q) if q is not None else None
+                if (
+                    own is not None
+                    and own not in taken
+                    and float(np.linalg.norm(cent[j] - self.centroids[q])) <= self.jump
+                ):
                     new = own
                 else:
                     new = self.next_id
                     self.next_id += 1
                 taken.add(new)
-            self.ids[q] = new
-            self.centroids[q] = cent[j]
+            if q is not None:
+                self.ids[q] = new
+                self.centroids[q] = cent[j]
             lut[j] = new
         labels = lut[inv]
         self.recent = (self.recent + [(xy, labels)])[-2:]
         return labels
+
+
+def query_parts(voxel_query: np.ndarray, xyz: np.ndarray, weight: np.ndarray, radius: float, ground: int) -> np.ndarray:
+    """(M,) int64 each voxel's part of its query's mask: 0 in the heaviest part (``weight`` (M,), points
+    per voxel) of the voxels that query owns, connected through voxels of the same query closer than
+    ``radius`` metres (``xyz`` (M, 3)); k ≥ 1 numbers the scan's other parts. Ground voxels: 0.
+
+    A mask logit is a feature match minus a distance term, so one query can win the argmax on patches
+    far apart; split, each patch is a segment of its own."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    out = np.zeros(len(voxel_query), dtype=np.int64)
+    rows = np.flatnonzero(voxel_query != ground)
+    if len(rows) < 2:
+        return out
+    q = voxel_query[rows]
+    pairs = cKDTree(xyz[rows]).query_pairs(radius, output_type="ndarray")
+    pairs = pairs[q[pairs[:, 0]] == q[pairs[:, 1]]]
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(rows), len(rows)))
+    n_parts, part = connected_components(graph, directed=False)
+    size = np.bincount(part, weights=weight[rows], minlength=n_parts)
+    part_query = np.zeros(n_parts, dtype=np.int64)
+    part_query[part] = q
+    order = np.lexsort((-size, part_query))  # by query, heaviest first
+    main = np.zeros(n_parts, dtype=bool)
+    main[order[np.r_[True, part_query[order][1:] != part_query[order][:-1]]]] = True
+    number = np.zeros(n_parts, dtype=np.int64)
+    number[~main] = np.arange(1, int((~main).sum()) + 1)
+    out[rows] = number[part]
+    return out
 
 
 CARRY_MODES = ("chain", "hop")
@@ -189,12 +236,15 @@ def segment_sequence(
     reseed: bool = True,
     ids: str = "query",
     link_iou: float = 0.3,
+    split: float = 0.0,
 ) -> Iterator[np.ndarray]:
     """Yield (N,) int32 labels per scan of ``scans`` = ((N, 4) points in the sensor frame, (4, 4) pose)."""
     if carry not in CARRY_MODES:
         raise ValueError(f"carry must be one of {CARRY_MODES}, got {carry!r}")
     if ids not in ID_RULES:
         raise ValueError(f"ids must be one of {ID_RULES}, got {ids!r}")
+    if split > 0 and ids != "link":
+        raise ValueError("split needs ids 'link': the parts split off a mask have no query to keep an id")
     if carry == "hop" and model.decoder.cfg.query_init != "learned":
         # FPS-seeded slots stand for other places on every scan: hop would renumber every object
         raise ValueError("carry 'hop' needs learned queries (train.decoder=unit); this model seeds them by FPS")
@@ -216,7 +266,14 @@ def segment_sequence(
             voxel_query = hand.update(
                 pred.layers[-1], out_queries, pose, vb.point_to_voxel[0], functools.partial(model.reseed, vb, feats)
             )
-        point_query = voxel_query[vb.point_to_voxel[0]].cpu().numpy()
-        labels = tracker.assign(point_query, to_frame(points[:, :3], pose))
+        p2v = vb.point_to_voxel[0].cpu().numpy()
+        point_query = voxel_query.cpu().numpy()[p2v]
+        if split > 0:
+            vq = voxel_query.cpu().numpy()
+            weight = np.bincount(p2v, minlength=len(vq)).astype(np.float64)
+            parts = query_parts(vq, vb.xyz.detach().cpu().double().numpy(), weight, split, int(hand.ground))
+            labels = tracker.assign(point_query, to_frame(points[:, :3], pose), parts[p2v])
+        else:
+            labels = tracker.assign(point_query, to_frame(points[:, :3], pose))
         tracker.release(hand.dead)  # re-seeded on this scan (they owned none of it): new ids from the next
         yield labels
