@@ -123,3 +123,16 @@ def test_compose_scan_pastes_an_object_frame_on_the_ground_in_the_sensor_frame()
     assert out.pasted[0][1:] == (0, -1.5) and out.n_per_group.tolist() == [2, 2]
     later = compose_scan(base, np.array([0, 3]), pose, 1, [pl], lambda s, f: obj, valid, False, 0.25)
     assert len(later.points) == 2 and later.pasted == []  # the snippet has one frame
+
+
+def test_centroid_links_one_to_one_within_the_radius():
+    from sft3d.ops.linking import centroid_links
+
+    prev = {1: np.array([0.0, 0.0]), 2: np.array([0.6, 0.0]), 3: np.array([10.0, 0.0])}
+    nxt = {7: np.array([0.5, 0.0]), 8: np.array([0.1, 0.0]), 9: np.array([13.0, 0.0])}
+    # nearest-first alone would give 8 to 1 and 7 to 2 as well; the total distance decides (0.1 + 0.1);
+    # 3 and 9 are 3 m apart: no link
+    links = centroid_links(prev, nxt, 1.0)
+    assert sorted((a, b) for a, b, _ in links) == [(1, 8), (2, 7)]
+    assert [d for _, _, d in sorted(links)] == pytest.approx([0.1, 0.1])
+    assert centroid_links(prev, {}, 1.0) == [] and centroid_links(prev, nxt, 0.05) == []

@@ -165,31 +165,26 @@ def test_infer_online_export_and_eval(trained, sim8, tmp_path):
     assert p3.fingerprint("infer") == p2.fingerprint("infer")
     other = list(p3.stages["infer"].scan_values(p3.artifact("infer"), p3.units("infer")))
     assert all(np.array_equal(a[2], b[2]) for a, b in zip(values, other))
-    # ids linked scan to scan: the same segments on every scan (one id rule renames the other's)
-    res = CliRunner().invoke(main, [*_args(sim8, pipe.store.root), "infer", "--set", "infer.ids=link", "--json"])
-    assert res.exit_code == 0, res.output
-    p4 = open_pipeline(
-        Options(dataset="sim", root=str(sim8), store=str(pipe.store.root), sets=SETS + ("infer.ids=link",))
-    )
-    linked = list(p4.stages["infer"].scan_values(p4.artifact("infer"), p4.units("infer")))
-    for (_, _, a), (_, _, b) in zip(values, linked):
-        assert np.array_equal(a == 0, b == 0)
-        pairs = np.unique(np.stack([a, b], 1), axis=0)
-        assert len(pairs) == len(np.unique(a)) == len(np.unique(b))
-    # masks split into their connected parts: every segment lies inside one of the query rule's
-    sets = ("infer.ids=link", "infer.split=1.0")
-    res = CliRunner().invoke(main, [*_args(sim8, pipe.store.root), "infer", "--set", sets[0], "--set", sets[1]])
-    assert res.exit_code == 0, res.output
-    p5 = open_pipeline(Options(dataset="sim", root=str(sim8), store=str(pipe.store.root), sets=SETS + sets))
-    split = list(p5.stages["infer"].scan_values(p5.artifact("infer"), p5.units("infer")))
-    for (_, _, a), (_, _, b) in zip(values, split):
-        assert np.array_equal(a == 0, b == 0)
-        pairs = np.unique(np.stack([a, b], 1), axis=0)
-        assert len(pairs) == len(np.unique(b)) >= len(np.unique(a))
-    assert sum(len(np.unique(b)) for _, _, b in split) > sum(len(np.unique(a)) for _, _, a in values)
-    for bad_set, says in (("infer.ids=nearest", "infer.ids"), ("infer.split=1.0", "infer.split needs infer.ids=link")):
-        bad = CliRunner().invoke(main, [*_args(sim8, pipe.store.root), "infer", "--set", bad_set])
-        assert bad.exit_code != 0 and says in bad.output, bad.output
+
+    # the paper's id rule (a query keeps its id), and links without splitting: the default's segments
+    # are the query rule's split into connected parts, and linking alone only renames the query rule's
+    def labels_with(*sets):
+        res = CliRunner().invoke(
+            main, [*_args(sim8, pipe.store.root), "infer", *[a for x in sets for a in ("--set", x)]]
+        )
+        assert res.exit_code == 0, res.output
+        p = open_pipeline(Options(dataset="sim", root=str(sim8), store=str(pipe.store.root), sets=SETS + sets))
+        return [v for _, _, v in p.stages["infer"].scan_values(p.artifact("infer"), p.units("infer"))]
+
+    by_query = labels_with("infer.ids=query")
+    unsplit = labels_with("infer.split=0")
+    for a, b, c in zip(by_query, unsplit, (v for _, _, v in values)):
+        assert np.array_equal(a == 0, b == 0) and np.array_equal(a == 0, c == 0)
+        assert len(np.unique(np.stack([a, b], 1), axis=0)) == len(np.unique(a)) == len(np.unique(b))
+        assert len(np.unique(np.stack([a, c], 1), axis=0)) == len(np.unique(c)) >= len(np.unique(a))
+    assert sum(len(np.unique(c)) for _, _, c in values) > sum(len(np.unique(a)) for a in by_query)
+    bad = CliRunner().invoke(main, [*_args(sim8, pipe.store.root), "infer", "--set", "infer.ids=nearest"])
+    assert bad.exit_code != 0 and "infer.ids" in bad.output, bad.output
 
 
 def _unit_model():
@@ -237,8 +232,8 @@ def test_hop_and_chain_hand_over(trained):
     model = _unit_model()
     seq = pipe.dataset.open().sequence("00")
     scans = [(seq.points(s), seq.pose(s)) for s in seq.scan_ids[:4]]
-    chain = list(segment_sequence(model, scans, 10.0, carry="chain"))
-    hop = list(segment_sequence(model, scans, 10.0, carry="hop"))
+    chain = list(segment_sequence(model, scans, 10.0, carry="chain", ids="query"))
+    hop = list(segment_sequence(model, scans, 10.0, carry="hop", ids="query"))
     assert np.array_equal(chain[0], hop[0]) and np.array_equal(chain[1], hop[1])
     # hop on scan 2 is exactly the pair (scan 1 from the learned queries → scan 2)
     with torch.no_grad():

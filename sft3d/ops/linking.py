@@ -116,6 +116,22 @@ def boundary_links(
     return hull_links(a_hulls, b_hulls, threshold, moved)
 
 
+def centroid_links(
+    prev: dict[int, np.ndarray], nxt: dict[int, np.ndarray], radius: float
+) -> list[tuple[int, int, float]]:
+    """One-to-one (Hungarian) links (prev id, next id, distance) between segment centroids (2,) closer
+    than ``radius`` metres, minimising the total distance."""
+    if not prev or not nxt:
+        return []
+    from scipy.optimize import linear_sum_assignment
+
+    a_ids, b_ids = sorted(prev), sorted(nxt)
+    dist = np.linalg.norm(np.array([prev[a] for a in a_ids])[:, None] - np.array([nxt[b] for b in b_ids])[None], axis=2)
+    near = dist < radius
+    rows, cols = linear_sum_assignment(np.where(near, dist, radius + dist.max()))
+    return [(a_ids[r], b_ids[c], float(dist[r, c])) for r, c in zip(rows, cols) if near[r, c]]
+
+
 def overlap_links(prev: np.ndarray, nxt: np.ndarray, threshold: float, min_points: int) -> list[tuple[int, int, float]]:
     """Links by point IoU between two labellings of the same points (windows that share scans)."""
     sa = np.unique(prev[prev > 0], return_counts=True)

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import ClassVar, Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import Field
 
 from ..config.model import StageParams
 from ..errors import PipelineError
@@ -37,20 +37,17 @@ class InferParams(StageParams):
     # FPS-seeded models: a query slot (not ground's) that owns no voxel of a scan starts over, for the next
     # scan, on its coarse voxels farthest from the other queries (objects entering get queries), new id
     reseed: bool = True
-    # "query": a query's id while its centroid does not jump (the paper's); "link": segments linked to
-    # the previous scan's by BEV hull IoU first (as "++" links windows), the query's id as fallback
-    ids: Literal["query", "link"] = "query"
-    link_iou: float = Field(0.3, gt=0, lt=1)  # "link": the least BEV hull IoU that links two segments
-    # metres, with ids "link"; > 0: a query's voxels split into the parts connected within this distance,
-    # the heaviest keeps the query, each other is a segment of its own (0: one segment per query)
-    split: float = Field(0.0, ge=0)
+    # "link" (sft3d's): each scan's segments linked to the previous scan's, first by BEV hull IoU (as "++"
+    # links windows), then by centroid distance, the query's own id as fallback; "query": a query keeps
+    # its id while its centroid does not jump (the paper's rule; split and link_* then unused).
+    # Measured (make train's model, held-out sim, 2026-12-15): S_assoc^temp 0.212 query, 0.341 link
+    ids: Literal["query", "link"] = "link"
+    link_iou: float = Field(0.3, gt=0, lt=1)  # the least BEV hull IoU that links two segments
+    link_radius: float = Field(1.0, ge=0)  # metres: then centroids closer than this link (0: hulls only)
+    # metres, > 0: a query's voxels split into the parts connected within this distance; the heaviest
+    # keeps the query, each other is a segment of its own (0: one segment per query)
+    split: float = Field(1.0, ge=0)
     device: str = "cpu"
-
-    @model_validator(mode="after")
-    def _split_needs_links(self) -> InferParams:
-        if self.split > 0 and self.ids != "link":
-            raise ValueError("infer.split needs infer.ids=link: the parts split off a mask have no query to keep an id")
-        return self
 
 
 class InferReader(Reader):
@@ -66,8 +63,8 @@ class InferStage(Stage):
     # 2: a slot that owned no voxel was re-seeded on the next scan (no better: 0.201 against 0.212
     # S_assoc^temp held-out — projecting all keys instead of the picked ones alone moved the score by
     # 0.014, so such differences are rounding); 3: version 1's rule again (its scores to the bit), the
-    # ground slot never re-seeded
-    code_version = 3
+    # ground slot never re-seeded; 4: ids by linking, masks split into their connected parts (infer.ids)
+    code_version = 4
     Params = InferParams
     Reader = InferReader
     description = "a trained model's online instance labels"
@@ -100,7 +97,7 @@ class InferStage(Stage):
 
         t0 = time.perf_counter()
         for labels in segment_sequence(
-            model, stream(), p.jump, p.device, p.carry, p.reseed, p.ids, p.link_iou, p.split
+            model, stream(), p.jump, p.device, p.carry, p.reseed, p.ids, p.link_iou, p.link_radius, p.split
         ):
             ids.update(np.unique(labels[labels > 0]).tolist())
             writer.add(track=labels)

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from ..ops.frames import to_frame
-from ..ops.linking import boundary_links
+from ..ops.linking import boundary_links, centroid_links, segment_centroids
 from .data import make_input
 from .model import OnlineSegmenter
 
@@ -85,9 +85,10 @@ class LinkingTracker(QueryTracker):
     module's docstring); a query's main part falls back on the query's own id, a part split off it
     (``split``) on a new one."""
 
-    def __init__(self, jump: float, iou: float = 0.3, min_points: int = 5):
+    def __init__(self, jump: float, iou: float = 0.3, radius: float = 1.0, min_points: int = 5):
         super().__init__(jump)
         self.iou = iou
+        self.radius = radius
         self.min_points = min_points
         self.recent: list[tuple[np.ndarray, np.ndarray]] = []  # (BEV (N, 2), labels (N,)) of the last 2 scans
 
@@ -102,11 +103,7 @@ class LinkingTracker(QueryTracker):
         if point_part is not None:
             seg = np.where(point_part > 0, PART_BASE + point_part, seg)
         seg[point_query == self.ground_query] = 0
-        linked: dict[int, int] = {}  # segment → the previous scan's id
-        if self.recent:
-            before = self.recent[0] if len(self.recent) == 2 else None
-            for prev_id, b, _ in boundary_links(*self.recent[-1], xy, seg, self.iou, self.min_points, before):
-                linked[b] = prev_id
+        linked = self._links(xy, seg)
         segs, inv, counts = np.unique(seg, return_inverse=True, return_counts=True)
         cent = np.stack([np.bincount(inv, weights=xyz_seq[:, d], minlength=len(segs)) for d in range(3)], 1)
         cent /= counts[:, None]
@@ -118,16 +115,7 @@ class LinkingTracker(QueryTracker):
             q = sg - 1 if sg < PART_BASE else None
             new = linked.get(sg)
             if new is None:
-                own = self.ids.get(q) if q is not None else None
-                if (
-                    own is not None
-                    and own not in taken
-                    and float(np.linalg.norm(cent[j] - self.centroids[q])) <= self.jump
-                ):
-                    new = own
-                else:
-                    new = self.next_id
-                    self.next_id += 1
+                new = self._own_or_new_id(q, cent[j], taken)
                 taken.add(new)
             if q is not None:
                 self.ids[q] = new
@@ -136,6 +124,39 @@ class LinkingTracker(QueryTracker):
         labels = lut[inv]
         self.recent = (self.recent + [(xy, labels)])[-2:]
         return labels
+
+    def _links(self, xy: np.ndarray, seg: np.ndarray) -> dict[int, int]:
+        """This scan's segment → the previous scan's id: BEV hulls first, then centroids."""
+        linked: dict[int, int] = {}
+        if not self.recent:
+            return linked
+        before = self.recent[0] if len(self.recent) == 2 else None
+        for prev_id, b, _ in boundary_links(*self.recent[-1], xy, seg, self.iou, self.min_points, before):
+            linked[b] = prev_id
+        if self.radius > 0:  # small segments' hulls barely overlap from one scan to the next
+            for prev_id, b, _ in centroid_links(*self._unlinked_centroids(linked, xy, seg), self.radius):
+                linked[b] = prev_id
+        return linked
+
+    def _own_or_new_id(self, q: int | None, centroid: np.ndarray, taken: set[int]) -> int:
+        """An unlinked segment's id: its query's (q; None for a split-off part) when no segment took it
+        and the query's centroid did not jump, else a new one."""
+        own = self.ids.get(q) if q is not None else None
+        if own is not None and own not in taken and float(np.linalg.norm(centroid - self.centroids[q])) <= self.jump:
+            return own
+        self.next_id += 1
+        return self.next_id - 1
+
+    def _unlinked_centroids(self, linked: dict[int, int], xy: np.ndarray, seg: np.ndarray):
+        """BEV centroids of the previous scan's ids that no segment took, each moved by its own last
+        step (when the scan before had it), and of this scan's segments without a link."""
+        prev = segment_centroids(*self.recent[-1])
+        if len(self.recent) == 2:
+            before = segment_centroids(*self.recent[0])
+            prev = {i: 2 * c - before[i] if i in before else c for i, c in prev.items()}
+        taken = set(linked.values())
+        now = segment_centroids(xy, seg)
+        return {i: c for i, c in prev.items() if i not in taken}, {b: c for b, c in now.items() if b not in linked}
 
 
 def query_parts(voxel_query: np.ndarray, xyz: np.ndarray, weight: np.ndarray, radius: float, ground: int) -> np.ndarray:
@@ -234,23 +255,23 @@ def segment_sequence(
     device: torch.device | str = "cpu",
     carry: str = "chain",
     reseed: bool = True,
-    ids: str = "query",
+    ids: str = "link",
     link_iou: float = 0.3,
-    split: float = 0.0,
+    link_radius: float = 1.0,
+    split: float = 1.0,
 ) -> Iterator[np.ndarray]:
     """Yield (N,) int32 labels per scan of ``scans`` = ((N, 4) points in the sensor frame, (4, 4) pose)."""
     if carry not in CARRY_MODES:
         raise ValueError(f"carry must be one of {CARRY_MODES}, got {carry!r}")
     if ids not in ID_RULES:
         raise ValueError(f"ids must be one of {ID_RULES}, got {ids!r}")
-    if split > 0 and ids != "link":
-        raise ValueError("split needs ids 'link': the parts split off a mask have no query to keep an id")
     if carry == "hop" and model.decoder.cfg.query_init != "learned":
         # FPS-seeded slots stand for other places on every scan: hop would renumber every object
         raise ValueError("carry 'hop' needs learned queries (train.decoder=unit); this model seeds them by FPS")
     device = torch.device(device)
     model.eval()
-    tracker = QueryTracker(jump) if ids == "query" else LinkingTracker(jump, link_iou)
+    tracker = QueryTracker(jump) if ids == "query" else LinkingTracker(jump, link_iou, link_radius)
+    split = split if ids == "link" else 0.0  # split-off parts have no query to keep an id by
     hand = HandOver(model, reseed)
     for points, pose in scans:
         inp = make_input(points, pose)
