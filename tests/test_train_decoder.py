@@ -213,3 +213,25 @@ def test_a_split_off_part_gets_its_own_id_and_keeps_it():
     for lab in ids:
         assert np.unique(lab[:400]).tolist() == [0]
         assert np.unique(lab[400:460]).tolist() == [1] and np.unique(lab[460:]).tolist() == [2]
+
+
+def test_an_object_missed_for_two_scans_gets_its_id_back_within_the_memory():
+    """A box moving 0.5 m per scan on query 1 is missed on scans 2 and 3 and comes back on scan 4 on
+    query 2 where it would be at its last step (x = 2.0): within a memory of 5 scans it is linked by
+    its expected centroid and keeps id 1; with no memory it is a new object."""
+    from sft3d.train.online import LinkingTracker
+
+    rng = np.random.default_rng(2)
+    ground = np.column_stack([rng.uniform(-30, 30, (400, 2)), np.zeros(400)])
+
+    def scan(x):
+        if x is None:
+            return np.repeat([0], 400), ground
+        box = np.column_stack([rng.uniform(x, x + 1, 40), rng.uniform(0, 1, 40), np.zeros(40)])
+        return np.repeat([0, 1 if x < 1.5 else 2], [400, 40]), np.concatenate([ground, box])
+
+    for memory, back in ((5, 1), (0, 2)):
+        tr = LinkingTracker(jump=10.0, memory=memory)
+        labels = [tr.assign(*scan(x)) for x in (0.0, 0.5, None, None, 2.0)]
+        assert [np.unique(lab[400:]).tolist() for lab in labels[:2]] == [[1], [1]]
+        assert np.unique(labels[4][400:]).tolist() == [back]

@@ -44,6 +44,7 @@ class InferParams(StageParams):
     ids: Literal["query", "link"] = "link"
     link_iou: float = Field(0.3, gt=0, lt=1)  # the least BEV hull IoU that links two segments
     link_radius: float = Field(1.0, ge=0)  # metres: then centroids closer than this link (0: hulls only)
+    link_memory: int = Field(5, ge=0)  # scans an id may be missing and still be linked by its centroid
     # metres, > 0: a query's voxels split into the parts connected within this distance; the heaviest
     # keeps the query, each other is a segment of its own (0: one segment per query)
     split: float = Field(1.0, ge=0)
@@ -97,7 +98,17 @@ class InferStage(Stage):
 
         t0 = time.perf_counter()
         for labels in segment_sequence(
-            model, stream(), p.jump, p.device, p.carry, p.reseed, p.ids, p.link_iou, p.link_radius, p.split
+            model,
+            stream(),
+            p.jump,
+            p.device,
+            p.carry,
+            p.reseed,
+            p.ids,
+            p.link_iou,
+            p.link_radius,
+            p.link_memory,
+            p.split,
         ):
             ids.update(np.unique(labels[labels > 0]).tolist())
             writer.add(track=labels)

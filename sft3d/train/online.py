@@ -19,12 +19,18 @@ nor the ground slot — starts over on scan t itself, on its coarse voxel farthe
 queries' centres, and is carried into scan t+1 like the others, with a new id from then on.
 :class:`HandOver` holds this rule; stage 2 of training runs it too with ``train.reseed``.
 
-Ids (``ids``): "query" — a query's id, as above (the paper's rule); "link" (sft3d's) — each scan's
-segments (a query's points) are first linked to the previous scan's by the IoU of their BEV convex
-hulls, one to one, with each previous segment also tried moved by its own last step, as the "++" rule
-links windows (:func:`~sft3d.ops.linking.boundary_links`); a segment left unlinked keeps its query's
-id when no linked segment took it and its centroid did not jump, else gets a new id. An object handed
-from one query to another then keeps its id (the hand-over does that on about one scan in eight)."""
+Ids (``ids``): "query" — a query's id, as above (the paper's rule); "link" (sft3d's) — with ``split``,
+each query's voxels are first split into their parts connected within that distance (the heaviest
+keeps the query, the others are segments of their own: a mask logit is a feature match minus a
+distance term, so one query can win patches far apart); each segment is then linked to one of the
+previous scan's by the IoU of their BEV convex hulls, one to one, each previous hull also tried moved
+by its own last step, as the "++" rule links windows (:func:`~sft3d.ops.linking.boundary_links`);
+what is left, by BEV centroid distance (< ``link_radius``) to where each id seen on the last
+``link_memory`` + 1 scans would be at its last step per scan (small segments' hulls barely overlap
+from scan to scan; objects missed for a few scans come back); a segment still unlinked keeps its
+query's id when no linked segment took it and its centroid did not jump, else gets a new id. An
+object handed from one query to another then keeps its id (the hand-over does that on about one
+scan in eight)."""
 
 from __future__ import annotations
 
@@ -85,12 +91,16 @@ class LinkingTracker(QueryTracker):
     module's docstring); a query's main part falls back on the query's own id, a part split off it
     (``split``) on a new one."""
 
-    def __init__(self, jump: float, iou: float = 0.3, radius: float = 1.0, min_points: int = 5):
+    def __init__(self, jump: float, iou: float = 0.3, radius: float = 1.0, memory: int = 5, min_points: int = 5):
         super().__init__(jump)
         self.iou = iou
         self.radius = radius
+        self.memory = memory
         self.min_points = min_points
         self.recent: list[tuple[np.ndarray, np.ndarray]] = []  # (BEV (N, 2), labels (N,)) of the last 2 scans
+        # id → (BEV centroid (2,) where last seen, its step per scan (2,), the scan it was last seen on)
+        self.tracks: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
+        self.scan = 0
 
     def assign(self, point_query: np.ndarray, xyz_seq: np.ndarray, point_part: np.ndarray | None = None) -> np.ndarray:
         """(N,) int32 labels from each point's query (N,), the points in the sequence frame (N, 3) and
@@ -123,10 +133,21 @@ class LinkingTracker(QueryTracker):
             lut[j] = new
         labels = lut[inv]
         self.recent = (self.recent + [(xy, labels)])[-2:]
+        self._update_tracks(segment_centroids(xy, labels))
         return labels
 
+    def _update_tracks(self, now: dict[int, np.ndarray]) -> None:
+        """Remember where each id was last seen and how it moved; forget ids missing > ``memory`` scans."""
+        for i, c in now.items():
+            last = self.tracks.get(i)
+            step = (c - last[0]) / (self.scan - last[2]) if last is not None else np.zeros(2)
+            self.tracks[i] = (c, step, self.scan)
+        self.tracks = {i: t for i, t in self.tracks.items() if self.scan - t[2] <= self.memory}
+        self.scan += 1
+
     def _links(self, xy: np.ndarray, seg: np.ndarray) -> dict[int, int]:
-        """This scan's segment → the previous scan's id: BEV hulls first, then centroids."""
+        """This scan's segment → an earlier id: BEV hulls against the previous scan first, then centroids
+        against every id seen on the last ``memory`` + 1 scans."""
         linked: dict[int, int] = {}
         if not self.recent:
             return linked
@@ -148,15 +169,12 @@ class LinkingTracker(QueryTracker):
         return self.next_id - 1
 
     def _unlinked_centroids(self, linked: dict[int, int], xy: np.ndarray, seg: np.ndarray):
-        """BEV centroids of the previous scan's ids that no segment took, each moved by its own last
-        step (when the scan before had it), and of this scan's segments without a link."""
-        prev = segment_centroids(*self.recent[-1])
-        if len(self.recent) == 2:
-            before = segment_centroids(*self.recent[0])
-            prev = {i: 2 * c - before[i] if i in before else c for i, c in prev.items()}
+        """Where the ids seen on the last ``memory`` + 1 scans that no segment took would be now (BEV, each
+        moved on at its own last step per scan), and this scan's segments without a link (BEV centroids)."""
         taken = set(linked.values())
+        expected = {i: c + step * (self.scan - last) for i, (c, step, last) in self.tracks.items() if i not in taken}
         now = segment_centroids(xy, seg)
-        return {i: c for i, c in prev.items() if i not in taken}, {b: c for b, c in now.items() if b not in linked}
+        return expected, {b: c for b, c in now.items() if b not in linked}
 
 
 def query_parts(voxel_query: np.ndarray, xyz: np.ndarray, weight: np.ndarray, radius: float, ground: int) -> np.ndarray:
@@ -258,6 +276,7 @@ def segment_sequence(
     ids: str = "link",
     link_iou: float = 0.3,
     link_radius: float = 1.0,
+    link_memory: int = 5,
     split: float = 1.0,
 ) -> Iterator[np.ndarray]:
     """Yield (N,) int32 labels per scan of ``scans`` = ((N, 4) points in the sensor frame, (4, 4) pose)."""
@@ -270,7 +289,7 @@ def segment_sequence(
         raise ValueError("carry 'hop' needs learned queries (train.decoder=unit); this model seeds them by FPS")
     device = torch.device(device)
     model.eval()
-    tracker = QueryTracker(jump) if ids == "query" else LinkingTracker(jump, link_iou, link_radius)
+    tracker = QueryTracker(jump) if ids == "query" else LinkingTracker(jump, link_iou, link_radius, link_memory)
     split = split if ids == "link" else 0.0  # split-off parts have no query to keep an id by
     hand = HandOver(model, reseed)
     for points, pose in scans:
