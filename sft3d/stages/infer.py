@@ -37,10 +37,10 @@ class InferParams(StageParams):
     # FPS-seeded models: a query slot (not ground's) that owns no voxel of a scan starts over, for the next
     # scan, on its coarse voxels farthest from the other queries (objects entering get queries), new id
     reseed: bool = True
-    # "link" (sft3d's): each scan's segments linked to the previous scan's, first by BEV hull IoU (as "++"
-    # links windows), then by centroid distance, the query's own id as fallback; "query": a query keeps
-    # its id while its centroid does not jump (the paper's rule; split and link_* then unused).
-    # Measured (make train's model, held-out sim, 2026-12-15): S_assoc^temp 0.212 query, 0.341 link
+    # "link" (sft3d's): each scan's segments linked to earlier ones, first by BEV hull IoU with the previous
+    # scan's (as "++" links windows), then by centroid distance, the query's own id as fallback; "query": a
+    # query keeps its id while its centroid does not jump (the paper's rule; split and link_* then unused).
+    # Measured (models/tiny, held-out sim, 2026-12-15): S_assoc^temp 0.212 query, 0.365 link
     ids: Literal["query", "link"] = "link"
     link_iou: float = Field(0.3, gt=0, lt=1)  # the least BEV hull IoU that links two segments
     link_radius: float = Field(1.0, ge=0)  # metres: then centroids closer than this link (0: hulls only)
