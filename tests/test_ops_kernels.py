@@ -128,11 +128,42 @@ def test_compose_scan_pastes_an_object_frame_on_the_ground_in_the_sensor_frame()
 def test_centroid_links_one_to_one_within_the_radius():
     from sft3d.ops.linking import centroid_links
 
-    prev = {1: np.array([0.0, 0.0]), 2: np.array([0.6, 0.0]), 3: np.array([10.0, 0.0])}
-    nxt = {7: np.array([0.5, 0.0]), 8: np.array([0.1, 0.0]), 9: np.array([13.0, 0.0])}
-    # nearest-first alone would give 8 to 1 and 7 to 2 as well; the total distance decides (0.1 + 0.1);
-    # 3 and 9 are 3 m apart: no link
+    # nearest-first would link 1 → 7 (0.45 m) and leave 2 and 8 apart (1.5 m); one to one with the least
+    # total distance links both: 1 → 8 (0.5 m) and 2 → 7 (0.55 m). 3 and 9 are 3 m apart: no link
+    prev = {1: np.array([0.0, 0.0]), 2: np.array([1.0, 0.0]), 3: np.array([10.0, 0.0])}
+    nxt = {7: np.array([0.45, 0.0]), 8: np.array([-0.5, 0.0]), 9: np.array([13.0, 0.0])}
     links = centroid_links(prev, nxt, 1.0)
     assert sorted((a, b) for a, b, _ in links) == [(1, 8), (2, 7)]
-    assert [d for _, _, d in sorted(links)] == pytest.approx([0.1, 0.1])
+    assert [d for _, _, d in sorted(links)] == pytest.approx([0.5, 0.55])
     assert centroid_links(prev, {}, 1.0) == [] and centroid_links(prev, nxt, 0.05) == []
+
+
+def test_hull_links_same_as_every_pair_of_hulls():
+    """The box bound that skips hull clipping changes no link: random boxes and L shapes against the
+    plain rule (the IoU of every pair whose boxes meet, then one-to-one above the threshold)."""
+    from sft3d.ops.bev import hull_iou
+    from sft3d.ops.linking import hull_links, match, segment_hulls, shifted
+
+    rng = np.random.default_rng(4)
+    for trial in range(20):
+
+        def scene(n):
+            xy, lab = [], []
+            for k in range(n):
+                c, size = rng.uniform(-10, 10, 2), rng.uniform(0.2, 4, 2)
+                xy.append(c + rng.uniform(0, 1, (30, 2)) * size * (rng.uniform(0, 1, (30, 1)) < 0.5 + 0.5 * (k % 2)))
+                lab.append(np.full(30, k + 1))
+            return np.concatenate(xy), np.concatenate(lab)
+
+        a, b = segment_hulls(*scene(12), 5), segment_hulls(*scene(12), 5)
+        moved = {i: shifted(h, rng.uniform(-1, 1, 2)) for i, h in a.items() if i % 3 == 0}
+        for thr in (0.1, 0.3, 0.5):
+            a_ids, b_ids = sorted(a), sorted(b)
+            iou = np.zeros((len(a_ids), len(b_ids)))
+            for i, x in enumerate(a_ids):
+                for j, y in enumerate(b_ids):
+                    for h in [a[x]] + ([moved[x]] if x in moved else []):
+                        if np.all(h.lo <= b[y].hi) and np.all(b[y].lo <= h.hi):
+                            iou[i, j] = max(iou[i, j], hull_iou(h.poly, b[y].poly, h.area, b[y].area))
+            plain = [(a_ids[r], b_ids[c], v) for r, c, v in match(iou, thr)]
+            assert hull_links(a, b, thr, moved) == plain, (trial, thr)

@@ -230,8 +230,8 @@ def test_an_object_missed_for_two_scans_gets_its_id_back_within_the_memory():
         box = np.column_stack([rng.uniform(x, x + 1, 40), rng.uniform(0, 1, 40), np.zeros(40)])
         return np.repeat([0, 1 if x < 1.5 else 2], [400, 40]), np.concatenate([ground, box])
 
-    for memory, back in ((5, 1), (0, 2)):
+    for memory, back in ((5, 1), (2, 1), (1, 2), (0, 2)):  # missing 2 scans: linked with a memory ≥ 2
         tr = LinkingTracker(jump=10.0, memory=memory)
         labels = [tr.assign(*scan(x)) for x in (0.0, 0.5, None, None, 2.0)]
         assert [np.unique(lab[400:]).tolist() for lab in labels[:2]] == [[1], [1]]
-        assert np.unique(labels[4][400:]).tolist() == [back]
+        assert np.unique(labels[4][400:]).tolist() == [back], memory

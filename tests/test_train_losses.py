@@ -437,6 +437,13 @@ def test_scan_loss_keeps_the_kept_query_at_every_layer():
     assert q.tolist() == [0]
     expected = sum(float(sum(L.matched_mask_losses(lg[:, [0]].T, tgt.masks, sw))) for lg in layers)
     assert loss.item() == pytest.approx(expected, rel=1e-12)
+    # with a match radius and query 0's centre 50 m away: kept, it stays matched (the radius is for Hungarian)
+    far = L.ScanTargets(tgt.masks, tgt.ids, tgt.valid, tgt.centroids, xyz=torch.zeros(3, 3, dtype=torch.float64))
+    centres = [torch.tensor([[50.0, 0, 0], [0.0, 0, 0]], dtype=torch.float64)] * 2
+    radius = L.LossSwitches(cls=False, mwdo=False, match_radius=5.0)
+    assert L.scan_loss(layers, far, disp, radius, centres)[2].tolist() == [1]
+    loss_r, _, q_r = L.scan_loss(layers, far, disp, radius, centres, kept=np.array([0]))
+    assert q_r.tolist() == [0] and loss_r.item() == pytest.approx(expected, rel=1e-12)
 
 
 def test_track_match_keeps_the_first_scans_queries_in_a_real_step(tmp_path):

@@ -86,7 +86,7 @@ def hull_links(
             inter = np.minimum(side[:, 0] * side[:, 1], np.minimum(ha.area, b_area))
             union = ha.area + b_area - inter
             bound = np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
-            for j in np.flatnonzero(bound > threshold).tolist():
+            for j in np.flatnonzero(bound > threshold - 1e-9).tolist():  # the margin: float ties
                 hb = nxt[b_ids[j]]
                 iou[i, j] = max(iou[i, j], hull_iou(ha.poly, hb.poly, ha.area, hb.area))
     return [(a_ids[r], b_ids[c], v) for r, c, v in match(iou, threshold)]

@@ -40,12 +40,14 @@ class LossSwitches:
     beta: float = 0.2  # m², added to every instance's squared displacement
     # metres; > 0: an instance is matched only to a query whose centre is within this distance of the
     # instance's centroid (queries without a centre: at any distance); instances no query is near stay
-    # unmatched. The trainer applies it in stage 2, where carried queries may all be far from an object
+    # unmatched (an instance kept on its query by track_match stays matched at any distance). The trainer
+    # applies it in stage 2, where carried queries may all be far from an object
     match_radius: float = 0.0
     # stage 2 (sft3d's, after MOTR / TrackFormer's track queries): an instance that the previous scan of
     # the pair or chain also has keeps, at every decoder layer, the query its final layer was matched
-    # to there; Hungarian matches only the other instances to the other queries. False: every scan
-    # matched on its own (the paper's), so the carried query of an object can be trained toward another
+    # to there (unless that slot was re-seeded); Hungarian matches the other instances (new ones, and
+    # those the previous scan left unmatched) to the other queries. False: every scan matched on its
+    # own (the paper's), so the carried query of an object can be trained toward another
     track_match: bool = False
 
 
