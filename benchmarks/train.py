@@ -77,7 +77,7 @@ def measure_train(root: str, pairs: bool, steps: int, device: str, queue) -> Non
     queue.put({"s_per_step": float(np.median(t)), "peak_gb": _peak_gb(device)})
 
 
-def measure_infer(root: str, preset: str, device: str, queue) -> None:
+def measure_infer(root: str, preset: str, device: str, ids: str, queue) -> None:
     import torch
 
     from sft3d.train.model import MODEL_PRESETS, build_model, n_parameters
@@ -87,10 +87,10 @@ def measure_infer(root: str, preset: str, device: str, queue) -> None:
     scans, _ = _scans(Path(root))
     torch.manual_seed(0)
     model = build_model(MODEL_PRESETS[preset]).to(device).eval()
-    list(segment_sequence(model, scans[:2], 10.0, device))  # warm-up
+    list(segment_sequence(model, scans[:2], 10.0, device, ids=ids))  # warm-up
     t0 = time.perf_counter()
     n = 0
-    for _ in segment_sequence(model, scans, 10.0, device):
+    for _ in segment_sequence(model, scans, 10.0, device, ids=ids):
         n += 1
     dt = (time.perf_counter() - t0) / n
     queue.put({"s_per_scan": dt, "fps": 1.0 / dt, "peak_gb": _peak_gb(device), "parameters": n_parameters(model)})
@@ -130,11 +130,13 @@ def main() -> None:
     print(f"| single scan (stage 1) | {single['s_per_step']:.2f} | {single['peak_gb']:.2f} |")
     print(f"| scan pair (stage 2, queries of t feed t+k) | {pair['s_per_step']:.2f} | {pair['peak_gb']:.2f} |")
     print("\n| inference (online, per scan) | parameters | s / scan | FPS | peak memory GB |\n|---|---|---|---|---|")
-    for preset in ("tiny", "paper"):
-        r = _run(measure_infer, a.root, preset, a.device)
+    # ids "link" (the default: masks split into connected parts, ids linked scan to scan) and "query"
+    # (the paper's rule: the model alone)
+    for preset, ids in (("tiny", "link"), ("tiny", "query"), ("paper", "link"), ("paper", "query")):
+        r = _run(measure_infer, a.root, preset, a.device, ids)
         print(
-            f"| sft3d {preset} ({a.device}) | {r['parameters'] / 1e6:.1f} M | {r['s_per_scan']:.3f} | {r['fps']:.2f} | "
-            f"{r['peak_gb']:.2f} |"
+            f"| sft3d {preset} ({a.device}), ids {ids} | {r['parameters'] / 1e6:.1f} M | {r['s_per_scan']:.3f} | "
+            f"{r['fps']:.2f} | {r['peak_gb']:.2f} |"
         )
     print(
         f"| UNIT / SFT3D, paper (GPU) | – | {PAPER_UNIT['s_per_scan']:.2f} | {PAPER_UNIT['fps']:.2f} | "
