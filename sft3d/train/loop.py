@@ -230,10 +230,11 @@ class Trainer:
             inp, raw = self._inputs([(s.source, s.scans[j]) for s in samples], None)
             preds, tg = self._forward(inp, raw, hand)  # auto-regressive from the second scan on
             # the slots each hand-over re-seeded after this scan: they carry no object into the next
-            steps.append((inp, preds, tg, [list(h.dead) for h in hand]))
+            dead: list[list[int]] = [list(h.dead) for h in hand]
+            steps.append((inp, preds, tg, dead))
         total = steps[0][1][0].layers[-1].sum() * 0.0
         for b in range(len(samples)):
-            matched = None  # the previous scan's final-layer query of each of its instances
+            matched: np.ndarray | None = None  # the previous scan's final-layer query of each of its instances
             for j in range(n_hops):
                 pred, tgt = steps[j][1][b], steps[j][2][b]
                 # the motion weights of a scan look at its neighbour in the chain (the next one for

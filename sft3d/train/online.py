@@ -115,8 +115,8 @@ class LinkingTracker(QueryTracker):
         seg[point_query == self.ground_query] = 0
         linked = self._links(xy, seg)
         segs, inv, counts = np.unique(seg, return_inverse=True, return_counts=True)
-        cent = np.stack([np.bincount(inv, weights=xyz_seq[:, d], minlength=len(segs)) for d in range(3)], 1)
-        cent /= counts[:, None]
+        sums = np.stack([np.bincount(inv, weights=xyz_seq[:, d], minlength=len(segs)) for d in range(3)], 1)
+        cent = sums / counts[:, None]
         taken = set(linked.values())
         lut = np.zeros(len(segs), dtype=np.int32)
         for j, sg in enumerate(segs.tolist()):
@@ -155,7 +155,8 @@ class LinkingTracker(QueryTracker):
         for prev_id, b, _ in boundary_links(*self.recent[-1], xy, seg, self.iou, self.min_points, before):
             linked[b] = prev_id
         if self.radius > 0:  # small segments' hulls barely overlap from one scan to the next
-            for prev_id, b, _ in centroid_links(*self._unlinked_centroids(linked, xy, seg), self.radius):
+            expected, unlinked = self._unlinked_centroids(linked, xy, seg)
+            for prev_id, b, _ in centroid_links(expected, unlinked, self.radius):
                 linked[b] = prev_id
         return linked
 
@@ -168,7 +169,9 @@ class LinkingTracker(QueryTracker):
         self.next_id += 1
         return self.next_id - 1
 
-    def _unlinked_centroids(self, linked: dict[int, int], xy: np.ndarray, seg: np.ndarray):
+    def _unlinked_centroids(
+        self, linked: dict[int, int], xy: np.ndarray, seg: np.ndarray
+    ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
         """Where the ids seen on the last ``memory`` + 1 scans that no segment took would be now (BEV, each
         moved on at its own last step per scan), and this scan's segments without a link (BEV centroids)."""
         taken = set(linked.values())
@@ -289,7 +292,8 @@ def segment_sequence(
         raise ValueError("carry 'hop' needs learned queries (train.decoder=unit); this model seeds them by FPS")
     device = torch.device(device)
     model.eval()
-    tracker = QueryTracker(jump) if ids == "query" else LinkingTracker(jump, link_iou, link_radius, link_memory)
+    linking = LinkingTracker(jump, link_iou, link_radius, link_memory) if ids == "link" else None
+    tracker = linking or QueryTracker(jump)
     split = split if ids == "link" else 0.0  # split-off parts have no query to keep an id by
     hand = HandOver(model, reseed)
     for points, pose in scans:
@@ -312,7 +316,8 @@ def segment_sequence(
             vq = voxel_query.cpu().numpy()
             weight = np.bincount(p2v, minlength=len(vq)).astype(np.float64)
             parts = query_parts(vq, vb.xyz.detach().cpu().double().numpy(), weight, split, int(hand.ground))
-            labels = tracker.assign(point_query, to_frame(points[:, :3], pose), parts[p2v])
+            assert linking is not None  # split only with ids "link"
+            labels = linking.assign(point_query, to_frame(points[:, :3], pose), parts[p2v])
         else:
             labels = tracker.assign(point_query, to_frame(points[:, :3], pose))
         tracker.release(hand.dead)  # re-seeded on this scan (they owned none of it): new ids from the next
