@@ -85,10 +85,13 @@ sim-test: setup
 
 # The online model on the default simulated data: pseudo-labels → synth → train (tiny) → export, then
 # on the held-out sequence its pseudo-labels and the model's online labels, both scored.
+# TRAIN_SETS: scene-mode synthetic sequences (the whole base scene + pasted objects) train the better
+# tiny model here: held-out S_assoc^temp 0.365 against 0.276 on paper-mode ones (docs/results/train_tiny.md)
+TRAIN_SETS ?= --set synth.mode=scene
 train: setup sim-test
 	@if [ ! -d data/sim/sequences ]; then $(MAKE) --no-print-directory sim; fi
-	$(BIN)/sft3d train --dataset sim --root data/sim --store $(STORE) -j $(JOBS) --preset tiny
-	$(BIN)/sft3d export train --dataset sim --root data/sim --store $(STORE) --out models/tiny
+	$(BIN)/sft3d train --dataset sim --root data/sim --store $(STORE) -j $(JOBS) --preset tiny $(TRAIN_SETS)
+	$(BIN)/sft3d export train --dataset sim --root data/sim --store $(STORE) $(TRAIN_SETS) --out models/tiny
 	$(BIN)/sft3d pseudolabels --dataset sim --root data/sim_test --store $(STORE) -j $(JOBS) --out exports/link_test
 	$(BIN)/sft3d infer --dataset sim --root data/sim_test --store $(STORE) --model models/tiny
 
