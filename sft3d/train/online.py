@@ -41,9 +41,16 @@ import numpy as np
 import torch
 
 from ..ops.frames import to_frame
-from ..ops.linking import boundary_links, centroid_links, segment_centroids
+from ..ops.linking import boundary_links, centroid_links
 from .data import make_input
 from .model import OnlineSegmenter
+
+
+def _means(labels: np.ndarray, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sorted unique ``labels`` (N,), each point's row in them (N,), and each label's mean of ``xyz`` (N, 3)."""
+    uniq, inv, counts = np.unique(labels, return_inverse=True, return_counts=True)
+    sums = np.stack([np.bincount(inv, weights=xyz[:, d], minlength=len(uniq)) for d in range(3)], 1)
+    return uniq, inv, sums / counts[:, None]
 
 
 class QueryTracker:
@@ -66,10 +73,7 @@ class QueryTracker:
         """(N,) int32 labels from each point's query (N,) and the points in the sequence frame (N, 3)."""
         if self.ground_query is None:
             self.ground_query = int(np.bincount(point_query).argmax())
-        queries, inv, counts = np.unique(point_query, return_inverse=True, return_counts=True)
-        cent = np.zeros((len(queries), 3))
-        for d in range(3):
-            cent[:, d] = np.bincount(inv, weights=xyz_seq[:, d], minlength=len(queries)) / counts
+        queries, inv, cent = _means(point_query, xyz_seq)
         lut = np.zeros(len(queries), dtype=np.int32)
         for j, q in enumerate(queries.tolist()):
             if q == self.ground_query:
@@ -113,10 +117,10 @@ class LinkingTracker(QueryTracker):
         if point_part is not None:
             seg = np.where(point_part > 0, PART_BASE + point_part, seg)
         seg[point_query == self.ground_query] = 0
-        linked = self._links(xy, seg)
-        segs, inv, counts = np.unique(seg, return_inverse=True, return_counts=True)
-        sums = np.stack([np.bincount(inv, weights=xyz_seq[:, d], minlength=len(segs)) for d in range(3)], 1)
-        cent = sums / counts[:, None]
+        segs, inv, cent = _means(seg, xyz_seq)
+        # BEV centroids of this scan's segments (ground left out), for the centroid links
+        seg_xy = {int(sg): cent[j, :2] for j, sg in enumerate(segs.tolist()) if sg != 0}
+        linked = self._links(xy, seg, seg_xy)
         taken = set(linked.values())
         lut = np.zeros(len(segs), dtype=np.int32)
         for j, sg in enumerate(segs.tolist()):
@@ -133,7 +137,7 @@ class LinkingTracker(QueryTracker):
             lut[j] = new
         labels = lut[inv]
         self.recent = (self.recent + [(xy, labels)])[-2:]
-        self._update_tracks(segment_centroids(xy, labels))
+        self._update_tracks({int(lut[j]): cent[j, :2] for j, sg in enumerate(segs.tolist()) if sg != 0})
         return labels
 
     def _update_tracks(self, now: dict[int, np.ndarray]) -> None:
@@ -145,9 +149,9 @@ class LinkingTracker(QueryTracker):
         self.tracks = {i: t for i, t in self.tracks.items() if self.scan - t[2] <= self.memory}
         self.scan += 1
 
-    def _links(self, xy: np.ndarray, seg: np.ndarray) -> dict[int, int]:
+    def _links(self, xy: np.ndarray, seg: np.ndarray, seg_xy: dict[int, np.ndarray]) -> dict[int, int]:
         """This scan's segment → an earlier id: BEV hulls against the previous scan first, then centroids
-        against every id seen on the last ``memory`` + 1 scans."""
+        (``seg_xy``: each segment's BEV centroid) against every id seen on the last ``memory`` + 1 scans."""
         linked: dict[int, int] = {}
         if not self.recent:
             return linked
@@ -155,7 +159,11 @@ class LinkingTracker(QueryTracker):
         for prev_id, b, _ in boundary_links(*self.recent[-1], xy, seg, self.iou, self.min_points, before):
             linked[b] = prev_id
         if self.radius > 0:  # small segments' hulls barely overlap from one scan to the next
-            expected, unlinked = self._unlinked_centroids(linked, xy, seg)
+            taken = set(linked.values())
+            expected = {
+                i: c + step * (self.scan - last) for i, (c, step, last) in self.tracks.items() if i not in taken
+            }
+            unlinked = {b: c for b, c in seg_xy.items() if b not in linked}
             for prev_id, b, _ in centroid_links(expected, unlinked, self.radius):
                 linked[b] = prev_id
         return linked
@@ -168,16 +176,6 @@ class LinkingTracker(QueryTracker):
             return own
         self.next_id += 1
         return self.next_id - 1
-
-    def _unlinked_centroids(
-        self, linked: dict[int, int], xy: np.ndarray, seg: np.ndarray
-    ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
-        """Where the ids seen on the last ``memory`` + 1 scans that no segment took would be now (BEV, each
-        moved on at its own last step per scan), and this scan's segments without a link (BEV centroids)."""
-        taken = set(linked.values())
-        expected = {i: c + step * (self.scan - last) for i, (c, step, last) in self.tracks.items() if i not in taken}
-        now = segment_centroids(xy, seg)
-        return expected, {b: c for b, c in now.items() if b not in linked}
 
 
 def query_parts(voxel_query: np.ndarray, xyz: np.ndarray, weight: np.ndarray, radius: float, ground: int) -> np.ndarray:
