@@ -485,3 +485,90 @@ def test_track_match_keeps_the_first_scans_queries_in_a_real_step(tmp_path):
     assert terms["instances"] == 6
     loss.backward()
     assert sum(float(p.grad.abs().sum()) for p in trainer.model.parameters() if p.grad is not None) > 0
+
+
+def _reference_scan_loss(layers, tgt, disp, sw):
+    """scan_loss spelled out with the reference definitions (pairwise_cost, matched_mask_losses)."""
+    valid = tgt.valid
+    targets = tgt.masks[:, valid]
+    a_norm = L.motion_weights(disp, sw)
+    total, q_final = 0.0, None
+    for lg in layers:
+        lg = lg[valid]
+        q, k = L.hungarian(L.pairwise_cost(lg.detach(), targets))
+        d, b = L.matched_mask_losses(lg[:, q].T, targets[k], sw)
+        total = total + (a_norm[k] * (d + b)).sum() / min(lg.shape[1], len(targets))
+        q_final = q
+    return total, q_final
+
+
+@pytest.mark.parametrize("cls,overlap", [(True, False), (False, False), (True, True)])
+def test_scan_loss_equals_the_reference_definitions(cls, overlap):
+    # 3 layers of random logits over 300 voxels, 12 queries, 9 disjoint instances (or overlapping ones:
+    # the reference path), a fifth of the voxels ignored: loss, matches and gradient equal the K × M
+    # reference spelling
+    gen = torch.Generator().manual_seed(3)
+    m, q, k = 300, 12, 9
+    owner = torch.randint(-1, k, (m,), generator=gen)
+    valid = (owner >= 0) & (torch.rand(m, generator=gen) > 0.2)
+    masks = torch.zeros(k, m, dtype=torch.float64)
+    masks[owner[owner >= 0], torch.nonzero(owner >= 0).squeeze(1)] = 1.0  # ones on ignored voxels too
+    if overlap:
+        masks[0] = 1.0
+    tgt = L.ScanTargets(masks=masks, ids=torch.arange(k), valid=valid, centroids=torch.zeros(k, 3, dtype=torch.float64))
+    disp = torch.rand(k, generator=gen, dtype=torch.float64)
+    sw = L.LossSwitches(cls=cls)
+    base = [torch.randn(m, q, generator=gen, dtype=torch.float64) * 3 for _ in range(3)]
+    xs = [b.clone().requires_grad_(True) for b in base]
+    loss, _, q_final = L.scan_loss(xs, tgt, disp, sw)
+    ys = [b.clone().requires_grad_(True) for b in base]
+    ref, q_ref = _reference_scan_loss(ys, tgt, disp, sw)
+    assert loss.item() == pytest.approx(ref.item(), rel=1e-12)
+    assert q_final.tolist() == q_ref.tolist()
+    loss.backward()
+    ref.backward()
+    for x, y in zip(xs, ys):
+        assert torch.allclose(x.grad, y.grad, atol=1e-12)
+
+
+def test_scan_cache_keeps_the_most_recent_within_its_bytes():
+    from sft3d.train.scan_cache import ScanCache
+
+    cache: ScanCache[str] = ScanCache(max_bytes=10)
+    cache.put("a", "A", 4)
+    cache.put("b", "B", 4)
+    assert cache.get("a") == "A"  # a is now the most recently used
+    cache.put("c", "C", 4)  # 12 bytes > 10: the least recently used (b) goes
+    assert cache.get("b") is None and cache.get("a") == "A" and cache.get("c") == "C"
+    assert cache.nbytes == 8 and len(cache) == 2
+    cache.put("big", "X", 11)  # larger than the whole budget: not kept, nothing evicted
+    assert cache.get("big") is None and len(cache) == 2
+    cache.put("a", "A2", 2)  # replacing an entry replaces its size
+    assert cache.get("a") == "A2" and cache.nbytes == 6
+    assert (cache.hits, cache.misses) == (4, 2)
+
+
+def test_stage2_steps_with_the_scan_cache_equal_steps_without(tmp_path):
+    """Stage 2 prepares each unaugmented scan once: training with the cache repeats, to the bit, the
+    losses of training that prepares every scan again, and the cache holds each drawn scan once."""
+    from sft3d.train.data import CallableSource
+    from sft3d.train.loop import TrainConfig, Trainer
+    from sft3d.train.model import MODEL_PRESETS, with_decoder_style
+    from sft3d.train.scan_cache import ScanCache
+
+    scans = _toy_scans(3)
+    src = CallableSource("toy", 3, lambda i: scans[i][0], lambda i: scans[i][1], lambda i: np.eye(4))
+    cfg = TrainConfig(
+        model=with_decoder_style(MODEL_PRESETS["tiny"], "local"), steps=6, stage1_fraction=0.0, min_voxels=0
+    )
+    cached = Trainer(cfg, [src], [], tmp_path / "a")
+    plain = Trainer(cfg, [src], [], tmp_path / "b")
+    plain.scan_cache = ScanCache(max_bytes=0)  # keeps nothing: every scan prepared again
+    a = [cached.train_step()["loss"] for _ in range(6)]
+    b = [plain.train_step()["loss"] for _ in range(6)]
+    assert a == b
+    # 6 pairs over 3 scans: each scan drawn is prepared once (a miss), every later draw a hit
+    c = cached.scan_cache
+    assert c.hits + c.misses == 12 and len(c) == c.misses <= 3 and c.hits >= 9
+    assert len(plain.scan_cache) == 0 and plain.scan_cache.misses == 12
+    assert c.nbytes > len(c) * 3000 * 8  # at least one int64 per voxel of each scan kept

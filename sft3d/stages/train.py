@@ -247,7 +247,9 @@ class TrainStage(Stage):
     # 4: ground back to its measured displacement in MWDO (static ground took every point)
     # 5: stage-2 re-seeding only with train.reseed (off: code_version 2's pairs again)
     # 6: train.reseed re-seeds on the scan a slot emptied (inference's rule, infer code_version 3)
-    code_version = 6
+    # 7: the mask losses through one softplus and one sigmoid per layer (the same formulas; float
+    #    rounding differs), stage 2's scans prepared once (scan cache)
+    code_version = 7
     Params = TrainParams
     Reader = TrainReader
     description = "the online segmenter, trained on pseudo-labels and synthetic sequences"

@@ -26,11 +26,12 @@ import torch
 
 from ..errors import InputError
 from ..ops.frames import to_frame
-from .data import ScanInput, ScanSource, make_input, voxel_targets
+from .data import ScanInput, ScanSource, VoxelTargets, make_input, voxel_targets
 from .losses import LossSwitches, ScanTargets, displacements, kept_queries, pair_consistency, scan_loss
 from .model import ModelConfig, OnlineSegmenter, VoxelBatch, build_model
 from .online import HandOver
 from .sampler import FtsConfig, Sample, draw_step, step_rng
+from .scan_cache import ScanCache
 
 CHECKPOINT = "checkpoint.pt"
 METRIC_COLUMNS = ("step", "stage", "loss", "dice", "bce", "consistency", "instances", "lr", "seconds")
@@ -74,6 +75,37 @@ def cosine_factor(step: int, start: int, length: int) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * min(max(step - start, 0), length) / length))
 
 
+def compact_targets(
+    inp: ScanInput, p2v: torch.Tensor, n_voxels: int, raw_xyz: np.ndarray, min_voxels: int = 0
+) -> VoxelTargets:
+    """One scan's voxel-level targets in numpy (centroids in the sequence frame, unaugmented);
+    instances other than ground with fewer than ``min_voxels`` voxels are dropped (their voxels
+    ignored)."""
+    vt = voxel_targets(p2v.cpu().numpy(), inp.labels, n_voxels, to_frame(raw_xyz, inp.pose))
+    if min_voxels > 0 and len(vt.ids):
+        size = np.bincount(vt.voxel_instance[vt.voxel_instance >= 0], minlength=len(vt.ids))
+        keep = (size >= min_voxels) | (vt.ids == 0)
+        remap = np.where(keep, np.cumsum(keep) - 1, -1)
+        inst = np.where(vt.voxel_instance >= 0, remap[np.maximum(vt.voxel_instance, 0)], -1)
+        vt = VoxelTargets(ids=vt.ids[keep], voxel_instance=inst, centroids=vt.centroids[keep])
+    return vt
+
+
+def target_tensors(vt: VoxelTargets, device, voxel_xyz: torch.Tensor | None = None) -> ScanTargets:
+    """:class:`ScanTargets` (dense (K, M) masks) of compact targets; ``voxel_xyz`` (M, 3) the voxels'
+    positions as the model sees them."""
+    valid = vt.voxel_instance >= 0
+    masks = np.zeros((len(vt.ids), len(vt.voxel_instance)), dtype=np.float32)
+    masks[vt.voxel_instance[valid], np.flatnonzero(valid)] = 1.0
+    return ScanTargets(
+        masks=torch.as_tensor(masks, device=device),
+        ids=torch.as_tensor(vt.ids, device=device),
+        valid=torch.as_tensor(valid, device=device),
+        centroids=torch.as_tensor(vt.centroids, dtype=torch.float32, device=device),
+        xyz=voxel_xyz,
+    )
+
+
 def scan_targets(
     inp: ScanInput,
     p2v: torch.Tensor,
@@ -83,26 +115,24 @@ def scan_targets(
     min_voxels: int = 0,
     voxel_xyz: torch.Tensor | None = None,
 ) -> ScanTargets:
-    """Voxel-level targets of one scan as tensors (centroids in the sequence frame, unaugmented;
-    ``voxel_xyz`` (M, 3) the voxels' positions as the model sees them); instances other than ground
-    with fewer than ``min_voxels`` voxels are dropped (their voxels ignored)."""
-    vt = voxel_targets(p2v.cpu().numpy(), inp.labels, n_voxels, to_frame(raw_xyz, inp.pose))
-    if min_voxels > 0 and len(vt.ids):
-        size = np.bincount(vt.voxel_instance[vt.voxel_instance >= 0], minlength=len(vt.ids))
-        keep = (size >= min_voxels) | (vt.ids == 0)
-        remap = np.where(keep, np.cumsum(keep) - 1, -1)
-        inst = np.where(vt.voxel_instance >= 0, remap[np.maximum(vt.voxel_instance, 0)], -1)
-        vt = type(vt)(ids=vt.ids[keep], voxel_instance=inst, centroids=vt.centroids[keep])
-    valid = vt.voxel_instance >= 0
-    masks = np.zeros((len(vt.ids), n_voxels), dtype=np.float32)
-    masks[vt.voxel_instance[valid], np.flatnonzero(valid)] = 1.0
-    return ScanTargets(
-        masks=torch.as_tensor(masks, device=device),
-        ids=torch.as_tensor(vt.ids, device=device),
-        valid=torch.as_tensor(valid, device=device),
-        centroids=torch.as_tensor(vt.centroids, dtype=torch.float32, device=device),
-        xyz=voxel_xyz,
-    )
+    """Voxel-level targets of one scan as tensors: :func:`compact_targets`, then :func:`target_tensors`."""
+    return target_tensors(compact_targets(inp, p2v, n_voxels, raw_xyz, min_voxels), device, voxel_xyz)
+
+
+@dataclass
+class Prepared:
+    """What a step computes from a batch of scans before the model runs: their ``poses`` ((4, 4)
+    sensor → sequence frame), their voxel batch ``vb``, and each scan's compact targets."""
+
+    poses: list[np.ndarray]
+    vb: VoxelBatch
+    targets: list[VoxelTargets]
+
+    def nbytes(self) -> int:
+        arrays = [*self.poses, *(a for t in self.targets for a in (t.ids, t.voxel_instance, t.centroids))]
+        vb = self.vb
+        tensors = [vb.feats, vb.xyz, *vb.point_to_voxel]
+        return vb.geometry.nbytes() + sum(a.nbytes for a in arrays) + sum(t.nbytes for t in tensors)
 
 
 class Trainer:
@@ -132,6 +162,8 @@ class Trainer:
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.rows: dict[str, list] = {c: [] for c in METRIC_COLUMNS}
         self.step = 0
+        # stage 2's unaugmented scans, prepared once (the same values every draw)
+        self.scan_cache: ScanCache[Prepared] = ScanCache()
 
     # --- checkpoints --------------------------------------------------------------------------
     @property
@@ -184,26 +216,44 @@ class Trainer:
             raw.append(pts[:, :3])
         return inputs, raw
 
+    def _prepare(self, inputs: list[ScanInput], raw: list[np.ndarray]) -> Prepared:
+        """The voxel batch and compact targets of a batch of scans."""
+        vb: VoxelBatch = self.model.batch(inputs, self.device)
+        targets = [
+            compact_targets(
+                inp, vb.point_to_voxel[b], vb.bounds[1][b + 1] - vb.bounds[1][b], raw[b], self.cfg.min_voxels
+            )
+            for b, inp in enumerate(inputs)
+        ]
+        return Prepared([inp.pose for inp in inputs], vb, targets)
+
+    def _prepared_scan(self, source: int, scan: int) -> Prepared:
+        """One unaugmented scan, prepared, from the scan cache (prepared and kept on a miss)."""
+        key = (source, scan)
+        hit = self.scan_cache.get(key)
+        if hit is not None:
+            return hit
+        prep = self._prepare(*self._inputs([key], None))
+        prep.vb.geometry.build_maps()  # built now, so that the entry's size is final
+        self.scan_cache.put(key, prep, prep.nbytes())
+        return prep
+
     def _forward(self, inputs: list[ScanInput], raw: list[np.ndarray], hand: list[HandOver] | None = None):
         """Predictions and targets of a batch of scans; with ``hand`` (one per scan), each scan's input
         queries come from its hand-over, which then takes the scan's output."""
-        vb: VoxelBatch = self.model.batch(inputs, self.device)
+        return self._run(self._prepare(inputs, raw), hand)
+
+    def _run(self, prep: Prepared, hand: list[HandOver] | None = None):
+        """:meth:`_forward` on a prepared batch."""
+        vb, poses = prep.vb, prep.poses
         feats = self.model.encode(vb)
-        preds = self.model.decode(vb, feats, [h.inputs(a.pose) for h, a in zip(hand, inputs)] if hand else None)
+        preds = self.model.decode(vb, feats, [h.inputs(pose) for h, pose in zip(hand, poses)] if hand else None)
         for b, h in enumerate(hand or ()):
             reseed = functools.partial(self.model.reseed, vb, feats, b=b)
-            h.update(preds[b].layers[-1], preds[b].queries, inputs[b].pose, vb.point_to_voxel[b], reseed)
+            h.update(preds[b].layers[-1], preds[b].queries, poses[b], vb.point_to_voxel[b], reseed)
         targets = [
-            scan_targets(
-                inp,
-                vb.point_to_voxel[b],
-                vb.bounds[1][b + 1] - vb.bounds[1][b],
-                raw[b],
-                self.device,
-                self.cfg.min_voxels,
-                vb.xyz[vb.bounds[1][b] : vb.bounds[1][b + 1]],
-            )
-            for b, inp in enumerate(inputs)
+            target_tensors(vt, self.device, vb.xyz[vb.bounds[1][b] : vb.bounds[1][b + 1]])
+            for b, vt in enumerate(prep.targets)
         ]
         return preds, targets
 
@@ -227,11 +277,15 @@ class Trainer:
         n_hops = min(len(s.scans) for s in samples)
         steps = []
         for j in range(n_hops):
-            inp, raw = self._inputs([(s.source, s.scans[j]) for s in samples], None)
-            preds, tg = self._forward(inp, raw, hand)  # auto-regressive from the second scan on
+            scans = [(s.source, s.scans[j]) for s in samples]
+            if len(scans) == 1:  # one scan per hop (tiny): prepared once, reused by later draws
+                prep = self._prepared_scan(*scans[0])
+            else:
+                prep = self._prepare(*self._inputs(scans, None))
+            preds, tg = self._run(prep, hand)  # auto-regressive from the second scan on
             # the slots each hand-over re-seeded after this scan: they carry no object into the next
             dead: list[list[int]] = [list(h.dead) for h in hand]
-            steps.append((inp, preds, tg, dead))
+            steps.append((prep, preds, tg, dead))
         total = steps[0][1][0].layers[-1].sum() * 0.0
         for b in range(len(samples)):
             matched: np.ndarray | None = None  # the previous scan's final-layer query of each of its instances

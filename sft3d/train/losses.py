@@ -195,6 +195,94 @@ def far_pairs(centres: torch.Tensor, targets: torch.Tensor, xyz: torch.Tensor, r
     return (dist > radius) & known[:, None]
 
 
+@dataclass
+class _ScanView:
+    """What every decoder layer's loss of one scan shares (built once per scan).
+
+    ``targets`` (K, M) the masks, zero on ignored voxels; ``valid`` (M,) float 1 on voxels that take
+    part; ``m`` their number (≥ 1); ``sizes`` (K,) voxels per instance; ``pos_voxel`` / ``pos_instance``
+    (P,) every valid voxel inside an instance and that instance (instance masks are disjoint)."""
+
+    targets: torch.Tensor
+    valid: torch.Tensor
+    m: int
+    sizes: torch.Tensor
+    pos_voxel: torch.Tensor
+    pos_instance: torch.Tensor
+
+
+def _scan_view(tgt: ScanTargets) -> _ScanView | None:
+    """The shared view of a scan's targets; None when masks overlap (then the reference path runs)."""
+    valid = tgt.valid
+    targets = tgt.masks * valid.to(tgt.masks.dtype)
+    cover = targets.sum(0)
+    if bool((cover > 1).any()):
+        return None
+    pos_voxel = torch.nonzero(cover > 0).squeeze(1)
+    return _ScanView(
+        targets=targets,
+        valid=valid.to(tgt.masks.dtype),
+        m=max(int(valid.sum()), 1),
+        sizes=targets.sum(1),
+        pos_voxel=pos_voxel,
+        pos_instance=targets[:, pos_voxel].argmax(0),
+    )
+
+
+class _LayerTerms:
+    """One layer's softplus and sigmoid of its (M, Q) logits, computed once and shared by the matching
+    cost and the matched losses: the same values as :func:`pairwise_cost` and
+    :func:`matched_mask_losses` on the valid voxels, without K × M intermediates.
+
+    Why it holds: over valid voxels, BCE summed = Σ softplus(x) − Σ_{positives} x (targets are 0/1),
+    and a pair's positives are its instance's voxels, at most M over all instances together."""
+
+    def __init__(self, logits: torch.Tensor, view: _ScanView):
+        self.logits = logits
+        self.view = view
+        self.sp = F.softplus(logits)  # −log(1 − σ(x))
+        self.prob = logits.sigmoid()
+        self.sp_sum = view.valid @ self.sp  # (Q,)
+        self.prob_sum = view.valid @ self.prob  # (Q,)
+
+    def cost(self) -> torch.Tensor:
+        """(Q, K) 5·BCE + 2·Dice, as :func:`pairwise_cost` over the valid voxels."""
+        v = self.view
+        with torch.no_grad():
+            bce = (self.sp_sum[:, None] - self.logits.T @ v.targets.T) / v.m
+            inter = self.prob.T @ v.targets.T
+            dice = 1.0 - (2.0 * inter + 1.0) / (self.prob_sum[:, None] + v.sizes[None, :] + 1.0)
+            return BCE_COST * bce + DICE_COST * dice
+
+    def matched(self, q_idx: torch.Tensor, k_idx: torch.Tensor, sw: LossSwitches) -> tuple[torch.Tensor, torch.Tensor]:
+        """(Dice, BCE) per matched pair (query ``q_idx[j]``, instance ``k_idx[j]``), as
+        :func:`matched_mask_losses`, the CLS weights on the positives only."""
+        v = self.view
+        k = v.targets.shape[0]
+        query_of = torch.full((k,), -1, dtype=torch.long, device=q_idx.device)
+        query_of[k_idx] = q_idx
+        q_pos = query_of[v.pos_instance]
+        sel = q_pos >= 0
+        vox, inst, q = v.pos_voxel[sel], v.pos_instance[sel], q_pos[sel]
+        x, s, sp = self.logits[vox, q], self.prob[vox, q], self.sp[vox, q]
+        if sw.cls:
+            w = torch.clamp(1.0 - sw.alpha * (1.0 - s.detach()), min=sw.eps)
+        else:
+            w = torch.ones_like(s)
+        zeros = x.new_zeros(k)
+        # Σ_v w·bce = Σ_all softplus + Σ_pos ((w − 1)·softplus − w·x): negatives have w = 1, bce = softplus
+        bce_pos = zeros.index_add(0, inst, (w - 1.0) * sp - w * x)[k_idx]
+        bce = (self.sp_sum[q_idx] + bce_pos) / v.m
+        inter = zeros.index_add(0, inst, w * s)[k_idx]
+        dice = 1.0 - (2.0 * inter + 1.0) / (self.prob_sum[q_idx] + v.sizes[k_idx] + 1.0)
+        return dice, bce
+
+
+def _full_precision(x: torch.Tensor) -> torch.Tensor:
+    """``x`` in float32 where autocast made it half precision (the loss sums over every voxel)."""
+    return x.float() if x.dtype in (torch.float16, torch.bfloat16) else x
+
+
 def scan_loss(
     layer_logits: list[torch.Tensor],
     tgt: ScanTargets,
@@ -209,43 +297,52 @@ def scan_loss(
     layer, ``tgt.xyz`` and ``sw.match_radius`` > 0, pairs farther apart stay unmatched. ``kept`` (K,):
     a query an instance keeps at every layer (−1: matched by Hungarian; see :func:`assign`). Returns the
     loss, its terms (floats, summed over layers), and the final layer's matched query of each instance
-    (K,) (−1 if none)."""
-    valid = tgt.valid
-    targets = tgt.masks[:, valid]
-    k_inst = targets.shape[0]
+    (K,) (−1 if none). Computed through :class:`_LayerTerms` (the reference definitions,
+    :func:`pairwise_cost` and :func:`matched_mask_losses`, where masks overlap)."""
+    k_inst = tgt.masks.shape[0]
     q_final = np.full(k_inst, -1, dtype=np.int64)
     zero = layer_logits[-1].sum() * 0.0
     if k_inst == 0:
         return zero, {"dice": 0.0, "bce": 0.0}, q_final
+    view = _scan_view(tgt)
+    valid = tgt.valid
     a_norm = motion_weights(disp_sq, sw)
     gate = sw.match_radius > 0 and centres is not None and tgt.xyz is not None
     total = zero
     dice_sum = bce_sum = 0.0
-    for li, logits in enumerate(layer_logits):
-        lg = logits[valid]
-        cost = pairwise_cost(lg.detach(), targets)
-        far = None
-        if gate:
-            assert centres is not None and tgt.xyz is not None
-            far = far_pairs(centres[li], targets, tgt.xyz[valid], sw.match_radius)
-            cost = cost + FAR_COST * far.to(cost.dtype)
-        q_idx, k_idx = assign(cost, kept)
-        n = min(lg.shape[1], k_inst)
-        if far is not None:  # pairs the radius rules out are no match (a kept query stays matched)
-            near = ~far[q_idx, k_idx].cpu().numpy()
-            if kept is not None:
-                near |= kept[k_idx] >= 0
-            q_idx, k_idx = q_idx[near], k_idx[near]
-            if len(k_idx) == 0:
-                continue
-        qi = torch.as_tensor(q_idx, device=lg.device)
-        ki = torch.as_tensor(k_idx, device=lg.device)
-        dice, bce = matched_mask_losses(lg[:, qi].T, targets[ki], sw)
-        total = total + (a_norm[ki] * (dice + bce)).sum() / n
-        dice_sum += float(dice.detach().mean())
-        bce_sum += float(bce.detach().mean())
-        if li == len(layer_logits) - 1:
-            q_final[k_idx] = q_idx
+    # sums over every voxel: float32 even under bf16 autocast (CUDA)
+    with torch.autocast(zero.device.type, enabled=False):
+        for li, logits in enumerate(map(_full_precision, layer_logits)):
+            terms = _LayerTerms(logits, view) if view is not None else None
+            if terms is not None:
+                cost = terms.cost()
+            else:
+                cost = pairwise_cost(logits[valid].detach(), tgt.masks[:, valid])
+            far = None
+            if gate:
+                assert centres is not None and tgt.xyz is not None
+                far = far_pairs(centres[li], tgt.masks[:, valid], tgt.xyz[valid], sw.match_radius)
+                cost = cost + FAR_COST * far.to(cost.dtype)
+            q_idx, k_idx = assign(cost, kept)
+            n = min(logits.shape[1], k_inst)
+            if far is not None:  # pairs the radius rules out are no match (a kept query stays matched)
+                near = ~far[q_idx, k_idx].cpu().numpy()
+                if kept is not None:
+                    near |= kept[k_idx] >= 0
+                q_idx, k_idx = q_idx[near], k_idx[near]
+                if len(k_idx) == 0:
+                    continue
+            qi = torch.as_tensor(q_idx, device=logits.device)
+            ki = torch.as_tensor(k_idx, device=logits.device)
+            if terms is not None:
+                dice, bce = terms.matched(qi, ki, sw)
+            else:
+                dice, bce = matched_mask_losses(logits[valid][:, qi].T, tgt.masks[:, valid][ki], sw)
+            total = total + (a_norm[ki] * (dice + bce)).sum() / n
+            dice_sum += float(dice.detach().mean())
+            bce_sum += float(bce.detach().mean())
+            if li == len(layer_logits) - 1:
+                q_final[k_idx] = q_idx
     return total, {"dice": dice_sum, "bce": bce_sum}, q_final
 
 

@@ -303,6 +303,24 @@ class Geometry:
             self._build_stride(level - 1)
         return self._maps[("up", level)]
 
+    def build_maps(self) -> None:
+        """Build every level's submanifold map and every down / up map now (what a U-Net over all
+        levels uses), so that the geometry's size no longer grows on use (see :meth:`nbytes`)."""
+        for level in range(self.num_levels):
+            self.subm_map(level)
+        for level in range(self.num_levels - 1):
+            self.down_map(level)
+
+    def nbytes(self) -> int:
+        """Bytes held by the coordinates, keys, parents and the kernel maps built so far."""
+        tensors = [*self._coords, *self._keys, *self._level_parent, *self.parent.values()]
+        tensors += [perm for _, perm in self._sorted if perm is not None]
+        for kmap in self._maps.values():
+            tensors += [*kmap.in_idx, *kmap.out_idx]
+        # offsets share storage (the submanifold centre and mirrors, a stride map's split): count it once
+        storages = {t.untyped_storage().data_ptr(): t.untyped_storage().nbytes() for t in tensors}
+        return sum(storages.values())
+
     def _build_subm(self, level: int) -> KernelMap:
         coords = self._coords[level]
         keys = self._keys[level]
