@@ -1,5 +1,5 @@
 """A byte-bounded least-recently-used cache of what a training step prepares for one unaugmented scan
-(its inputs, voxel batch with kernel maps, and voxel-level targets).
+(its pose, its voxel batch with the kernel maps, and its voxel-level targets).
 
 Stage 2 draws the same scans again and again without augmentation, and preparing one (reading it,
 voxelising, building the kernel maps, the targets) is the same computation every time: reusing it
