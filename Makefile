@@ -84,7 +84,8 @@ sim-test: setup
 	@if [ ! -d data/sim_test/sequences ]; then $(BIN)/sft3d simulate --out data/sim_test --n-sequences 1 --scans 120 --seed 100; fi
 
 # The online model on the default simulated data: pseudo-labels → synth → train (tiny) → export, then
-# on the held-out sequence its pseudo-labels and the model's online labels, both scored.
+# on the held-out sequence its pseudo-labels and the model's online labels, both scored. On a fresh
+# 2-core machine: 1522 s (2026-12-19, docs/results/train_tiny.md), 1285 s of it training.
 # TRAIN_SETS: scene-mode synthetic sequences (the whole base scene + pasted objects) train the better
 # tiny model here: held-out S_assoc^temp 0.365 against 0.276 on paper-mode ones (docs/results/train_tiny.md)
 TRAIN_SETS ?= --set synth.mode=scene
