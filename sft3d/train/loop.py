@@ -106,19 +106,6 @@ def target_tensors(vt: VoxelTargets, device, voxel_xyz: torch.Tensor | None = No
     )
 
 
-def scan_targets(
-    inp: ScanInput,
-    p2v: torch.Tensor,
-    n_voxels: int,
-    raw_xyz: np.ndarray,
-    device,
-    min_voxels: int = 0,
-    voxel_xyz: torch.Tensor | None = None,
-) -> ScanTargets:
-    """Voxel-level targets of one scan as tensors: :func:`compact_targets`, then :func:`target_tensors`."""
-    return target_tensors(compact_targets(inp, p2v, n_voxels, raw_xyz, min_voxels), device, voxel_xyz)
-
-
 @dataclass
 class Prepared:
     """What a step computes from a batch of scans before the model runs: their ``poses`` ((4, 4)

@@ -308,20 +308,25 @@ def scan_loss(
     valid = tgt.valid
     a_norm = motion_weights(disp_sq, sw)
     gate = sw.match_radius > 0 and centres is not None and tgt.xyz is not None
+    # the valid voxels' masks, once per scan: the match radius and the reference path read them
+    masks_valid = tgt.masks[:, valid] if gate or view is None else None
+    xyz_valid = tgt.xyz[valid] if gate and tgt.xyz is not None else None
     total = zero
     dice_sum = bce_sum = 0.0
     # sums over every voxel: float32 even under bf16 autocast (CUDA)
     with torch.autocast(zero.device.type, enabled=False):
         for li, logits in enumerate(map(_full_precision, layer_logits)):
             terms = _LayerTerms(logits, view) if view is not None else None
+            logits_valid = None if terms is not None else logits[valid]
             if terms is not None:
                 cost = terms.cost()
             else:
-                cost = pairwise_cost(logits[valid].detach(), tgt.masks[:, valid])
+                assert logits_valid is not None and masks_valid is not None
+                cost = pairwise_cost(logits_valid.detach(), masks_valid)
             far = None
             if gate:
-                assert centres is not None and tgt.xyz is not None
-                far = far_pairs(centres[li], tgt.masks[:, valid], tgt.xyz[valid], sw.match_radius)
+                assert centres is not None and masks_valid is not None and xyz_valid is not None
+                far = far_pairs(centres[li], masks_valid, xyz_valid, sw.match_radius)
                 cost = cost + FAR_COST * far.to(cost.dtype)
             q_idx, k_idx = assign(cost, kept)
             n = min(logits.shape[1], k_inst)
@@ -337,7 +342,8 @@ def scan_loss(
             if terms is not None:
                 dice, bce = terms.matched(qi, ki, sw)
             else:
-                dice, bce = matched_mask_losses(logits[valid][:, qi].T, tgt.masks[:, valid][ki], sw)
+                assert logits_valid is not None and masks_valid is not None
+                dice, bce = matched_mask_losses(logits_valid[:, qi].T, masks_valid[ki], sw)
             total = total + (a_norm[ki] * (dice + bce)).sum() / n
             dice_sum += float(dice.detach().mean())
             bce_sum += float(bce.detach().mean())
