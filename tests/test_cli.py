@@ -104,7 +104,7 @@ def test_stale_cause_and_gc(cli):
     r = cli("gc", "--dry-run")
     assert "would remove" in r.output and "complete, not the current configuration" in r.output
     cli("gc")
-    assert len([d for d in (cli.store / "ground").iterdir()]) == 1
+    assert len([d for d in (cli.store / "ground").iterdir() if d.is_dir()]) == 1
 
 
 def test_shards_then_commit(cli):

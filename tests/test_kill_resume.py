@@ -176,7 +176,7 @@ def test_gc_during_a_run_of_another_configuration_leaves_the_run_intact(tmp_path
 
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
-    (running,) = [d for d in (store / "source").iterdir()]
+    (running,) = [d for d in (store / "source").iterdir() if d.is_dir()]
     assert (running / "manifest.json").exists() and len(list(running.glob("i*/unit.json"))) == 4
     # once the run is over, the same gc removes that configuration's artifact
     assert [p for p, _, _ in other.gc(dry_run=False)] == [running]

@@ -34,6 +34,21 @@ class _FlockFile:
             return None
         return fd
 
+    def is_held_elsewhere(self) -> bool:
+        """Whether another process holds the lock now, found without creating or writing anything
+        (a lock file that does not exist is held by nobody): what a dry run may ask."""
+        try:
+            fd = os.open(self.path, os.O_RDONLY)
+        except FileNotFoundError:
+            return False
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        finally:
+            os.close(fd)  # closing releases a lock taken through this descriptor
+        return False
+
     def release(self) -> None:
         if self._fd is not None:
             fcntl.flock(self._fd, fcntl.LOCK_UN)

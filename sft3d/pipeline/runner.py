@@ -18,7 +18,19 @@ from .executors import ExecutorSpec, executor, map_here
 from .fingerprint import fingerprint, to_jsonable
 from .progress import NullProgress, Progress
 from .stage import DatasetRef, Stage, StageContext
-from .store import FINGERPRINT, TMP, Artifact, Store, check_unit_name, dir_size, use_lock
+from .store import (
+    FINGERPRINT,
+    STAGE_MARKER,
+    STORE_MARKER,
+    TMP,
+    Artifact,
+    Store,
+    check_unit_name,
+    dir_size,
+    is_store,
+    made_by_engine,
+    use_lock,
+)
 from .verify import ArtifactCheck, check_artifact
 
 LOCK_POLL_S = 0.5
@@ -461,12 +473,25 @@ class Pipeline:
 
     def gc(self, dry_run: bool = True, also_keep: Sequence[Pipeline] = ()) -> list[tuple[Path, int, str]]:
         """Remove what the current configuration (and the ``also_keep`` ones) does not reach: other
-        fingerprints, directories that are no artifact (no fingerprint.json), abandoned temporary
-        units. Never an artifact a live run uses or whose units are being computed."""
-        keep = {p.artifact(n).path for p in (self, *also_keep) for n in p.stages}
+        fingerprints, directories the engine left without a fingerprint record, abandoned temporary
+        units. Never an artifact a live run uses or whose units are being computed, and never anything
+        the store did not make: gc refuses a folder that is not a store, looks only into stage folders
+        the store made or the configuration declares, and leaves alone whatever in them it cannot
+        prove it wrote. A dry run creates and writes nothing."""
+        root = self.store.root
+        if not root.is_dir():
+            return []
+        if not is_store(root):
+            raise PipelineError(
+                f"{root}: not an sft3d store (no {STORE_MARKER}, which a store gets with its first artifact); "
+                "gc removes nothing here — check --store"
+            )
+        pipes = (self, *also_keep)
+        keep = {p.artifact(n).path for p in pipes for n in p.stages}
+        known = {n for p in pipes for n in p.stages}
         found: list[tuple[Path, int, str]] = []
-        for stage_name in self.store.stage_dirs():
-            for d in sorted(x for x in (self.store.root / stage_name).iterdir() if x.is_dir()):
+        for stage_name in self.store.stage_dirs(known):
+            for d in sorted(x for x in (root / stage_name).iterdir() if x.is_dir() and not x.is_symlink()):
                 if d in keep and (d / FINGERPRINT).exists():
                     found += self._abandoned_tmp(d, stage_name)
                 elif (why := self._why_remove(d, stage_name)) is not None:
@@ -476,21 +501,22 @@ class Pipeline:
         return found
 
     def _why_remove(self, d: Path, stage_name: str) -> str | None:
-        """Why gc may remove ``d`` (not kept by the configuration), or None when it is in use."""
+        """Why gc may remove ``d`` (not kept by the configuration), or None when it is in use or is not
+        the store's own."""
+        if not (d / FINGERPRINT).exists():
+            if not made_by_engine(d) or self._in_use(d, stage_name):
+                return None
+            return "not an artifact (no fingerprint.json): left by a run that was stopped or removed under it"
         if self._in_use(d, stage_name):
             return None
-        if not (d / FINGERPRINT).exists():
-            return "not an artifact (no fingerprint.json): left by a run that was stopped or removed under it"
         state = "complete" if (d / "manifest.json").exists() else "partial"
         return f"{state}, not the current configuration" if stage_name in self.stages else f"{state}, unknown stage"
 
     @staticmethod
     def _in_use(d: Path, stage_name: str) -> bool:
         """A live run holds the directory's in-use lock, or a process computes one of its units."""
-        lk = use_lock(d.parents[1], stage_name, d.name)
-        if not lk.try_exclusive():
+        if use_lock(d.parents[1], stage_name, d.name).is_held_elsewhere():
             return True
-        lk.release()
         return bool(Artifact(d.parents[1], stage_name, d.name).units_locked())
 
     def _abandoned_tmp(self, d: Path, stage_name: str) -> list[tuple[Path, int, str]]:
@@ -500,7 +526,7 @@ class Pipeline:
         if tmp_root.is_dir():
             for t in sorted(tmp_root.iterdir()):
                 unit = t.name.rsplit("-", 2)[0].replace("__", "/")
-                if self._lock_free(art, unit):  # nobody is writing it
+                if not art.lock(unit).is_held_elsewhere():  # nobody is writing it
                     found.append((t, dir_size(t), "abandoned temporary unit"))
         return found
 
@@ -521,8 +547,8 @@ class Pipeline:
                 lk.release()
         for stage_name in self.store.stage_dirs():
             sd = self.store.root / stage_name
-            if sd.is_dir() and not any(sd.iterdir()):
-                sd.rmdir()
+            if sd.is_dir() and all(e.name == STAGE_MARKER for e in sd.iterdir()):
+                shutil.rmtree(sd, ignore_errors=True)
 
 
 class _RunExecutor:

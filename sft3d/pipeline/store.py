@@ -35,6 +35,16 @@ UNIT_RECORD = "unit.json"
 TMP = ".tmp"
 LOCKS = ".locks"
 RESULTS_MARKER = ".results"
+# Written when the store makes its first artifact or results folder: gc acts only inside a folder that
+# carries it, so a mistyped --store (a dataset, a source checkout) is refused instead of emptied.
+STORE_MARKER = ".sft3d-store"
+# Written into every stage folder the store creates: what gc may look inside besides the stages the
+# configuration declares.
+STAGE_MARKER = ".sft3d-stage"
+# Entries the engine itself creates inside an artifact directory before (or without) its fingerprint
+# record: the temporary units, the unit locks and the units' working folders (``<unit>.work``).
+ENGINE_LEFTOVERS = (TMP, LOCKS)
+WORK_SUFFIX = ".work"
 FP_DIGITS = 12
 
 _UNIT_PART = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")
@@ -102,6 +112,37 @@ def redo_hint(path: Path) -> str:
     return f"find the damaged units with `sft3d verify {stage}` {same}"
 
 
+def mark_store(root: Path) -> None:
+    """Make ``root`` (and its marker) if it is not a store yet; a store is a folder with the marker."""
+    marker = Path(root) / STORE_MARKER
+    if not marker.exists():
+        Path(root).mkdir(parents=True, exist_ok=True)
+        write_json_atomic(marker, {"sft3d_store": 1, "created": time.time()})
+
+
+def is_store(root: Path) -> bool:
+    return (Path(root) / STORE_MARKER).is_file()
+
+
+def mark_stage_dir(stage_dir: Path) -> None:
+    marker = stage_dir / STAGE_MARKER
+    if not marker.exists():
+        stage_dir.mkdir(parents=True, exist_ok=True)
+        marker.write_text("a stage folder of an sft3d store\n")
+
+
+def made_by_engine(d: Path) -> bool:
+    """Whether a directory without a fingerprint record holds only what the engine puts into an
+    artifact directory (temporary units, locks, working folders): left by a run stopped before its
+    record was written, or by one whose artifact was removed under it. Anything else was not written
+    by sft3d, and gc never removes it."""
+    try:
+        entries = list(d.iterdir())
+    except OSError:
+        return False
+    return all(e.is_dir() and (e.name in ENGINE_LEFTOVERS or e.name.endswith(WORK_SUFFIX)) for e in entries)
+
+
 def dir_size(path: Path) -> int:
     total = 0
     for root, _dirs, files in os.walk(path):
@@ -151,7 +192,7 @@ class Artifact:
         """``<artifact>/<unit>.work/``, created on demand: a unit's working files (e.g. training
         checkpoints). Never renamed, never removed by resume or by gc while the artifact is current."""
         check_unit_name(unit)
-        d = self.path / f"{unit}.work"
+        d = self.path / f"{unit}{WORK_SUFFIX}"
         d.mkdir(parents=True, exist_ok=True)
         return d
 
@@ -203,18 +244,14 @@ class Artifact:
         lock_dir = self.path / LOCKS
         if not lock_dir.is_dir():
             return []
-        held = []
-        for f in sorted(lock_dir.glob("*.lock")):
-            lk = UnitLock(f)
-            if lk.try_acquire():
-                lk.release()
-            else:
-                held.append(f.name)
-        return held
+        return [f.name for f in sorted(lock_dir.glob("*.lock")) if UnitLock(f).is_held_elsewhere()]
 
     # --- writing -------------------------------------------------------------------------------
     def begin(self, doc: dict) -> None:
-        """Create the artifact directory and record the fingerprint inputs (idempotent)."""
+        """Create the artifact directory and record the fingerprint inputs (idempotent); the store and
+        the stage folder get their markers on the way."""
+        mark_store(self.store_root)
+        mark_stage_dir(self.path.parent)
         self.path.mkdir(parents=True, exist_ok=True)
         existing = self.fingerprint_doc()
         if existing is None:
@@ -292,14 +329,19 @@ class Store:
         found.sort(key=lambda t: -t[0])
         return [a for _, a in found]
 
-    def stage_dirs(self) -> list[str]:
-        """Folders of stage artifacts (not the declared results folders)."""
+    def stage_dirs(self, known: frozenset[str] | set[str] = frozenset()) -> list[str]:
+        """Folders of stage artifacts: those the store marked when it made them, and those named after
+        a stage in ``known`` (stores written before stage folders were marked). Never a declared
+        results folder, never a folder the store did not make."""
         if not self.root.is_dir():
             return []
         return sorted(
             d.name
             for d in self.root.iterdir()
-            if d.is_dir() and not d.name.startswith(".") and not (d / RESULTS_MARKER).exists()
+            if d.is_dir()
+            and not d.name.startswith(".")
+            and not (d / RESULTS_MARKER).exists()
+            and ((d / STAGE_MARKER).exists() or d.name in known)
         )
 
     def results_dir(self, name: str) -> Path:
@@ -307,6 +349,7 @@ class Store:
         tables, which depend on a prediction source rather than a fingerprint): created on demand,
         marked, never taken for a stage and never removed by gc."""
         check_unit_name(name)
+        mark_store(self.root)
         d = self.root / name
         d.mkdir(parents=True, exist_ok=True)
         marker = d / RESULTS_MARKER
