@@ -9,14 +9,16 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import signal
 import sys
+import threading
 from pathlib import Path
 
 import click
 
 from .app.project import Options
-from .errors import IO_EXIT_CODE, Sft3dError, os_error_line
+from .errors import IO_EXIT_CODE, Sft3dError, Terminated, os_error_line, raise_terminated
 
 
 class Sft3dGroup(click.Group):
@@ -24,10 +26,15 @@ class Sft3dGroup(click.Group):
 
     def invoke(self, ctx: click.Context):
         try:
+            if threading.current_thread() is threading.main_thread():
+                signal.signal(signal.SIGTERM, raise_terminated)
             return super().invoke(ctx)
         except Sft3dError as e:
             click.echo(f"error: {e}", err=True)
             ctx.exit(e.exit_code)
+        except Terminated:
+            click.echo("terminated (SIGTERM): finished work is kept; run the same command again to resume", err=True)
+            ctx.exit(143)
         except KeyboardInterrupt:
             click.echo("interrupted: finished units are kept; run the same command again to resume", err=True)
             ctx.exit(130)
@@ -373,7 +380,9 @@ def gc(opts, dry_run, drop_baselines):
     show_default=True,
     help="seg: int32 per point; label: SemanticKITTI uint32, value in the high 16 bits.",
 )
-@click.option("--force", is_flag=True, help="Write into OUT even when it holds another dataset's export.")
+@click.option(
+    "--force", is_flag=True, help="Write into OUT even when it holds another dataset's export (or, for train, a model)."
+)
 @with_options
 def export(opts, stage, out_dir, fmt, force):
     """Write STAGE's per-point values as one file per scan: OUT/<sequence>/<scan>.seg (or .label).
@@ -390,7 +399,7 @@ def export(opts, stage, out_dir, fmt, force):
         from .app.project import open_pipeline
         from .app.training import export_model
 
-        n = export_model(open_pipeline(opts), Path(out_dir))
+        n = export_model(open_pipeline(opts), Path(out_dir), force)
         click.echo(f"train: wrote the model ({n} files) to {out_dir}  (sft3d infer --model {out_dir})")
         return
     res = run_export(opts, stage, Path(out_dir), fmt, force)
@@ -625,7 +634,12 @@ def view(opts, stage, sequence, scans, out_path, beside_gt, show_validmap, show_
     default=None,
     help="Model size: tiny (CPU, 0.3 m voxels) or paper (GPU, 0.15 m) [default: train.preset, tiny].",
 )
-@click.option("--steps", type=int, default=None, help="Optimisation steps over both stages [default: train.steps].")
+@click.option(
+    "--steps",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Optimisation steps over both stages, at least 1 [default: train.steps].",
+)
 @click.option("--device", default=None, help="cpu or cuda [default: train.device, cpu].")
 @executor_options
 @json_option
@@ -652,10 +666,11 @@ def train(opts, preset, steps, device, spec, as_json):
     if as_json:
         click.echo(json.dumps(summary, indent=2))
         return
-    click.echo(
-        f"train: {summary['steps']} steps, loss {summary['first_loss']:.4f} → {summary['final_loss']:.4f}, "
-        f"{summary['parameters'] / 1e6:.2f} M parameters"
+    stages = "; ".join(
+        f"stage {k} ({v['steps']} steps) loss {v['first_loss']:.4f} → {v['final_loss']:.4f}"
+        for k, v in summary["loss_by_stage"].items()
     )
+    click.echo(f"train: {summary['steps']} steps, {summary['parameters'] / 1e6:.2f} M parameters; {stages}")
     click.echo(f"train: model in {summary['model']}  (sft3d export train --out DIR copies it)")
 
 
@@ -732,8 +747,15 @@ def eval_(opts, pred_stage, pred_dir, as_json):
 @main.command()
 @click.argument("name", required=False)
 @click.option("--list", "list_only", is_flag=True, help="List the shipped experiments and their variants.")
-@click.option("--budget", type=float, default=None, help="Minutes for all training runs; sets train.steps.")
-@click.option("--steps", type=int, default=None, help="Training steps of every run (instead of --budget).")
+@click.option(
+    "--budget",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Minutes for all training runs (a finite number > 0); sets train.steps.",
+)
+@click.option(
+    "--steps", type=click.IntRange(min=1), default=None, help="Training steps of every run (instead of --budget)."
+)
 @click.option("--seeds", type=int, default=3, show_default=True, help="Seeds per trained variant (0, 1, …).")
 @click.option("--train-root", default=None, help="Training data [default: --root, else data/sim].")
 @click.option("--test-root", default=None, help="Held-out simulated data [default: data/sim_test].")
@@ -744,7 +766,12 @@ def eval_(opts, pred_stage, pred_dir, as_json):
     help="Real SemanticKITTI scans, a second test set (skipped with a note when absent).",
 )
 @click.option("--no-real", is_flag=True, help="No real test set.")
-@click.option("--out", "out_dir", default="docs/results", show_default=True, help="Where the tables go.")
+@click.option(
+    "--out",
+    "out_dir",
+    default=None,
+    help="Where the tables go [default: STORE/experiments; make paper-tables: docs/results].",
+)
 @click.option("--note", default="", help="A line about the data for the tables (e.g. the simulation seeds).")
 @click.option("--dry-run", is_flag=True, help="Only show the plan: steps per run, runs complete and to run.")
 @executor_options
@@ -790,6 +817,8 @@ def experiment(
         return
     if not name:
         raise click.UsageError("give an experiment NAME (or `all`), or --list")
+    if budget is not None and not math.isfinite(budget):
+        raise click.BadParameter(f"{budget}: give a finite number of minutes", param_hint="--budget")
     settings = exp.Settings(
         budget=budget,
         steps=steps,

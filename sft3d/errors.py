@@ -57,6 +57,15 @@ class DamagedFileError(InputError):
     exit_code = 3
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``timeout``, SLURM's time limit, ``kill``): handled as Ctrl-C is — the running unit or
+    training step is finished or discarded, a checkpoint saved, one line — and the exit code is 143."""
+
+
+def raise_terminated(signum, frame) -> None:
+    raise Terminated()
+
+
 def os_error_line(err: OSError) -> str:
     """``PATH: cause[; what to do]`` for an I/O failure (the exception's own text when it names no path)."""
     cause = err.strerror or str(err)

@@ -180,3 +180,26 @@ def test_gc_during_a_run_of_another_configuration_leaves_the_run_intact(tmp_path
     assert (running / "manifest.json").exists() and len(list(running.glob("i*/unit.json"))) == 4
     # once the run is over, the same gc removes that configuration's artifact
     assert [p for p, _, _ in other.gc(dry_run=False)] == [running]
+
+
+def test_sigterm_to_a_run_with_workers_keeps_finished_units_and_exits_143(tree, clean_outputs, tmp_path):
+    """`timeout` and SLURM send SIGTERM to every process of the job: one line, exit 143, the finished
+    units kept and nothing partial complete; the same command then finishes to identical outputs."""
+    store = tmp_path / "store"
+    proc = subprocess.Popen(
+        _cmd(tree, store, "-q", "-j", "2"),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    deadline = time.time() + 120
+    while time.time() < deadline and _done_units(store) < 1:
+        time.sleep(0.002)
+    os.killpg(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert err.splitlines() == ["terminated (SIGTERM): finished work is kept; run the same command again to resume"]
+    assert not list(store.glob("ground/*/manifest.json")) and _done_units(store) >= 1
+    subprocess.run(_cmd(tree, store, "-q"), check=True, capture_output=True, timeout=300)
+    assert output_files(only_artifact(store, "ground")) == clean_outputs

@@ -77,6 +77,7 @@ def test_slurm_script_run_task_by_task_equals_a_serial_run(small_tree, tmp_path,
         assert f"--dependency=afterok:{1000 + k - 1}" in jobs[k][0], jobs[k][0]
     for _, body in jobs:
         assert "#SBATCH --partition=cpu" in body and "#SBATCH --time=0:30:00" in body
+        assert "#SBATCH --signal=B:TERM@120" in body and "\nexec " in body  # SIGTERM reaches sft3d itself
         assert f"--store {store}" in body and f"--root {small_tree}" in body and "--set aggregate.window=2" in body
 
     pipe = open_pipeline(Options(store=str(store), root=str(small_tree), sets=("aggregate.window=2",)))

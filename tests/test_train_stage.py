@@ -22,6 +22,7 @@ from conftest import REPO, run_sft3d  # noqa: E402
 from sft3d.app.project import Options, open_pipeline  # noqa: E402
 from sft3d.cli import main  # noqa: E402
 from sft3d.sim.writer import simulate  # noqa: E402
+from sft3d.train.loop import read_checkpoint, write_checkpoint  # noqa: E402
 
 SETS = (
     "aggregate.window=4",
@@ -107,7 +108,7 @@ def test_kill_and_resume_repeats_the_uninterrupted_run(trained, sim8, tmp_path):
     assert proc.poll() is None, "the run finished before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    killed_at = torch.load(ckpt, weights_only=False)["step"]
+    killed_at = read_checkpoint(ckpt)["step"]
     assert 0 < killed_at < 6 and not pipe.artifact("train").is_complete()
     res = run_sft3d(*_args(sim8, store), "train", timeout=400)
     assert res.returncode == 0, res.stderr
@@ -128,9 +129,9 @@ def test_bad_checkpoint_and_config_mismatch_are_one_line_errors(sim8, tmp_path):
     assert res.exit_code == 2
     assert (
         res.output.strip().splitlines()[-1]
-        == f"error: {ckpt}: unreadable checkpoint (UnpicklingError); delete it to start over"
+        == f"error: {ckpt}: not an sft3d checkpoint (no digest header); delete it to start over"
     )
-    torch.save({"config_digest": "other", "step": 1}, ckpt)
+    write_checkpoint(ckpt, {"config_digest": "other", "step": 1})
     res = CliRunner().invoke(main, [*_args(sim8, store), "train"])
     assert res.exit_code == 2
     assert "checkpoint was written for another training configuration" in res.output
@@ -296,6 +297,6 @@ def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(sim8, tmp_path):
     assert err.strip().splitlines()[-1].startswith("interrupted")
     assert "Traceback" not in err
     ckpt = pipe.artifact("train").work_dir("model") / "checkpoint.pt"
-    state = torch.load(ckpt, weights_only=False)  # saved on the interrupt (checkpoint_every is 100)
+    state = read_checkpoint(ckpt)  # saved on the interrupt (checkpoint_every is 100)
     assert 1 <= state["step"] < 6
     assert not pipe.artifact("train").is_complete()

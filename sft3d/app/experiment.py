@@ -29,6 +29,7 @@ import hashlib
 import math
 import os
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -36,20 +37,22 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..errors import ConfigError, PipelineError
+from ..errors import ConfigError, PipelineError, Terminated
 from ..eval.baselines import BASELINES, baseline_pipeline
 from ..eval.rules import METRIC_KEYS
-from ..pipeline import ExecutorSpec, Pipeline
+from ..pipeline import ExecutorSpec, Pipeline, Store
 from ..pipeline.progress import NullProgress, Progress
 from . import experiment_defs as defs
 from .evaluation import evaluate_stage
 from .experiment_report import ExperimentTables, efficiency_row, write_tables
-from .project import Options, open_pipeline
+from .project import Options, open_pipeline, store_path
 
 DEFAULT_TRAIN_ROOT = "data/sim"
 DEFAULT_TEST_ROOT = "data/sim_test"
 DEFAULT_REAL_ROOT = "../shared/data/semkitti-seq00-0to5"
-DEFAULT_OUT = "docs/results"
+# the tables go under the store unless --out says where (docs/results only when asked: a plain run
+# must never overwrite the committed tables)
+DEFAULT_OUT_DIR = "experiments"
 DEFAULT_SEEDS = 3
 
 # Measured on this machine (2 cores, CPU, float32) in `make train` on the simulated default data (the
@@ -78,7 +81,7 @@ class Settings:
     train_root: str | None = None
     test_root: str | None = None
     real_root: str | None = DEFAULT_REAL_ROOT  # None: no real test set
-    out: str = DEFAULT_OUT
+    out: str | None = None  # None: <store>/experiments
     command: str = ""  # the command line, for the tables
     note: str = ""  # free text for the tables (e.g. the simulation seeds)
 
@@ -285,11 +288,19 @@ def run_in_child(stage: str, opts: Options) -> None:
     )
     last = ""
     assert proc.stderr is not None
-    for line in proc.stderr:
-        sys.stderr.write(line)
-        last = line.strip() or last
-    if proc.wait() == 130:
+    try:
+        for line in proc.stderr:
+            sys.stderr.write(line)
+            last = line.strip() or last
+        code = proc.wait()
+    except KeyboardInterrupt as stop:  # Ctrl-C or SIGTERM here: the child finishes its step and saves
+        proc.send_signal(signal.SIGTERM if isinstance(stop, Terminated) else signal.SIGINT)
+        proc.wait()
+        raise
+    if code == 130:
         raise KeyboardInterrupt
+    if code == 143:
+        raise Terminated
     if proc.returncode != 0:
         raise PipelineError(f"`sft3d run {stage}` failed (exit {proc.returncode}): {last.removeprefix('error: ')}")
 
@@ -457,10 +468,17 @@ def run_experiments(
     outcomes = []
     for exp in p.experiments:
         rows = run_efficiency(runner, exp) if exp.kind == "efficiency" else run_accuracy(runner, exp)
-        tables = write_tables(exp, rows, Path(settings.out), _header(p, settings, data), p.notes)
+        tables = write_tables(exp, rows, tables_dir(opts, settings), _header(p, settings, data), p.notes)
         say(f"{exp.name}: {tables.markdown}")
         outcomes.append(ExperimentOutcome(exp, tables))
     return p, outcomes
+
+
+def tables_dir(opts: Options, settings: Settings) -> Path:
+    """``--out``, else the store's results folder ``experiments/`` (which gc leaves alone)."""
+    if settings.out:
+        return Path(settings.out)
+    return Store(store_path(opts)).results_dir(DEFAULT_OUT_DIR)
 
 
 def dry_run(opts: Options, names: list[str], settings: Settings) -> list[str]:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from ..config import DATASET_KEYS, FileConfig, load_config_file, parse_set, resolve_params
 from ..data import preset_ref
-from ..errors import ConfigError
+from ..errors import ConfigError, InputError
 from ..pipeline import Pipeline, Store
 from ..stages import all_stages
 
@@ -119,5 +119,11 @@ def with_infer_model(pipe: Pipeline) -> Pipeline:
     from ..train.modelfile import model_digest  # importing it does not import torch
 
     path = Path(model).resolve()
-    pipe.params["infer"] = p.model_copy(update={"model": str(path), "model_digest": model_digest(path)})
+    try:
+        digest = model_digest(path)
+    except InputError:
+        # a damaged or foreign model: no digest, so nothing can run it; `sft3d infer` names the problem,
+        # while status, verify and `run train --redo-unit model` (the fix) still work
+        digest = ""
+    pipe.params["infer"] = p.model_copy(update={"model": str(path), "model_digest": digest})
     return pipe

@@ -18,6 +18,12 @@ from pathlib import Path
 from ..errors import ConfigError, PipelineError
 from .project import Options, open_pipeline, store_path
 
+# SLURM sends SIGTERM at the time limit and SIGKILL KillWait (30 s by default) later. Asking for the
+# signal this many seconds before the limit (``--signal=B:TERM@…``, to the batch shell, which ``exec``
+# makes sft3d itself) gives sft3d the time to finish its training step, save its checkpoint and exit
+# 143, so the next submission resumes instead of losing up to ``train.checkpoint_every`` steps.
+SIGNAL_LEAD_S = 120
+
 # The delimiter of the job bodies inside the submit script (quoted, so nothing in a body is
 # expanded when the script is submitted, only when the job runs).
 HEREDOC = "SBATCH"
@@ -137,18 +143,18 @@ def render(
         f"mkdir -p {shlex.quote(str(logs))}",
         'after=""',
     ]
-    common = [f"--chdir={workdir}"] + resources.directives()
+    common = [f"--chdir={workdir}", f"--signal=B:TERM@{SIGNAL_LEAD_S}"] + resources.directives()
     for k, j in enumerate(jobs):
         run = shlex.join(["run", j.stage, *args, *run_extra, "-j", str(resources.cpus_per_task), "-q"])
         commit = shlex.join(["commit", j.stage, *args])
         array_body = _job(
             [f"--job-name=sft3d-{j.stage}", f"--array=0-{j.tasks - 1}", f"--output={logs}/{j.stage}-%A_%a.out"]
             + common,
-            [f'{exe} {run} --shard "$SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT"'],
+            [f'exec {exe} {run} --shard "$SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT"'],
         )
         commit_body = _job(
             [f"--job-name=sft3d-{j.stage}-commit", f"--output={logs}/{j.stage}-commit-%j.out"] + common,
-            [f"{exe} {commit}"],
+            [f"exec {exe} {commit}"],
         )
         lines += ["", f"# --- {j.stage}: {j.tasks} array task(s), then its commit"]
         lines += _submit("array", array_body, after=k > 0)

@@ -2,39 +2,69 @@
 
 from __future__ import annotations
 
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..errors import PipelineError
+from ..errors import ConfigError, PipelineError
 from ..pipeline import ExecutorSpec, Pipeline
 from ..pipeline.progress import Progress
 from .common import require_complete
 from .project import Options, open_pipeline
 
-MODEL_FILES = ("weights.safetensors", "config.json")
+TRAIN_UNIT = "model"
 
 
 def train(opts: Options, progress: Progress, spec: ExecutorSpec = ExecutorSpec()) -> dict:
-    """Run ``train`` (and whatever it needs: pseudo-labels, synthetic sequences); its summary."""
+    """Run ``train`` (and whatever it needs: pseudo-labels, synthetic sequences); its summary, once
+    the model it reports is checked byte for byte against what was written."""
     pipe = open_pipeline(opts)
+    check_can_train(pipe)
     pipe.run("train", spec, None, progress)
     art = pipe.artifact("train")
+    art.check_unit(TRAIN_UNIT)
     summary = dict(art.manifest()["summary"])
     summary["model"] = str(pipe.reader("train").model_dir())
     summary["artifact"] = str(art.path)
     return summary
 
 
-def export_model(pipe: Pipeline, out: Path) -> int:
-    """Copy the current ``train`` artifact's model (weights + config) into ``out``; files written."""
+def check_can_train(pipe: Pipeline) -> None:
+    """What would fail only after the upstream stages (or stage 1) ran, checked before anything runs:
+    the device, and scans enough for stage 2's pairs."""
+    p = pipe.params["train"]
+    check_device(p.device, "train.device")
+    stage2 = p.steps - int(round(p.steps * p.stage1_fraction))
+    if stage2 > 0:
+        dataset = pipe.dataset.open()
+        lengths = {s: len(dataset.sequence(s).scan_ids) for s in dataset.sequence_ids}
+        if max(lengths.values(), default=0) < 2:
+            raise ConfigError(
+                f"{pipe.dataset.identity.get('root')}: every sequence has fewer than 2 scans "
+                f"({', '.join(f'{s}: {n}' for s, n in lengths.items())}); stage 2 trains on pairs of scans "
+                "— give a longer sequence, or --set train.stage1_fraction=1 for single scans only"
+            )
+
+
+def check_device(device: str, option: str) -> None:
+    """``cpu`` always; ``cuda[:N]`` only where this torch sees a GPU (torch is imported for it)."""
+    if device == "cpu":
+        return
+    from ..train import device_problem
+
+    problem = device_problem(device)
+    if problem:
+        raise ConfigError(f"{option}={device}: {problem}")
+
+
+def export_model(pipe: Pipeline, out: Path, force: bool = False) -> int:
+    """Copy the current ``train`` artifact's model (weights + config), checked against the digests the
+    store recorded, into ``out``; files written."""
+    from ..train.modelfile import copy_model
+
     require_complete(pipe, "train")
-    out.mkdir(parents=True, exist_ok=True)
-    src = pipe.reader("train").model_dir()
-    for name in MODEL_FILES:
-        shutil.copyfile(src / name, out / name)
-    return len(MODEL_FILES)
+    pipe.artifact("train").check_unit(TRAIN_UNIT)
+    return copy_model(pipe.reader("train").model_dir(), out, force)
 
 
 @dataclass
@@ -48,11 +78,16 @@ def infer(opts: Options, progress: Progress, spec: ExecutorSpec = ExecutorSpec()
     """Run ``infer`` over the dataset; its summary, and the scores when the dataset has labels."""
     pipe = open_pipeline(opts)
     p = pipe.params["infer"]
-    if not p.model_digest:
+    if not p.model:
         raise PipelineError("no trained model: run `sft3d train` first (same store and data) or give --model DIR")
-    from ..train.modelfile import read_model_config
+    from ..train.modelfile import load_model, read_model_config
 
-    doc = read_model_config(Path(p.model))  # a broken model folder fails here, before any unit starts
+    train = pipe.artifact("train")
+    if Path(p.model) == (train.unit_dir(TRAIN_UNIT) / "model").resolve():
+        train.check_unit(TRAIN_UNIT)  # the store's own model: the store's digests, and how to redo it
+    check_device(p.device, "infer.device")
+    load_model(Path(p.model))  # every check of the folder (digests, shapes, finite weights) before any unit starts
+    doc = read_model_config(Path(p.model), check_weights=False)
     if p.carry == "hop" and doc["model"]["decoder"].get("query_init", "learned") != "learned":
         raise PipelineError(
             f"infer.carry=hop needs a model with learned queries (train.decoder=unit); {p.model} seeds them by FPS"

@@ -82,10 +82,12 @@ def die_with_parent() -> None:
 
 
 def _ignore_ctrl_c() -> None:
-    """Ctrl-C reaches every process of the terminal's group: the run stops its workers itself, so a
-    worker ignores it instead of printing its own traceback."""
+    """Ctrl-C reaches every process of the terminal's group, and ``timeout`` or SLURM's SIGTERM every
+    process of the job: the run stops its workers itself (they die with it), so a worker ignores both
+    instead of dying half-way with a traceback of its own."""
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 def _malloc_trim() -> Callable[[int], int] | None:

@@ -219,6 +219,15 @@ class Artifact:
             return [f"{UNIT_RECORD} is missing"]
         return check_files(self.unit_dir(unit), record.get("files", {}), full)
 
+    def check_unit(self, unit: str) -> None:
+        """Re-read every byte of a finished unit against its recorded digests: a DamagedFileError
+        naming the first damaged file and how to recompute the unit. What a read that must not act on
+        damaged bytes (a model's weights) pays: ≈ 2 ms per MB."""
+        problems = self.unit_problems(unit, full=True)
+        if problems:
+            rel = problems[0].split(" ")[0]
+            raise damaged(self.unit_dir(unit) / rel, problems[0].removeprefix(rel).strip())
+
     def remove_unit(self, unit: str) -> None:
         """Take a finished unit out (renamed aside first, so a reader never sees half of it); the
         stage is no longer complete. The caller holds the unit's lock."""

@@ -78,9 +78,11 @@ class InferStage(Stage):
         from ..train.online import segment_sequence
 
         p: InferParams = ctx.params
-        if not p.model or not p.model_digest:
+        if not p.model:
             raise PipelineError("no model to run: train one first (sft3d train) or give --model DIR")
-        model = load_model(Path(p.model), p.device)
+        model = load_model(Path(p.model), p.device)  # checks the folder: a damaged one is one line here
+        if not p.model_digest:
+            raise PipelineError(f"{p.model}: the model changed while it was being read; run again")
         seq = ctx.dataset.sequence(unit)
         writer = RaggedWriter(
             out_dir / LABELS,

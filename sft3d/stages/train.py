@@ -232,6 +232,14 @@ class StepBar:
                 flush=True,
             )
 
+    def resumed(self, step: int, mtime: float) -> None:
+        when = time.strftime("%Y-%m-%d %H:%M", time.localtime(mtime))
+        line = f"train: resuming from step {step}/{self.total} (checkpoint of {when})"
+        if self.bar is not None:
+            self.bar.console.print(line)
+        else:
+            print(line, file=sys.stderr, flush=True)
+
     def close(self) -> None:
         if self.bar is not None:
             self.bar.stop()
@@ -249,7 +257,8 @@ class TrainStage(Stage):
     # 6: train.reseed re-seeds on the scan a slot emptied (inference's rule, infer code_version 3)
     # 7: the mask losses through one softplus and one sigmoid per layer (the same formulas; float
     #    rounding differs), stage 2's scans prepared once (scan cache)
-    code_version = 7
+    # 8: config.json records the weights' sha256 (model format 2); the summary's losses per stage
+    code_version = 8
     Params = TrainParams
     Reader = TrainReader
     description = "the online segmenter, trained on pseudo-labels and synthetic sequences"
@@ -270,7 +279,7 @@ class TrainStage(Stage):
         bar = StepBar(p.steps)
         t0 = time.perf_counter()
         try:
-            trainer = Trainer(cfg, real, synth, ctx.work_dir(unit), on_step=bar)
+            trainer = Trainer(cfg, real, synth, ctx.work_dir(unit), on_step=bar, on_resume=bar.resumed)
             rows = trainer.run()
         finally:
             bar.close()
@@ -278,12 +287,10 @@ class TrainStage(Stage):
         write_table(out_dir / METRICS_TABLE, rows, TRAIN_METRICS_SCHEMA)
         plot_losses(rows, out_dir / LOSS_PLOT)
         loss = np.asarray(rows["loss"], dtype=np.float64)
-        tail = max(1, len(loss) // 10)
         return {
             "steps": len(loss),
             "parameters": n_parameters(trainer.model),
-            "first_loss": float(loss[:tail].mean()) if len(loss) else None,
-            "final_loss": float(loss[-tail:].mean()) if len(loss) else None,
+            "loss_by_stage": loss_by_stage(loss, np.asarray(rows["stage"])),
             "real_sequences": len(real),
             "synthetic_sequences": len(synth),
             "timing": {
@@ -299,6 +306,10 @@ class TrainStage(Stage):
         """The loss curve, in tenths of the run."""
         if UNIT not in units:
             return {}
+        from ..train.modelfile import read_model_config
+
+        artifact.check_unit(UNIT)  # what inspect shows of the model is what was written
+        weights = read_model_config(TrainReader(artifact).model_dir())["weights"]
         t = TrainReader(artifact).metrics()
         n = len(t["step"])
         if not n:
@@ -310,7 +321,20 @@ class TrainStage(Stage):
             curve["stage"].append(int(t["stage"][b - 1]))
             for k in ("loss", "dice", "bce", "consistency"):
                 curve[k].append(round(float(np.mean(t[k][a:b])), 4))
-        return {"loss_curve": curve}
+        return {"model": {"weights_sha256": weights["sha256"], "weights_bytes": weights["bytes"]}, "loss_curve": curve}
+
+
+def loss_by_stage(loss: np.ndarray, stage: np.ndarray) -> dict[str, dict[str, float | int]]:
+    """Per training stage: its steps and the mean loss of its first and last tenth. The stages' losses
+    are not comparable (a pair's loss adds the second scan and the consistency term), so a summary
+    never puts stage 1's start beside stage 2's end."""
+    out: dict[str, dict[str, float | int]] = {}
+    for k in (1, 2):
+        v = loss[stage == k]
+        if len(v):
+            tail = max(1, len(v) // 10)
+            out[str(k)] = {"steps": len(v), "first_loss": float(v[:tail].mean()), "final_loss": float(v[-tail:].mean())}
+    return out
 
 
 def plot_losses(rows: dict, path: Path) -> None:

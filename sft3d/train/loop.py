@@ -12,6 +12,7 @@ import contextlib
 import dataclasses
 import functools
 import hashlib
+import io
 import json
 import math
 import os
@@ -24,17 +25,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import InputError
+from ..errors import InputError, PipelineError, Terminated
 from ..ops.frames import to_frame
 from .data import ScanInput, ScanSource, VoxelTargets, make_input, voxel_targets
-from .losses import LossSwitches, ScanTargets, displacements, kept_queries, pair_consistency, scan_loss
+from .losses import LossSwitches, NonFiniteLoss, ScanTargets, displacements, kept_queries, pair_consistency, scan_loss
 from .model import ModelConfig, OnlineSegmenter, VoxelBatch, build_model
 from .online import HandOver
 from .sampler import FtsConfig, Sample, draw_step, step_rng
 from .scan_cache import ScanCache
 
 CHECKPOINT = "checkpoint.pt"
+CHECKPOINT_MAGIC = "sft3d-checkpoint/1"
 METRIC_COLUMNS = ("step", "stage", "loss", "dice", "bce", "consistency", "instances", "lr", "seconds")
+
+
+class TrainingDiverged(PipelineError):
+    """A step's loss or updated weights are NaN or infinite: one line naming the step, the last finite
+    loss and the checkpoint that stays."""
 
 
 @dataclass(frozen=True)
@@ -125,7 +132,8 @@ class Prepared:
 class Trainer:
     """Trains an :class:`OnlineSegmenter` from real and synthetic scan sources.
 
-    ``work_dir`` holds ``checkpoint.pt``; ``on_step(step, total, row)`` reports progress."""
+    ``work_dir`` holds ``checkpoint.pt``; ``on_step(step, total, row)`` reports progress, ``on_resume(step,
+    mtime)`` a resumed run."""
 
     def __init__(
         self,
@@ -134,21 +142,29 @@ class Trainer:
         synthetic: Sequence[ScanSource],
         work_dir: Path,
         on_step: Callable[[int, int, dict], None] | None = None,
+        on_resume: Callable[[int, float], None] | None = None,
     ):
         if not real and not synthetic:
             raise ValueError("nothing to train on: no sequences")
+        if cfg.steps > cfg.stage1_steps and max(s.n_scans for s in [*real, *synthetic]) < 2:
+            raise PipelineError(
+                "train: every sequence has fewer than 2 scans, and stage 2 trains on pairs of scans "
+                "(--set train.stage1_fraction=1 trains on single scans only)"
+            )
         self.cfg = cfg
         self.sources = list(real) + list(synthetic)
         self.real_lengths = [s.n_scans for s in real]
         self.synth_lengths = [s.n_scans for s in synthetic]
         self.work_dir = Path(work_dir)
         self.on_step = on_step or (lambda *a: None)
+        self.on_resume = on_resume or (lambda *a: None)  # (step, the checkpoint's mtime)
         self.device = torch.device(cfg.device)
         torch.manual_seed(cfg.seed)
         self.model: OnlineSegmenter = build_model(cfg.model).to(self.device)
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.rows: dict[str, list] = {c: [] for c in METRIC_COLUMNS}
         self.step = 0
+        self.saved_step: int | None = None  # the step of the checkpoint on disk
         # stage 2's unaugmented scans, prepared once (the same values every draw)
         self.scan_cache: ScanCache[Prepared] = ScanCache()
 
@@ -158,37 +174,31 @@ class Trainer:
         return self.work_dir / CHECKPOINT
 
     def save_checkpoint(self) -> None:
-        self.work_dir.mkdir(parents=True, exist_ok=True)
-        tmp = self.checkpoint_path.with_suffix(".pt.tmp")
-        torch.save(
-            {
-                "config_digest": self.cfg.digest(),
-                "step": self.step,
-                "model": self.model.state_dict(),
-                "optimizer": self.opt.state_dict(),
-                "rows": self.rows,
-                "torch_rng": torch.get_rng_state(),
-            },
-            tmp,
-        )
-        os.replace(tmp, self.checkpoint_path)
+        state = {
+            "config_digest": self.cfg.digest(),
+            "step": self.step,
+            "model": self.model.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "rows": self.rows,
+            "torch_rng": torch.get_rng_state(),
+        }
+        write_checkpoint(self.checkpoint_path, state)
+        self.saved_step = self.step
 
     def load_checkpoint(self) -> bool:
-        """Resume from the working folder's checkpoint; False when there is none."""
+        """Resume from the working folder's checkpoint once its digest holds; False when there is none."""
         path = self.checkpoint_path
         if not path.is_file():
             return False
-        try:
-            state = torch.load(path, map_location=self.device, weights_only=False)
-        except Exception as err:  # a truncated or foreign file: say which, never a traceback
-            raise InputError(path, f"unreadable checkpoint ({type(err).__name__}); delete it to start over") from None
+        state = read_checkpoint(path, self.device)
         if not isinstance(state, dict) or state.get("config_digest") != self.cfg.digest():
             raise InputError(path, "checkpoint was written for another training configuration; delete it to start over")
         self.model.load_state_dict(state["model"])
         self.opt.load_state_dict(state["optimizer"])
         self.rows = state["rows"]
-        self.step = int(state["step"])
+        self.step = self.saved_step = int(state["step"])
         torch.set_rng_state(state["torch_rng"])
+        self.on_resume(self.step, path.stat().st_mtime)
         return True
 
     # --- one step -----------------------------------------------------------------------------
@@ -350,8 +360,12 @@ class Trainer:
         self.opt.zero_grad(set_to_none=True)
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.device.type == "cuda"):
             loss, terms = self._step_loss(samples, stage)
+        if not bool(torch.isfinite(loss.detach())):
+            raise NonFiniteLoss("the loss")
         loss.backward()
         self.opt.step()
+        if not all(bool(torch.isfinite(p).all()) for p in self.model.parameters()):
+            raise NonFiniteLoss("the weights after the update")
         row = {
             "step": self.step,
             "stage": stage,
@@ -368,34 +382,96 @@ class Trainer:
     def run(self) -> dict[str, list]:
         """Train to ``cfg.steps`` (resuming from the checkpoint, if any); returns the metric columns.
 
-        Ctrl-C lets the running step finish, saves a checkpoint and raises KeyboardInterrupt."""
+        Ctrl-C or SIGTERM lets the running step finish, saves a checkpoint and raises KeyboardInterrupt
+        (``Terminated`` for SIGTERM). A step whose loss or weights are not finite stops the run with
+        ``TrainingDiverged``; the last checkpoint (of finite weights) stays as it was."""
         self.load_checkpoint()
-        with _deferred_interrupt() as interrupted:
+        with _deferred_stop() as stop_signal:
             while self.step < self.cfg.steps:
-                row = self.train_step()
-                stop = interrupted()  # read once: a signal arriving later is seen after the next step
+                try:
+                    row = self.train_step()
+                except NonFiniteLoss as err:
+                    raise self._diverged(err.what) from None
+                stop = stop_signal()  # read once: a signal arriving later is seen after the next step
                 if stop or self.step % self.cfg.checkpoint_every == 0 or self.step == self.cfg.steps:
                     self.save_checkpoint()
                 self.on_step(self.step, self.cfg.steps, row)
+                if stop == signal.SIGTERM:
+                    raise Terminated
                 if stop:
                     raise KeyboardInterrupt
         return self.rows
 
+    def _diverged(self, what: str) -> TrainingDiverged:
+        losses = self.rows["loss"]
+        last = f"last finite loss {losses[-1]:.4g} at step {self.step - 1}" if losses else "no finite step before it"
+        kept = (
+            f"the checkpoint of step {self.saved_step} in {self.checkpoint_path.parent} is kept"
+            if self.saved_step is not None
+            else "no checkpoint was written yet"
+        )
+        return TrainingDiverged(
+            f"train: {what} is not finite at step {self.step} ({last}, lr {self.cfg.lr:g}); "
+            f"the training diverged — lower train.lr; {kept}"
+        )
+
+
+def write_checkpoint(path: Path, state: dict) -> None:
+    """``path``: a header line with the blake2b digest and size of the torch payload that follows,
+    written aside and renamed into place; a failed write (a full disk) leaves nothing behind."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    payload = buf.getbuffer()
+    header = f"{CHECKPOINT_MAGIC} {hashlib.blake2b(payload, digest_size=16).hexdigest()} {len(payload)}\n"
+    tmp = path.with_suffix(".pt.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(header.encode())
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise OSError(err.errno, err.strerror, str(path)) from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def read_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict:
+    """A checkpoint's state after its header's digest and size are checked; one line otherwise."""
+    data = path.read_bytes()
+    head, _, payload = data.partition(b"\n")
+    parts = head.decode("ascii", "replace").split(" ")
+    if len(parts) != 3 or parts[0] != CHECKPOINT_MAGIC:
+        raise InputError(path, "not an sft3d checkpoint (no digest header); delete it to start over")
+    digest, size = parts[1], parts[2]
+    if str(len(payload)) != size or hashlib.blake2b(payload, digest_size=16).hexdigest() != digest:
+        raise InputError(path, "damaged checkpoint (its digest does not match its bytes); delete it to start over")
+    try:
+        return torch.load(io.BytesIO(payload), map_location=device, weights_only=False)
+    except Exception as err:  # a digest that holds over bytes torch cannot read: say which, never a traceback
+        raise InputError(path, f"unreadable checkpoint ({type(err).__name__}); delete it to start over") from None
+
 
 @contextlib.contextmanager
-def _deferred_interrupt():
-    """SIGINT sets a flag instead of interrupting a step half-way (outside the main thread: no change)."""
-    flag = {"set": False}
+def _deferred_stop():
+    """SIGINT and SIGTERM set a flag (the signal) instead of interrupting a step half-way (outside the
+    main thread: no change)."""
+    flag: dict[str, int] = {"signal": 0}
 
     def handler(signum, frame):
-        flag["set"] = True
+        flag["signal"] = signum
 
     try:
-        previous = signal.signal(signal.SIGINT, handler)
+        previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     except ValueError:  # not the main thread
-        yield lambda: False
+        yield lambda: 0
         return
     try:
-        yield lambda: flag["set"]
+        yield lambda: flag["signal"]
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for s, h in previous.items():
+            signal.signal(s, h)

@@ -68,9 +68,20 @@ def pairwise_cost(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     return BCE_COST * bce + DICE_COST * dice
 
 
+class NonFiniteLoss(ArithmeticError):
+    """A step produced NaN or infinity (in ``what``): the weights have diverged."""
+
+    def __init__(self, what: str):
+        super().__init__(what)
+        self.what = what
+
+
 def hungarian(cost: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
     """Optimal one-to-one assignment: (query indices, instance indices), min(Q, K) pairs, sorted by instance."""
-    q, k = linear_sum_assignment(cost.detach().cpu().double().numpy())
+    c = cost.detach().cpu().double().numpy()
+    if not np.isfinite(c).all():  # scipy would raise "matrix contains invalid numeric entries"
+        raise NonFiniteLoss("the matching cost")
+    q, k = linear_sum_assignment(c)
     order = np.argsort(k, kind="stable")
     return q[order], k[order]
 
