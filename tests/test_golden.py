@@ -3,7 +3,10 @@ array's dtype, shape and values, every Parquet column's values, each unit's stat
 ``link``, compared with the digests recorded in ``tests/golden/digests.json`` by the code at
 053b2e6 (``python tests/golden/digests.py --write`` re-records them, only on purpose). Re-recorded at
 issue 13 for exactly two intended changes, nothing upstream of them: the objects table's new
-``origin_x`` / ``origin_y`` columns and the synth stage's new default (paper-mode PCSS)."""
+``origin_x`` / ``origin_y`` columns and the synth stage's new default (paper-mode PCSS). Re-recorded
+on 2026-12-21 by deb0b55's code when float columns started being compared to 12 significant digits
+(scipy 1.17.1's qhull starts hulls at another vertex, which moved the links' IoU in its last bits);
+every other digest stayed as it was."""
 
 from __future__ import annotations
 

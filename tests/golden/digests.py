@@ -19,6 +19,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 
@@ -57,12 +58,23 @@ def zarr_digests(path: Path) -> dict[str, str]:
     return out
 
 
+# Float columns are compared to 12 significant digits: a value computed from a convex hull's
+# vertices (e.g. the links' BEV IoU) moves in its last bits with the vertex qhull starts from, which
+# changed between scipy releases (the iou column of sim6's links at scipy 1.17.1, same code).
+FLOAT_DIGITS = 12
+
+
+def _comparable(values: list) -> list:
+    return [float(f"{v:.{FLOAT_DIGITS}g}") if isinstance(v, float) else v for v in values]
+
+
 def parquet_digests(path: Path) -> dict[str, str]:
     table = pq.read_table(path)
     out = {}
     for name in sorted(table.column_names):
         col = table.column(name)
-        out[name] = _h(str(col.type).encode(), json.dumps(col.to_pylist(), sort_keys=True, default=repr).encode())
+        values = _comparable(col.to_pylist()) if pa.types.is_floating(col.type) else col.to_pylist()
+        out[name] = _h(str(col.type).encode(), json.dumps(values, sort_keys=True, default=repr).encode())
     out["__rows__"] = str(table.num_rows)
     return out
 
