@@ -172,7 +172,7 @@ def main(ctx, store, dataset, root, sequences, config_file, sets):
 def run(opts, stage, spec, shard, redo, quiet):
     """Run STAGE and whatever it needs upstream; finished units are kept, so a rerun resumes.
 
-    STAGE is one of: ground, aggregate, cluster, link, validmap, objects, synth, train, infer.
+    STAGE is one of: ground, aggregate, cluster, link, validmap, objects, synth, pretrain, train, infer.
 
     \b
     Example:
@@ -396,10 +396,11 @@ def export(opts, stage, out_dir, fmt, force):
     from .app.export import export as run_export
 
     if stage == "train":
-        from .app.project import open_pipeline
-        from .app.training import export_model
+        from .app.training import export_trained
 
-        n = export_model(open_pipeline(opts), Path(out_dir), force)
+        n, note = export_trained(opts, Path(out_dir), force)
+        if note:
+            click.echo(f"note: {note}", err=True)
         click.echo(f"train: wrote the model ({n} files) to {out_dir}  (sft3d infer --model {out_dir})")
         return
     res = run_export(opts, stage, Path(out_dir), fmt, force)
@@ -702,6 +703,8 @@ def infer(opts, model_dir, device, spec, as_json):
     sets = tuple(f"infer.{k}={v}" for k, v in (("model", model), ("device", device)) if v)
     with progress_for(as_json) as progress:
         res = run_infer(opts.with_sets(sets), progress, spec)
+    if res.note:
+        click.echo(f"note: {res.note}", err=True)
     if as_json:
         click.echo(json.dumps(res.summary, indent=2))
         return

@@ -56,7 +56,18 @@ def test_run_status_inspect_export(cli, tmp_path):
     r = cli("status", "--json")
     assert [(s["stage"], s["label"]) for s in json.loads(r.output)] == [
         (name, "MISSING")
-        for name in ("ground", "aggregate", "cluster", "link", "validmap", "objects", "synth", "train", "infer")
+        for name in (
+            "ground",
+            "aggregate",
+            "cluster",
+            "link",
+            "validmap",
+            "objects",
+            "synth",
+            "pretrain",
+            "train",
+            "infer",
+        )
     ]
     cli("run", "ground", "-q")
     st = {s["stage"]: s for s in json.loads(cli("status", "--json").output)}

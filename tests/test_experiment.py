@@ -96,7 +96,10 @@ def ran(data):
 
 def test_two_variant_experiment_tables_equal_sft3d_eval(data, ran):
     assert "note: the real test set is skipped: no SemanticKITTI scans at" in ran.output
-    assert f"{STEPS} steps for each of {2 * SEEDS} distinct training runs" in ran.output
+    # "plain" has cls=false, a stage-1 parameter: no stage 1 is shared
+    assert (
+        f"{STEPS} steps for each of {2 * SEEDS} distinct training runs, which share {2 * SEEDS} stage 1s" in ran.output
+    )
     runs = pq.read_table(data / "out" / "two.runs.parquet").to_pylist()
     summary = pq.read_table(data / "out" / "two.parquet").to_pylist()
     # shape: one row per variant × seed × test set; one summary row per variant × test set
@@ -203,7 +206,9 @@ def test_shipped_experiments_load_and_list(data):
     # 19 distinct configurations × 3 seeds (copy-paste included): UNIT = components/none; SFT3D = every table's full row and
     # efficiency's tiny, but not N_s=600 here (SETS' synth.n_objects=100 is SFT3D's, a variant's own
     # value wins); efficiency's paper model fixes its steps and is not in the budget
-    assert p.n_runs == 19 * 3 and p.steps == exp.steps_for_budget(120, [TEST_SCANS] * (19 * 3))
+    assert p.n_runs == 19 * 3 and p.steps == exp.steps_for_budget(120, [TEST_SCANS] * (19 * 3), n_stage1=p.n_stage1)
+    # variants that differ only in stage-2 parameters (PCSS, FTS, the motion weights, …) share stage 1
+    assert 3 <= p.n_stage1 < p.n_runs and p.n_stage1 % 3 == 0
 
 
 EFFICIENCY = """

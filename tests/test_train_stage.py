@@ -94,14 +94,16 @@ def test_train_writes_model_metrics_and_plot(trained):
 
 
 @pytest.mark.slow
-def test_kill_and_resume_repeats_the_uninterrupted_run(trained, sim8, tmp_path):
+@pytest.mark.parametrize("stage", ["pretrain", "train"])
+def test_kill_and_resume_repeats_the_uninterrupted_run(trained, sim8, tmp_path, stage):
+    """kill -9 inside stage 1 (the pretrain stage, first checkpoint at step 2) or stage 2 (step 4)."""
     pipe_ref, _ = trained
     store = tmp_path / "store"
     args = [sys.executable, "-m", "sft3d.cli", *_args(sim8, store), "train"]
     env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE")
     proc = subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     pipe = open_pipeline(Options(dataset="sim", root=str(sim8), store=str(store), sets=SETS))
-    ckpt = pipe.artifact("train").work_dir("model") / "checkpoint.pt"
+    ckpt = pipe.artifact(stage).path / "model.work" / "checkpoint.pt"
     deadline = time.time() + 400
     while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.05)
@@ -109,7 +111,7 @@ def test_kill_and_resume_repeats_the_uninterrupted_run(trained, sim8, tmp_path):
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     killed_at = read_checkpoint(ckpt)["step"]
-    assert 0 < killed_at < 6 and not pipe.artifact("train").is_complete()
+    assert (0 < killed_at < 3 if stage == "pretrain" else 3 < killed_at < 6) and not pipe.artifact(stage).is_complete()
     res = run_sft3d(*_args(sim8, store), "train", timeout=400)
     assert res.returncode == 0, res.stderr
     assert _metrics(pipe) == _metrics(pipe_ref)  # same losses, step for step, bit for bit
@@ -282,13 +284,14 @@ def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(sim8, tmp_path):
     pipe = open_pipeline(
         Options(dataset="sim", root=str(sim8), store=str(store), sets=SETS + ("train.checkpoint_every=100",))
     )
-    pipe.run("synth")  # upstream first, so that the interrupt lands in training
+    pipe.run("synth")
+    pipe.run("pretrain")  # upstream first (stage 1 too), so that the interrupt lands in stage 2
     args = [sys.executable, "-m", "sft3d.cli", *_args(sim8, store, "train.checkpoint_every=100"), "train"]
     proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seen = []
     for line in proc.stderr:  # wait for the first training step, so that the interrupt lands in training
         seen.append(line)
-        if "train: step" in line:
+        if "] train: step" in line:
             break
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=300)
@@ -298,5 +301,5 @@ def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(sim8, tmp_path):
     assert "Traceback" not in err
     ckpt = pipe.artifact("train").work_dir("model") / "checkpoint.pt"
     state = read_checkpoint(ckpt)  # saved on the interrupt (checkpoint_every is 100)
-    assert 1 <= state["step"] < 6
+    assert 3 < state["step"] < 6  # stage 2's steps (stage 1's three are the pretrain stage's)
     assert not pipe.artifact("train").is_complete()

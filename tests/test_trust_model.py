@@ -244,9 +244,9 @@ def test_sigterm_during_training_saves_a_checkpoint_and_exits_143(sim8, trained_
     args = [sys.executable, "-m", "sft3d.cli", *_args(sim8, store, *sets), "train"]
     proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seen = []
-    for line in proc.stderr:
+    for line in proc.stderr:  # stage 1 (the pretrain stage) is training too: the signal lands there
         seen.append(line)
-        if "train: step" in line:
+        if "] pretrain: step" in line:
             break
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=300)
@@ -254,8 +254,8 @@ def test_sigterm_during_training_saves_a_checkpoint_and_exits_143(sim8, trained_
     assert proc.returncode == 143, err
     assert err.strip().splitlines()[-1].startswith("terminated (SIGTERM)") and "Traceback" not in err
     pipe = open_pipeline(Options(dataset="sim", root=str(sim8), store=str(store), sets=SETS + sets))
-    state = read_checkpoint(pipe.artifact("train").work_dir("model") / "checkpoint.pt")
-    assert 1 <= state["step"] < 40  # saved on the signal (checkpoint_every is 100)
+    state = read_checkpoint(pipe.artifact("pretrain").work_dir("model") / "checkpoint.pt")
+    assert 1 <= state["step"] < 20  # saved on the signal (checkpoint_every is 100; stage 1 has 20 steps)
     r = sft3d(*_args(sim8, store, *sets, "train.steps=" + str(state["step"] + 1)), "train")
     assert r.returncode == 0, r.stderr  # another step count is another configuration: trains afresh
 
@@ -279,7 +279,7 @@ def test_a_diverging_training_stops_with_one_line_naming_the_step(sim8, trained_
     r = cli(*_args(sim8, store, "train.lr=1e6", "train.steps=12"), "train", expect=1)
     line = r.output.strip().splitlines()[-1]
     m = re.fullmatch(
-        r"error: train: (the loss|the matching cost|the weights after the update) is not finite at step (\d+) "
+        r"error: (pre)?train: (the loss|the matching cost|the weights after the update) is not finite at step (\d+) "
         r"\((last finite loss \S+ at step \d+|no finite step before it), lr 1e\+06\); the training diverged — "
         r"lower train.lr; (the checkpoint of step \d+ in \S+ is kept|no checkpoint was written yet)",
         line,

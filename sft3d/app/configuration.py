@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from ..config import derived_params
 from ..config.toml import dumps
 from ..pipeline.fingerprint import to_jsonable
 from .project import Options, open_pipeline
@@ -18,8 +19,10 @@ def resolved_config(opts: Options) -> dict:
         "sequences": list(pipe.dataset.identity.get("sequences", [])),
         **pipe.dataset.identity.get("options", {}),  # the reader's options, as it resolved them
     }
+    derived = derived_params()  # computed from another stage's (e.g. pretrain from train): not settable
     for name in pipe.order():
-        doc[name] = to_jsonable(pipe.params[name])
+        if name not in derived:
+            doc[name] = to_jsonable(pipe.params[name])
     return doc
 
 

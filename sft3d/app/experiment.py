@@ -13,11 +13,12 @@ first, with the ``-j`` workers.
 the step and inference costs measured on this machine (``STEP_SECONDS``, ``INFER_SECONDS_PER_SCAN``,
 ``RUN_OVERHEAD_S``)::
 
-    steps = floor((60 · budget − Σ_runs (overhead + test scans · infer s/scan)) / (runs · s/step))
-    s/step = stage1_fraction · single-scan step + (1 − stage1_fraction) · pair step
+    steps = floor((60 · budget − Σ_runs (overhead + test scans · infer s/scan))
+                  / (stage 1s · stage1_fraction · single-scan step + runs · (1 − stage1_fraction) · pair step))
 
 over the distinct training runs of all experiments asked for (a configuration shared by two
-experiments counts once). Runs whose variant fixes ``train.steps`` (the paper-sized model of
+experiments counts once), of which variants that differ only in stage-2 parameters share one stage
+1 (the ``pretrain`` stage's artifact, trained once). Runs whose variant fixes ``train.steps`` (the paper-sized model of
 ``efficiency``) and the baselines are not in the sum; neither are the pseudo-labels and synthetic
 sequences, computed once for all variants.
 """
@@ -94,6 +95,7 @@ class Plan:
     test_sets: dict[str, TestSet]
     notes: list[str] = field(default_factory=list)
     n_runs: int = 0  # distinct training runs the budget is shared by
+    n_stage1: int = 0  # distinct stage 1s among them (pretrain artifacts, each trained once)
 
     def seeds_of(self, exp: defs.Experiment, settings: Settings) -> list[int]:
         return list(range(exp.seeds or settings.seeds))
@@ -113,17 +115,24 @@ def mean_step_seconds(preset: str = "tiny", stage1_fraction: float = STAGE1_FRAC
     return stage1_fraction * single + (1 - stage1_fraction) * pair
 
 
-def steps_for_budget(budget_min: float, run_test_scans: list[int], preset: str = "tiny") -> int:
-    """Training steps per run so that runs with these test scan counts fit ``budget_min`` minutes."""
+def steps_for_budget(
+    budget_min: float, run_test_scans: list[int], preset: str = "tiny", n_stage1: int | None = None
+) -> int:
+    """Training steps per run so that runs with these test scan counts fit ``budget_min`` minutes,
+    ``n_stage1`` of them training their own stage 1 (the others share one: default, none do)."""
     if budget_min <= 0:
         raise ConfigError(f"--budget {budget_min}: give a number of minutes > 0")
     if not run_test_scans:
         raise ConfigError("--budget: the experiments asked for have no training runs to share it")
     fixed = sum(RUN_OVERHEAD_S + n * INFER_SECONDS_PER_SCAN[preset] for n in run_test_scans)
-    step_s = mean_step_seconds(preset)
-    steps = math.floor((60 * budget_min - fixed) / (len(run_test_scans) * step_s))
+    n_runs = len(run_test_scans)
+    n1 = n_runs if n_stage1 is None else n_stage1
+    single, pair = STEP_SECONDS[preset]
+    # seconds per unit of "steps": every run's stage 2, and each distinct stage 1 once
+    step_s = n1 * STAGE1_FRACTION * single + n_runs * (1 - STAGE1_FRACTION) * pair
+    steps = math.floor((60 * budget_min - fixed) / step_s)
     if steps < 1:
-        need = (fixed + len(run_test_scans) * step_s) / 60
+        need = (fixed + step_s) / 60
         raise ConfigError(
             f"--budget {budget_min:g} is too small for {len(run_test_scans)} training runs: "
             f"at least {math.ceil(need * 10) / 10:g} minutes for one step each"
@@ -201,22 +210,28 @@ def _apply_budget(p: Plan, settings: Settings) -> None:
         for name, ts in p.test_sets.items()
     }
     runs: dict[tuple[str, int], int] = {}  # distinct (training configuration, seed) → test scans
+    stage1: set[str] = set()  # distinct stage 1s (pretrain artifacts): shared between their runs
     for exp in p.experiments:
         used = _used_test_sets(exp, p)
         for v in exp.variants:
             if not (v.trained and v.runnable) or any(s.startswith("train.steps=") for s in v.sets):
                 continue
             for seed in p.seeds_of(exp, settings):
-                key = (_train_key(p, exp, v, seed), seed)
+                train_fp, pretrain_fp = _train_key(p, exp, v, seed)
+                key = (train_fp, seed)
                 runs[key] = max(runs.get(key, 0), sum(scans[t.name] for t in used))
+                stage1.add(pretrain_fp)
     p.n_runs = len(runs)
-    p.steps = steps_for_budget(settings.budget, list(runs.values()))
+    p.n_stage1 = len(stage1)
+    p.steps = steps_for_budget(settings.budget, list(runs.values()), n_stage1=p.n_stage1)
 
 
-def _train_key(p: Plan, exp: defs.Experiment, v: defs.Variant, seed: int) -> str:
-    """The training configuration's fingerprint with the steps left out (they are what is decided)."""
-    sets = _train_sets(p.train_opts.sets, exp, v, seed, None) + ("train.steps=1",)
-    return open_pipeline(dataclasses.replace(p.train_opts, sets=sets)).fingerprint("train")
+def _train_key(p: Plan, exp: defs.Experiment, v: defs.Variant, seed: int) -> tuple[str, str]:
+    """The fingerprints of the training configuration and of its stage 1, with the steps fixed (they
+    are what is decided; any one value tells the same configurations apart)."""
+    sets = _train_sets(p.train_opts.sets, exp, v, seed, None) + ("train.steps=1000",)
+    pipe = open_pipeline(dataclasses.replace(p.train_opts, sets=sets))
+    return pipe.fingerprint("train"), pipe.fingerprint("pretrain")
 
 
 def _used_test_sets(exp: defs.Experiment, p: Plan) -> list[TestSet]:
@@ -508,8 +523,8 @@ def _plan_line(p: Plan, settings: Settings) -> str:
         return f"experiments {names}: {steps}"
     return (
         f"experiments {names}: budget {settings.budget:g} min → {p.steps} steps for each of {p.n_runs} "
-        f"distinct training runs (≈{mean_step_seconds():.2f} s per step here; baselines, pseudo-labels and "
-        "synthetic sequences not counted)"
+        f"distinct training runs, which share {p.n_stage1} stage 1s (≈{mean_step_seconds():.2f} s per step "
+        "here; baselines, pseudo-labels and synthetic sequences not counted)"
     )
 
 

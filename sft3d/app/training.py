@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -10,6 +10,7 @@ from ..errors import ConfigError, PipelineError
 from ..pipeline import ExecutorSpec, Pipeline
 from ..pipeline.progress import Progress
 from .common import require_complete
+from .last import Chosen, record_last, with_last
 from .project import Options, open_pipeline
 
 TRAIN_UNIT = "model"
@@ -23,6 +24,7 @@ def train(opts: Options, progress: Progress, spec: ExecutorSpec = ExecutorSpec()
     pipe.run("train", spec, None, progress)
     art = pipe.artifact("train")
     art.check_unit(TRAIN_UNIT)
+    record_last(opts, tuple(pipe.closure("train")))
     summary = dict(art.manifest()["summary"])
     summary["model"] = str(pipe.reader("train").model_dir())
     summary["artifact"] = str(art.path)
@@ -57,6 +59,13 @@ def check_device(device: str, option: str) -> None:
         raise ConfigError(f"{option}={device}: {problem}")
 
 
+def export_trained(opts: Options, out: Path, force: bool = False) -> tuple[int, str]:
+    """``sft3d export train``: the model of the last `sft3d train` (given no --set / --config), else
+    of the given configuration; files written and the note saying which it was."""
+    chosen = with_last(opts, "train")
+    return export_model(open_pipeline(chosen.opts), out, force), chosen.note
+
+
 def export_model(pipe: Pipeline, out: Path, force: bool = False) -> int:
     """Copy the current ``train`` artifact's model (weights + config), checked against the digests the
     store recorded, into ``out``; files written."""
@@ -72,10 +81,29 @@ class InferResult:
     summary: dict[str, Any]
     eval: Any = None  # an EvalResult when the dataset has labels
     extra: dict = field(default_factory=dict)
+    note: str = ""  # which model, when it is the last `sft3d train`'s rather than the default's
+
+
+def last_model(opts: Options) -> Chosen:
+    """``opts`` plus the options of the last `sft3d train` on this data, when the user named no model
+    and gave no options of their own (``infer.*`` options, e.g. the device, are theirs to add)."""
+    own = [s for s in opts.sets if not s.startswith("infer.")]
+    if own or opts.config or any(s.startswith("infer.model=") for s in opts.sets):
+        return Chosen(opts)
+    chosen = with_last(replace(opts, sets=()), "train")
+    if not chosen.note:
+        return Chosen(opts)
+    return Chosen(chosen.opts.with_sets(opts.sets), chosen.note.replace("train: the artifact", "infer: the model"))
 
 
 def infer(opts: Options, progress: Progress, spec: ExecutorSpec = ExecutorSpec()) -> InferResult:
-    """Run ``infer`` over the dataset; its summary, and the scores when the dataset has labels."""
+    """Run ``infer`` over the dataset; its summary, and the scores when the dataset has labels.
+
+    Without a model (``infer.model``) and without options of the user's own, the model is the one the
+    last `sft3d train` on this data built (the note says so); the options that ran are recorded, so
+    that ``eval --pred-stage infer``, ``view infer`` and ``export infer`` read these labels."""
+    chosen = last_model(opts)
+    opts = chosen.opts
     pipe = open_pipeline(opts)
     p = pipe.params["infer"]
     if not p.model:
@@ -93,11 +121,12 @@ def infer(opts: Options, progress: Progress, spec: ExecutorSpec = ExecutorSpec()
             f"infer.carry=hop needs a model with learned queries (train.decoder=unit); {p.model} seeds them by FPS"
         )
     pipe.run("infer", spec, None, progress)
+    record_last(opts, ("infer",))
     art = pipe.artifact("infer")
     summary = dict(art.manifest()["summary"])
     summary.update({"model": p.model, "artifact": str(art.path)})
     dataset = pipe.dataset.open()
-    result = InferResult(summary)
+    result = InferResult(summary, note=chosen.note)
     if all(dataset.sequence(s).has_labels for s in dataset.sequence_ids):
         from .evaluation import evaluate_stage
 

@@ -20,10 +20,31 @@ from .model import StageParams, build
 
 
 def stage_params() -> dict[str, type[StageParams]]:
-    """Every stage's parameter model, in pipeline order."""
+    """The parameter model of every stage whose parameters are set (``--set``, config files,
+    presets), in pipeline order; not the derived ones (see :func:`derived_params`)."""
     from ..stages import all_stages
 
-    return {name: st.Params for name, st in all_stages().items()}
+    return {name: st.Params for name, st in all_stages().items() if not _derived_from(st.Params)}
+
+
+def derived_params() -> dict[str, type[StageParams]]:
+    """Stages whose parameters are computed from another stage's (``Params.derived_from`` names it,
+    ``Params.derive(its params)`` computes them), e.g. ``pretrain`` from ``train``."""
+    from ..stages import all_stages
+
+    return {name: st.Params for name, st in all_stages().items() if _derived_from(st.Params)}
+
+
+def _derived_from(cls: type) -> str | None:
+    return getattr(cls, "derived_from", None)
+
+
+def _refuse_derived(stage: str, where: str) -> None:
+    """A derived stage's parameters are set through the stage they derive from."""
+    cls = derived_params().get(stage)
+    if cls is not None:
+        source = _derived_from(cls)
+        raise ConfigError(f"{where}: {stage}'s parameters are {source}'s (e.g. --set {source}.lr=…, or [{source}])")
 
 
 def apply_overrides(params: StageParams, overrides: dict[str, Any], stage: str, source: str) -> StageParams:
@@ -79,7 +100,8 @@ def load_config_file(path: str | Path | None) -> FileConfig:
             cfg.dataset = dict(value)  # keys other than name/root/sequences: the adapter's options
         elif key == "store":
             cfg.store = str(value)
-        elif key in known:
+        elif key in known or key in derived_params():
+            _refuse_derived(key, f"{p}: [{key}]")
             if not isinstance(value, dict):
                 raise ConfigError(f"{p}: [{key}] must be a table of parameters")
             cfg.stages[key] = dict(value)
@@ -94,7 +116,9 @@ def resolve_params(dataset: str, file_cfg: FileConfig, overrides: dict[str, dict
 
     preset_params = preset(dataset).params
     known = stage_params()
+    derived = derived_params()
     for stage in overrides:
+        _refuse_derived(stage, f"--set {stage}.…")
         if stage not in known:
             raise ConfigError(f"--set: unknown stage {stage!r} (stages: {', '.join(known)})")
     resolved = {}
@@ -104,6 +128,8 @@ def resolve_params(dataset: str, file_cfg: FileConfig, overrides: dict[str, dict
         p = apply_overrides(p, file_cfg.stages.get(stage, {}), stage, str(file_cfg.path))
         p = apply_overrides(p, overrides.get(stage, {}), stage, "--set")
         resolved[stage] = p
+    for stage, cls in derived.items():
+        resolved[stage] = cls.derive(resolved[_derived_from(cls)])  # type: ignore[attr-defined]
     return resolved
 
 

@@ -9,6 +9,7 @@ from .ground import GroundStage
 from .infer import InferStage
 from .link import LinkStage
 from .objects import ObjectsStage
+from .pretrain import PretrainStage
 from .synth import SynthStage
 from .train import TrainStage
 from .validmap import ValidMapStage
@@ -23,6 +24,7 @@ def all_stages() -> dict[str, Stage]:
         ValidMapStage(),
         ObjectsStage(),
         SynthStage(),
+        PretrainStage(),
         TrainStage(),
         InferStage(),
     ]

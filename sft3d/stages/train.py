@@ -1,91 +1,38 @@
 """Stage ``train``: the online segmenter trained on the pipeline's pseudo-labels (``link``) and, with
-PCSS, the ``synth`` stage's synthetic sequences. One unit, ``model``; torch is imported inside it.
+PCSS, the ``synth`` stage's synthetic sequences. Stage 1 (single augmented scans) is the ``pretrain``
+stage's artifact; this stage continues from its end state with stage 2 (FTS pairs or chains). One
+unit, ``model``; torch is imported inside it.
 
 Writes, in the unit ``model/``: ``model/weights.safetensors`` + ``model/config.json`` (the model that
-``sft3d export train`` copies), ``metrics.parquet`` (one row per step: stage, loss terms, lr, seconds)
-and ``loss.png``. Checkpoints go to the unit's working folder ``model.work/`` every
-``train.checkpoint_every`` steps, so a killed run resumes from the last one; ``gc`` keeps the working
-folder of the current configuration.
+``sft3d export train`` copies), ``metrics.parquet`` (one row per step of both stages: stage, loss
+terms, lr, seconds) and ``loss.png``. Checkpoints go to the unit's working folder ``model.work/``
+every ``train.checkpoint_every`` steps, so a killed run resumes from the last one; ``gc`` keeps the
+working folder of the current configuration.
 """
 
 from __future__ import annotations
 
-import functools
-import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field
 
-from ..config.model import StageParams
 from ..io.tables import TRAIN_METRICS_SCHEMA, read_table, write_table
 from ..pipeline.stage import Reader, Stage, StageContext
+from .training import (
+    StepBar,
+    TrainParams,
+    loss_by_stage,
+    plot_losses,
+    real_sources,
+    synthetic_sources,
+    train_config,
+)
 
 UNIT = "model"
 MODEL_DIR = "model"
 METRICS_TABLE = "metrics.parquet"
 LOSS_PLOT = "loss.png"
-
-
-class TrainParams(StageParams):
-    """The online segmenter's training (``sft3d train``); formulas in DESIGN.md, "Training".
-
-    ``preset``: "tiny" (CPU: 0.3 m voxels, 16-32-48-64 U-Net, 100 queries, 3 decoder layers) or
-    "paper" (GPU: 0.15 m, Res16UNet34C-sized, 300 queries × 128-d, bf16 autocast on CUDA)."""
-
-    preset: Literal["tiny", "paper"] = "tiny"
-    # how queries find their masks: "unit" (UNIT's learned queries), "local" (sft3d's FPS-seeded queries
-    # with a centre and a locality term, see sft3d/train/model.py); "preset": tiny local, paper unit
-    decoder: Literal["preset", "unit", "local"] = "preset"
-    steps: int = Field(1000, ge=1)  # optimisation steps over both stages
-    stage1_fraction: float = Field(0.3, ge=0, le=1)  # share of the steps on single augmented scans; the rest on pairs
-    batch_single: int = Field(0, ge=0)  # scans per stage-1 step; 0: the preset's (tiny 1, paper 3)
-    batch_pair: int = Field(0, ge=0)  # pairs per stage-2 step; 0: the preset's (tiny 1, paper 4)
-    # 0: the preset's. paper 1e-4 (the paper's); tiny 1e-3, because a CPU run has ~1,000 steps, not
-    # epochs (measured before the collapse fixes below: after 120 steps mean Dice 0.992 at 1e-4, 0.904 at 1e-3)
-    lr: float = Field(0.0, ge=0)
-    weight_decay: float = Field(1e-2, ge=0)
-    pcss: bool = True  # mix the synth stage's synthetic sequences into stage 2
-    synthetic_ratio: float = Field(0.5, ge=0, le=1)  # share of stage-2 pairs drawn from synthetic sequences
-    fts_max_gap: int = Field(4, ge=1)  # FTS: k uniform in 1..max_gap (1: adjacent scans only)
-    fts_reverse: bool = True  # FTS: reversed order with p = 0.5
-    fts_fixed_gap: int = Field(0, ge=0)  # > 0: always this gap
-    # scans per stage-2 sample, each scan's queries carried into the next (2: the paper's pairs; more:
-    # sft3d's extension, chains whose every gap is drawn as FTS draws k, so training sees several hops)
-    fts_chain: int = Field(2, ge=2)
-    # stage 2: before each pair (or chain), up to this many scans (uniform 0..burn_in) that precede it in
-    # its direction of travel run without gradient as inference runs a sequence (carry, re-seeding), so
-    # the pair starts from the queries inference would hand it (sft3d's extension; 0: fresh queries)
-    burn_in: int = Field(0, ge=0)
-    # stage 2: slots that owned no voxel of a scan start over for the next, as `infer.reseed` does
-    # (sft3d's; false: carried queries as they are, the paper's pairs). Measured (make train, 2026-12-15,
-    # re-seeding then on the next scan itself): on, with or without burn-in, the learned locality
-    # collapsed (median weight 2.3 → 0.005 per metre) and S_assoc^temp fell to 0.004–0.008
-    reseed: bool = False
-    # stage 2, metres: an instance is matched only to a query whose centre is within this distance of
-    # its centroid (the scan-wide slot: any); 0: Hungarian over all queries (the paper's). Handed-over
-    # queries can all be far from an object, and matching one anyway teaches every query to reach far
-    match_radius: float = Field(0.0, ge=0)
-    # stage 2: an instance the previous scan of its pair (or chain) also has keeps the query it was
-    # matched to there, at every decoder layer; Hungarian matches the rest (sft3d's, as MOTR's track
-    # queries). false: each scan matched on its own (the paper's)
-    track_match: bool = False
-    cls: bool = True  # DWL confidence weights
-    mwdo: bool = True  # DWL motion weights
-    consistency: bool = True  # time-consistency KL
-    alpha: float = Field(0.6, ge=0, le=1)
-    eps: float = Field(0.1, ge=0, le=1)
-    beta: float = Field(0.2, gt=0)
-    # instances (not ground) with fewer stride-1 voxels are left out of the loss, their voxels ignored.
-    # Pseudo-labels have 118–175 ids per scan, half of them < 20 voxels at 0.3 m, more than the 100
-    # queries: Hungarian then leaves the large masks (ground) unmatched and the masks collapse
-    min_voxels: int = Field(20, ge=0)
-    seed: int = 0
-    checkpoint_every: int = Field(100, ge=1)  # steps between checkpoints in the working folder
-    device: str = "cpu"  # "cuda" where a GPU exists (part of the fingerprint: it changes the weights)
 
 
 class TrainReader(Reader):
@@ -99,157 +46,11 @@ class TrainReader(Reader):
         return read_table(self.unit_dir(UNIT) / METRICS_TABLE).to_pydict()
 
 
-PRESET_BATCHES = {"tiny": (1, 1), "paper": (3, 4)}
-PRESET_LR = {"tiny": 1e-3, "paper": 1e-4}
-PRESET_DECODER = {"tiny": "local", "paper": "unit"}
-
-
-def train_config(p: TrainParams):
-    """The library's TrainConfig from the stage's parameters."""
-    from ..train.loop import TrainConfig
-    from ..train.losses import LossSwitches
-    from ..train.model import MODEL_PRESETS, with_decoder_style
-    from ..train.sampler import FtsConfig
-
-    b1, b2 = PRESET_BATCHES[p.preset]
-    style = PRESET_DECODER[p.preset] if p.decoder == "preset" else p.decoder
-    return TrainConfig(
-        model=with_decoder_style(MODEL_PRESETS[p.preset], style),
-        steps=p.steps,
-        stage1_fraction=p.stage1_fraction,
-        batch_single=p.batch_single or b1,
-        batch_pair=p.batch_pair or b2,
-        lr=p.lr or PRESET_LR[p.preset],
-        weight_decay=p.weight_decay,
-        synthetic_ratio=p.synthetic_ratio if p.pcss else 0.0,
-        fts=FtsConfig(
-            max_gap=p.fts_max_gap,
-            reverse_p=0.5 if p.fts_reverse else 0.0,
-            fixed_gap=p.fts_fixed_gap,
-            chain=p.fts_chain,
-            burn_in=p.burn_in,
-        ),
-        losses=LossSwitches(
-            cls=p.cls,
-            mwdo=p.mwdo,
-            consistency=p.consistency,
-            alpha=p.alpha,
-            eps=p.eps,
-            beta=p.beta,
-            match_radius=p.match_radius,
-            track_match=p.track_match,
-        ),
-        min_voxels=p.min_voxels,
-        reseed=p.reseed,
-        seed=p.seed,
-        checkpoint_every=p.checkpoint_every,
-        device=p.device,
-    )
-
-
-class SequenceSource:
-    """A training source over a dataset sequence: its scans, their poses, and per-scan targets."""
-
-    def __init__(self, name: str, seq: Any, scans: list[str], targets: Callable[[int], np.ndarray]):
-        self.name = name
-        self.seq = seq
-        self.scans = scans
-        self.n_scans = len(scans)
-        self._targets = targets
-
-    def points(self, i: int) -> np.ndarray:
-        return self.seq.points(self.scans[i])
-
-    def targets(self, i: int) -> np.ndarray:
-        return self._targets(i).astype(np.int64)
-
-    def pose(self, i: int) -> np.ndarray:
-        return self.seq.pose(self.scans[i])
-
-
-def real_sources(ctx: StageContext) -> list[SequenceSource]:
-    """One source per sequence: the dataset's scans, the link stage's sequence-long ids as targets."""
-    link = ctx.input("link")
-    out = []
-    for seq_id in ctx.dataset.sequence_ids:
-        g = link.labels(seq_id)
-        out.append(
-            SequenceSource(
-                seq_id, ctx.dataset.sequence(seq_id), list(g.attrs["scans"]), functools.partial(g.scan, "track")
-            )
-        )
-    return out
-
-
-def _pseudo_labels(seq: Any, scans: list[str], i: int) -> np.ndarray:
-    return seq.pseudo_labels(scans[i])
-
-
-def synthetic_sources(ctx: StageContext) -> list[SequenceSource]:
-    """One source per synthetic sequence of the synth stage (pasted objects + base pseudo-labels)."""
-    ds = ctx.input("synth").dataset()
-    out = []
-    for seq_id in ds.sequence_ids:
-        seq = ds.sequence(seq_id)
-        scans = list(seq.scan_ids)
-        out.append(SequenceSource(f"synth/{seq_id}", seq, scans, functools.partial(_pseudo_labels, seq, scans)))
-    return out
-
-
-class StepBar:
-    """A rich bar (step, loss, steps/s, ETA) on a terminal; otherwise a line after the first step and
-    every 50 steps."""
-
-    def __init__(self, total: int):
-        self.total = total
-        self.bar = None
-        self.t0 = time.perf_counter()
-        if sys.stderr.isatty():
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-            self.bar = Progress(
-                TextColumn("train"),
-                BarColumn(),
-                MofNCompleteColumn(),
-                TextColumn("loss {task.fields[loss]:.3f} · {task.fields[rate]:.2f} steps/s"),
-                TimeRemainingColumn(),
-                transient=True,
-            )
-            self.task = self.bar.add_task("train", total=total, loss=float("nan"), rate=0.0)
-            self.bar.start()
-        self.first_step: int | None = None
-
-    def __call__(self, step: int, total: int, row: dict) -> None:
-        if self.first_step is None:
-            self.first_step = step - 1
-        rate = (step - self.first_step) / max(time.perf_counter() - self.t0, 1e-9)
-        if self.bar is not None:
-            self.bar.update(self.task, completed=step, loss=row["loss"], rate=rate)
-        elif step == self.first_step + 1 or step % 50 == 0 or step == total:
-            print(
-                f"[{time.strftime('%H:%M:%S')}] train: step {step}/{total} loss {row['loss']:.4f} ({rate:.2f} steps/s)",
-                file=sys.stderr,
-                flush=True,
-            )
-
-    def resumed(self, step: int, mtime: float) -> None:
-        when = time.strftime("%Y-%m-%d %H:%M", time.localtime(mtime))
-        line = f"train: resuming from step {step}/{self.total} (checkpoint of {when})"
-        if self.bar is not None:
-            self.bar.console.print(line)
-        else:
-            print(line, file=sys.stderr, flush=True)
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.stop()
-
-
 class TrainStage(Stage):
     name = "train"
     # synth is an input even when PCSS is off (then unused): the graph is static, and synth is cheap
     # (benchmarks/synth.py: 0.06 s per synthetic scan)
-    upstream = ("link", "synth")
+    upstream = ("link", "synth", "pretrain")
     # 2: the "local" decoder style (FPS-seeded queries with centres, locality, carry refresh)
     # 3: stage 2 hands queries over as inference does (re-seeding, ground slot kept); ground static in MWDO
     # 4: ground back to its measured displacement in MWDO (static ground took every point)
@@ -257,7 +58,8 @@ class TrainStage(Stage):
     # 6: train.reseed re-seeds on the scan a slot emptied (inference's rule, infer code_version 3)
     # 7: the mask losses through one softplus and one sigmoid per layer (the same formulas; float
     #    rounding differs), stage 2's scans prepared once (scan cache)
-    # 8: config.json records the weights' sha256 (model format 2); the summary's losses per stage
+    # 8: config.json records the weights' sha256 (model format 2); the summary's losses per stage;
+    #    stage 1 is the pretrain stage's (the same steps: a run equals version 7's to the bit)
     code_version = 8
     Params = TrainParams
     Reader = TrainReader
@@ -268,7 +70,7 @@ class TrainStage(Stage):
         return [UNIT]
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
-        from ..train.loop import Trainer
+        from ..train.loop import Trainer, read_checkpoint
         from ..train.model import n_parameters
         from ..train.modelfile import save_model
 
@@ -279,7 +81,8 @@ class TrainStage(Stage):
         bar = StepBar(p.steps)
         t0 = time.perf_counter()
         try:
-            trainer = Trainer(cfg, real, synth, ctx.work_dir(unit), on_step=bar, on_resume=bar.resumed)
+            start = read_checkpoint(ctx.input("pretrain").state_path(), cfg.device)
+            trainer = Trainer(cfg, real, synth, ctx.work_dir(unit), on_step=bar, on_resume=bar.resumed, start=start)
             rows = trainer.run()
         finally:
             bar.close()
@@ -322,39 +125,3 @@ class TrainStage(Stage):
             for k in ("loss", "dice", "bce", "consistency"):
                 curve[k].append(round(float(np.mean(t[k][a:b])), 4))
         return {"model": {"weights_sha256": weights["sha256"], "weights_bytes": weights["bytes"]}, "loss_curve": curve}
-
-
-def loss_by_stage(loss: np.ndarray, stage: np.ndarray) -> dict[str, dict[str, float | int]]:
-    """Per training stage: its steps and the mean loss of its first and last tenth. The stages' losses
-    are not comparable (a pair's loss adds the second scan and the consistency term), so a summary
-    never puts stage 1's start beside stage 2's end."""
-    out: dict[str, dict[str, float | int]] = {}
-    for k in (1, 2):
-        v = loss[stage == k]
-        if len(v):
-            tail = max(1, len(v) // 10)
-            out[str(k)] = {"steps": len(v), "first_loss": float(v[:tail].mean()), "final_loss": float(v[-tail:].mean())}
-    return out
-
-
-def plot_losses(rows: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 3.5), dpi=100)
-    steps = np.asarray(rows["step"])
-    for key in ("loss", "dice", "bce", "consistency"):
-        v = np.asarray(rows[key], dtype=np.float64)
-        if len(v) and np.any(v):
-            k = max(1, len(v) // 50)
-            smooth = np.convolve(v, np.ones(k) / k, mode="valid")
-            ax.plot(steps[k - 1 :], smooth, label=key)
-    ax.set_xlabel("step")
-    ax.set_yscale("log")
-    ax.legend()
-    ax.set_title("training losses (moving average)")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)

@@ -143,12 +143,14 @@ class Trainer:
         work_dir: Path,
         on_step: Callable[[int, int, dict], None] | None = None,
         on_resume: Callable[[int, float], None] | None = None,
+        start: dict | None = None,
+        name: str = "train",
     ):
         if not real and not synthetic:
             raise ValueError("nothing to train on: no sequences")
         if cfg.steps > cfg.stage1_steps and max(s.n_scans for s in [*real, *synthetic]) < 2:
             raise PipelineError(
-                "train: every sequence has fewer than 2 scans, and stage 2 trains on pairs of scans "
+                f"{name}: every sequence has fewer than 2 scans, and stage 2 trains on pairs of scans "
                 "(--set train.stage1_fraction=1 trains on single scans only)"
             )
         self.cfg = cfg
@@ -165,6 +167,10 @@ class Trainer:
         self.rows: dict[str, list] = {c: [] for c in METRIC_COLUMNS}
         self.step = 0
         self.saved_step: int | None = None  # the step of the checkpoint on disk
+        # where a run without a checkpoint starts: a state of ``state()`` (e.g. stage 1's, from the
+        # pretrain stage), or None (step 0, the seeded initial weights)
+        self.start = start
+        self.name = name  # what messages call this run (the stage)
         # stage 2's unaugmented scans, prepared once (the same values every draw)
         self.scan_cache: ScanCache[Prepared] = ScanCache()
 
@@ -173,8 +179,9 @@ class Trainer:
     def checkpoint_path(self) -> Path:
         return self.work_dir / CHECKPOINT
 
-    def save_checkpoint(self) -> None:
-        state = {
+    def state(self) -> dict:
+        """Everything a run continues from: weights, optimizer, metric rows, step and torch's RNG."""
+        return {
             "config_digest": self.cfg.digest(),
             "step": self.step,
             "model": self.model.state_dict(),
@@ -182,7 +189,16 @@ class Trainer:
             "rows": self.rows,
             "torch_rng": torch.get_rng_state(),
         }
-        write_checkpoint(self.checkpoint_path, state)
+
+    def _restore(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.opt.load_state_dict(state["optimizer"])
+        self.rows = {c: list(v) for c, v in state["rows"].items()}
+        self.step = int(state["step"])
+        torch.set_rng_state(state["torch_rng"])
+
+    def save_checkpoint(self) -> None:
+        write_checkpoint(self.checkpoint_path, self.state())
         self.saved_step = self.step
 
     def load_checkpoint(self) -> bool:
@@ -193,11 +209,8 @@ class Trainer:
         state = read_checkpoint(path, self.device)
         if not isinstance(state, dict) or state.get("config_digest") != self.cfg.digest():
             raise InputError(path, "checkpoint was written for another training configuration; delete it to start over")
-        self.model.load_state_dict(state["model"])
-        self.opt.load_state_dict(state["optimizer"])
-        self.rows = state["rows"]
-        self.step = self.saved_step = int(state["step"])
-        torch.set_rng_state(state["torch_rng"])
+        self._restore(state)
+        self.saved_step = self.step
         self.on_resume(self.step, path.stat().st_mtime)
         return True
 
@@ -379,23 +392,26 @@ class Trainer:
         self.step += 1
         return row
 
-    def run(self) -> dict[str, list]:
-        """Train to ``cfg.steps`` (resuming from the checkpoint, if any); returns the metric columns.
+    def run(self, until: int | None = None) -> dict[str, list]:
+        """Train to step ``until`` (default ``cfg.steps``), resuming from the checkpoint if there is one,
+        else from ``start``; returns the metric columns.
 
         Ctrl-C or SIGTERM lets the running step finish, saves a checkpoint and raises KeyboardInterrupt
         (``Terminated`` for SIGTERM). A step whose loss or weights are not finite stops the run with
         ``TrainingDiverged``; the last checkpoint (of finite weights) stays as it was."""
-        self.load_checkpoint()
+        if not self.load_checkpoint() and self.start is not None:
+            self._restore(self.start)
+        end = self.cfg.steps if until is None else until
         with _deferred_stop() as stop_signal:
-            while self.step < self.cfg.steps:
+            while self.step < end:
                 try:
                     row = self.train_step()
                 except NonFiniteLoss as err:
                     raise self._diverged(err.what) from None
                 stop = stop_signal()  # read once: a signal arriving later is seen after the next step
-                if stop or self.step % self.cfg.checkpoint_every == 0 or self.step == self.cfg.steps:
+                if stop or self.step % self.cfg.checkpoint_every == 0 or self.step == end:
                     self.save_checkpoint()
-                self.on_step(self.step, self.cfg.steps, row)
+                self.on_step(self.step, end, row)
                 if stop == signal.SIGTERM:
                     raise Terminated
                 if stop:
@@ -411,7 +427,7 @@ class Trainer:
             else "no checkpoint was written yet"
         )
         return TrainingDiverged(
-            f"train: {what} is not finite at step {self.step} ({last}, lr {self.cfg.lr:g}); "
+            f"{self.name}: {what} is not finite at step {self.step} ({last}, lr {self.cfg.lr:g}); "
             f"the training diverged — lower train.lr; {kept}"
         )
 

@@ -1,0 +1,121 @@
+"""Stage ``pretrain``: training's stage 1 — single augmented scans of the pipeline's pseudo-labels
+(``link``) — as an artifact of its own, so that training variants that differ only in stage-2
+parameters (PCSS, FTS, DWL's motion and consistency terms, …) share it, as a build shares a library.
+
+Its parameters are derived from ``train.*`` (``PretrainParams.derive``): exactly what stage 1 reads,
+so its fingerprint changes with those and with nothing else. One unit, ``model``: ``state.pt`` (the
+weights, the optimizer, the metric rows, the step and torch's RNG at the end of stage 1, in the
+checkpoint format: a digest header + the torch payload) and ``metrics.parquet``. Checkpoints go to
+``model.work/`` as for ``train``; ``train`` continues from ``state.pt`` exactly as one uninterrupted
+run over both stages would.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import ClassVar, Literal
+
+import numpy as np
+from pydantic import Field
+
+from ..config.model import StageParams
+from ..io.tables import TRAIN_METRICS_SCHEMA, read_table, write_table
+from ..pipeline.stage import Reader, Stage, StageContext
+from .training import StepBar, TrainParams, real_sources, train_config
+
+UNIT = "model"
+STATE = "state.pt"
+METRICS_TABLE = "metrics.parquet"
+
+
+class PretrainParams(StageParams):
+    """What stage 1 reads of ``train.*`` (set them there: ``--set train.lr=…``). ``steps`` is stage 1's
+    share of ``train.steps`` (``round(steps × stage1_fraction)``); ``mwdo`` and ``beta`` shape the
+    instance weights even on single scans (uniform, but 1 against 1/K)."""
+
+    derived_from: ClassVar[str] = "train"
+
+    preset: Literal["tiny", "paper"] = "tiny"
+    decoder: Literal["preset", "unit", "local"] = "preset"
+    steps: int = Field(300, ge=0)
+    batch_single: int = Field(0, ge=0)
+    lr: float = Field(0.0, ge=0)
+    weight_decay: float = Field(1e-2, ge=0)
+    cls: bool = True
+    mwdo: bool = True
+    alpha: float = Field(0.6, ge=0, le=1)
+    eps: float = Field(0.1, ge=0, le=1)
+    beta: float = Field(0.2, gt=0)
+    min_voxels: int = Field(20, ge=0)
+    seed: int = 0
+    checkpoint_every: int = Field(100, ge=1)
+    device: str = "cpu"
+
+    @classmethod
+    def derive(cls, train: TrainParams) -> PretrainParams:
+        own = {k: getattr(train, k) for k in cls.model_fields if k != "steps"}
+        return cls(steps=int(round(train.steps * train.stage1_fraction)), **own)
+
+    def as_train_params(self) -> TrainParams:
+        """The ``train.*`` values that make a run of exactly stage 1 (every stage-2 parameter at its
+        default, which stage 1 never reads)."""
+        return TrainParams(
+            **{k: getattr(self, k) for k in type(self).model_fields if k != "steps"},
+            steps=max(self.steps, 1),
+            stage1_fraction=1.0 if self.steps else 0.0,
+        )
+
+
+class PretrainReader(Reader):
+    """``model/state.pt`` (stage 1's end state) and ``model/metrics.parquet`` (one row per step)."""
+
+    def state_path(self) -> Path:
+        return self.unit_dir(UNIT) / STATE
+
+    def metrics(self) -> dict[str, list]:
+        return read_table(self.unit_dir(UNIT) / METRICS_TABLE).to_pydict()
+
+
+class PretrainStage(Stage):
+    name = "pretrain"
+    upstream = ("link",)
+    code_version = 1
+    Params = PretrainParams
+    Reader = PretrainReader
+    description = "training's stage 1 (single augmented scans), shared by every stage-2 variant"
+    in_process = True
+
+    def units(self, ctx: StageContext) -> list[str]:
+        return [UNIT]
+
+    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
+        from ..train.loop import Trainer, write_checkpoint
+
+        p: PretrainParams = ctx.params
+        cfg = train_config(p.as_train_params())
+        bar = StepBar(p.steps, "pretrain")
+        t0 = time.perf_counter()
+        try:
+            trainer = Trainer(
+                cfg, real_sources(ctx), [], ctx.work_dir(unit), on_step=bar, on_resume=bar.resumed, name="pretrain"
+            )
+            rows = trainer.run(until=p.steps)
+        finally:
+            bar.close()
+        write_checkpoint(out_dir / STATE, trainer.state())
+        write_table(out_dir / METRICS_TABLE, rows, TRAIN_METRICS_SCHEMA)
+        loss = np.asarray(rows["loss"], dtype=np.float64)
+        tail = max(1, len(loss) // 10)
+        return {
+            "steps": len(loss),
+            "first_loss": float(loss[:tail].mean()) if len(loss) else None,
+            "final_loss": float(loss[-tail:].mean()) if len(loss) else None,
+            "timing": {
+                "train_s": round(time.perf_counter() - t0, 2),
+                "step_s_mean": float(np.mean(rows["seconds"])) if rows["seconds"] else None,
+            },
+        }
+
+    def summarize(self, ctx, unit_stats):
+        return dict(unit_stats.get(UNIT, {}))
