@@ -54,6 +54,33 @@ def sim6_pipeline(sim6, tmp_path_factory):
     return pipe
 
 
+# The small training runs the training tests share (on ``sim8``): 4-scan windows, two 4-scan
+# synthetic sequences, half the steps on single scans, a checkpoint every 2 steps.
+TRAIN_SETS = (
+    "aggregate.window=4",
+    "aggregate.stride=4",
+    "synth.n_objects=100",
+    "synth.length=4",
+    "train.stage1_fraction=0.5",
+    "train.checkpoint_every=2",
+)
+
+
+@pytest.fixture(scope="session")
+def sim8(tmp_path_factory) -> Path:
+    """1 simulated sequence of 8 scans (seed 5): what the training tests train on. Read only."""
+    from sft3d.sim.writer import simulate
+
+    root = tmp_path_factory.mktemp("sim8")
+    simulate(root, n_sequences=1, n_scans=8, seed=5)
+    return root
+
+
+def sim_args(root, store, sets) -> list[str]:
+    """``--dataset sim --root ROOT --store STORE`` and a ``--set`` per item of ``sets``."""
+    return ["--dataset", "sim", "--root", str(root), "--store", str(store), *[a for s in sets for a in ("--set", s)]]
+
+
 @pytest.fixture(scope="session")
 def small_tree(tmp_path_factory) -> Path:
     """3 sequences × 4 scans of a simple scene (flat ground and boxes), labelled, with poses."""

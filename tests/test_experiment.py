@@ -17,6 +17,8 @@ from click.testing import CliRunner
 
 pytest.importorskip("torch")
 
+from conftest import TRAIN_SETS  # noqa: E402
+
 from sft3d.app import experiment as exp  # noqa: E402
 from sft3d.app.experiment_defs import known_experiments, load  # noqa: E402
 from sft3d.app.experiment_report import fmt_cell, mean_std  # noqa: E402
@@ -24,14 +26,7 @@ from sft3d.cli import main  # noqa: E402
 from sft3d.eval.rules import METRIC_KEYS  # noqa: E402
 from sft3d.sim.writer import simulate  # noqa: E402
 
-SETS = (
-    "aggregate.window=4",
-    "aggregate.stride=4",
-    "synth.n_objects=100",
-    "synth.length=4",
-    "train.stage1_fraction=0.5",
-    "train.checkpoint_every=2",
-)
+SETS = TRAIN_SETS
 TWO = """
 [experiment]
 title = "Two variants"

@@ -10,28 +10,13 @@ from click.testing import CliRunner
 
 torch = pytest.importorskip("torch")
 
+from conftest import TRAIN_SETS  # noqa: E402
 from safetensors.torch import load_file  # noqa: E402
 
 from sft3d.app.project import Options, open_pipeline  # noqa: E402
 from sft3d.cli import main  # noqa: E402
-from sft3d.sim.writer import simulate  # noqa: E402
 
-SETS = (
-    "aggregate.window=4",
-    "aggregate.stride=4",
-    "synth.n_objects=100",
-    "synth.length=4",
-    "train.steps=6",
-    "train.stage1_fraction=0.5",
-    "train.checkpoint_every=2",
-)
-
-
-@pytest.fixture(scope="module")
-def sim8(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sim8")
-    simulate(root, n_sequences=1, n_scans=8, seed=5)
-    return root
+SETS = TRAIN_SETS + ("train.steps=6",)
 
 
 def pipeline(root, store, *sets):

@@ -17,38 +17,18 @@ from click.testing import CliRunner
 
 torch = pytest.importorskip("torch")
 
-from conftest import REPO, run_sft3d  # noqa: E402
+from conftest import REPO, TRAIN_SETS, run_sft3d, sim_args  # noqa: E402
 
 from sft3d.app.project import Options, open_pipeline  # noqa: E402
 from sft3d.cli import main  # noqa: E402
-from sft3d.sim.writer import simulate  # noqa: E402
 from sft3d.train.loop import read_checkpoint, write_checkpoint  # noqa: E402
 
-SETS = (
-    "aggregate.window=4",
-    "aggregate.stride=4",
-    "synth.n_objects=100",
-    "synth.length=4",
-    "train.steps=6",
-    "train.stage1_fraction=0.5",
-    "train.checkpoint_every=2",
-    "train.lr=1e-3",
-)
+SETS = TRAIN_SETS + ("train.steps=6", "train.lr=1e-3")
 LOSS_COLUMNS = ("step", "stage", "loss", "dice", "bce", "consistency", "instances", "lr")
 
 
 def _args(root, store, *sets):
-    out = ["--dataset", "sim", "--root", str(root), "--store", str(store)]
-    for s in SETS + sets:
-        out += ["--set", s]
-    return out
-
-
-@pytest.fixture(scope="module")
-def sim8(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sim8")
-    simulate(root, n_sequences=1, n_scans=8, seed=5)
-    return root
+    return sim_args(root, store, SETS + sets)
 
 
 @pytest.fixture(scope="module")

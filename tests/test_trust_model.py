@@ -21,7 +21,7 @@ from click.testing import CliRunner
 
 torch = pytest.importorskip("torch")
 
-from conftest import REPO  # noqa: E402
+from conftest import REPO, TRAIN_SETS, sim_args  # noqa: E402
 from safetensors.torch import load_file, save_file  # noqa: E402
 
 from sft3d.app.project import Options, open_pipeline  # noqa: E402
@@ -29,22 +29,11 @@ from sft3d.cli import main  # noqa: E402
 from sft3d.sim.writer import simulate  # noqa: E402
 from sft3d.train.loop import read_checkpoint  # noqa: E402
 
-SETS = (
-    "aggregate.window=4",
-    "aggregate.stride=4",
-    "synth.n_objects=100",
-    "synth.length=4",
-    "train.steps=4",
-    "train.stage1_fraction=0.5",
-    "train.checkpoint_every=2",
-)
+SETS = TRAIN_SETS + ("train.steps=4",)
 
 
 def _args(root, store, *sets):
-    out = ["--dataset", "sim", "--root", str(root), "--store", str(store)]
-    for s in SETS + sets:
-        out += ["--set", s]
-    return out
+    return sim_args(root, store, SETS + sets)
 
 
 def cli(*args, expect=0):
@@ -71,13 +60,6 @@ def sft3d(*args, limit_file_bytes: int | None = None, timeout: float = 400) -> s
         timeout=timeout,
         preexec_fn=limit,
     )
-
-
-@pytest.fixture(scope="module")
-def sim8(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sim8")
-    simulate(root, n_sequences=1, n_scans=8, seed=5)
-    return root
 
 
 @pytest.fixture(scope="module")

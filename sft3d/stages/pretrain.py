@@ -12,7 +12,6 @@ run over both stages would.
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import ClassVar, Literal
 
@@ -22,7 +21,7 @@ from pydantic import Field
 from ..config.model import StageParams
 from ..io.tables import TRAIN_METRICS_SCHEMA, read_table, write_table
 from ..pipeline.stage import Reader, Stage, StageContext
-from .training import StepBar, TrainParams, real_sources, train_config
+from .training import TrainParams, real_sources, run_training, train_config
 
 UNIT = "model"
 STATE = "state.pt"
@@ -90,19 +89,12 @@ class PretrainStage(Stage):
         return [UNIT]
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
-        from ..train.loop import Trainer, write_checkpoint
+        from ..train.loop import write_checkpoint
 
         p: PretrainParams = ctx.params
-        cfg = train_config(p.as_train_params())
-        bar = StepBar(p.steps, "pretrain")
-        t0 = time.perf_counter()
-        try:
-            trainer = Trainer(
-                cfg, real_sources(ctx), [], ctx.work_dir(unit), on_step=bar, on_resume=bar.resumed, name="pretrain"
-            )
-            rows = trainer.run(until=p.steps)
-        finally:
-            bar.close()
+        trainer, rows, timing = run_training(
+            ctx, unit, train_config(p.as_train_params()), real_sources(ctx), [], p.steps
+        )
         write_checkpoint(out_dir / STATE, trainer.state())
         write_table(out_dir / METRICS_TABLE, rows, TRAIN_METRICS_SCHEMA)
         loss = np.asarray(rows["loss"], dtype=np.float64)
@@ -111,10 +103,7 @@ class PretrainStage(Stage):
             "steps": len(loss),
             "first_loss": float(loss[:tail].mean()) if len(loss) else None,
             "final_loss": float(loss[-tail:].mean()) if len(loss) else None,
-            "timing": {
-                "train_s": round(time.perf_counter() - t0, 2),
-                "step_s_mean": float(np.mean(rows["seconds"])) if rows["seconds"] else None,
-            },
+            "timing": timing,
         }
 
     def summarize(self, ctx, unit_stats):

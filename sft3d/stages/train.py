@@ -12,7 +12,6 @@ working folder of the current configuration.
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -20,11 +19,11 @@ import numpy as np
 from ..io.tables import TRAIN_METRICS_SCHEMA, read_table, write_table
 from ..pipeline.stage import Reader, Stage, StageContext
 from .training import (
-    StepBar,
     TrainParams,
     loss_by_stage,
     plot_losses,
     real_sources,
+    run_training,
     synthetic_sources,
     train_config,
 )
@@ -70,7 +69,7 @@ class TrainStage(Stage):
         return [UNIT]
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
-        from ..train.loop import Trainer, read_checkpoint
+        from ..train.loop import read_checkpoint
         from ..train.model import n_parameters
         from ..train.modelfile import save_model
 
@@ -78,14 +77,8 @@ class TrainStage(Stage):
         cfg = train_config(p)
         real = real_sources(ctx)
         synth = synthetic_sources(ctx) if p.pcss and p.synthetic_ratio > 0 else []
-        bar = StepBar(p.steps)
-        t0 = time.perf_counter()
-        try:
-            start = read_checkpoint(ctx.input("pretrain").state_path(), cfg.device)
-            trainer = Trainer(cfg, real, synth, ctx.work_dir(unit), on_step=bar, on_resume=bar.resumed, start=start)
-            rows = trainer.run()
-        finally:
-            bar.close()
+        start = read_checkpoint(ctx.input("pretrain").state_path(), cfg.device)  # stage 1's end state
+        trainer, rows, timing = run_training(ctx, unit, cfg, real, synth, p.steps, start)
         save_model(trainer.model, out_dir / MODEL_DIR, p.model_dump())
         write_table(out_dir / METRICS_TABLE, rows, TRAIN_METRICS_SCHEMA)
         plot_losses(rows, out_dir / LOSS_PLOT)
@@ -96,10 +89,7 @@ class TrainStage(Stage):
             "loss_by_stage": loss_by_stage(loss, np.asarray(rows["stage"])),
             "real_sequences": len(real),
             "synthetic_sequences": len(synth),
-            "timing": {
-                "train_s": round(time.perf_counter() - t0, 2),
-                "step_s_mean": float(np.mean(rows["seconds"])) if rows["seconds"] else None,
-            },
+            "timing": timing,
         }
 
     def summarize(self, ctx, unit_stats):

@@ -224,6 +224,36 @@ class StepBar:
             self.bar.stop()
 
 
+def run_training(
+    ctx: StageContext,
+    unit: str,
+    cfg: Any,
+    real: list[SequenceSource],
+    synth: list[SequenceSource],
+    until: int,
+    start: dict | None = None,
+) -> tuple[Any, dict[str, list], dict[str, float | None]]:
+    """Train ``cfg`` (a ``TrainConfig``) to step ``until`` in the unit's working folder (resuming from
+    its checkpoint, else from ``start``), with the stage's progress line; the trainer, its metric
+    columns and the timings for the unit record."""
+    from ..train.loop import Trainer
+
+    bar = StepBar(until, ctx.stage)
+    t0 = time.perf_counter()
+    try:
+        trainer = Trainer(
+            cfg, real, synth, ctx.work_dir(unit), on_step=bar, on_resume=bar.resumed, start=start, name=ctx.stage
+        )
+        rows = trainer.run(until=until)
+    finally:
+        bar.close()
+    timing = {
+        "train_s": round(time.perf_counter() - t0, 2),
+        "step_s_mean": float(np.mean(rows["seconds"])) if rows["seconds"] else None,
+    }
+    return trainer, rows, timing
+
+
 def loss_by_stage(loss: np.ndarray, stage: np.ndarray) -> dict[str, dict[str, float | int]]:
     """Per training stage: its steps and the mean loss of its first and last tenth. The stages' losses
     are not comparable (a pair's loss adds the second scan and the consistency term), so a summary
