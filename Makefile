@@ -92,7 +92,7 @@ TRAIN_SETS ?= --set synth.mode=scene
 train: setup sim-test
 	@if [ ! -d data/sim/sequences ]; then $(MAKE) --no-print-directory sim; fi
 	$(BIN)/sft3d train --dataset sim --root data/sim --store $(STORE) -j $(JOBS) --preset tiny $(TRAIN_SETS)
-	$(BIN)/sft3d export train --dataset sim --root data/sim --store $(STORE) $(TRAIN_SETS) --out models/tiny
+	$(BIN)/sft3d export train --dataset sim --root data/sim --store $(STORE) $(TRAIN_SETS) --out models/tiny --force
 	$(BIN)/sft3d pseudolabels --dataset sim --root data/sim_test --store $(STORE) -j $(JOBS) --out exports/link_test
 	$(BIN)/sft3d infer --dataset sim --root data/sim_test --store $(STORE) --model models/tiny
 
