@@ -4,6 +4,13 @@ and FPS (tiny and paper), on real SemanticKITTI scans, beside UNIT's published G
 Each measurement runs in a fresh process, so its peak resident memory is its own.
 
     python benchmarks/train.py [--root ../shared/data/semkitti-seq00-0to5] [--device cpu] [--steps 12]
+    python benchmarks/train.py --against deb0b55 [--rounds 2]
+
+``--against REV``: an A/B of this checkout's code against the ``sft3d`` package of commit REV (taken
+with ``git archive``), interleaved (REV, here, REV, here, …, each measurement a fresh process with
+that package first on its path) on the same scans: single-scan step, pair step and tiny inference
+with the default ids, as medians over the rounds and as the ratio REV / here (> 1: here is faster).
+This machine's speed drifts up to 2× within an hour, so only ratios from one interleaved run count.
 """
 
 from __future__ import annotations
@@ -114,12 +121,79 @@ def _run(fn, *args):
     return out
 
 
+MEASURES = {
+    "single": lambda a, q: measure_train(a.root, False, a.steps, a.device, q),
+    "pair": lambda a, q: measure_train(a.root, True, a.steps, a.device, q),
+    "infer": lambda a, q: measure_infer(a.root, "tiny", a.device, "link", q),
+}
+
+
+class _Put:
+    """A queue's ``put`` that prints the measurement as one JSON line (the A/B's child processes)."""
+
+    def put(self, result: dict) -> None:
+        import json
+
+        print(json.dumps(result), flush=True)
+
+
+def _measure_in(tree: Path, what: str, a) -> dict:
+    """One measurement in a fresh process whose ``sft3d`` is the package under ``tree``."""
+    import json
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tree), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    cmd = [sys.executable, __file__, "--measure", what, "--root", a.root, "--device", a.device, "--steps", str(a.steps)]
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def against(a) -> None:
+    """The interleaved A/B of ``--against REV`` (see the module docstring)."""
+    import subprocess
+    import tempfile
+
+    here = Path(__file__).resolve().parents[1]
+    with tempfile.TemporaryDirectory() as tmp:
+        archive = subprocess.run(
+            ["git", "-C", str(here), "archive", a.against, "sft3d"], capture_output=True, check=True
+        )
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive.stdout, check=True)
+        trees = {a.against: Path(tmp), "here": here}
+        key = {"single": "s_per_step", "pair": "s_per_step", "infer": "s_per_scan"}
+        got: dict[tuple[str, str], list[float]] = {}
+        for r in range(a.rounds):
+            for what in MEASURES:
+                for name, tree in trees.items():
+                    got.setdefault((what, name), []).append(_measure_in(tree, what, a)[key[what]])
+                    print(f"# round {r + 1}/{a.rounds} {what} {name}: {got[(what, name)][-1]:.3f} s", flush=True)
+    print(f"\n| tiny, {a.device}, {a.steps} steps per measurement, {a.rounds} rounds | {a.against} | here | ratio |")
+    print("|---|---|---|---|")
+    for what, label in (
+        ("single", "single-scan step (s)"),
+        ("pair", "pair step (s)"),
+        ("infer", "inference, ids link (s/scan)"),
+    ):
+        old, new = float(np.median(got[(what, a.against)])), float(np.median(got[(what, "here")]))
+        print(f"| {label} | {old:.3f} | {new:.3f} | {old / new:.2f}× |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", default=str(Path(__file__).resolve().parents[2] / "shared/data/semkitti-seq00-0to5"))
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--steps", type=int, default=12)
+    ap.add_argument("--against", default=None, metavar="REV", help="A/B against the sft3d package of commit REV.")
+    ap.add_argument("--rounds", type=int, default=2, help="Interleaved rounds of the A/B.")
+    ap.add_argument("--measure", choices=sorted(MEASURES), default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.measure:
+        MEASURES[a.measure](a, _Put())
+        return
+    if a.against:
+        against(a)
+        return
     print(
         f"# sft3d training benchmark — {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"device {a.device}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'default')}, {time.strftime('%Y-%m-%d')}"

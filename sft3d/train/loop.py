@@ -377,8 +377,6 @@ class Trainer:
             raise NonFiniteLoss("the loss")
         loss.backward()
         self.opt.step()
-        if not all(bool(torch.isfinite(p).all()) for p in self.model.parameters()):
-            raise NonFiniteLoss("the weights after the update")
         row = {
             "step": self.step,
             "stage": stage,
@@ -410,6 +408,11 @@ class Trainer:
                     raise self._diverged(err.what) from None
                 stop = stop_signal()  # read once: a signal arriving later is seen after the next step
                 if stop or self.step % self.cfg.checkpoint_every == 0 or self.step == end:
+                    # a finite loss can still take the weights to infinity: never checkpoint those
+                    # (checked here, not every step: ~100 small reductions; the next step's loss
+                    # would show it anyway)
+                    if not all(bool(torch.isfinite(p).all()) for p in self.model.parameters()):
+                        raise self._diverged("the weights after the update")
                     self.save_checkpoint()
                 self.on_step(self.step, end, row)
                 if stop == signal.SIGTERM:
