@@ -48,8 +48,9 @@ def record_last(opts: Options, stages: tuple[str, ...]) -> None:
             return
 
 
-def with_last(opts: Options, stage: str) -> Chosen:
-    """``opts`` with the last run of ``stage``'s ``--set`` options when the user gave none."""
+def with_last(opts: Options, stage: str, what: str | None = None) -> Chosen:
+    """``opts`` with the last run of ``stage``'s ``--set`` options when the user gave none; ``what``
+    names what the note is about (default ``"STAGE: the artifact"``)."""
     if opts.sets or opts.config:
         return Chosen(opts)
     try:
@@ -63,5 +64,6 @@ def with_last(opts: Options, stage: str) -> Chosen:
     chosen = replace(opts, sets=tuple(doc["sets"]), config=doc.get("config"))
     shown = " ".join(f"--set {s}" for s in doc["sets"]) + (f" --config {doc['config']}" if doc.get("config") else "")
     return Chosen(
-        chosen, f"{stage}: the artifact of your last run ({shown.strip()}); pass --set or --config to choose another"
+        chosen,
+        f"{what or f'{stage}: the artifact'} of your last run ({shown.strip()}); pass --set or --config to choose another",
     )

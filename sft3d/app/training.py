@@ -9,11 +9,10 @@ from typing import Any
 from ..errors import ConfigError, PipelineError
 from ..pipeline import ExecutorSpec, Pipeline
 from ..pipeline.progress import Progress
+from ..stages.training import UNIT as TRAIN_UNIT
 from .common import require_complete
 from .last import Chosen, record_last, with_last
 from .project import Options, open_pipeline
-
-TRAIN_UNIT = "model"
 
 
 def train(opts: Options, progress: Progress, spec: ExecutorSpec = ExecutorSpec()) -> dict:
@@ -36,8 +35,7 @@ def check_can_train(pipe: Pipeline) -> None:
     the device, and scans enough for stage 2's pairs."""
     p = pipe.params["train"]
     check_device(p.device, "train.device")
-    stage2 = p.steps - int(round(p.steps * p.stage1_fraction))
-    if stage2 > 0:
+    if p.steps > pipe.params["pretrain"].steps:  # stage 2 has steps
         dataset = pipe.dataset.open()
         lengths = {s: len(dataset.sequence(s).scan_ids) for s in dataset.sequence_ids}
         if max(lengths.values(), default=0) < 2:
@@ -90,10 +88,10 @@ def last_model(opts: Options) -> Chosen:
     own = [s for s in opts.sets if not s.startswith("infer.")]
     if own or opts.config or any(s.startswith("infer.model=") for s in opts.sets):
         return Chosen(opts)
-    chosen = with_last(replace(opts, sets=()), "train")
+    chosen = with_last(replace(opts, sets=()), "train", "infer: the model")
     if not chosen.note:
         return Chosen(opts)
-    return Chosen(chosen.opts.with_sets(opts.sets), chosen.note.replace("train: the artifact", "infer: the model"))
+    return Chosen(chosen.opts.with_sets(opts.sets), chosen.note)
 
 
 def infer(opts: Options, progress: Progress, spec: ExecutorSpec = ExecutorSpec()) -> InferResult:
@@ -108,15 +106,14 @@ def infer(opts: Options, progress: Progress, spec: ExecutorSpec = ExecutorSpec()
     p = pipe.params["infer"]
     if not p.model:
         raise PipelineError("no trained model: run `sft3d train` first (same store and data) or give --model DIR")
-    from ..train.modelfile import load_model, read_model_config
+    from ..train.modelfile import load_model
 
     train = pipe.artifact("train")
-    if Path(p.model) == (train.unit_dir(TRAIN_UNIT) / "model").resolve():
+    if Path(p.model) == pipe.reader("train").model_dir().resolve():
         train.check_unit(TRAIN_UNIT)  # the store's own model: the store's digests, and how to redo it
     check_device(p.device, "infer.device")
-    load_model(Path(p.model))  # every check of the folder (digests, shapes, finite weights) before any unit starts
-    doc = read_model_config(Path(p.model), check_weights=False)
-    if p.carry == "hop" and doc["model"]["decoder"].get("query_init", "learned") != "learned":
+    model = load_model(Path(p.model))  # every check of the folder (digests, shapes, finite weights) first
+    if p.carry == "hop" and model.cfg.decoder.query_init != "learned":
         raise PipelineError(
             f"infer.carry=hop needs a model with learned queries (train.decoder=unit); {p.model} seeds them by FPS"
         )

@@ -16,9 +16,10 @@ DIGEST_BYTES = 16
 BLOCK = 1 << 20
 
 
-def file_digest(path: Path) -> str:
-    """blake2b-128 of a file's bytes, read in 1 MiB blocks (hex)."""
-    h = hashlib.blake2b(digest_size=DIGEST_BYTES)
+def file_digest(path: Path, algorithm: str = ALGORITHM) -> str:
+    """A file's digest, read in 1 MiB blocks (hex): blake2b-128 (the store's), or any ``hashlib``
+    algorithm by name (e.g. ``sha256``, what model folders record)."""
+    h = hashlib.blake2b(digest_size=DIGEST_BYTES) if algorithm == ALGORITHM else hashlib.new(algorithm)
     with open(path, "rb") as f:
         while block := f.read(BLOCK):
             h.update(block)

@@ -316,7 +316,7 @@ class Pipeline:
                 for u in remaining:
                     if art.is_unit_done(u):
                         continue
-                    if not self._lock_free(art, u):
+                    if art.lock(u).is_held_elsewhere():
                         busy.append(u)
                         continue
                     yield UnitTask(stage, ctx, u)
@@ -338,21 +338,13 @@ class Pipeline:
         if remaining:
             holder = art.lock(remaining[0]).holder()
             progress.message(f"{stage}: waiting for {len(remaining)} unit(s) being computed by another run ({holder})")
-            while remaining and all(not self._lock_free(art, u) for u in remaining):
+            while remaining and all(art.lock(u).is_held_elsewhere() for u in remaining):
                 time.sleep(LOCK_POLL_S)
                 done_now = [u for u in remaining if art.is_unit_done(u)]
                 for u in done_now:
                     progress.unit_done(stage, u, art.unit_record(u), False)
                 remaining = [u for u in remaining if u not in done_now]
         return remaining
-
-    @staticmethod
-    def _lock_free(art: Artifact, unit: str) -> bool:
-        lk = art.lock(unit)
-        if lk.try_acquire():
-            lk.release()
-            return True
-        return False
 
     def commit(self, name: str) -> dict:
         """Write the manifest once every unit exists: from then on the stage is complete."""

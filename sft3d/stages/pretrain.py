@@ -19,13 +19,21 @@ import numpy as np
 from pydantic import Field
 
 from ..config.model import StageParams
-from ..io.tables import TRAIN_METRICS_SCHEMA, read_table, write_table
-from ..pipeline.stage import Reader, Stage, StageContext
-from .training import TrainParams, real_sources, run_training, train_config
+from ..io.tables import TRAIN_METRICS_SCHEMA, write_table
+from ..pipeline.stage import StageContext
+from .training import (
+    METRICS_TABLE,
+    UNIT,
+    TrainingReader,
+    TrainingStage,
+    TrainParams,
+    loss_by_stage,
+    real_sources,
+    run_training,
+    train_config,
+)
 
-UNIT = "model"
 STATE = "state.pt"
-METRICS_TABLE = "metrics.parquet"
 
 
 class PretrainParams(StageParams):
@@ -66,27 +74,20 @@ class PretrainParams(StageParams):
         )
 
 
-class PretrainReader(Reader):
+class PretrainReader(TrainingReader):
     """``model/state.pt`` (stage 1's end state) and ``model/metrics.parquet`` (one row per step)."""
 
     def state_path(self) -> Path:
         return self.unit_dir(UNIT) / STATE
 
-    def metrics(self) -> dict[str, list]:
-        return read_table(self.unit_dir(UNIT) / METRICS_TABLE).to_pydict()
 
-
-class PretrainStage(Stage):
+class PretrainStage(TrainingStage):
     name = "pretrain"
     upstream = ("link",)
     code_version = 1
     Params = PretrainParams
     Reader = PretrainReader
     description = "training's stage 1 (single augmented scans), shared by every stage-2 variant"
-    in_process = True
-
-    def units(self, ctx: StageContext) -> list[str]:
-        return [UNIT]
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
         from ..train.loop import write_checkpoint
@@ -98,13 +99,4 @@ class PretrainStage(Stage):
         write_checkpoint(out_dir / STATE, trainer.state())
         write_table(out_dir / METRICS_TABLE, rows, TRAIN_METRICS_SCHEMA)
         loss = np.asarray(rows["loss"], dtype=np.float64)
-        tail = max(1, len(loss) // 10)
-        return {
-            "steps": len(loss),
-            "first_loss": float(loss[:tail].mean()) if len(loss) else None,
-            "final_loss": float(loss[-tail:].mean()) if len(loss) else None,
-            "timing": timing,
-        }
-
-    def summarize(self, ctx, unit_stats):
-        return dict(unit_stats.get(UNIT, {}))
+        return {"steps": len(loss), "loss_by_stage": loss_by_stage(loss, np.asarray(rows["stage"])), "timing": timing}

@@ -16,9 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.tables import TRAIN_METRICS_SCHEMA, read_table, write_table
-from ..pipeline.stage import Reader, Stage, StageContext
+from ..io.tables import TRAIN_METRICS_SCHEMA, write_table
+from ..pipeline.stage import StageContext
 from .training import (
+    METRICS_TABLE,
+    UNIT,
+    TrainingReader,
+    TrainingStage,
     TrainParams,
     loss_by_stage,
     plot_losses,
@@ -28,24 +32,19 @@ from .training import (
     train_config,
 )
 
-UNIT = "model"
 MODEL_DIR = "model"
-METRICS_TABLE = "metrics.parquet"
 LOSS_PLOT = "loss.png"
 
 
-class TrainReader(Reader):
+class TrainReader(TrainingReader):
     """``model/model/`` (the exported model: ``weights.safetensors``, ``config.json``),
     ``model/metrics.parquet`` (one row per step) and ``model/loss.png``."""
 
     def model_dir(self) -> Path:
         return self.unit_dir(UNIT) / MODEL_DIR
 
-    def metrics(self) -> dict[str, list]:
-        return read_table(self.unit_dir(UNIT) / METRICS_TABLE).to_pydict()
 
-
-class TrainStage(Stage):
+class TrainStage(TrainingStage):
     name = "train"
     # synth is an input even when PCSS is off (then unused): the graph is static, and synth is cheap
     # (benchmarks/synth.py: 0.06 s per synthetic scan)
@@ -63,10 +62,6 @@ class TrainStage(Stage):
     Params = TrainParams
     Reader = TrainReader
     description = "the online segmenter, trained on pseudo-labels and synthetic sequences"
-    in_process = True
-
-    def units(self, ctx: StageContext) -> list[str]:
-        return [UNIT]
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
         from ..train.loop import read_checkpoint
@@ -91,9 +86,6 @@ class TrainStage(Stage):
             "synthetic_sequences": len(synth),
             "timing": timing,
         }
-
-    def summarize(self, ctx, unit_stats):
-        return dict(unit_stats.get(UNIT, {}))
 
     def inspect_extra(self, artifact, units):
         """The loss curve, in tenths of the run."""

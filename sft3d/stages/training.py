@@ -15,7 +15,32 @@ import numpy as np
 from pydantic import Field
 
 from ..config.model import StageParams
-from ..pipeline.stage import StageContext
+from ..io.tables import read_table
+from ..pipeline.stage import Reader, Stage, StageContext
+
+UNIT = "model"  # the one unit of both training stages
+METRICS_TABLE = "metrics.parquet"  # one row per step: stage, loss terms, instances, lr, seconds
+
+
+class TrainingReader(Reader):
+    """What both training stages' artifacts hold: ``model/metrics.parquet``."""
+
+    def metrics(self) -> dict[str, list]:
+        return read_table(self.unit_dir(UNIT) / METRICS_TABLE).to_pydict()
+
+
+class TrainingStage(Stage):
+    """What ``pretrain`` and ``train`` share: one unit, ``model``, run in this process (training uses
+    every core itself: a worker pool would only add a process and cap its threads), whose stats are
+    the stage's summary."""
+
+    in_process = True
+
+    def units(self, ctx: StageContext) -> list[str]:
+        return [UNIT]
+
+    def summarize(self, ctx, unit_stats):
+        return dict(unit_stats.get(UNIT, {}))
 
 
 class TrainParams(StageParams):

@@ -442,7 +442,7 @@ def write_checkpoint(path: Path, state: dict) -> None:
     buf = io.BytesIO()
     torch.save(state, buf)
     payload = buf.getbuffer()
-    header = f"{CHECKPOINT_MAGIC} {hashlib.blake2b(payload, digest_size=16).hexdigest()} {len(payload)}\n"
+    header = f"{CHECKPOINT_MAGIC} {_payload_digest(payload)} {len(payload)}\n"
     tmp = path.with_suffix(".pt.tmp")
     try:
         with open(tmp, "wb") as f:
@@ -451,12 +451,14 @@ def write_checkpoint(path: Path, state: dict) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except OSError as err:
-        tmp.unlink(missing_ok=True)
+    except OSError as err:  # name the checkpoint, not the temporary file
         raise OSError(err.errno, err.strerror, str(path)) from None
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    finally:
+        tmp.unlink(missing_ok=True)  # gone after the rename; what a failed write left otherwise
+
+
+def _payload_digest(payload: bytes | memoryview) -> str:
+    return hashlib.blake2b(payload, digest_size=16).hexdigest()  # the store's file digest (blake2b-128)
 
 
 def read_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict:
@@ -467,7 +469,7 @@ def read_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict:
     if len(parts) != 3 or parts[0] != CHECKPOINT_MAGIC:
         raise InputError(path, "not an sft3d checkpoint (no digest header); delete it to start over")
     digest, size = parts[1], parts[2]
-    if str(len(payload)) != size or hashlib.blake2b(payload, digest_size=16).hexdigest() != digest:
+    if str(len(payload)) != size or _payload_digest(payload) != digest:
         raise InputError(path, "damaged checkpoint (its digest does not match its bytes); delete it to start over")
     try:
         return torch.load(io.BytesIO(payload), map_location=device, weights_only=False)

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any, Final, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from ..errors import InputError
+from ..pipeline.digests import file_digest
 
 if TYPE_CHECKING:
     import torch
@@ -26,7 +27,6 @@ CONFIG = "config.json"
 # 2: config.json records the weights' sha256 and size and the digest of its own model and training
 #    sections; format 1 folders (no digests) are refused with how to re-export them
 FORMAT: Final = "sft3d-model/2"
-BLOCK = 1 << 20
 
 
 class WeightsRecord(BaseModel):
@@ -56,36 +56,22 @@ def _sections_digest(model: dict, train: dict) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(BLOCK):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _readable_mode(path: Path) -> None:
-    """safetensors writes 0600; a model is data to share: the umask's usual mode."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(path, 0o666 & ~umask)
-
-
 def save_model(model: OnlineSegmenter, out_dir: Path, train_params: dict) -> None:
-    """``out_dir/weights.safetensors`` + ``out_dir/config.json`` (with the weights' digest)."""
-    from safetensors.torch import save_file
+    """``out_dir/weights.safetensors`` + ``out_dir/config.json`` (with the weights' digest). The
+    weights are serialised in memory and written as a plain file: hashed without reading them back,
+    and with the umask's mode (safetensors' ``save_file`` writes 0600)."""
+    from safetensors.torch import save
 
     out_dir.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    wpath = out_dir / WEIGHTS
-    save_file(state, str(wpath))
-    _readable_mode(wpath)
+    weights = save(state)
+    (out_dir / WEIGHTS).write_bytes(weights)
     sections = json.loads(json.dumps({"model": model.cfg.to_dict(), "train": train_params}, default=str))
     doc = ModelFile(
         format=FORMAT,
         model=sections["model"],
         train=sections["train"],
-        weights=WeightsRecord(sha256=file_sha256(wpath), bytes=wpath.stat().st_size),
+        weights=WeightsRecord(sha256=hashlib.sha256(weights).hexdigest(), bytes=len(weights)),
         digest=_sections_digest(sections["model"], sections["train"]),
     )
     (out_dir / CONFIG).write_text(json.dumps(doc.model_dump(), indent=2, sort_keys=True) + "\n")
@@ -122,7 +108,7 @@ def read_model_config(model_dir: Path, check_weights: bool = True) -> dict:
         size = wpath.stat().st_size
         if size != doc.weights.bytes:
             raise InputError(wpath, f"damaged: {size} bytes, {doc.weights.bytes} were written (truncated or replaced)")
-        if file_sha256(wpath) != doc.weights.sha256:
+        if file_digest(wpath, "sha256") != doc.weights.sha256:
             raise InputError(wpath, "damaged: differs from what was written (sha256 mismatch with config.json)")
     return doc.model_dump()
 
@@ -170,10 +156,11 @@ def load_model(model_dir: Path, device: str | torch.device = "cpu") -> OnlineSeg
 
 
 def model_digest(model_dir: Path) -> str:
-    """sha256 of the (checked) configuration, which holds the weights' sha256: what an inference's
-    fingerprint depends on."""
-    read_model_config(model_dir)
-    return file_sha256(Path(model_dir) / CONFIG)
+    """sha256 of the (validated) configuration, which holds the weights' sha256: what an inference's
+    fingerprint depends on. The weights themselves are not read here (every command computes this):
+    ``load_model`` checks them against it before anything runs them."""
+    read_model_config(model_dir, check_weights=False)
+    return file_digest(Path(model_dir) / CONFIG, "sha256")
 
 
 def copy_model(src: Path, out: Path, force: bool = False) -> int:
