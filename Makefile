@@ -14,7 +14,7 @@ EXPORT ?= $(if $(filter sim,$(DATASET)),exports/link,exports/link-$(DATASET))
 STORE ?= artifacts
 JOBS ?= 2
 
-.PHONY: setup test check format pseudolabels baselines ground sim sim-nuscenes sim-pandaset sim-test train paper-tables bench clean
+.PHONY: setup kernel test check format pseudolabels baselines ground sim sim-nuscenes sim-pandaset sim-test train paper-tables bench clean
 
 setup: $(VENV)/.installed
 
@@ -28,7 +28,15 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev,cluster,rerun,train,pandaset]'
 	$(BIN)/python -m pip install --quiet --no-deps '$(NUSCENES_DEVKIT)'
+	$(MAKE) --no-print-directory kernel
 	touch $@
+
+# The C++ sparse-conv kernel (sft3d/train/csrc), compiled for this machine into the venv (~1 min);
+# without a compiler setup still succeeds and training runs the pure-PyTorch conv (says so).
+# Rebuilt when the source changes (a process only loads the build of its own source).
+.PHONY: kernel
+kernel:
+	$(BIN)/python -m sft3d.train.conv_kernel build --optional
 
 test: setup
 	$(BIN)/python -m pytest -q

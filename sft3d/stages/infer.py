@@ -74,6 +74,7 @@ class InferStage(Stage):
         return list(ctx.dataset.sequence_ids)
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
+        from ..train import conv_kernel
         from ..train.modelfile import load_model
         from ..train.online import segment_sequence
 
@@ -121,7 +122,11 @@ class InferStage(Stage):
             "n_scans": len(scans),
             "n_ids": len(ids),
             "skipped": list(seq.skipped),
-            "timing": {"infer_s": round(seconds, 3), "s_per_scan": round(seconds / max(len(scans), 1), 4)},
+            "timing": {
+                "infer_s": round(seconds, 3),
+                "s_per_scan": round(seconds / max(len(scans), 1), 4),
+                "sparse_conv": conv_kernel.active(p.device),
+            },
         }
 
     def summarize(self, ctx, unit_stats):

@@ -257,12 +257,16 @@ def run_training(
     synth: list[SequenceSource],
     until: int,
     start: dict | None = None,
-) -> tuple[Any, dict[str, list], dict[str, float | None]]:
+) -> tuple[Any, dict[str, list], dict[str, Any]]:
     """Train ``cfg`` (a ``TrainConfig``) to step ``until`` in the unit's working folder (resuming from
     its checkpoint, else from ``start``), with the stage's progress line; the trainer, its metric
     columns and the timings for the unit record."""
+    from ..train import conv_kernel
     from ..train.loop import Trainer
 
+    backend = conv_kernel.active(cfg.device)
+    if backend == "torch" and str(cfg.device).startswith("cpu") and conv_kernel.backend() == "auto":
+        print(f"{ctx.stage}: note: {conv_kernel.describe()}", file=sys.stderr, flush=True)
     bar = StepBar(until, ctx.stage)
     t0 = time.perf_counter()
     try:
@@ -275,6 +279,7 @@ def run_training(
     timing = {
         "train_s": round(time.perf_counter() - t0, 2),
         "step_s_mean": float(np.mean(rows["seconds"])) if rows["seconds"] else None,
+        "sparse_conv": backend,
     }
     return trainer, rows, timing
 

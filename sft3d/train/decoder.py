@@ -202,13 +202,14 @@ class MaskDecoder(nn.Module):
     ) -> torch.Tensor:
         """(M_1, Q) mask logits; ``xyz`` (M_1, 3) and ``centres`` (Q, 3) metres (NaN rows: no centre yet)."""
         qn = self.out_norm(q)
-        logits = mask_feats @ self.mask_embed(qn).T + self.mask_bias
+        # fused (bias in the matmul, the locality term in one multiply-add): each (M_1, Q) pass counts
+        logits = torch.addmm(self.mask_bias.to(mask_feats.dtype), mask_feats, self.mask_embed(qn).T)
         if self.cfg.locality:
             known = ~torch.isnan(centres[:, 0])
             if bool(known.any()):
                 w = F.softplus(self.locality(qn)[:, 0]) * known.to(qn.dtype)
                 dist = torch.cdist(xyz, torch.where(known[:, None], centres, torch.zeros_like(centres)))
-                logits = logits - dist * w
+                logits = torch.addcmul(logits, dist, w.to(dist.dtype), value=-1.0)
         return logits
 
     def mask_centres(self, logits: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:

@@ -22,9 +22,10 @@ Conventions
   - up (transposed, level l+1 -> l): the same pairs reversed: dense ``conv_transpose3d(kernel 2,
     stride 2)`` evaluated at the active fine voxels only.
 
-The conv is one custom autograd function (gather rows per offset with ``index_select``, ``mm``,
-scatter with ``index_add_``) that saves only the features, the weight and the map; every conv goes
-through :func:`sparse_conv`, the single place where a faster backend could be dispatched later.
+The reference conv is one custom autograd function (gather rows per offset with ``index_select``,
+``mm``, scatter with ``index_add_``) that saves only the features, the weight and the map; every conv
+goes through :func:`sparse_conv`, which runs the optional C++ kernel instead on CPU where it is built
+(:mod:`sft3d.train.conv_kernel`: the same sums over the map's (rows, K) tables, fused).
 Everything runs on the device of its inputs (indices are created there, no NumPy).
 """
 
@@ -32,11 +33,12 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
+
+from . import conv_kernel
 
 __all__ = [
     "SPATIAL_BITS",
@@ -160,9 +162,12 @@ def voxel_mean(values: Tensor, point_to_voxel: Tensor, num_voxels: int) -> Tenso
 
 
 # -------------------------------------------------------------------------------------- kernel maps
-@dataclass(frozen=True, eq=False)
 class KernelMap:
     """The pairs of a sparse conv, one entry per kernel offset ``k`` (see the module docstring).
+
+    Built from the pairs (``KernelMap(in_idx, out_idx, ...)``) or from a gather table
+    (:meth:`from_gather`); the other form is derived on first use, so the pure-PyTorch conv (pairs)
+    and the C++ kernel (tables) each pay only for what they read.
 
     Attributes:
         in_idx: K tensors (P_k,) int64, rows of the input level.
@@ -173,21 +178,85 @@ class KernelMap:
             None; its tensors are still stored, but the conv uses a plain matmul for it.
     """
 
-    in_idx: tuple[Tensor, ...]
-    out_idx: tuple[Tensor, ...]
-    num_in: int
-    num_out: int
-    identity: int | None = None
+    def __init__(
+        self,
+        in_idx: tuple[Tensor, ...] | None,
+        out_idx: tuple[Tensor, ...] | None,
+        num_in: int,
+        num_out: int,
+        identity: int | None = None,
+        gather: Tensor | None = None,
+    ):
+        if (in_idx is None) != (out_idx is None) or (in_idx is None and gather is None):
+            raise ValueError("a kernel map needs its pairs (in_idx and out_idx) or a gather table")
+        self._pairs = (in_idx, out_idx) if in_idx is not None and out_idx is not None else None
+        self.num_in = int(num_in)
+        self.num_out = int(num_out)
+        self.identity = identity
+        self._tables: dict[str, Tensor] = {} if gather is None else {"gather": gather}
+
+    @classmethod
+    def from_gather(cls, gather: Tensor, num_in: int, identity: int | None = None) -> KernelMap:
+        """A map given as its (num_out, K) int32 gather table (-1: no pair)."""
+        return cls(None, None, num_in, gather.shape[0], identity, gather=gather)
+
+    def _derive_pairs(self) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
+        if self._pairs is None:
+            gather = self._tables["gather"]
+            ins, outs = [], []
+            for k in range(gather.shape[1]):
+                o = torch.nonzero(gather[:, k] >= 0).squeeze(1)
+                ins.append(gather[o, k].to(torch.int64))
+                outs.append(o)
+            self._pairs = (tuple(ins), tuple(outs))
+        return self._pairs  # type: ignore[return-value]
+
+    @property
+    def in_idx(self) -> tuple[Tensor, ...]:
+        return self._derive_pairs()[0]
+
+    @property
+    def out_idx(self) -> tuple[Tensor, ...]:
+        return self._derive_pairs()[1]
 
     @property
     def kernel_volume(self) -> int:
         """K, the number of offsets (27 or 8)."""
-        return len(self.in_idx)
+        if self._pairs is not None:
+            return len(self._pairs[0])
+        return int(self._tables["gather"].shape[1])
 
     @property
     def num_pairs(self) -> int:
         """Total pairs over all offsets."""
         return sum(int(t.numel()) for t in self.in_idx)
+
+    def tensors(self) -> list[Tensor]:
+        """Every index tensor built so far (pairs and tables)."""
+        out = list(self._tables.values())
+        if self._pairs is not None:
+            out += [*self._pairs[0], *self._pairs[1]]
+        return out
+
+    def tables(self) -> tuple[Tensor, Tensor]:
+        """The map as two (rows, K) int32 tables, -1 where a row has no pair at an offset (built once):
+        ``gather[o, k]`` the input row that output row ``o`` reads at offset ``k``, and ``scatter[i, k]``
+        the output row that input row ``i`` feeds at offset ``k`` — what the C++ kernel reads. Every map
+        here pairs a row with at most one row per offset (each offset's ``in_idx`` and ``out_idx`` hold
+        no repeats), so the two tables are exact."""
+        if "scatter" not in self._tables:
+            k = self.kernel_volume
+            if "gather" in self._tables:
+                gather = self._tables["gather"]
+            else:
+                gather = torch.full((self.num_out, k), -1, dtype=torch.int32, device=self.in_idx[0].device)
+                for off, (i, o) in enumerate(zip(self.in_idx, self.out_idx)):
+                    gather[o, off] = i.to(torch.int32)
+            scatter = torch.full((self.num_in, k), -1, dtype=torch.int32, device=gather.device)
+            rows, offs = torch.nonzero(gather >= 0, as_tuple=True)
+            scatter[gather[rows, offs].to(torch.int64), offs] = rows.to(torch.int32)
+            self._tables["gather"], self._tables["scatter"] = gather, scatter
+        return self._tables["gather"], self._tables["scatter"]
 
 
 class Geometry:
@@ -316,7 +385,7 @@ class Geometry:
         tensors = [*self._coords, *self._keys, *self._level_parent, *self.parent.values()]
         tensors += [perm for _, perm in self._sorted if perm is not None]
         for kmap in self._maps.values():
-            tensors += [*kmap.in_idx, *kmap.out_idx]
+            tensors += kmap.tensors()
         # offsets share storage (the submanifold centre and mirrors, a stride map's split): count it once
         storages = {t.untyped_storage().data_ptr(): t.untyped_storage().nbytes() for t in tensors}
         return sum(storages.values())
@@ -327,6 +396,18 @@ class Geometry:
         skeys, perm = self._sorted[level]
         m = coords.shape[0]
         dev = coords.device
+        lib = conv_kernel.kernel() if dev.type == "cpu" and m > 0 else None
+        if lib is not None:  # the same pairs, searched in C++ straight into the kernel's table
+            offsets = torch.tensor(SUBM_OFFSETS[:SUBM_CENTRE], dtype=torch.int64)
+            no_perm = torch.empty(0, dtype=torch.int64)
+            table = lib.subm_table(
+                keys.contiguous(),
+                skeys.contiguous(),
+                no_perm if perm is None else perm.contiguous(),
+                offsets,
+                SPATIAL_BITS,
+            )
+            return KernelMap.from_gather(table, m, identity=SUBM_CENTRE)
         rows = torch.arange(m, dtype=torch.int64, device=dev)
         ins: list[Tensor] = [rows] * 27
         outs: list[Tensor] = [rows] * 27
@@ -426,8 +507,42 @@ class _GatherMMScatter(torch.autograd.Function):
         return grad_feats, grad_weight, None
 
 
+class _KernelConv(torch.autograd.Function):
+    """The same conv through the C++ kernel (``csrc/sparse_conv.cpp``): forward, input and weight
+    gradients each one call over the map's tables, no gathered or scattered intermediates."""
+
+    @staticmethod
+    def forward(ctx, feats: Tensor, weight: Tensor, kmap: KernelMap, lib) -> Tensor:
+        ctx.save_for_backward(feats, weight)
+        ctx.kmap, ctx.lib = kmap, lib
+        gather, _ = kmap.tables()
+        return lib.gather_conv(feats.contiguous(), gather, weight.contiguous())
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out: Tensor):
+        feats, weight = ctx.saved_tensors
+        gather, scatter = ctx.kmap.tables()
+        grad_out = grad_out.contiguous()
+        grad_feats = grad_weight = None
+        if ctx.needs_input_grad[0]:
+            grad_feats = ctx.lib.gather_conv(grad_out, scatter, weight.transpose(1, 2).contiguous())
+        if ctx.needs_input_grad[1]:
+            grad_weight = ctx.lib.weight_grad(feats.contiguous(), gather, grad_out)
+        return grad_feats, grad_weight, None, None
+
+
+def _apply(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
+    if feats.device.type == "cpu" and feats.dtype in (torch.float32, torch.float64):
+        lib = conv_kernel.kernel()
+        if lib is not None:
+            return _KernelConv.apply(feats, weight, kmap, lib)
+    return _GatherMMScatter.apply(feats, weight, kmap)
+
+
 def sparse_conv(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
-    """The one entry point of every sparse conv (where an optional faster backend would dispatch).
+    """The one entry point of every sparse conv: the C++ kernel on CPU where it is built
+    (:mod:`sft3d.train.conv_kernel`, ``$SFT3D_SPARSE_CONV``), else the pure-PyTorch reference.
 
     Args:
         feats: (M_in, C_in) float features of the map's input level.
@@ -446,8 +561,8 @@ def sparse_conv(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
     if torch.is_autocast_enabled(dev):
         dtype = torch.get_autocast_dtype(dev)
         with torch.autocast(dev, enabled=False):
-            return _GatherMMScatter.apply(feats.to(dtype), weight.to(dtype), kmap)
-    return _GatherMMScatter.apply(feats, weight, kmap)
+            return _apply(feats.to(dtype), weight.to(dtype), kmap)
+    return _apply(feats, weight, kmap)
 
 
 class _SparseConvBase(nn.Module):
