@@ -14,7 +14,7 @@ EXPORT ?= $(if $(filter sim,$(DATASET)),exports/link,exports/link-$(DATASET))
 STORE ?= artifacts
 JOBS ?= 2
 
-.PHONY: setup kernel test check format pseudolabels baselines ground sim sim-nuscenes sim-pandaset sim-test train paper-tables bench clean
+.PHONY: setup kernel test check format pseudolabels baselines ground sim sim-dev sim-nuscenes sim-pandaset sim-test train test-scores paper-tables bench clean
 
 setup: $(VENV)/.installed
 
@@ -75,9 +75,17 @@ ground: setup
 	$(BIN)/sft3d run ground --root $(KITTI) --store $(STORE) -j $(JOBS)
 	$(BIN)/sft3d inspect ground --root $(KITTI) --store $(STORE)
 
-# A default simulated sequence (git-ignored): 1 sequence of 120 scans.
+# The declared simulated splits (sft3d/sim/splits.py; git-ignored, each written once): training
+# data/sim (seed 0, 1 × 120 scans), development data/sim_dev (seed 100: every choice is made there),
+# test data/sim_test (seed 200, 3 × 120 scans: only finished recipes are scored there).
 sim: setup
-	$(BIN)/sft3d simulate --out data/sim --n-sequences 1 --scans 120 --seed 0
+	$(BIN)/sft3d simulate --split training
+
+sim-dev: setup
+	$(BIN)/sft3d simulate --split development
+
+sim-test: setup
+	$(BIN)/sft3d simulate --split test
 
 # The other two layouts (git-ignored), once: a nuScenes v1.0-mini of 2 scenes × 200 sweeps (20 Hz,
 # 10 s each, as nuScenes' scenes are 20 s), a PandaSet folder of 2 sequences × 80 frames (10 Hz, 8 s, as PandaSet's).
@@ -87,22 +95,25 @@ sim-nuscenes: setup
 sim-pandaset: setup
 	@if [ ! -d data/sim_pandaset/000 ]; then $(BIN)/sft3d simulate --out data/sim_pandaset --format pandaset --n-sequences 2 --scans 80 --seed 0; fi
 
-# A held-out simulated sequence (another seed, never seen in training), git-ignored.
-sim-test: setup
-	@if [ ! -d data/sim_test/sequences ]; then $(BIN)/sft3d simulate --out data/sim_test --n-sequences 1 --scans 120 --seed 100; fi
-
-# The online model on the default simulated data: pseudo-labels → synth → train (tiny) → export, then
-# on the held-out sequence its pseudo-labels and the model's online labels, both scored. On a fresh
-# 2-core machine: 1522 s (2026-12-19, docs/results/train_tiny.md), 1285 s of it training.
+# The online model on the training split: pseudo-labels → synth → pretrain → train (tiny) → export,
+# then on the development sequence its pseudo-labels and the model's online labels, scored side by side
+# (the ratio model / pseudo-labels). Times: docs/results/train_tiny.md.
 # TRAIN_SETS: scene-mode synthetic sequences (the whole base scene + pasted objects) train the better
 # tiny model here: held-out S_assoc^temp 0.365 against 0.276 on paper-mode ones (docs/results/train_tiny.md)
 TRAIN_SETS ?= --set synth.mode=scene
-train: setup sim-test
-	@if [ ! -d data/sim/sequences ]; then $(MAKE) --no-print-directory sim; fi
+train: setup sim sim-dev
 	$(BIN)/sft3d train --dataset sim --root data/sim --store $(STORE) -j $(JOBS) --preset tiny $(TRAIN_SETS)
 	$(BIN)/sft3d export train --dataset sim --root data/sim --store $(STORE) $(TRAIN_SETS) --out models/tiny --force
+	$(BIN)/sft3d pseudolabels --dataset sim --root data/sim_dev --store $(STORE) -j $(JOBS) --out exports/link_dev
+	$(BIN)/sft3d infer --dataset sim --root data/sim_dev --store $(STORE) --model models/tiny
+	$(BIN)/sft3d eval --dataset sim --root data/sim_dev --store $(STORE) --pred-stage infer --against link
+
+# The finished model (models/tiny) on the test sequences, beside its pseudo-labels there: for reporting
+# a recipe, never for choosing one (choices are scored on the development sequence, `make train`).
+test-scores: setup sim-test
 	$(BIN)/sft3d pseudolabels --dataset sim --root data/sim_test --store $(STORE) -j $(JOBS) --out exports/link_test
 	$(BIN)/sft3d infer --dataset sim --root data/sim_test --store $(STORE) --model models/tiny
+	$(BIN)/sft3d eval --dataset sim --root data/sim_test --store $(STORE) --pred-stage infer --against link
 
 # The paper's tables (main, components, n_synthetic, fts, dwl, copy_paste, efficiency) at the tiny
 # scale: every variant × seed trained on data/sim, scored on data/sim_test (and the real scans), in the
@@ -110,11 +121,10 @@ train: setup sim-test
 # `make paper-tables DRY=1` only shows the plan. Tables: docs/results/<experiment>.{md,parquet}.
 BUDGET ?= 90
 SEEDS ?= 3
-paper-tables: setup sim-test
-	@if [ ! -d data/sim/sequences ]; then $(MAKE) --no-print-directory sim; fi
+paper-tables: setup sim sim-test
 	$(BIN)/sft3d experiment all --budget $(BUDGET) --seeds $(SEEDS) --train-root data/sim --test-root data/sim_test \
 		--real-root $(KITTI) --store $(STORE) -j $(JOBS) --out docs/results $(if $(DRY),--dry-run) \
-		--note "simulated with sft3d simulate: data/sim seed 0 (training, 1 × 120 scans), data/sim_test seed 100 (held out, 1 × 120 scans)"
+		--note "simulated with sft3d simulate --split: data/sim seed 0 (training, 1 × 120 scans), data/sim_test seed 200 (test, 3 × 120 scans)"
 
 bench: setup
 	$(BIN)/python benchmarks/ground.py --root $(KITTI)

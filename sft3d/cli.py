@@ -542,7 +542,20 @@ def compare(opts, methods, spec, as_json):
 
 
 @main.command()
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Dataset root to write.")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Dataset root to write [--split: its folder].",
+)
+@click.option(
+    "--split",
+    type=click.Choice(["training", "development", "test"]),
+    default=None,
+    help="A declared split (sft3d/sim/splits.py): its seed, sequences, scans and folder; nothing is "
+    "written when the folder already holds it.",
+)
 @click.option(
     "--n-sequences", "n_sequences", type=int, default=1, show_default=True, help="Number of sequences (00, 01, …)."
 )
@@ -571,24 +584,41 @@ def compare(opts, methods, spec, as_json):
     "panoptic labels every 10th), PandaSet (Pandar64 + a forward sensor, 10 Hz, cuboids).",
 )
 @click.option("-q", "--quiet", is_flag=True, help="No progress output.")
-def simulate(out_dir, n_sequences, n_scans, seed, trajectory, calib, start, fmt, quiet):
+def simulate(out_dir, split, n_sequences, n_scans, seed, trajectory, calib, start, fmt, quiet):
     """Write simulated LiDAR sequences with exact labels in a dataset's layout.
 
     Takes no pipeline options: it writes a dataset, not an artifact. --scans counts the
-    sweeps (nuScenes) or frames (PandaSet) of each sequence.
+    sweeps (nuScenes) or frames (PandaSet) of each sequence. --split writes one of the declared
+    kinds: training (what pseudo-labels and training read), development (where every choice is
+    made) and test (which only scores finished recipes); see `sft3d/sim/splits.py`.
 
     \b
     Example:
+        sft3d simulate --split development
         sft3d simulate --out data/sim --n-sequences 2 --scans 120 --seed 0
         sft3d simulate --out data/sim_nuscenes --format nuscenes --scans 200
     """
     from .app.simulate import simulate as run_simulate
+    from .app.simulate import split_present, split_settings
+
+    if split is not None:
+        if trajectory or fmt != "semantickitti":
+            raise click.UsageError(
+                "--split writes generated streets in the SemanticKITTI layout: no --trajectory or --format"
+            )
+        out, declared = split_settings(split, out_dir)
+        if split_present(out, declared):
+            click.echo(f"{out}: already holds the {split} split (seed {declared.seed}); nothing to write")
+            return
+        out_dir, seed, n_sequences, n_scans = str(out), declared.seed, declared.n_sequences, declared.n_scans
+    elif out_dir is None:
+        raise click.UsageError("give --out DIR (or --split NAME)")
 
     def progress(done, total, seq_id):
         if not quiet and (done % 20 == 0 or done == total):
             click.echo(f"simulate: {done}/{total} scans (sequence {seq_id})", err=True)
 
-    ids = run_simulate(Path(out_dir), n_sequences, n_scans, seed, trajectory, calib, start, progress, fmt)
+    ids = run_simulate(Path(out_dir), n_sequences, n_scans, seed, trajectory, calib, start, progress, fmt, split)
     where = {"semantickitti": Path(out_dir) / "sequences", "nuscenes": Path(out_dir) / "v1.0-mini"}.get(fmt, out_dir)
     click.echo(f"wrote {len(ids)} sequence(s) × {n_scans} scans under {where} ({fmt} layout)")
 
@@ -725,17 +755,42 @@ def infer(opts, model_dir, device, spec, as_json):
     default=None,
     help="Score a folder of exports: PRED/<sequence>/<scan>.seg or .label.",
 )
+@click.option(
+    "--against",
+    "against_stage",
+    default=None,
+    help="Also score this stage on the same scans and print the ratio (e.g. link: the pseudo-labels).",
+)
+@click.option(
+    "--against-dir", type=click.Path(file_okay=False), default=None, help="The same, for a folder of exports."
+)
 @json_option
 @with_options
-def eval_(opts, pred_stage, pred_dir, as_json):
+def eval_(opts, pred_stage, pred_dir, against_stage, against_dir, as_json):
     """Score instance labels against ground truth: S_assoc^temp, IoU*, S_assoc, unfiltered and filtered.
+
+    With --against, a second labeling of the same scans is scored by the same rules and each score
+    is printed beside it with the ratio: the online model against the pseudo-labels it learned from.
 
     \b
     Example:
         sft3d eval --root ../shared/data/semkitti-seq00-0to5 --pred exports/link
+        sft3d eval --dataset sim --root data/sim_dev --pred-stage infer --against link
     """
-    from .app.evaluation import evaluate_cmd
+    from .app.evaluation import compare_cmd, evaluate_cmd
 
+    if against_stage is not None or against_dir is not None:
+        comparison = compare_cmd(opts, pred_stage, pred_dir, against_stage, against_dir)
+        for res in (comparison.pred, comparison.ref):
+            if res.note:
+                click.echo(f"note: {res.note}", err=True)
+        if as_json:
+            click.echo(json.dumps(comparison.summary(), indent=2))
+            return
+        from .report.terminal import print_comparison
+
+        print_comparison(_console(), comparison)
+        return
     result = evaluate_cmd(opts, pred_stage, pred_dir)
     if result.note:
         click.echo(f"note: {result.note}", err=True)

@@ -271,3 +271,30 @@ def test_exports_of_two_datasets_never_mix_in_one_folder(cli, small_tree, fresh_
     )
     r = CliRunner().invoke(main, ["export", "ground", "--out", str(out), "--force", *other])
     assert r.exit_code == 0, r.output
+
+
+def _json(result):
+    """The JSON document of a command's output (notes on stderr come first)."""
+    return json.loads(result.output[result.output.index("{") :])
+
+
+def test_eval_against_prints_the_ratio_to_another_labeling(cli, small_tree, tmp_path):
+    cli("run", "link", "-q")
+    out = tmp_path / "exports" / "link"
+    cli("export", "link", "--out", str(out))
+    # the pseudo-labels' own export against the pseudo-labels: 1.0× on every score
+    s = _json(cli("eval", "--pred", str(out), "--against", "link", "--json"))
+    assert s["pred"]["s_assoc_temp"] == s["against"]["s_assoc_temp"] > 0
+    assert all(v == 1.0 for v in s["ratio"].values() if v is not None)
+    assert s["ratio"]["s_assoc_temp"] == 1.0
+    # ground as one segment against the pseudo-labels: the ratio of the two separate scores
+    cli("run", "ground", "-q")
+    ground = _json(cli("eval", "--pred-stage", "ground", "--json"))
+    link = _json(cli("eval", "--pred-stage", "link", "--json"))
+    c = _json(cli("eval", "--pred-stage", "ground", "--against-dir", str(out), "--json"))
+    assert c["ratio"]["s_assoc_temp"] == pytest.approx(ground["s_assoc_temp"] / link["s_assoc_temp"], rel=1e-12)
+    assert c["ratio"]["s_assoc_temp"] < 1.0
+    human = cli("eval", "--pred-stage", "ground", "--against", "link").output
+    assert "ratio" in human and f"{c['ratio']['iou_star']:.2f}×" in human
+    r = cli("eval", "--pred-stage", "ground", "--against", "link", "--against-dir", str(out), expect=2)
+    assert "exactly one of --against STAGE or --against-dir DIR" in r.output

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -24,6 +25,7 @@ from sft3d.app.experiment_defs import known_experiments, load  # noqa: E402
 from sft3d.app.experiment_report import fmt_cell, mean_std  # noqa: E402
 from sft3d.cli import main  # noqa: E402
 from sft3d.eval.rules import METRIC_KEYS  # noqa: E402
+from sft3d.sim.splits import DEVELOPMENT, manifest, write_manifest  # noqa: E402
 from sft3d.sim.writer import simulate  # noqa: E402
 
 SETS = TRAIN_SETS
@@ -175,7 +177,21 @@ def test_bad_names_and_bad_toml_are_one_line_errors(data, tmp_path):
     base = _args(data)
     same = base[:]
     same[same.index("--test-root") + 1] = str(data / "train")
-    assert "the test data is the training data" in _error(same)
+    line = _error(same)
+    assert "test sequence(s) 00 = training 00" in line and "other seeds" in line
+    # one shared sequence among others is refused too (each sequence is checked, not the whole set)
+    mixed = tmp_path / "mixed"
+    shutil.copytree(data / "test", mixed)
+    shutil.copytree(data / "train" / "sequences" / "00", mixed / "sequences" / "01")
+    same[same.index("--test-root") + 1] = str(mixed)
+    assert "test sequence(s) 01 = training 00" in _error(same)
+    # a folder that holds the development split (by its manifest) is no test set
+    dev = tmp_path / "dev"
+    shutil.copytree(data / "test", dev)
+    write_manifest(dev, manifest("semantickitti", DEVELOPMENT.seed, DEVELOPMENT.n_sequences, DEVELOPMENT.n_scans, None))
+    same[same.index("--test-root") + 1] = str(dev)
+    line = _error(same)
+    assert "holds the development split" in line and "make sim-test" in line
     assert "is too small for 4 training runs" in _error(_args(data, "--budget", "0.01"))
 
 

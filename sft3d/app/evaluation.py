@@ -107,3 +107,38 @@ def evaluate_cmd(opts: Options, pred_stage: str | None, pred_dir: str | None) ->
     res = run_eval(open_pipeline(chosen.opts if chosen else opts), pred_stage, pred_dir)
     res.note = chosen.note if chosen else ""
     return res
+
+
+@dataclass
+class Comparison:
+    """Two labelings of the same scans scored by the same rules: ``pred`` (e.g. the online model's)
+    against ``ref`` (e.g. the pseudo-labels it learned from); ratio = pred / ref per metric."""
+
+    pred: EvalResult
+    ref: EvalResult
+
+    def ratios(self) -> dict[str, float | None]:
+        """Per metric key, pred / ref (None where either is undefined or ref is 0)."""
+        a, b = self.pred.summary(), self.ref.summary()
+        out: dict[str, float | None] = {}
+        for k in METRIC_KEYS:
+            x, y = a[k], b[k]
+            out[k] = None if x is None or y is None or y == 0 else x / y
+        return out
+
+    def summary(self) -> dict:
+        return {"pred": self.pred.summary(), "against": self.ref.summary(), "ratio": self.ratios()}
+
+
+def compare_cmd(
+    opts: Options, pred_stage: str | None, pred_dir: str | None, against_stage: str | None, against_dir: str | None
+) -> Comparison:
+    """``sft3d eval … --against STAGE`` (or ``--against-dir DIR``): both scored on the same dataset."""
+    if (against_stage is None) == (against_dir is None):
+        raise ConfigError("give exactly one of --against STAGE or --against-dir DIR")
+    pred = evaluate_cmd(opts, pred_stage, pred_dir)
+    ref = evaluate_cmd(opts, against_stage, against_dir)
+    n_pred, n_ref = pred.acc.scores()["n_scans"], ref.acc.scores()["n_scans"]
+    if n_pred != n_ref:
+        raise ConfigError(f"the two labelings cover different scans ({pred.source}: {n_pred}, {ref.source}: {n_ref})")
+    return Comparison(pred, ref)

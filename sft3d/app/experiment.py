@@ -43,13 +43,14 @@ from ..eval.baselines import BASELINES, baseline_pipeline
 from ..eval.rules import METRIC_KEYS
 from ..pipeline import ExecutorSpec, Pipeline, Store
 from ..pipeline.progress import NullProgress, Progress
+from ..sim.splits import SPLITS, TEST, TRAINING, split_of
 from . import experiment_defs as defs
 from .evaluation import evaluate_stage
 from .experiment_report import ExperimentTables, efficiency_row, write_tables
 from .project import Options, open_pipeline, store_path
 
-DEFAULT_TRAIN_ROOT = "data/sim"
-DEFAULT_TEST_ROOT = "data/sim_test"
+DEFAULT_TRAIN_ROOT = TRAINING.folder
+DEFAULT_TEST_ROOT = TEST.folder
 DEFAULT_REAL_ROOT = "../shared/data/semkitti-seq00-0to5"
 # the tables go under the store unless --out says where (docs/results only when asked: a plain run
 # must never overwrite the committed tables)
@@ -155,21 +156,34 @@ def plan(opts: Options, names: list[str], settings: Settings) -> Plan:
         opts, dataset=opts.dataset or "sim", root=settings.train_root or opts.root or DEFAULT_TRAIN_ROOT
     )
     p = Plan(experiments, settings.steps, train_opts, {})
-    p.test_sets = _test_sets(train_opts, settings, p.notes)
+    splits = sorted({e.split for e in experiments})
+    if len(splits) > 1:
+        raise ConfigError("these experiments score different splits (test and development): run them apart")
+    p.test_sets = _test_sets(train_opts, settings, p.notes, splits[0])
     _check_held_out(train_opts, p.test_sets)
     _apply_budget(p, settings)
     return p
 
 
-def _test_sets(train_opts: Options, settings: Settings, notes: list[str]) -> dict[str, TestSet]:
-    sim_root = settings.test_root or DEFAULT_TEST_ROOT
+def _test_sets(train_opts: Options, settings: Settings, notes: list[str], split: str = "test") -> dict[str, TestSet]:
+    declared = SPLITS[split]
+    make = "make sim-test" if split == "test" else "make sim-dev"
+    sim_root = settings.test_root or declared.folder
     if not (Path(sim_root) / "sequences").is_dir():
         raise ConfigError(
-            f"{sim_root}: no held-out test data (sequences/ missing): `make sim-test` writes it, "
+            f"{sim_root}: no {split} data (sequences/ missing): `{make}` writes it, "
             "or pass --test-root DIR (simulated sequences of other seeds than the training data's)"
+        )
+    held = split_of(Path(sim_root))
+    if held is not None and held != split:
+        raise ConfigError(
+            f"{sim_root}: holds the {held} split, and this experiment scores the {split} split "
+            f"({declared.folder}, seed {declared.seed}: `{make}` writes it)"
         )
     out = {"sim": TestSet("sim", train_opts.dataset or "sim", sim_root)}
     real = settings.real_root
+    if split == "development":
+        return out  # the real scans are a test set: a choice is never made on them
     if real and (Path(real) / "sequences").is_dir():
         out["real"] = TestSet("real", "semantickitti", real)
     elif real:
@@ -183,22 +197,35 @@ def data_identity(opts: Options) -> dict:
     ds = pipe.dataset.open()
     h = hashlib.blake2b(digest_size=8)
     seqs = {}
+    firsts = {}
     for seq_id in ds.sequence_ids:
         seq = ds.sequence(seq_id)
         scans = list(seq.scan_ids)
         seqs[seq_id] = len(scans)
-        h.update(seq.points(scans[0]).tobytes())
-    return {"root": str(Path(opts.root).resolve()), "preset": opts.dataset, "sequences": seqs, "digest": h.hexdigest()}
+        first = seq.points(scans[0]).tobytes()
+        h.update(first)
+        firsts[seq_id] = hashlib.blake2b(first, digest_size=8).hexdigest()
+    return {
+        "root": str(Path(opts.root).resolve()),
+        "preset": opts.dataset,
+        "sequences": seqs,
+        "digest": h.hexdigest(),
+        "first_scans": firsts,
+    }
 
 
 def _check_held_out(train_opts: Options, test_sets: dict[str, TestSet]) -> None:
+    """No test sequence is one of the training sequences (by the digest of each one's first scan)."""
     train_id = data_identity(train_opts)
+    trained_on = {d: s for s, d in train_id["first_scans"].items()}
     for ts in test_sets.values():
         test_id = data_identity(_test_opts(train_opts, ts, ()))
-        if test_id["digest"] == train_id["digest"]:
+        shared = [(s, trained_on[d]) for s, d in test_id["first_scans"].items() if d in trained_on]
+        if shared:
+            pairs = ", ".join(f"{s} = training {t}" for s, t in shared)
             raise ConfigError(
-                f"{ts.root}: the test data is the training data ({train_opts.root}): "
-                "held-out sequences must come from other seeds (make sim-test)"
+                f"{ts.root}: test sequence(s) {pairs} of {train_opts.root}: held-out sequences must come "
+                "from other seeds (make sim-test)"
             )
 
 

@@ -9,6 +9,7 @@ Schema (every key but ``[[variant]]`` ``name`` is optional)::
     kind = "accuracy"                    # or "efficiency" (latency, FPS, training time, memory, size)
     seeds = 1                            # fixes the number of seeds (else --seeds, default 3)
     test_sets = ["sim", "real"]          # held-out simulated data, the real scans (optional set)
+    split = "test"                       # or "development": where a choice is made (sft3d/sim/splits.py)
     paper = { s_per_scan = 0.49 }        # the paper's figures for the whole table (efficiency)
 
     [base]                               # overrides for every variant: one table per stage
@@ -37,7 +38,8 @@ from ..errors import ConfigError
 from ..eval.baselines import BASELINES
 from ..experiments import definition_paths
 
-EXPERIMENT_KEYS = {"title", "paper_table", "about", "kind", "seeds", "test_sets", "paper"}
+EXPERIMENT_KEYS = {"title", "paper_table", "about", "kind", "seeds", "test_sets", "paper", "split"}
+SPLITS = ("test", "development")  # which declared simulated split an experiment scores on
 VARIANT_KEYS = {"name", "label", "baseline", "requires", "paper"}
 KINDS = ("accuracy", "efficiency")
 TEST_SETS = ("sim", "real")
@@ -75,6 +77,7 @@ class Experiment:
     kind: str = "accuracy"
     seeds: int | None = None
     test_sets: tuple[str, ...] = TEST_SETS
+    split: str = "test"
     base_sets: tuple[str, ...] = ()
     variants: tuple[Variant, ...] = ()
     paper: dict[str, float] = field(default_factory=dict)
@@ -132,6 +135,13 @@ def _experiment(path: Path, head: dict, base_sets: tuple[str, ...], variants: tu
     test_sets = head.get("test_sets", list(TEST_SETS))
     if not isinstance(test_sets, list) or not test_sets or any(t not in TEST_SETS for t in test_sets):
         raise ConfigError(f"{path}: [experiment] test_sets = {test_sets!r} (a list of {', '.join(TEST_SETS)})")
+    split = head.get("split", "test")
+    if split not in SPLITS:
+        raise ConfigError(f"{path}: [experiment] split = {split!r} (choose from {', '.join(SPLITS)})")
+    if split == "development" and "real" in test_sets:
+        raise ConfigError(
+            f"{path}: a development experiment scores the development sequence only (the real scans are a test set)"
+        )
     if kind == "efficiency" and any(not v.trained for v in variants):
         raise ConfigError(f"{path}: an efficiency experiment measures trained models only (no baseline variants)")
     return Experiment(
@@ -143,6 +153,7 @@ def _experiment(path: Path, head: dict, base_sets: tuple[str, ...], variants: tu
         kind=kind,
         seeds=seeds,
         test_sets=tuple(test_sets),
+        split=split,
         base_sets=base_sets,
         variants=variants,
         paper=_numbers(head.get("paper", {}), path, "[experiment] paper"),

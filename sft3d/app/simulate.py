@@ -6,6 +6,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
+from ..sim.splits import MANIFEST, SPLITS, Split, manifest, read_manifest, split_of, write_manifest
+
 FORMATS = ("semantickitti", "nuscenes", "pandaset")
 
 
@@ -19,6 +21,7 @@ def simulate(
     start: int = 0,
     progress: Callable[[int, int, str], None] | None = None,
     fmt: str = "semantickitti",
+    split: str | None = None,
 ) -> list[str]:
     """Write the sequences; ``progress(done, total, sequence)`` after each scan. Returns the sequence ids."""
     from ..errors import ConfigError
@@ -42,11 +45,72 @@ def simulate(
     if fmt == "nuscenes":
         from ..sim.nuscenes_writer import simulate_nuscenes
 
-        return simulate_nuscenes(Path(out_dir), n_sequences, n_scans, seed, traj, on_scan)
-    if fmt == "pandaset":
+        ids = simulate_nuscenes(Path(out_dir), n_sequences, n_scans, seed, traj, on_scan)
+    elif fmt == "pandaset":
         from ..sim.pandaset_writer import simulate_pandaset
 
-        return simulate_pandaset(Path(out_dir), n_sequences, n_scans, seed, traj, on_scan)
-    from ..sim.writer import simulate as write_sim
+        ids = simulate_pandaset(Path(out_dir), n_sequences, n_scans, seed, traj, on_scan)
+    else:
+        from ..sim.writer import simulate as write_sim
 
-    return write_sim(Path(out_dir), n_sequences, n_scans, seed, traj, on_scan)
+        ids = write_sim(Path(out_dir), n_sequences, n_scans, seed, traj, on_scan)
+    if traj is None:  # a generated street: the manifest says which sequences these are
+        write_manifest(Path(out_dir), manifest(fmt, seed, n_sequences, n_scans, split))
+    return ids
+
+
+def split_settings(name: str, out_dir: str | None) -> tuple[Path, Split]:
+    """The declared split ``name`` and the folder it goes to (``out_dir``, else its own folder)."""
+    from ..errors import ConfigError
+
+    if name not in SPLITS:
+        raise ConfigError(f"--split {name!r}: one of {', '.join(SPLITS)}")
+    split = SPLITS[name]
+    return Path(out_dir or split.folder), split
+
+
+def split_present(out: Path, split: Split) -> bool:
+    """True when ``out`` already holds ``split`` (by its manifest); a ConfigError when it holds
+    something else, so a folder of other sequences is never taken for this split."""
+    from ..errors import ConfigError
+
+    if not out.exists() or not any(out.iterdir()):
+        return False
+    if split_of(out) == split.name:
+        return True
+    record = read_manifest(out)
+    if record is None and _holds_split(out, split):  # written before manifests existed: adopted
+        write_manifest(out, manifest("semantickitti", split.seed, split.n_sequences, split.n_scans, split.name))
+        return True
+    held = (
+        f"seed {record.get('seed')}, {record.get('n_sequences')} × {record.get('n_scans')} scans"
+        if record
+        else f"no {MANIFEST}: not written by `sft3d simulate --split`"
+    )
+    raise ConfigError(
+        f"{out}: holds other data than the {split.name} split ({held}); remove the folder, or give another --out"
+    )
+
+
+def _holds_split(out: Path, split: Split) -> bool:
+    """``out`` has exactly the split's sequences and scans, and each sequence's scan 0 is the bytes
+    the split's seed renders (checked by rendering that one scan)."""
+    from ..sim.writer import first_scan_bytes
+
+    root = out / "sequences"
+    ids = [f"{k:02d}" for k in range(split.n_sequences)]
+    if not root.is_dir() or sorted(p.name for p in root.iterdir()) != ids:
+        return False
+    for k, seq_id in enumerate(ids):
+        d = root / seq_id
+        if len(list((d / "velodyne").glob("*.bin"))) != split.n_scans:
+            return False
+        points, labels = first_scan_bytes(split.seed, k, split.n_scans)
+        try:
+            if (d / "velodyne" / "000000.bin").read_bytes() != points or (
+                d / "labels" / "000000.label"
+            ).read_bytes() != labels:
+                return False
+        except OSError:
+            return False
+    return True

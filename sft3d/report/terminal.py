@@ -138,6 +138,32 @@ def print_eval(console: Console, result) -> None:
     console.print(f"{s['n_scans']} scans; table: {s['table']}")
 
 
+def print_comparison(console: Console, comparison) -> None:
+    """Each score of a prediction beside the same score of a reference labeling, and their ratio."""
+    a, b, r = comparison.pred.summary(), comparison.ref.summary(), comparison.ratios()
+
+    def f(v):
+        return "n/a" if v is None else f"{100 * v:.1f}"
+
+    t = Table(title=f"{a['source']}  against  {b['source']}  (scores ×100)")
+    for col, just in (
+        ("", "left"),
+        ("metric", "left"),
+        ("prediction", "right"),
+        ("against", "right"),
+        ("ratio", "right"),
+    ):
+        t.add_column(col, justify=just)  # type: ignore[arg-type]
+    names = {"s_assoc_temp": "S_assoc^temp", "iou_star": "IoU*", "s_assoc": "S_assoc"}
+    for scope, suffix in (("unfiltered", ""), ("filtered (>50 points)", "_filtered")):
+        for i, (key, name) in enumerate(names.items()):
+            k = key + suffix
+            ratio = "n/a" if r[k] is None else f"{r[k]:.2f}×"
+            t.add_row(scope if i == 0 else "", name, f(a[k]), f(b[k]), ratio)
+    console.print(t)
+    console.print(f"{a['n_scans']} scans; tables: {a['table']}, {b['table']}")
+
+
 def print_pseudolabel_summary(console: Console, s: dict) -> None:
     t = Table(title="pseudo-labels")
     for col in ("scans", "windows", "segments (window-local)", "tracks after linking", "links"):

@@ -73,6 +73,17 @@ def make_scene(seed: int, seq_index: int, n_scans: int, dt: float, trajectory: T
     return street_scene(scene_rng, n_scans, dt, ego_track=trajectory.xy, ego_yaw=trajectory.yaw)
 
 
+def first_scan_bytes(seed: int, seq_index: int, n_scans: int) -> tuple[bytes, bytes]:
+    """The bytes :func:`write_sequence` writes for scan 0 (velodyne .bin, .label) of a generated street,
+    rendered alone (what tells whether a folder written without a manifest holds these sequences)."""
+    sensor = SensorModel()
+    scene = make_scene(seed, seq_index, n_scans, DT)
+    pose = sensor_poses(scene, sensor)[0]
+    rng = np.random.default_rng([seed, seq_index, 0, 1])
+    scan = Renderer(sensor).render(scene, float(scene.ego.times[0]), pose[:3, 3], float(scene.ego.yaw[0]), rng)
+    return scan.points.astype("<f4").tobytes(), scan.labels.astype("<u4").tobytes()
+
+
 def write_sequence(
     out: Path,
     seq_id: str,

@@ -1,0 +1,89 @@
+"""The simulated sequences' three kinds, declared once: training, development and test.
+
+Every choice (a parameter, a recipe, a default) is made on the development sequence; the test
+sequences only score finished recipes, so a number reported on them has not been tuned on. A
+simulated sequence is identified by (seed, index): the generator seeds each one with
+``[seed, index, …]``, so splits with different seeds never share a sequence. The six real
+SemanticKITTI scans in ``../shared/data`` are a second test set.
+
+``sft3d simulate --split NAME`` writes a split to its folder with a manifest (:data:`MANIFEST`);
+``make sim``, ``make sim-dev`` and ``make sim-test`` call it.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+MANIFEST = "sft3d-sim.json"  # what `sft3d simulate` wrote into a folder: format, seed, sequences, scans, split
+
+
+@dataclass(frozen=True)
+class Split:
+    """One kind of simulated data: ``n_sequences`` × ``n_scans`` scans of ``seed`` in ``folder``."""
+
+    name: str
+    seed: int
+    n_sequences: int
+    n_scans: int
+    folder: str
+    use: str
+
+    def sequences(self) -> set[tuple[int, int]]:
+        """The (seed, index) of each of its sequences."""
+        return {(self.seed, k) for k in range(self.n_sequences)}
+
+
+TRAINING = Split(
+    "training", 0, 1, 120, "data/sim", "pseudo-labels, the object database, synthetic sequences and training"
+)
+DEVELOPMENT = Split("development", 100, 1, 120, "data/sim_dev", "every choice: parameters, recipes, defaults")
+TEST = Split("test", 200, 3, 120, "data/sim_test", "scores finished recipes only; no choice is made on it")
+SPLITS = {s.name: s for s in (TRAINING, DEVELOPMENT, TEST)}
+
+
+def manifest(fmt: str, seed: int, n_sequences: int, n_scans: int, split: str | None) -> dict:
+    return {"format": fmt, "seed": seed, "n_sequences": n_sequences, "n_scans": n_scans, "split": split}
+
+
+def write_manifest(out: Path, record: dict) -> None:
+    """Written last (aside, then renamed): a folder with a manifest holds every sequence it names."""
+    tmp = Path(out) / f".{MANIFEST}.tmp"
+    tmp.write_text(json.dumps(record, indent=2) + "\n")
+    tmp.replace(Path(out) / MANIFEST)
+
+
+def read_manifest(root: Path) -> dict | None:
+    """The folder's manifest, or None (written by hand, by an older sft3d, or not simulated)."""
+    path = Path(root) / MANIFEST
+    if not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
+def split_of(root: Path) -> str | None:
+    """The declared split a folder holds, by its manifest (None: unknown or not a declared one)."""
+    record = read_manifest(root)
+    if record is None:
+        return None
+    for split in SPLITS.values():
+        if record.get("seed") == split.seed and record.get("n_sequences") == split.n_sequences:
+            if record.get("n_scans") == split.n_scans and record.get("format") == "semantickitti":
+                return split.name
+    return None
+
+
+def describe() -> str:
+    """One line per split (for help texts and the docs)."""
+    return "\n".join(
+        f"{s.name}: seed {s.seed}, {s.n_sequences} × {s.n_scans} scans in {s.folder} ({s.use})" for s in SPLITS.values()
+    )
+
+
+def as_dict() -> dict[str, dict]:
+    return {name: asdict(s) for name, s in SPLITS.items()}

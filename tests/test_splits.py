@@ -1,0 +1,87 @@
+"""The declared simulated splits (sft3d/sim/splits.py): disjoint by construction, written with a
+manifest by `sft3d simulate --split`, never confused with another folder's sequences."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from click.testing import CliRunner
+
+from sft3d.app.simulate import split_present
+from sft3d.cli import main
+from sft3d.sim import splits
+from sft3d.sim.splits import DEVELOPMENT, MANIFEST, SPLITS, TEST, TRAINING, Split, read_manifest, split_of
+from sft3d.sim.writer import first_scan_bytes, simulate
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_no_training_sequence_is_a_development_or_test_sequence():
+    assert set(SPLITS) == {"training", "development", "test"}
+    assert not TRAINING.sequences() & TEST.sequences()
+    assert not TRAINING.sequences() & DEVELOPMENT.sequences()
+    assert not DEVELOPMENT.sequences() & TEST.sequences()
+    assert len({s.folder for s in SPLITS.values()}) == 3
+    assert TEST.n_sequences >= 3  # a test set of several sequences, not one
+    # what make uses is what the code declares
+    makefile = (REPO / "Makefile").read_text()
+    for target, split in (("sim", TRAINING), ("sim-dev", DEVELOPMENT), ("sim-test", TEST)):
+        assert f"{target}: setup\n\t$(BIN)/sft3d simulate --split {split.name}\n" in makefile
+    assert "--root data/sim_dev" in makefile and DEVELOPMENT.folder == "data/sim_dev"
+    assert TEST.folder == "data/sim_test" and TRAINING.folder == "data/sim"
+
+
+def test_simulate_split_writes_a_manifest_once_and_refuses_other_data(tmp_path, monkeypatch):
+    small = Split("development", 9, 2, 3, str(tmp_path / "dev"), "a small stand-in")
+    monkeypatch.setitem(SPLITS, "development", small)
+    runner = CliRunner()
+    r = runner.invoke(main, ["simulate", "--split", "development", "-q"])
+    assert r.exit_code == 0, r.output
+    out = Path(small.folder)
+    record = read_manifest(out)
+    assert record == {"format": "semantickitti", "seed": 9, "n_sequences": 2, "n_scans": 3, "split": "development"}
+    assert sorted(p.name for p in (out / "sequences").iterdir()) == ["00", "01"]
+    # the same split again: nothing written
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    r = runner.invoke(main, ["simulate", "--split", "development", "-q"])
+    assert r.exit_code == 0 and "already holds the development split" in r.output
+    assert before == {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    # a folder of other sequences is never taken for the split
+    other = tmp_path / "other"
+    simulate(other, 2, 3, seed=10)
+    r = runner.invoke(main, ["simulate", "--split", "development", "--out", str(other), "-q"])
+    assert r.exit_code != 0 and "holds other data than the development split" in r.output
+    assert len(r.output.strip().splitlines()) == 1
+
+
+def test_a_folder_written_before_manifests_is_adopted_only_if_it_is_the_split(tmp_path):
+    small = Split("tiny", 4, 1, 3, str(tmp_path / "x"), "a small stand-in")
+    out = Path(small.folder)
+    simulate(out, 1, 3, seed=4)  # the writer alone, as older sft3d wrote folders: no manifest
+    assert (out / "sequences" / "00" / "velodyne" / "000000.bin").read_bytes() == first_scan_bytes(4, 0, 3)[0]
+    assert read_manifest(out) is None
+    assert split_present(out, small)  # rendered scan 0 again: the same bytes, so adopted
+    assert json.loads((out / MANIFEST).read_text())["seed"] == 4
+    (out / MANIFEST).unlink()
+    other = Split("tiny", 5, 1, 3, small.folder, "another seed")
+    try:
+        split_present(out, other)
+    except Exception as e:  # ConfigError: one line naming the folder
+        assert str(out) in str(e) and "holds other data" in str(e)
+    else:
+        raise AssertionError("another seed's folder was taken for the split")
+
+
+def test_split_of_reads_the_declared_splits():
+    assert splits.describe().count("\n") == 2 and "seed 200" in splits.describe()
+
+
+def test_split_of_a_folder(tmp_path):
+    assert split_of(tmp_path) is None
+    (tmp_path / MANIFEST).write_text(
+        json.dumps({"format": "semantickitti", "seed": 200, "n_sequences": 3, "n_scans": 120})
+    )
+    assert split_of(tmp_path) == "test"
+    (tmp_path / MANIFEST).write_text("not json")
+    assert split_of(tmp_path) is None
