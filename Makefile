@@ -36,7 +36,7 @@ $(VENV)/.installed: pyproject.toml
 # Rebuilt when the source changes (a process only loads the build of its own source).
 .PHONY: kernel
 kernel:
-	$(BIN)/python -m sft3d.train.conv_kernel build --optional
+	$(BIN)/python -m sft3d.train.cpu_kernels build --optional
 
 test: setup
 	$(BIN)/python -m pytest -q

@@ -74,7 +74,7 @@ class InferStage(Stage):
         return list(ctx.dataset.sequence_ids)
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
-        from ..train import conv_kernel
+        from ..train import cpu_kernels
         from ..train.modelfile import load_model
         from ..train.online import segment_sequence
 
@@ -125,7 +125,7 @@ class InferStage(Stage):
             "timing": {
                 "infer_s": round(seconds, 3),
                 "s_per_scan": round(seconds / max(len(scans), 1), 4),
-                "sparse_conv": conv_kernel.active(p.device),
+                "cpu_kernels": cpu_kernels.active(p.device),
             },
         }
 

@@ -261,12 +261,12 @@ def run_training(
     """Train ``cfg`` (a ``TrainConfig``) to step ``until`` in the unit's working folder (resuming from
     its checkpoint, else from ``start``), with the stage's progress line; the trainer, its metric
     columns and the timings for the unit record."""
-    from ..train import conv_kernel
+    from ..train import cpu_kernels
     from ..train.loop import Trainer
 
-    backend = conv_kernel.active(cfg.device)
-    if backend == "torch" and str(cfg.device).startswith("cpu") and conv_kernel.backend() == "auto":
-        print(f"{ctx.stage}: note: {conv_kernel.describe()}", file=sys.stderr, flush=True)
+    backend = cpu_kernels.active(cfg.device)
+    if backend == "torch" and str(cfg.device).startswith("cpu") and cpu_kernels.backend() == "auto":
+        print(f"{ctx.stage}: note: {cpu_kernels.describe()}", file=sys.stderr, flush=True)
     bar = StepBar(until, ctx.stage)
     t0 = time.perf_counter()
     try:
@@ -279,7 +279,7 @@ def run_training(
     timing = {
         "train_s": round(time.perf_counter() - t0, 2),
         "step_s_mean": float(np.mean(rows["seconds"])) if rows["seconds"] else None,
-        "sparse_conv": backend,
+        "cpu_kernels": backend,
     }
     return trainer, rows, timing
 

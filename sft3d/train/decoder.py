@@ -15,6 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import cpu_kernels
+
 
 @dataclass(frozen=True)
 class DecoderConfig:
@@ -139,11 +141,16 @@ def pooled_blocked(logits: torch.Tensor, parent: torch.Tensor, n_coarse: int) ->
     predicted probability of its stride-1 voxels is below 0.5; a query that would see nothing sees all.
 
     ``logits`` (M_1, Q); ``parent`` (M_1,) index of each stride-1 voxel's coarse voxel."""
-    prob = logits.detach().sigmoid()
-    sums = torch.zeros(n_coarse, prob.shape[1], dtype=prob.dtype, device=prob.device)
-    sums.index_add_(0, parent, prob)
-    counts = torch.bincount(parent, minlength=n_coarse).clamp(min=1).to(prob.dtype)
-    blocked = (sums / counts[:, None] < 0.5).T
+    lib = cpu_kernels.for_tensor(logits)
+    if lib is not None:  # one pass, no (M_1, Q) probabilities
+        mean = lib.pooled_probability(logits.detach().contiguous(), parent.contiguous(), n_coarse)
+    else:
+        prob = logits.detach().sigmoid()
+        sums = torch.zeros(n_coarse, prob.shape[1], dtype=prob.dtype, device=prob.device)
+        sums.index_add_(0, parent, prob)
+        counts = torch.bincount(parent, minlength=n_coarse).clamp(min=1).to(prob.dtype)
+        mean = sums / counts[:, None]
+    blocked = (mean < 0.5).T
     blocked[blocked.all(1)] = False
     return blocked
 
@@ -216,8 +223,13 @@ class MaskDecoder(nn.Module):
         """(Q, 3) each query's centre: the centroid of ``xyz`` (M, 3) weighted by a softmax over voxels of
         its logits (M, Q), without gradient (a reference point, as the anchors of DAB-DETR); NaN for
         the global slots."""
-        w = torch.softmax(logits.detach().float(), dim=0)
-        centres = (w.T @ xyz.float()).to(xyz.dtype)
+        lib = cpu_kernels.for_tensor(logits)
+        if lib is not None:  # one pass over the logits, no (M, Q) weights
+            centres = lib.softmax_centres(logits.detach().float().contiguous(), xyz.detach().float().contiguous())
+        else:
+            w = torch.softmax(logits.detach().float(), dim=0)
+            centres = w.T @ xyz.detach().float()
+        centres = centres.to(xyz.dtype)
         centres[: self.n_global] = float("nan")
         return centres
 

@@ -23,6 +23,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
+from torch.autograd.function import once_differentiable
+
+from . import cpu_kernels
 
 BCE_COST = 5.0
 DICE_COST = 2.0
@@ -221,6 +224,12 @@ class _ScanView:
     pos_voxel: torch.Tensor
     pos_instance: torch.Tensor
 
+    def voxel_instance(self) -> torch.Tensor:
+        """(M,) int64 the instance of each voxel (−1: none), what the C++ loss kernel reads."""
+        out = torch.full((self.targets.shape[1],), -1, dtype=torch.long, device=self.targets.device)
+        out[self.pos_voxel] = self.pos_instance
+        return out
+
 
 def _scan_view(tgt: ScanTargets) -> _ScanView | None:
     """The shared view of a scan's targets; None when masks overlap (then the reference path runs)."""
@@ -251,18 +260,27 @@ class _LayerTerms:
     def __init__(self, logits: torch.Tensor, view: _ScanView):
         self.logits = logits
         self.view = view
-        self.sp = F.softplus(logits)  # −log(1 − σ(x))
-        self.prob = logits.sigmoid()
-        self.sp_sum = view.valid @ self.sp  # (Q,)
-        self.prob_sum = view.valid @ self.prob  # (Q,)
+        lib = cpu_kernels.for_tensor(logits)
+        if lib is not None:  # the same sums in one pass over the logits (sft3d/train/csrc), no (M, Q) temporaries
+            self.sp_sum, self.prob_sum, seg_x, seg_p = _FusedLayerTerms.apply(
+                logits, view.valid, view.voxel_instance(), view.targets.shape[0], lib
+            )
+            self.seg_logit, self.seg_prob = seg_x.T, seg_p.T  # (Q, K)
+        else:
+            sp = F.softplus(logits)  # −log(1 − σ(x))
+            prob = logits.sigmoid()
+            self.sp_sum = view.valid @ sp  # (Q,)
+            self.prob_sum = view.valid @ prob  # (Q,)
+            with torch.no_grad():
+                self.seg_logit = logits.T @ view.targets.T  # (Q, K) Σ over each instance's voxels
+                self.seg_prob = prob.T @ view.targets.T
 
     def cost(self) -> torch.Tensor:
         """(Q, K) 5·BCE + 2·Dice, as :func:`pairwise_cost` over the valid voxels."""
         v = self.view
         with torch.no_grad():
-            bce = (self.sp_sum[:, None] - self.logits.T @ v.targets.T) / v.m
-            inter = self.prob.T @ v.targets.T
-            dice = 1.0 - (2.0 * inter + 1.0) / (self.prob_sum[:, None] + v.sizes[None, :] + 1.0)
+            bce = (self.sp_sum[:, None] - self.seg_logit) / v.m
+            dice = 1.0 - (2.0 * self.seg_prob + 1.0) / (self.prob_sum[:, None] + v.sizes[None, :] + 1.0)
             return BCE_COST * bce + DICE_COST * dice
 
     def matched(self, q_idx: torch.Tensor, k_idx: torch.Tensor, sw: LossSwitches) -> tuple[torch.Tensor, torch.Tensor]:
@@ -275,7 +293,8 @@ class _LayerTerms:
         q_pos = query_of[v.pos_instance]
         sel = q_pos >= 0
         vox, inst, q = v.pos_voxel[sel], v.pos_instance[sel], q_pos[sel]
-        x, s, sp = self.logits[vox, q], self.prob[vox, q], self.sp[vox, q]
+        x = self.logits[vox, q]
+        s, sp = x.sigmoid(), F.softplus(x)  # the positives' values only (P ≤ M), not (M, Q)
         if sw.cls:
             w = torch.clamp(1.0 - sw.alpha * (1.0 - s.detach()), min=sw.eps)
         else:
@@ -287,6 +306,31 @@ class _LayerTerms:
         inter = zeros.index_add(0, inst, w * s)[k_idx]
         dice = 1.0 - (2.0 * inter + 1.0) / (self.prob_sum[q_idx] + v.sizes[k_idx] + 1.0)
         return dice, bce
+
+
+class _FusedLayerTerms(torch.autograd.Function):
+    """(sp_sum, prob_sum, seg_logit, seg_prob) of one layer's (M, Q) logits through the C++ kernel:
+    Σ_valid softplus, Σ_valid sigmoid (Q,) each, with gradient; Σ over each instance's voxels of the
+    logits and of the sigmoid (K, Q) each, without (the matching cost reads them)."""
+
+    @staticmethod
+    def forward(ctx, logits, valid, instance, k, lib):
+        logits = logits.contiguous()
+        valid = valid.to(logits.dtype).contiguous()
+        sp_sum, prob_sum, seg_x, seg_p = lib.layer_terms(logits, valid, instance.contiguous(), int(k))
+        ctx.save_for_backward(logits, valid)
+        ctx.lib = lib
+        ctx.mark_non_differentiable(seg_x, seg_p)
+        return sp_sum, prob_sum, seg_x, seg_p
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g_sp, g_prob, _gx, _gp):
+        logits, valid = ctx.saved_tensors
+        zeros = logits.new_zeros(logits.shape[1])
+        g_sp = zeros if g_sp is None else g_sp.contiguous()
+        g_prob = zeros if g_prob is None else g_prob.contiguous()
+        return ctx.lib.layer_terms_backward(logits, valid, g_sp, g_prob), None, None, None, None
 
 
 def _full_precision(x: torch.Tensor) -> torch.Tensor:

@@ -25,7 +25,7 @@ Conventions
 The reference conv is one custom autograd function (gather rows per offset with ``index_select``,
 ``mm``, scatter with ``index_add_``) that saves only the features, the weight and the map; every conv
 goes through :func:`sparse_conv`, which runs the optional C++ kernel instead on CPU where it is built
-(:mod:`sft3d.train.conv_kernel`: the same sums over the map's (rows, K) tables, fused).
+(:mod:`sft3d.train.cpu_kernels`: the same sums over the map's (rows, K) tables, fused).
 Everything runs on the device of its inputs (indices are created there, no NumPy).
 """
 
@@ -38,7 +38,7 @@ import torch
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
-from . import conv_kernel
+from . import cpu_kernels
 
 __all__ = [
     "SPATIAL_BITS",
@@ -396,7 +396,7 @@ class Geometry:
         skeys, perm = self._sorted[level]
         m = coords.shape[0]
         dev = coords.device
-        lib = conv_kernel.kernel() if dev.type == "cpu" and m > 0 else None
+        lib = cpu_kernels.kernel() if dev.type == "cpu" and m > 0 else None
         if lib is not None:  # the same pairs, searched in C++ straight into the kernel's table
             offsets = torch.tensor(SUBM_OFFSETS[:SUBM_CENTRE], dtype=torch.int64)
             no_perm = torch.empty(0, dtype=torch.int64)
@@ -508,7 +508,7 @@ class _GatherMMScatter(torch.autograd.Function):
 
 
 class _KernelConv(torch.autograd.Function):
-    """The same conv through the C++ kernel (``csrc/sparse_conv.cpp``): forward, input and weight
+    """The same conv through the C++ kernel (``csrc/cpu_kernels.cpp``): forward, input and weight
     gradients each one call over the map's tables, no gathered or scattered intermediates."""
 
     @staticmethod
@@ -533,16 +533,15 @@ class _KernelConv(torch.autograd.Function):
 
 
 def _apply(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
-    if feats.device.type == "cpu" and feats.dtype in (torch.float32, torch.float64):
-        lib = conv_kernel.kernel()
-        if lib is not None:
-            return _KernelConv.apply(feats, weight, kmap, lib)
+    lib = cpu_kernels.for_tensor(feats)
+    if lib is not None:
+        return _KernelConv.apply(feats, weight, kmap, lib)
     return _GatherMMScatter.apply(feats, weight, kmap)
 
 
 def sparse_conv(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
     """The one entry point of every sparse conv: the C++ kernel on CPU where it is built
-    (:mod:`sft3d.train.conv_kernel`, ``$SFT3D_SPARSE_CONV``), else the pure-PyTorch reference.
+    (:mod:`sft3d.train.cpu_kernels`, ``$SFT3D_CPU_KERNELS``), else the pure-PyTorch reference.
 
     Args:
         feats: (M_in, C_in) float features of the map's input level.

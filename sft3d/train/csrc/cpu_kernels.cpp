@@ -1,4 +1,9 @@
-// Fused gather-GEMM-scatter for sft3d's sparse convolutions on CPU (float32 and float64).
+// sft3d's C++ CPU kernels (float32 and float64): the sparse convolutions' fused gather-GEMM-scatter,
+// the submanifold kernel-map search, and single-pass versions of the decoder's and the loss's
+// reductions over (voxels M, queries Q) mask logits. Each has a pure-PyTorch reference in
+// sft3d/train (sparse.py, decoder.py, losses.py) that it is tested equal to.
+//
+// Sparse convolutions.
 //
 // A conv is given as a table ``tab`` (R, K) int32: for output row r and kernel offset k, the input row
 // it reads (-1: none). Every map sft3d builds (submanifold 3x3x3, kernel-2 stride-2 down and up) has at
@@ -17,6 +22,7 @@
 #include <ATen/Parallel.h>
 
 #include <algorithm>
+#include <cmath>
 #include <vector>
 
 namespace {
@@ -212,7 +218,207 @@ torch::Tensor subm_table(torch::Tensor keys, torch::Tensor sorted_keys, torch::T
   return tab;
 }
 
+// ---- decoder and loss reductions over (M, Q) logits, row-major: one pass, no (M, Q) temporaries.
+// Rows (voxels) are split over threads; each thread sums into its own (rows of) accumulators in double,
+// then the parts are added, so the result does not depend on the thread count beyond rounding.
+
+namespace {
+template <typename T>
+inline T sigmoid(T x) { return T(1) / (T(1) + std::exp(-x)); }
+template <typename T>
+inline T softplus(T x) { return x > T(0) ? x + std::log1p(std::exp(-x)) : std::log1p(std::exp(x)); }
+
+int64_t n_parts(int64_t M) { return std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), (M + 4095) / 4096)); }
+}  // namespace
+
+// Per query q: the softmax over voxels of logits[:, q], as weights of xyz: (Q, 3) weighted centroids.
+torch::Tensor softmax_centres(torch::Tensor logits, torch::Tensor xyz) {
+  TORCH_CHECK(logits.dim() == 2 && logits.is_contiguous() && xyz.dim() == 2 && xyz.size(1) == 3 &&
+                  xyz.is_contiguous() && xyz.size(0) == logits.size(0) && xyz.scalar_type() == logits.scalar_type(),
+              "logits (M, Q) and xyz (M, 3), contiguous, one dtype");
+  const int64_t M = logits.size(0), Q = logits.size(1);
+  auto out = torch::empty({Q, 3}, logits.options());
+  AT_DISPATCH_FLOATING_TYPES(logits.scalar_type(), "softmax_centres", [&] {
+    const scalar_t* x = logits.data_ptr<scalar_t>();
+    const scalar_t* p = xyz.data_ptr<scalar_t>();
+    const int64_t P = n_parts(M), per = (M + P - 1) / P;
+    std::vector<double> mx(P * Q, -INFINITY);
+    at::parallel_for(0, P, 1, [&](int64_t a, int64_t b) {
+      for (int64_t t = a; t < b; ++t) {
+        double* m = mx.data() + t * Q;
+        for (int64_t v = t * per; v < std::min(M, (t + 1) * per); ++v)
+          for (int64_t q = 0; q < Q; ++q) m[q] = std::max(m[q], double(x[v * Q + q]));
+      }
+    });
+    std::vector<double> top(Q, -INFINITY);
+    for (int64_t t = 0; t < P; ++t)
+      for (int64_t q = 0; q < Q; ++q) top[q] = std::max(top[q], mx[t * Q + q]);
+    std::vector<double> acc(P * Q * 4, 0.0);  // per part and query: sum of weights, of weight * x, y, z
+    at::parallel_for(0, P, 1, [&](int64_t a, int64_t b) {
+      for (int64_t t = a; t < b; ++t) {
+        double* s = acc.data() + t * Q * 4;
+        for (int64_t v = t * per; v < std::min(M, (t + 1) * per); ++v) {
+          const double px = p[v * 3], py = p[v * 3 + 1], pz = p[v * 3 + 2];
+          for (int64_t q = 0; q < Q; ++q) {
+            const double w = std::exp(double(x[v * Q + q]) - top[q]);
+            s[q * 4] += w;
+            s[q * 4 + 1] += w * px;
+            s[q * 4 + 2] += w * py;
+            s[q * 4 + 3] += w * pz;
+          }
+        }
+      }
+    });
+    scalar_t* o = out.data_ptr<scalar_t>();
+    for (int64_t q = 0; q < Q; ++q) {
+      double w = 0, cx = 0, cy = 0, cz = 0;
+      for (int64_t t = 0; t < P; ++t) {
+        const double* s = acc.data() + (t * Q + q) * 4;
+        w += s[0], cx += s[1], cy += s[2], cz += s[3];
+      }
+      o[q * 3] = scalar_t(cx / w), o[q * 3 + 1] = scalar_t(cy / w), o[q * 3 + 2] = scalar_t(cz / w);
+    }
+  });
+  return out;
+}
+
+// (n_coarse, Q) mean of sigmoid(logits) over the stride-1 voxels of each coarse voxel (parent (M,) int64).
+torch::Tensor pooled_probability(torch::Tensor logits, torch::Tensor parent, int64_t n_coarse) {
+  TORCH_CHECK(logits.dim() == 2 && logits.is_contiguous() && parent.dim() == 1 && parent.size(0) == logits.size(0) &&
+                  parent.scalar_type() == torch::kInt64 && parent.is_contiguous(),
+              "logits (M, Q) and parent (M,) int64, contiguous");
+  const int64_t M = logits.size(0), Q = logits.size(1);
+  auto out = torch::zeros({n_coarse, Q}, logits.options());
+  AT_DISPATCH_FLOATING_TYPES(logits.scalar_type(), "pooled_probability", [&] {
+    const scalar_t* x = logits.data_ptr<scalar_t>();
+    const int64_t* par = parent.data_ptr<int64_t>();
+    std::vector<double> sums(n_coarse * Q, 0.0);
+    std::vector<int64_t> counts(n_coarse, 0);
+    for (int64_t v = 0; v < M; ++v) {
+      TORCH_CHECK(par[v] >= 0 && par[v] < n_coarse, "parent out of range");
+      counts[par[v]] += 1;
+    }
+    // threads take disjoint ranges of queries (columns), so no two write one sum
+    at::parallel_for(0, Q, 16, [&](int64_t q0, int64_t q1) {
+      for (int64_t v = 0; v < M; ++v) {
+        double* s = sums.data() + par[v] * Q;
+        const scalar_t* xv = x + v * Q;
+        for (int64_t q = q0; q < q1; ++q) s[q] += double(sigmoid(xv[q]));
+      }
+    });
+    scalar_t* o = out.data_ptr<scalar_t>();
+    for (int64_t c = 0; c < n_coarse; ++c) {
+      const double n = double(std::max<int64_t>(counts[c], 1));
+      for (int64_t q = 0; q < Q; ++q) o[c * Q + q] = scalar_t(sums[c * Q + q] / n);
+    }
+  });
+  return out;
+}
+
+// One decoder layer's loss sums, as losses._LayerTerms computes them with (M, Q) temporaries:
+//   sp_sum[q]   = sum_v valid[v] softplus(x[v, q])      prob_sum[q] = sum_v valid[v] sigmoid(x[v, q])
+//   seg_x[k, q] = sum_{v in k} x[v, q]                  seg_p[k, q] = sum_{v in k} sigmoid(x[v, q])
+// with instance[v] in 0..K-1 (-1: in none; instance voxels are valid). Returns (sp_sum, prob_sum, seg_x, seg_p).
+std::vector<torch::Tensor> layer_terms(torch::Tensor logits, torch::Tensor valid, torch::Tensor instance, int64_t K) {
+  TORCH_CHECK(logits.dim() == 2 && logits.is_contiguous() && valid.dim() == 1 && valid.size(0) == logits.size(0) &&
+                  valid.scalar_type() == logits.scalar_type() && valid.is_contiguous() && instance.dim() == 1 &&
+                  instance.size(0) == logits.size(0) && instance.scalar_type() == torch::kInt64 && instance.is_contiguous(),
+              "logits (M, Q), valid (M,) of its dtype, instance (M,) int64, contiguous");
+  const int64_t M = logits.size(0), Q = logits.size(1);
+  auto sp_sum = torch::empty({Q}, logits.options());
+  auto prob_sum = torch::empty({Q}, logits.options());
+  auto seg_x = torch::empty({K, Q}, logits.options());
+  auto seg_p = torch::empty({K, Q}, logits.options());
+  AT_DISPATCH_FLOATING_TYPES(logits.scalar_type(), "layer_terms", [&] {
+    const scalar_t* x = logits.data_ptr<scalar_t>();
+    const scalar_t* val = valid.data_ptr<scalar_t>();
+    const int64_t* inst = instance.data_ptr<int64_t>();
+    const int64_t P = n_parts(M), per = (M + P - 1) / P;
+    const int64_t width = Q * (2 + 2 * K);  // per part: sp, prob, then seg_x and seg_p rows
+    std::vector<double> acc(P * width, 0.0);
+    at::parallel_for(0, P, 1, [&](int64_t a, int64_t b) {
+      for (int64_t t = a; t < b; ++t) {
+        double* sp = acc.data() + t * width;
+        double* pr = sp + Q;
+        double* sx = pr + Q;
+        double* spk = sx + K * Q;
+        for (int64_t v = t * per; v < std::min(M, (t + 1) * per); ++v) {
+          const scalar_t* xv = x + v * Q;
+          const double w = val[v];
+          const int64_t k = inst[v];
+          if (w != 0.0) {
+            for (int64_t q = 0; q < Q; ++q) {
+              sp[q] += w * double(softplus(xv[q]));
+              pr[q] += w * double(sigmoid(xv[q]));
+            }
+          }
+          if (k >= 0) {
+            TORCH_CHECK(k < K, "instance out of range");
+            double* rx = sx + k * Q;
+            double* rp = spk + k * Q;
+            for (int64_t q = 0; q < Q; ++q) {
+              rx[q] += double(xv[q]);
+              rp[q] += double(sigmoid(xv[q]));
+            }
+          }
+        }
+      }
+    });
+    scalar_t* outs[2] = {sp_sum.data_ptr<scalar_t>(), prob_sum.data_ptr<scalar_t>()};
+    for (int j = 0; j < 2; ++j)
+      for (int64_t q = 0; q < Q; ++q) {
+        double s = 0;
+        for (int64_t t = 0; t < P; ++t) s += acc[t * width + j * Q + q];
+        outs[j][q] = scalar_t(s);
+      }
+    scalar_t* segs[2] = {seg_x.data_ptr<scalar_t>(), seg_p.data_ptr<scalar_t>()};
+    for (int j = 0; j < 2; ++j)
+      for (int64_t i = 0; i < K * Q; ++i) {
+        double s = 0;
+        for (int64_t t = 0; t < P; ++t) s += acc[t * width + 2 * Q + j * K * Q + i];
+        segs[j][i] = scalar_t(s);
+      }
+  });
+  return {sp_sum, prob_sum, seg_x, seg_p};
+}
+
+// The gradient of sp_sum and prob_sum (the parts of layer_terms that carry one) w.r.t. the logits:
+//   grad[v, q] = valid[v] (g_sp[q] sigmoid(x) + g_prob[q] sigmoid(x) (1 - sigmoid(x))).
+torch::Tensor layer_terms_backward(torch::Tensor logits, torch::Tensor valid, torch::Tensor g_sp, torch::Tensor g_prob) {
+  TORCH_CHECK(logits.is_contiguous() && valid.is_contiguous() && g_sp.is_contiguous() && g_prob.is_contiguous(),
+              "contiguous tensors only");
+  const int64_t M = logits.size(0), Q = logits.size(1);
+  auto grad = torch::empty_like(logits);
+  AT_DISPATCH_FLOATING_TYPES(logits.scalar_type(), "layer_terms_backward", [&] {
+    const scalar_t* x = logits.data_ptr<scalar_t>();
+    const scalar_t* val = valid.data_ptr<scalar_t>();
+    const scalar_t* gs = g_sp.data_ptr<scalar_t>();
+    const scalar_t* gp = g_prob.data_ptr<scalar_t>();
+    scalar_t* g = grad.data_ptr<scalar_t>();
+    at::parallel_for(0, M, 512, [&](int64_t a, int64_t b) {
+      for (int64_t v = a; v < b; ++v) {
+        const scalar_t w = val[v];
+        const scalar_t* xv = x + v * Q;
+        scalar_t* gv = g + v * Q;
+        if (w == scalar_t(0)) {
+          for (int64_t q = 0; q < Q; ++q) gv[q] = scalar_t(0);
+          continue;
+        }
+        for (int64_t q = 0; q < Q; ++q) {
+          const scalar_t s = sigmoid(xv[q]);
+          gv[q] = w * (gs[q] * s + gp[q] * s * (scalar_t(1) - s));
+        }
+      }
+    });
+  });
+  return grad;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("softmax_centres", &softmax_centres, "(Q, 3) softmax-over-voxels weighted centroids");
+  m.def("pooled_probability", &pooled_probability, "(n_coarse, Q) mean sigmoid per coarse voxel");
+  m.def("layer_terms", &layer_terms, "one layer's loss sums in one pass");
+  m.def("layer_terms_backward", &layer_terms_backward, "their gradient w.r.t. the logits");
   m.def("subm_table", &subm_table, "the (M, 27) submanifold gather table of one level");
   m.def("gather_conv", &gather_conv, "out[r] = sum_k x[tab[r,k]] @ w[k]");
   m.def("weight_grad", &weight_grad, "gw[k] = sum_r x[tab[r,k]]^T g[r]");

@@ -1,13 +1,18 @@
-"""The optional C++ CPU kernel of the sparse conv (``csrc/sparse_conv.cpp``): build, load, dispatch.
+"""The optional C++ CPU kernels (``csrc/cpu_kernels.cpp``): build, load, dispatch.
 
-``make setup`` builds it (``python -m sft3d.train.conv_kernel build``) with torch's C++ extension
+What they compute, each also written in PyTorch as the reference and the fallback: the sparse conv
+and its gradients and the submanifold kernel map (:mod:`sft3d.train.sparse`), the mask centres and
+pooled attention masks of the decoder (:mod:`sft3d.train.decoder`), and one decoder layer's loss sums
+(:mod:`sft3d.train.losses`) — each one pass over the data instead of a chain of (M, Q) tensors.
+
+``make setup`` builds it (``python -m sft3d.train.cpu_kernels build``) with torch's C++ extension
 tooling into the environment (``<sys.prefix>/sft3d-kernels``, or ``$SFT3D_KERNEL_DIR``); a process
 only loads a build whose name carries the hash of the source and flags, so an edited source is never
 run stale. Without a build (no compiler, another environment) every conv runs the pure-PyTorch
 reference in :mod:`sft3d.train.sparse`, which gives the same values to float rounding.
 
-``$SFT3D_SPARSE_CONV`` picks the backend: ``auto`` (default: the kernel on CPU tensors when built),
-``torch`` (always the reference), ``cpp`` (the kernel, an error when it is not built).
+``$SFT3D_CPU_KERNELS`` picks the backend: ``auto`` (default: the kernels on CPU tensors when built),
+``torch`` (always the references), ``cpp`` (the kernels, an error when they are not built).
 """
 
 from __future__ import annotations
@@ -21,24 +26,24 @@ from functools import cache
 from pathlib import Path
 from types import ModuleType
 
-SOURCE = Path(__file__).resolve().parent / "csrc" / "sparse_conv.cpp"
+SOURCE = Path(__file__).resolve().parent / "csrc" / "cpu_kernels.cpp"
 CFLAGS = ("-O3", "-march=native", "-fopenmp")
 LDFLAGS = ("-fopenmp",)
 BACKENDS = ("auto", "torch", "cpp")
 
 
 class KernelUnavailable(RuntimeError):
-    """``SFT3D_SPARSE_CONV=cpp`` but the kernel is not built (or does not load)."""
+    """``SFT3D_CPU_KERNELS=cpp`` but the kernel is not built (or does not load)."""
 
 
 @cache
 def module_name() -> str:
-    """``sft3d_conv_<hash>``: the hash of the source, the flags and the torch version it builds against."""
+    """``sft3d_kernels_<hash>``: the hash of the source, the flags and the torch version it builds against."""
     import torch
 
     h = hashlib.sha256(SOURCE.read_bytes())
     h.update(repr((CFLAGS, LDFLAGS, torch.__version__)).encode())
-    return f"sft3d_conv_{h.hexdigest()[:12]}"
+    return f"sft3d_kernels_{h.hexdigest()[:12]}"
 
 
 def build_root() -> Path:
@@ -95,10 +100,10 @@ def _load_from(library: str) -> ModuleType | None:
 
 
 def backend() -> str:
-    """``$SFT3D_SPARSE_CONV``, checked."""
-    value = os.environ.get("SFT3D_SPARSE_CONV", "auto") or "auto"
+    """``$SFT3D_CPU_KERNELS``, checked."""
+    value = os.environ.get("SFT3D_CPU_KERNELS", "auto") or "auto"
     if value not in BACKENDS:
-        raise ValueError(f"SFT3D_SPARSE_CONV={value!r}: use one of {', '.join(BACKENDS)}")
+        raise ValueError(f"SFT3D_CPU_KERNELS={value!r}: use one of {', '.join(BACKENDS)}")
     return value
 
 
@@ -110,10 +115,19 @@ def kernel() -> ModuleType | None:
     mod = _loaded()
     if mod is None and choice == "cpp":
         raise KernelUnavailable(
-            f"SFT3D_SPARSE_CONV=cpp but the sparse-conv kernel is not built at {built_library()}: "
-            "run `python -m sft3d.train.conv_kernel build` (make setup does)"
+            f"SFT3D_CPU_KERNELS=cpp but the C++ CPU kernels are not built at {built_library()}: "
+            "run `python -m sft3d.train.cpu_kernels build` (make setup does)"
         )
     return mod
+
+
+def for_tensor(t) -> ModuleType | None:
+    """The kernels for a non-empty float32 / float64 CPU tensor when the backend asks for them, else None."""
+    import torch
+
+    if t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64) or t.numel() == 0:
+        return None
+    return kernel()
 
 
 def active(device: str) -> str:
@@ -125,10 +139,10 @@ def describe() -> str:
     """One line: which backend CPU convs use here."""
     choice = backend()
     if choice == "torch":
-        return "sparse conv: pure PyTorch (SFT3D_SPARSE_CONV=torch)"
+        return "CPU kernels: pure PyTorch (SFT3D_CPU_KERNELS=torch)"
     if _loaded() is not None:
-        return f"sparse conv: C++ kernel {built_library()}"
-    return f"sparse conv: pure PyTorch (no kernel built at {built_library()}; make setup builds it)"
+        return f"CPU kernels: C++ {built_library()}"
+    return f"CPU kernels: pure PyTorch, slower (no C++ build at {built_library()}; make setup builds it)"
 
 
 def main(argv: list[str]) -> int:
@@ -142,12 +156,12 @@ def main(argv: list[str]) -> int:
                 file=sys.stderr,
             )
             return 0 if "--optional" in argv else 1
-        print(f"sparse-conv kernel: {path}")
+        print(f"sft3d CPU kernels: {path}")
         return 0
     if argv[:1] == ["status"]:
         print(describe())
         return 0
-    print("usage: python -m sft3d.train.conv_kernel build [-v] [--optional] | status", file=sys.stderr)
+    print("usage: python -m sft3d.train.cpu_kernels build [-v] [--optional] | status", file=sys.stderr)
     return 2
 
 
