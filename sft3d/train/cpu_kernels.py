@@ -27,8 +27,10 @@ from pathlib import Path
 from types import ModuleType
 
 SOURCE = Path(__file__).resolve().parent / "csrc" / "cpu_kernels.cpp"
-CFLAGS = ("-O3", "-march=native", "-fopenmp")
-LDFLAGS = ("-fopenmp",)
+# -fno-math-errno -fno-trapping-math: the `omp simd` loops then call glibc's vector exp / log1p
+# (libmvec), see the source; neither licence changes a result (no errno read, no trap set)
+CFLAGS = ("-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-fno-trapping-math")
+LDFLAGS = ("-fopenmp", "-lmvec")
 BACKENDS = ("auto", "torch", "cpp")
 
 
@@ -151,8 +153,8 @@ def main(argv: list[str]) -> int:
             path = build(verbose="-v" in argv)
         except Exception as e:  # a missing compiler is not fatal: the reference conv runs instead
             print(
-                f"sft3d: the sparse-conv kernel did not build ({type(e).__name__}: {str(e).splitlines()[0]}); "
-                "training and inference use the pure-PyTorch conv",
+                f"sft3d: the C++ CPU kernels did not build ({type(e).__name__}: {str(e).splitlines()[0]}); "
+                "training and inference use the pure-PyTorch code",
                 file=sys.stderr,
             )
             return 0 if "--optional" in argv else 1

@@ -23,6 +23,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <vector>
 
 namespace {
@@ -47,7 +48,7 @@ void gather_conv_rows(const T* x, const int32_t* tab, const T* w, T* out, int64_
       for (int64_t c = 0; c < ci; ++c) {
         const T a = xr[c];
         const T* wr = wk + c * co;
-#pragma omp simd
+_Pragma("omp simd")
         for (int64_t j = 0; j < co; ++j) acc[j] += a * wr[j];
       }
     }
@@ -72,7 +73,7 @@ void weight_grad_rows(const T* x, const int32_t* tab, const T* g, T* gw, int64_t
       for (int64_t c = 0; c < ci; ++c) {
         const T a = xr[c];
         T* row = gk + c * co;
-#pragma omp simd
+_Pragma("omp simd")
         for (int64_t j = 0; j < co; ++j) row[j] += a * gr[j];
       }
     }
@@ -222,11 +223,39 @@ torch::Tensor subm_table(torch::Tensor keys, torch::Tensor sorted_keys, torch::T
 // Rows (voxels) are split over threads; each thread sums into its own (rows of) accumulators in double,
 // then the parts are added, so the result does not depend on the thread count beyond rounding.
 
+// glibc's vector math library (libmvec) has SIMD versions of exp and log1p; <math.h> declares them
+// only under -ffast-math, whose other licences (no NaN, reassociation everywhere) these kernels do not
+// take. Declared here so that the loops marked `omp simd` below call the 8-wide versions
+// (-fno-math-errno and -fno-trapping-math: they never read errno or trap on a floating-point exception).
+#if defined(__x86_64__) && defined(__GLIBC__) && !defined(__FAST_MATH__)
+extern "C" {
+__attribute__((__simd__("notinbranch"))) float expf(float) noexcept;
+__attribute__((__simd__("notinbranch"))) float log1pf(float) noexcept;
+__attribute__((__simd__("notinbranch"))) double exp(double) noexcept;
+__attribute__((__simd__("notinbranch"))) double log1p(double) noexcept;
+}
+#endif
+
 namespace {
+inline float vexp(float x) { return expf(x); }
+inline double vexp(double x) { return exp(x); }
+inline float vlog1p(float x) { return log1pf(x); }
+inline double vlog1p(double x) { return log1p(x); }
+
+// sigmoid and softplus of x from one exponential, e = exp(-|x|) (neither overflows)
+// (selects between computed values, no branches: the loops stay vectorised)
 template <typename T>
-inline T sigmoid(T x) { return T(1) / (T(1) + std::exp(-x)); }
+inline T sigmoid_of(T x, T e) {
+  const T r = T(1) / (T(1) + e);
+  const T er = e * r;
+  return x >= T(0) ? r : er;
+}
 template <typename T>
-inline T softplus(T x) { return x > T(0) ? x + std::log1p(std::exp(-x)) : std::log1p(std::exp(x)); }
+inline T softplus_of(T x, T e) {
+  const T l = vlog1p(e);
+  const T pos = x > T(0) ? x : T(0);
+  return pos + l;
+}
 
 int64_t n_parts(int64_t M) { return std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), (M + 4095) / 4096)); }
 }  // namespace
@@ -242,29 +271,36 @@ torch::Tensor softmax_centres(torch::Tensor logits, torch::Tensor xyz) {
     const scalar_t* x = logits.data_ptr<scalar_t>();
     const scalar_t* p = xyz.data_ptr<scalar_t>();
     const int64_t P = n_parts(M), per = (M + P - 1) / P;
-    std::vector<double> mx(P * Q, -INFINITY);
+    std::vector<scalar_t> mx(P * Q, -std::numeric_limits<scalar_t>::infinity());
     at::parallel_for(0, P, 1, [&](int64_t a, int64_t b) {
       for (int64_t t = a; t < b; ++t) {
-        double* m = mx.data() + t * Q;
-        for (int64_t v = t * per; v < std::min(M, (t + 1) * per); ++v)
-          for (int64_t q = 0; q < Q; ++q) m[q] = std::max(m[q], double(x[v * Q + q]));
+        scalar_t* m = mx.data() + t * Q;
+        for (int64_t v = t * per; v < std::min(M, (t + 1) * per); ++v) {
+          const scalar_t* xv = x + v * Q;
+_Pragma("omp simd")
+          for (int64_t q = 0; q < Q; ++q) m[q] = xv[q] > m[q] ? xv[q] : m[q];
+        }
       }
     });
-    std::vector<double> top(Q, -INFINITY);
+    std::vector<scalar_t> top(Q, -std::numeric_limits<scalar_t>::infinity());
     for (int64_t t = 0; t < P; ++t)
       for (int64_t q = 0; q < Q; ++q) top[q] = std::max(top[q], mx[t * Q + q]);
-    std::vector<double> acc(P * Q * 4, 0.0);  // per part and query: sum of weights, of weight * x, y, z
+    // per part: sums of the weights, and of the weights times x, y, z (4 rows of Q)
+    std::vector<double> acc(P * Q * 4, 0.0);
     at::parallel_for(0, P, 1, [&](int64_t a, int64_t b) {
+      std::vector<scalar_t> w(Q);
       for (int64_t t = a; t < b; ++t) {
-        double* s = acc.data() + t * Q * 4;
+        double* sw = acc.data() + t * Q * 4;
+        double *sx = sw + Q, *sy = sx + Q, *sz = sy + Q;
         for (int64_t v = t * per; v < std::min(M, (t + 1) * per); ++v) {
+          const scalar_t* xv = x + v * Q;
           const double px = p[v * 3], py = p[v * 3 + 1], pz = p[v * 3 + 2];
+_Pragma("omp simd")
+          for (int64_t q = 0; q < Q; ++q) w[q] = vexp(xv[q] - top[q]);
+_Pragma("omp simd")
           for (int64_t q = 0; q < Q; ++q) {
-            const double w = std::exp(double(x[v * Q + q]) - top[q]);
-            s[q * 4] += w;
-            s[q * 4 + 1] += w * px;
-            s[q * 4 + 2] += w * py;
-            s[q * 4 + 3] += w * pz;
+            const double wq = w[q];
+            sw[q] += wq, sx[q] += wq * px, sy[q] += wq * py, sz[q] += wq * pz;
           }
         }
       }
@@ -273,8 +309,8 @@ torch::Tensor softmax_centres(torch::Tensor logits, torch::Tensor xyz) {
     for (int64_t q = 0; q < Q; ++q) {
       double w = 0, cx = 0, cy = 0, cz = 0;
       for (int64_t t = 0; t < P; ++t) {
-        const double* s = acc.data() + (t * Q + q) * 4;
-        w += s[0], cx += s[1], cy += s[2], cz += s[3];
+        const double* s = acc.data() + t * Q * 4;
+        w += s[q], cx += s[Q + q], cy += s[2 * Q + q], cz += s[3 * Q + q];
       }
       o[q * 3] = scalar_t(cx / w), o[q * 3 + 1] = scalar_t(cy / w), o[q * 3 + 2] = scalar_t(cz / w);
     }
@@ -303,7 +339,11 @@ torch::Tensor pooled_probability(torch::Tensor logits, torch::Tensor parent, int
       for (int64_t v = 0; v < M; ++v) {
         double* s = sums.data() + par[v] * Q;
         const scalar_t* xv = x + v * Q;
-        for (int64_t q = q0; q < q1; ++q) s[q] += double(sigmoid(xv[q]));
+_Pragma("omp simd")
+        for (int64_t q = q0; q < q1; ++q) {
+          const scalar_t e = vexp(-std::fabs(xv[q]));
+          s[q] += double(sigmoid_of(xv[q], e));
+        }
       }
     });
     scalar_t* o = out.data_ptr<scalar_t>();
@@ -333,10 +373,12 @@ std::vector<torch::Tensor> layer_terms(torch::Tensor logits, torch::Tensor valid
     const scalar_t* x = logits.data_ptr<scalar_t>();
     const scalar_t* val = valid.data_ptr<scalar_t>();
     const int64_t* inst = instance.data_ptr<int64_t>();
+    for (int64_t v = 0; v < M; ++v) TORCH_CHECK(inst[v] < K, "instance out of range");
     const int64_t P = n_parts(M), per = (M + P - 1) / P;
     const int64_t width = Q * (2 + 2 * K);  // per part: sp, prob, then seg_x and seg_p rows
     std::vector<double> acc(P * width, 0.0);
     at::parallel_for(0, P, 1, [&](int64_t a, int64_t b) {
+      std::vector<scalar_t> sg(Q), sp_v(Q);
       for (int64_t t = a; t < b; ++t) {
         double* sp = acc.data() + t * width;
         double* pr = sp + Q;
@@ -346,20 +388,22 @@ std::vector<torch::Tensor> layer_terms(torch::Tensor logits, torch::Tensor valid
           const scalar_t* xv = x + v * Q;
           const double w = val[v];
           const int64_t k = inst[v];
+          if (w == 0.0 && k < 0) continue;
+_Pragma("omp simd")
+          for (int64_t q = 0; q < Q; ++q) {
+            const scalar_t e = vexp(-std::fabs(xv[q]));
+            sg[q] = sigmoid_of(xv[q], e);
+            sp_v[q] = softplus_of(xv[q], e);
+          }
           if (w != 0.0) {
-            for (int64_t q = 0; q < Q; ++q) {
-              sp[q] += w * double(softplus(xv[q]));
-              pr[q] += w * double(sigmoid(xv[q]));
-            }
+_Pragma("omp simd")
+            for (int64_t q = 0; q < Q; ++q) sp[q] += w * double(sp_v[q]), pr[q] += w * double(sg[q]);
           }
           if (k >= 0) {
-            TORCH_CHECK(k < K, "instance out of range");
             double* rx = sx + k * Q;
             double* rp = spk + k * Q;
-            for (int64_t q = 0; q < Q; ++q) {
-              rx[q] += double(xv[q]);
-              rp[q] += double(sigmoid(xv[q]));
-            }
+_Pragma("omp simd")
+            for (int64_t q = 0; q < Q; ++q) rx[q] += double(xv[q]), rp[q] += double(sg[q]);
           }
         }
       }
@@ -404,8 +448,9 @@ torch::Tensor layer_terms_backward(torch::Tensor logits, torch::Tensor valid, to
           for (int64_t q = 0; q < Q; ++q) gv[q] = scalar_t(0);
           continue;
         }
+_Pragma("omp simd")
         for (int64_t q = 0; q < Q; ++q) {
-          const scalar_t s = sigmoid(xv[q]);
+          const scalar_t s = sigmoid_of(xv[q], vexp(-std::fabs(xv[q])));
           gv[q] = w * (gs[q] * s + gp[q] * s * (scalar_t(1) - s));
         }
       }
