@@ -28,55 +28,111 @@
 
 namespace {
 
+constexpr int64_t ROW_BLOCK = 16;  // output rows that share one offset's weights while those sit in L1
+
+// G rows' sums for one offset at once (CO known): G * CO / 8 independent accumulator chains, so the
+// multiply-adds are not serialised by their latency, and each weight row loaded serves G rows.
+template <typename T, int CO, int G>
+inline void conv_group(const T* const* xr, T* const* o, const T* wk, int64_t ci) {
+  T acc[G][CO];
+  for (int g = 0; g < G; ++g)
+    for (int j = 0; j < CO; ++j) acc[g][j] = o[g][j];
+  for (int64_t c = 0; c < ci; ++c) {
+    const T* wr = wk + c * CO;
+    T a[G];
+    for (int g = 0; g < G; ++g) a[g] = xr[g][c];
+    for (int g = 0; g < G; ++g) {
+_Pragma("omp simd")
+      for (int j = 0; j < CO; ++j) acc[g][j] += a[g] * wr[j];
+    }
+  }
+  for (int g = 0; g < G; ++g)
+    for (int j = 0; j < CO; ++j) o[g][j] = acc[g][j];
+}
+
 // out[r] = sum_k x[tab[r,k]] @ w[k], CO output channels known at compile time (0: runtime `co`).
+// Rows go in blocks of ROW_BLOCK, offsets outermost within a block: w[k] (C_in x C_out, at most 64 KB
+// here) is read from memory once per block instead of once per row; the block's rows that have a pair
+// at offset k are summed in groups (conv_group).
 template <typename T, int CO>
 void gather_conv_rows(const T* x, const int32_t* tab, const T* w, T* out, int64_t r0, int64_t r1, int64_t K,
                       int64_t ci, int64_t co_rt) {
   const int64_t co = CO > 0 ? CO : co_rt;
-  constexpr int BUF = CO > 0 ? CO : 1;
-  std::vector<T> heap(CO > 0 ? 0 : co);
-  T stack_acc[BUF];
-  T* acc = CO > 0 ? stack_acc : heap.data();
-  for (int64_t r = r0; r < r1; ++r) {
-    for (int64_t j = 0; j < co; ++j) acc[j] = T(0);
-    const int32_t* t = tab + r * K;
+  constexpr int G = CO > 0 && CO <= 16 ? 4 : (CO > 0 && CO <= 32 ? 2 : 1);
+  for (int64_t b0 = r0; b0 < r1; b0 += ROW_BLOCK) {
+    const int64_t b1 = std::min(r1, b0 + ROW_BLOCK);
+    T* ob = out + b0 * co;
+    std::fill(ob, ob + (b1 - b0) * co, T(0));
     for (int64_t k = 0; k < K; ++k) {
-      const int32_t i = t[k];
-      if (i < 0) continue;
-      const T* xr = x + static_cast<int64_t>(i) * ci;
       const T* wk = w + k * ci * co;
-      for (int64_t c = 0; c < ci; ++c) {
-        const T a = xr[c];
-        const T* wr = wk + c * co;
+      const T* xs[ROW_BLOCK];
+      T* os[ROW_BLOCK];
+      int n = 0;
+      for (int64_t r = b0; r < b1; ++r) {
+        const int32_t i = tab[r * K + k];
+        if (i < 0) continue;
+        xs[n] = x + static_cast<int64_t>(i) * ci;
+        os[n++] = out + r * co;
+      }
+      if constexpr (CO > 0) {
+        int p = 0;
+        for (; p + G <= n; p += G) conv_group<T, CO, G>(xs + p, os + p, wk, ci);
+        for (; p < n; ++p) conv_group<T, CO, 1>(xs + p, os + p, wk, ci);
+      } else {
+        for (int p = 0; p < n; ++p)
+          for (int64_t c = 0; c < ci; ++c) {
+            const T a = xs[p][c];
+            const T* wr = wk + c * co;
+            T* o = os[p];
 _Pragma("omp simd")
-        for (int64_t j = 0; j < co; ++j) acc[j] += a * wr[j];
+            for (int64_t j = 0; j < co; ++j) o[j] += a * wr[j];
+          }
       }
     }
-    T* o = out + r * co;
-    for (int64_t j = 0; j < co; ++j) o[j] = acc[j];
   }
 }
 
-// partial weight gradient of rows r0..r1 into gw (K, ci, co), which the caller zeroed.
+// partial weight gradient of rows r0..r1 into gw (K, ci, co), which the caller zeroed. Offsets
+// outermost, so gw[k] stays in L1 while the rows pass; pairs go in fours, so each load and store of a
+// gw[k] row serves four multiply-adds.
 template <typename T, int CO>
 void weight_grad_rows(const T* x, const int32_t* tab, const T* g, T* gw, int64_t r0, int64_t r1, int64_t K,
                       int64_t ci, int64_t co_rt) {
   const int64_t co = CO > 0 ? CO : co_rt;
-  for (int64_t r = r0; r < r1; ++r) {
-    const int32_t* t = tab + r * K;
-    const T* gr = g + r * co;
-    for (int64_t k = 0; k < K; ++k) {
-      const int32_t i = t[k];
-      if (i < 0) continue;
-      const T* xr = x + static_cast<int64_t>(i) * ci;
-      T* gk = gw + k * ci * co;
+  for (int64_t k = 0; k < K; ++k) {
+    T* gk = gw + k * ci * co;
+    const T* xs[4];
+    const T* gs[4];
+    int n = 0;
+    auto flush = [&](int m) {
       for (int64_t c = 0; c < ci; ++c) {
-        const T a = xr[c];
         T* row = gk + c * co;
+        if (m == 4) {
+          const T a0 = xs[0][c], a1 = xs[1][c], a2 = xs[2][c], a3 = xs[3][c];
+          const T *g0 = gs[0], *g1 = gs[1], *g2 = gs[2], *g3 = gs[3];
 _Pragma("omp simd")
-        for (int64_t j = 0; j < co; ++j) row[j] += a * gr[j];
+          for (int64_t j = 0; j < co; ++j) row[j] += a0 * g0[j] + a1 * g1[j] + a2 * g2[j] + a3 * g3[j];
+        } else {
+          for (int p = 0; p < m; ++p) {
+            const T a = xs[p][c];
+            const T* gp = gs[p];
+_Pragma("omp simd")
+            for (int64_t j = 0; j < co; ++j) row[j] += a * gp[j];
+          }
+        }
+      }
+    };
+    for (int64_t r = r0; r < r1; ++r) {
+      const int32_t i = tab[r * K + k];
+      if (i < 0) continue;
+      xs[n] = x + static_cast<int64_t>(i) * ci;
+      gs[n] = g + r * co;
+      if (++n == 4) {
+        flush(4);
+        n = 0;
       }
     }
+    if (n) flush(n);
   }
 }
 
