@@ -184,3 +184,29 @@ def test_fused_mask_centres_and_attention_masks_equal_the_reference(lib, monkeyp
     inside = parent == 3
     mean = torch.sigmoid(logits[inside]).mean(0)
     assert torch.allclose(lib.pooled_probability(logits.contiguous(), parent, n_coarse)[3], mean, rtol=tol, atol=tol)
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-10), (torch.float32, 1e-5)])
+def test_fused_locality_term_equals_the_reference_values_and_gradients(lib, monkeypatch, dtype, tol):
+    from sft3d.train.decoder import DecoderConfig, MaskDecoder
+
+    torch.manual_seed(3)
+    q, m, d = 10, 300, 16
+    dec = MaskDecoder(DecoderConfig(n_queries=q, d_model=d, locality=True), {4: 8, 8: 8}, 8).to(dtype)
+    with torch.no_grad():
+        dec.locality.weight.normal_(0, 0.3)  # per-query weights (zero at initialisation)
+    g = torch.Generator().manual_seed(5)
+    queries = torch.randn(q, d, generator=g, dtype=dtype)
+    feats = torch.randn(m, d, generator=g, dtype=dtype)
+    xyz = torch.randn(m, 3, generator=g, dtype=dtype) * 20
+    centres = torch.randn(q, 3, generator=g, dtype=dtype) * 20
+    centres[0] = float("nan")  # a query without a centre: no locality term
+    out = {}
+    for backend in ("torch", "cpp"):
+        monkeypatch.setenv("SFT3D_CPU_KERNELS", backend)
+        dec.zero_grad()
+        logits = dec.predict(queries, feats, xyz, centres)
+        (logits * torch.linspace(-1, 1, m, dtype=dtype)[:, None]).sum().backward()
+        out[backend] = (logits.detach(), dec.locality.weight.grad.clone(), dec.mask_bias.grad.clone())
+    for a, b in zip(out["torch"], out["cpp"]):
+        assert ((a - b).abs().max() / a.abs().max().clamp_min(1e-30)).item() <= tol

@@ -21,6 +21,7 @@ import hashlib
 import importlib.machinery
 import importlib.util
 import os
+import shutil
 import sys
 from functools import cache
 from pathlib import Path
@@ -76,6 +77,9 @@ def build(verbose: bool = False) -> Path:
         verbose=verbose,
     )
     _load_from.cache_clear()
+    for stale in build_root().glob("sft3d_kernels_*"):  # builds of older sources: never loaded again
+        if stale.name != name and stale.is_dir():
+            shutil.rmtree(stale, ignore_errors=True)
     return folder / f"{name}.so"
 
 

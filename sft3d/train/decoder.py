@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.autograd.function import once_differentiable
 
 from . import cpu_kernels
 
@@ -136,6 +137,28 @@ class DecoderLayer(nn.Module):
         return self.norm3(q + self.ffn(q))
 
 
+class _Locality(torch.autograd.Function):
+    """``logits − w · ‖xyz − centres‖`` through the C++ kernel, in place on ``logits`` (M, Q); the
+    positions carry no gradient, ``w`` (Q,) does."""
+
+    @staticmethod
+    def forward(ctx, logits, xyz, centres, w, lib):
+        dtype = logits.dtype
+        xyz, centres = xyz.to(dtype).contiguous(), centres.to(dtype).contiguous()
+        lib.locality_apply_(logits, xyz, centres, w.to(dtype).contiguous())
+        ctx.mark_dirty(logits)
+        ctx.save_for_backward(xyz, centres)
+        ctx.lib, ctx.w_dtype = lib, w.dtype
+        return logits
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g):
+        xyz, centres = ctx.saved_tensors
+        g_w = ctx.lib.locality_wgrad(g.contiguous(), xyz, centres).to(ctx.w_dtype) if ctx.needs_input_grad[3] else None
+        return g, None, None, g_w, None
+
+
 def pooled_blocked(logits: torch.Tensor, parent: torch.Tensor, n_coarse: int) -> torch.Tensor:
     """(Q, M_s) attention mask at a coarser stride: a coarse voxel is hidden from a query when the mean
     predicted probability of its stride-1 voxels is below 0.5; a query that would see nothing sees all.
@@ -215,8 +238,13 @@ class MaskDecoder(nn.Module):
             known = ~torch.isnan(centres[:, 0])
             if bool(known.any()):
                 w = F.softplus(self.locality(qn)[:, 0]) * known.to(qn.dtype)
-                dist = torch.cdist(xyz, torch.where(known[:, None], centres, torch.zeros_like(centres)))
-                logits = torch.addcmul(logits, dist, w.to(dist.dtype), value=-1.0)
+                at = torch.where(known[:, None], centres, torch.zeros_like(centres)).detach()
+                lib = cpu_kernels.for_tensor(logits)
+                if lib is not None and not xyz.requires_grad:  # one pass, in place, no (M_1, Q) distances
+                    logits = _Locality.apply(logits, xyz.detach(), at, w, lib)
+                else:
+                    dist = torch.cdist(xyz, at, compute_mode="donot_use_mm_for_euclid_dist")
+                    logits = torch.addcmul(logits, dist, w.to(dist.dtype), value=-1.0)
         return logits
 
     def mask_centres(self, logits: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:

@@ -515,7 +515,76 @@ _Pragma("omp simd")
   return grad;
 }
 
+// The decoder's locality term, in place: logits[v, q] -= w[q] * |xyz[v] - centres[q]| (metres; the
+// distance summed directly, as cdist without its matmul shortcut).
+void locality_apply_(torch::Tensor logits, torch::Tensor xyz, torch::Tensor centres, torch::Tensor w) {
+  TORCH_CHECK(logits.dim() == 2 && logits.is_contiguous() && xyz.is_contiguous() && centres.is_contiguous() &&
+                  w.is_contiguous() && xyz.size(0) == logits.size(0) && centres.size(0) == logits.size(1) &&
+                  w.size(0) == logits.size(1) && xyz.scalar_type() == logits.scalar_type() &&
+                  centres.scalar_type() == logits.scalar_type() && w.scalar_type() == logits.scalar_type(),
+              "logits (M, Q), xyz (M, 3), centres (Q, 3), w (Q,): contiguous, one dtype");
+  const int64_t M = logits.size(0), Q = logits.size(1);
+  AT_DISPATCH_FLOATING_TYPES(logits.scalar_type(), "locality_apply_", [&] {
+    scalar_t* x = logits.data_ptr<scalar_t>();
+    const scalar_t* p = xyz.data_ptr<scalar_t>();
+    const scalar_t* wq = w.data_ptr<scalar_t>();
+    std::vector<scalar_t> cx(Q), cy(Q), cz(Q);
+    const scalar_t* c = centres.data_ptr<scalar_t>();
+    for (int64_t q = 0; q < Q; ++q) cx[q] = c[3 * q], cy[q] = c[3 * q + 1], cz[q] = c[3 * q + 2];
+    at::parallel_for(0, M, 512, [&](int64_t a, int64_t b) {
+      for (int64_t v = a; v < b; ++v) {
+        const scalar_t px = p[3 * v], py = p[3 * v + 1], pz = p[3 * v + 2];
+        scalar_t* xv = x + v * Q;
+_Pragma("omp simd")
+        for (int64_t q = 0; q < Q; ++q) {
+          const scalar_t dx = px - cx[q], dy = py - cy[q], dz = pz - cz[q];
+          xv[q] -= wq[q] * std::sqrt(dx * dx + dy * dy + dz * dz);
+        }
+      }
+    });
+  });
+}
+
+// Its gradient w.r.t. w: (Q,) -sum_v g[v, q] |xyz[v] - centres[q]|.
+torch::Tensor locality_wgrad(torch::Tensor g, torch::Tensor xyz, torch::Tensor centres) {
+  TORCH_CHECK(g.dim() == 2 && g.is_contiguous() && xyz.is_contiguous() && centres.is_contiguous(), "contiguous tensors only");
+  const int64_t M = g.size(0), Q = g.size(1);
+  auto out = torch::empty({Q}, g.options());
+  AT_DISPATCH_FLOATING_TYPES(g.scalar_type(), "locality_wgrad", [&] {
+    const scalar_t* gp = g.data_ptr<scalar_t>();
+    const scalar_t* p = xyz.data_ptr<scalar_t>();
+    const scalar_t* c = centres.data_ptr<scalar_t>();
+    std::vector<scalar_t> cx(Q), cy(Q), cz(Q);
+    for (int64_t q = 0; q < Q; ++q) cx[q] = c[3 * q], cy[q] = c[3 * q + 1], cz[q] = c[3 * q + 2];
+    const int64_t P = n_parts(M), per = (M + P - 1) / P;
+    std::vector<double> acc(P * Q, 0.0);
+    at::parallel_for(0, P, 1, [&](int64_t a, int64_t b) {
+      for (int64_t t = a; t < b; ++t) {
+        double* s = acc.data() + t * Q;
+        for (int64_t v = t * per; v < std::min(M, (t + 1) * per); ++v) {
+          const scalar_t px = p[3 * v], py = p[3 * v + 1], pz = p[3 * v + 2];
+          const scalar_t* gv = gp + v * Q;
+_Pragma("omp simd")
+          for (int64_t q = 0; q < Q; ++q) {
+            const scalar_t dx = px - cx[q], dy = py - cy[q], dz = pz - cz[q];
+            s[q] += double(gv[q] * std::sqrt(dx * dx + dy * dy + dz * dz));
+          }
+        }
+      }
+    });
+    scalar_t* o = out.data_ptr<scalar_t>();
+    for (int64_t q = 0; q < Q; ++q) {
+      double sum = 0;
+      for (int64_t t = 0; t < P; ++t) sum += acc[t * Q + q];
+      o[q] = scalar_t(-sum);
+    }
+  });
+  return out;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("locality_apply_", &locality_apply_, "logits -= w * distance, in place");
+  m.def("locality_wgrad", &locality_wgrad, "the locality term's gradient w.r.t. w");
   m.def("softmax_centres", &softmax_centres, "(Q, 3) softmax-over-voxels weighted centroids");
   m.def("pooled_probability", &pooled_probability, "(n_coarse, Q) mean sigmoid per coarse voxel");
   m.def("layer_terms", &layer_terms, "one layer's loss sums in one pass");
