@@ -14,9 +14,9 @@ EXPORT ?= $(if $(filter sim,$(DATASET)),exports/link,exports/link-$(DATASET))
 STORE ?= artifacts
 JOBS ?= 2
 
-.PHONY: setup kernel test check format pseudolabels baselines ground sim sim-dev sim-nuscenes sim-pandaset sim-test train test-scores paper-tables bench clean
+.PHONY: setup test check format pseudolabels baselines ground sim sim-dev sim-nuscenes sim-pandaset sim-test train test-scores paper-tables bench clean
 
-setup: $(VENV)/.installed
+setup: $(VENV)/.installed $(VENV)/.kernels
 
 # Installs from the repo's own files only; the train extra pins torch==2.13.0 (a CPU wheel here).
 # The nuScenes devkit (extra `nuscenes`, for the test that checks sft3d's nuScenes reader against it)
@@ -28,15 +28,18 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev,cluster,rerun,train,pandaset]'
 	$(BIN)/python -m pip install --quiet --no-deps '$(NUSCENES_DEVKIT)'
-	$(MAKE) --no-print-directory kernel
 	touch $@
 
-# The C++ sparse-conv kernel (sft3d/train/csrc), compiled for this machine into the venv (~1 min);
-# without a compiler setup still succeeds and training runs the pure-PyTorch conv (says so).
-# Rebuilt when the source changes (a process only loads the build of its own source).
-.PHONY: kernel
-kernel:
+# The C++ CPU kernels (sft3d/train/csrc: sparse conv, decoder and loss reductions), compiled for this
+# machine into the venv (~1 min), again whenever their source changes (a process only loads the build
+# of its own source). Without a compiler setup still succeeds and training runs the pure-PyTorch code
+# (`sft3d train` says so).
+$(VENV)/.kernels: $(VENV)/.installed sft3d/train/csrc/cpu_kernels.cpp sft3d/train/cpu_kernels.py
 	$(BIN)/python -m sft3d.train.cpu_kernels build --optional
+	touch $@
+
+.PHONY: kernels
+kernels: $(VENV)/.kernels
 
 test: setup
 	$(BIN)/python -m pytest -q
