@@ -764,9 +764,16 @@ def infer(opts, model_dir, device, spec, as_json):
 @click.option(
     "--against-dir", type=click.Path(file_okay=False), default=None, help="The same, for a folder of exports."
 )
+@click.option(
+    "--oracle-ids",
+    is_flag=True,
+    help="Score the predicted segments with the ids of perfect association (each the ground-truth "
+    "instance it overlaps most): what a tracker could at best make of them. With --against: the "
+    "prediction's score as predicted is the reference.",
+)
 @json_option
 @with_options
-def eval_(opts, pred_stage, pred_dir, against_stage, against_dir, as_json):
+def eval_(opts, pred_stage, pred_dir, against_stage, against_dir, oracle_ids, as_json):
     """Score instance labels against ground truth: S_assoc^temp, IoU*, S_assoc, unfiltered and filtered.
 
     With --against, a second labeling of the same scans is scored by the same rules and each score
@@ -776,9 +783,21 @@ def eval_(opts, pred_stage, pred_dir, against_stage, against_dir, as_json):
     Example:
         sft3d eval --root ../shared/data/semkitti-seq00-0to5 --pred exports/link
         sft3d eval --dataset sim --root data/sim_dev --pred-stage infer --against link
+        sft3d eval --dataset sim --root data/sim_dev --pred-stage infer --oracle-ids
     """
-    from .app.evaluation import compare_cmd, evaluate_cmd
+    from .app.evaluation import compare_cmd, evaluate_cmd, oracle_cmd
 
+    if oracle_ids and (against_stage is not None or against_dir is not None):
+        raise click.UsageError("--oracle-ids compares a prediction with itself: no --against")
+    if oracle_ids:
+        comparison = oracle_cmd(opts, pred_stage, pred_dir)
+        if as_json:
+            click.echo(json.dumps(comparison.summary(), indent=2))
+            return
+        from .report.terminal import print_comparison
+
+        print_comparison(_console(), comparison)
+        return
     if against_stage is not None or against_dir is not None:
         comparison = compare_cmd(opts, pred_stage, pred_dir, against_stage, against_dir)
         for res in (comparison.pred, comparison.ref):

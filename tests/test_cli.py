@@ -298,3 +298,14 @@ def test_eval_against_prints_the_ratio_to_another_labeling(cli, small_tree, tmp_
     assert "ratio" in human and f"{c['ratio']['iou_star']:.2f}×" in human
     r = cli("eval", "--pred-stage", "ground", "--against", "link", "--against-dir", str(out), expect=2)
     assert "exactly one of --against STAGE or --against-dir DIR" in r.output
+
+
+def test_eval_oracle_ids_scores_the_same_segments_with_perfect_association(cli, small_tree):
+    cli("run", "link", "-q")
+    c = _json(cli("eval", "--pred-stage", "link", "--oracle-ids", "--json"))
+    assert "oracle ids" in c["pred"]["source"] and "oracle" not in c["against"]["source"]
+    # each scan's segments are kept (none merged): the per-scan score is the same
+    assert c["pred"]["s_assoc"] == pytest.approx(c["against"]["s_assoc"], rel=1e-12)
+    assert c["pred"]["s_assoc_temp"] >= c["against"]["s_assoc_temp"] - 1e-12
+    r = cli("eval", "--pred-stage", "link", "--oracle-ids", "--against", "link", expect=2)
+    assert "no --against" in r.output

@@ -46,12 +46,16 @@ def _save(pipe: Pipeline, acc: AssociationEval, source: str, slug: str) -> EvalR
     return EvalResult(acc=acc, source=source, table_path=out)
 
 
-def evaluate_stage(pipe: Pipeline, stage: str) -> EvalResult:
+ORACLE = (" (oracle ids)", "-oracle")  # what an oracle-association score adds to its source and table name
+
+
+def evaluate_stage(pipe: Pipeline, stage: str, oracle_ids: bool = False) -> EvalResult:
     """Score a complete stage's per-point output with the rules of the pipeline's dataset preset."""
     rules = rules_for(pipe.dataset.options.get("preset"))
-    acc = evaluate(_dataset_as_run(pipe, stage), point_values(pipe, stage, "score"), rules)
+    acc = evaluate(_dataset_as_run(pipe, stage), point_values(pipe, stage, "score"), rules, oracle_ids=oracle_ids)
     art = pipe.artifact(stage)
-    return _save(pipe, acc, f"stage {stage} {art.short}", f"{stage}-{art.short}")
+    words, slug = ORACLE if oracle_ids else ("", "")
+    return _save(pipe, acc, f"stage {stage} {art.short}{words}", f"{stage}-{art.short}{slug}")
 
 
 def _dataset_as_run(pipe: Pipeline, stage: str) -> Any:
@@ -86,25 +90,28 @@ class _SkippingAsRun:
         return seq
 
 
-def evaluate_dir(pipe: Pipeline, pred_dir: str | Path) -> EvalResult:
+def evaluate_dir(pipe: Pipeline, pred_dir: str | Path, oracle_ids: bool = False) -> EvalResult:
     """Score a folder of exports (``<sequence>/<scan>.seg`` or ``.label``)."""
     rules = rules_for(pipe.dataset.options.get("preset"))
     dataset = pipe.dataset.open()
     path = Path(pred_dir).resolve()
-    acc = evaluate(dataset, predictions_from_dir(path, dataset), rules)
-    return _save(pipe, acc, f"dir {path}", "dir-" + hashlib.sha256(str(path).encode()).hexdigest()[:12])
+    acc = evaluate(dataset, predictions_from_dir(path, dataset), rules, oracle_ids=oracle_ids)
+    words, slug = ORACLE if oracle_ids else ("", "")
+    return _save(pipe, acc, f"dir {path}{words}", "dir-" + hashlib.sha256(str(path).encode()).hexdigest()[:12] + slug)
 
 
-def run_eval(pipe: Pipeline, pred_stage: str | None, pred_dir: str | None) -> EvalResult:
+def run_eval(pipe: Pipeline, pred_stage: str | None, pred_dir: str | None, oracle_ids: bool = False) -> EvalResult:
     if (pred_stage is None) == (pred_dir is None):
         raise ConfigError("give exactly one of --pred-stage STAGE or --pred DIR")
-    return evaluate_stage(pipe, pred_stage) if pred_stage is not None else evaluate_dir(pipe, pred_dir)
+    if pred_stage is not None:
+        return evaluate_stage(pipe, pred_stage, oracle_ids)
+    return evaluate_dir(pipe, pred_dir, oracle_ids)
 
 
-def evaluate_cmd(opts: Options, pred_stage: str | None, pred_dir: str | None) -> EvalResult:
+def evaluate_cmd(opts: Options, pred_stage: str | None, pred_dir: str | None, oracle_ids: bool = False) -> EvalResult:
     """``sft3d eval``: a stage is scored as the last run built it unless --set / --config say otherwise."""
     chosen = with_last(opts, pred_stage) if pred_stage else None
-    res = run_eval(open_pipeline(chosen.opts if chosen else opts), pred_stage, pred_dir)
+    res = run_eval(open_pipeline(chosen.opts if chosen else opts), pred_stage, pred_dir, oracle_ids)
     res.note = chosen.note if chosen else ""
     return res
 
@@ -142,3 +149,11 @@ def compare_cmd(
     if n_pred != n_ref:
         raise ConfigError(f"the two labelings cover different scans ({pred.source}: {n_pred}, {ref.source}: {n_ref})")
     return Comparison(pred, ref)
+
+
+def oracle_cmd(opts: Options, pred_stage: str | None, pred_dir: str | None) -> Comparison:
+    """``sft3d eval … --oracle-ids``: the prediction's segments with perfect association, against the
+    prediction as it is (ratio ≥ 1 where the association loses what the segments hold)."""
+    return Comparison(
+        evaluate_cmd(opts, pred_stage, pred_dir, oracle_ids=True), evaluate_cmd(opts, pred_stage, pred_dir)
+    )

@@ -24,13 +24,59 @@ def ground_truth_ids(labels: np.ndarray) -> np.ndarray:
     return np.where((labels >> 16) != 0, labels, 0)
 
 
-def add_scan(acc: AssociationEval, rules: EvalRules, sequence: str, labels: np.ndarray, pred: np.ndarray) -> None:
-    """Apply the dataset's conventions to one scan and feed it to the accumulator."""
+def add_scan(
+    acc: AssociationEval,
+    rules: EvalRules,
+    sequence: str,
+    labels: np.ndarray,
+    pred: np.ndarray,
+    oracle: OracleIds | None = None,
+) -> None:
+    """Apply the dataset's conventions to one scan and feed it to the accumulator (with ``oracle``, the
+    scan's segments first get the ids of perfect association, :class:`OracleIds`)."""
     keep = ~class_mask(labels, rules.ignore_classes)
     gt = ground_truth_ids(labels[keep])
     p = pred[keep].astype(np.int64)
     valid = ~np.isin(p, rules.no_instance) if rules.no_instance else np.ones(len(p), dtype=bool)
+    if oracle is not None:
+        p = oracle.relabel(gt, p, valid)
     acc.add_scan(sequence, gt, p, valid)
+
+
+class OracleIds:
+    """Perfect association of given segments: each scan's segments keep their shape, and each gets the
+    ground-truth instance it overlaps most as its id (so the same object has one id in every scan);
+    a segment whose largest overlap is no instance, or an instance another segment of the scan
+    overlaps more, gets an id of its own, never used again. What a tracker could at best make of
+    these segments: the score with it, beside the score as predicted, separates the segmentation
+    from the association."""
+
+    def __init__(self) -> None:
+        self._fresh = 1 << 40  # ids of their own count up from here (ground-truth ids are 32-bit labels)
+
+    def relabel(self, gt: np.ndarray, pred: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """(N,) int64 ids: ``pred``'s segments (valid points) renamed; invalid points unchanged."""
+        out = pred.copy()
+        if not valid.any():
+            return out
+        seg, seg_of = np.unique(pred[valid], return_inverse=True)
+        inst, inst_of = np.unique(gt[valid], return_inverse=True)
+        overlap = np.zeros((len(seg), len(inst)), dtype=np.int64)
+        np.add.at(overlap, (seg_of, inst_of), 1)
+        best = overlap.argmax(1)
+        best_n = overlap[np.arange(len(seg)), best]
+        names = np.empty(len(seg), dtype=np.int64)
+        taken: set[int] = set()
+        for s in np.argsort(-best_n, kind="stable"):  # the larger overlap keeps the instance
+            g = int(inst[best[s]])
+            if g != 0 and g not in taken:
+                names[s] = g
+                taken.add(g)
+            else:
+                names[s] = self._fresh
+                self._fresh += 1
+        out[valid] = names[seg_of]
+        return out
 
 
 def read_prediction_file(path: Path, n_points: int) -> np.ndarray:
@@ -63,10 +109,16 @@ def predictions_from_dir(pred_dir: Path, dataset) -> Iterator[tuple[str, str, np
 
 
 def evaluate(
-    dataset, predictions: Iterator[tuple[str, str, np.ndarray]], rules: EvalRules, progress=None
+    dataset,
+    predictions: Iterator[tuple[str, str, np.ndarray]],
+    rules: EvalRules,
+    progress=None,
+    oracle_ids: bool = False,
 ) -> AssociationEval:
-    """Score ``(sequence, scan, (N,) ids)`` predictions against the dataset's labels."""
+    """Score ``(sequence, scan, (N,) ids)`` predictions against the dataset's labels (``oracle_ids``:
+    their segments with the ids of perfect association, :class:`OracleIds`)."""
     acc = AssociationEval(min_points=(0, FILTER_POINTS))
+    oracle = OracleIds() if oracle_ids else None
     seqs: dict[str, Sequence] = {}
     for seq_id, scan, pred in predictions:
         seq = seqs.get(seq_id) or seqs.setdefault(seq_id, dataset.sequence(seq_id))
@@ -77,7 +129,7 @@ def evaluate(
             continue  # a sweep between labelled key frames (nuScenes): aggregated, never scored
         if len(pred) != len(labels):
             raise InputError(seq.label_file(scan), f"{len(labels)} labels but {len(pred)} predicted values")
-        add_scan(acc, rules, seq_id, labels, pred)
+        add_scan(acc, rules, seq_id, labels, pred, oracle)
         if progress is not None:
             progress(seq_id, scan)
     return acc
