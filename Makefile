@@ -108,15 +108,26 @@ train: setup sim sim-dev
 	$(BIN)/sft3d train --dataset sim --root data/sim --store $(STORE) -j $(JOBS) --preset tiny $(TRAIN_SETS)
 	$(BIN)/sft3d export train --dataset sim --root data/sim --store $(STORE) $(TRAIN_SETS) --out models/tiny --force
 	$(BIN)/sft3d pseudolabels --dataset sim --root data/sim_dev --store $(STORE) -j $(JOBS) --out exports/link_dev
-	$(BIN)/sft3d infer --dataset sim --root data/sim_dev --store $(STORE) --model models/tiny
-	$(BIN)/sft3d eval --dataset sim --root data/sim_dev --store $(STORE) --pred-stage infer --against link
+	$(MAKE) --no-print-directory scores SCORE_ROOT=data/sim_dev
+
+# models/tiny on SCORE_ROOT beside the pseudo-labels there: with the paper's id rule (a query keeps its
+# id), with the default (segments linked scan to scan), and its segments with perfect association.
+# The default rule runs last, so `sft3d eval --pred-stage infer` and `export infer` act on it.
+SCORE_ROOT ?= data/sim_dev
+PAPER_IDS := --set infer.model=models/tiny --set infer.ids=query
+.PHONY: scores
+scores: setup
+	$(BIN)/sft3d infer --dataset sim --root $(SCORE_ROOT) --store $(STORE) $(PAPER_IDS)
+	$(BIN)/sft3d eval --dataset sim --root $(SCORE_ROOT) --store $(STORE) --pred-stage infer $(PAPER_IDS) --against link
+	$(BIN)/sft3d infer --dataset sim --root $(SCORE_ROOT) --store $(STORE) --model models/tiny
+	$(BIN)/sft3d eval --dataset sim --root $(SCORE_ROOT) --store $(STORE) --pred-stage infer --against link
+	$(BIN)/sft3d eval --dataset sim --root $(SCORE_ROOT) --store $(STORE) --pred-stage infer --oracle-ids
 
 # The finished model (models/tiny) on the test sequences, beside its pseudo-labels there: for reporting
 # a recipe, never for choosing one (choices are scored on the development sequence, `make train`).
 test-scores: setup sim-test
 	$(BIN)/sft3d pseudolabels --dataset sim --root data/sim_test --store $(STORE) -j $(JOBS) --out exports/link_test
-	$(BIN)/sft3d infer --dataset sim --root data/sim_test --store $(STORE) --model models/tiny
-	$(BIN)/sft3d eval --dataset sim --root data/sim_test --store $(STORE) --pred-stage infer --against link
+	$(MAKE) --no-print-directory scores SCORE_ROOT=data/sim_test
 
 # The paper's tables (main, components, n_synthetic, fts, dwl, copy_paste, efficiency) at the tiny
 # scale: every variant × seed trained on data/sim, scored on data/sim_test (and the real scans), in the

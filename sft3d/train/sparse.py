@@ -374,11 +374,14 @@ class Geometry:
 
     def build_maps(self) -> None:
         """Build every level's submanifold map and every down / up map now (what a U-Net over all
-        levels uses), so that the geometry's size no longer grows on use (see :meth:`nbytes`)."""
-        for level in range(self.num_levels):
-            self.subm_map(level)
-        for level in range(self.num_levels - 1):
-            self.down_map(level)
+        levels uses), and their tables where the C++ convs run, so that the geometry's size no longer
+        grows on use (see :meth:`nbytes`)."""
+        maps = [self.subm_map(level) for level in range(self.num_levels)]
+        maps += [self.down_map(level) for level in range(self.num_levels - 1)]
+        maps += [self.up_map(level) for level in range(1, self.num_levels)]
+        if cpu_kernels.for_tensor(torch.empty(1, device=self.device)) is not None:
+            for kmap in maps:  # the C++ convs read tables: built now too
+                kmap.tables()
 
     def nbytes(self) -> int:
         """Bytes held by the coordinates, keys, parents and the kernel maps built so far."""
