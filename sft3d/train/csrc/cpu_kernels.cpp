@@ -58,7 +58,7 @@ template <typename T, int CO>
 void gather_conv_rows(const T* x, const int32_t* tab, const T* w, T* out, int64_t r0, int64_t r1, int64_t K,
                       int64_t ci, int64_t co_rt) {
   const int64_t co = CO > 0 ? CO : co_rt;
-  constexpr int G = CO > 0 && CO <= 16 ? 4 : (CO > 0 && CO <= 32 ? 2 : 1);
+  constexpr int G = CO > 0 && CO <= 16 ? 4 : (CO > 0 && CO <= 48 ? 2 : 1);
   for (int64_t b0 = r0; b0 < r1; b0 += ROW_BLOCK) {
     const int64_t b1 = std::min(r1, b0 + ROW_BLOCK);
     T* ob = out + b0 * co;
