@@ -102,7 +102,9 @@ sim-pandaset: setup
 # then on the development sequence its pseudo-labels and the model's online labels, scored side by side
 # (the ratio model / pseudo-labels). Times: docs/results/train_tiny.md.
 # TRAIN_SETS: scene-mode synthetic sequences (the whole base scene + pasted objects) train the better
-# tiny model here: held-out S_assoc^temp 0.365 against 0.276 on paper-mode ones (docs/results/train_tiny.md)
+# tiny model: on the development sequence, 3 seeds, same commit, S_assoc^temp 35.2 ± 2.4 against
+# 29.7 ± 3.4 on paper-mode ones (docs/results/synth_mode.md). Making it the plain default (synth.mode)
+# is the next step of the training-cost issue; until then make train names it here.
 TRAIN_SETS ?= --set synth.mode=scene
 train: setup sim sim-dev
 	$(BIN)/sft3d train --dataset sim --root data/sim --store $(STORE) -j $(JOBS) --preset tiny $(TRAIN_SETS)

@@ -168,6 +168,9 @@ def against(a) -> None:
                 for name, tree in trees.items():
                     got.setdefault((what, name), []).append(_measure_in(tree, what, a)[key[what]])
                     print(f"# round {r + 1}/{a.rounds} {what} {name}: {got[(what, name)][-1]:.3f} s", flush=True)
+    from sft3d.train import cpu_kernels
+
+    print(f"\nhere: {cpu_kernels.describe()}")
     print(f"\n| tiny, {a.device}, {a.steps} steps per measurement, {a.rounds} rounds | {a.against} | here | ratio |")
     print("|---|---|---|---|")
     for what, label in (
