@@ -127,7 +127,7 @@ def test_same_pseudo_labels_and_scores_through_each_adapter(pipelines):
         assert scores["pandaset"][k] == pytest.approx(v, abs=2e-3), k
 
 
-@pytest.mark.parametrize("fmt, n_scans, n_files", [("nuscenes", 3, 3 + 1 + 14 + 1), ("pandaset", 1, 3 + 3)])
+@pytest.mark.parametrize("fmt, n_scans, n_files", [("nuscenes", 3, 3 + 1 + 14 + 1 + 1), ("pandaset", 1, 3 + 3 + 1)])
 def test_simulate_format_writes_the_same_bytes_for_the_same_seed(tmp_path, fmt, n_scans, n_files):
     from click.testing import CliRunner
 
@@ -141,6 +141,7 @@ def test_simulate_format_writes_the_same_bytes_for_the_same_seed(tmp_path, fmt, 
         outs.append(
             {p.relative_to(tmp_path / name): p.read_bytes() for p in (tmp_path / name).rglob("*") if p.is_file()}
         )
-    # nuScenes: 3 sweeps, 1 panoptic file (one key frame), 14 tables, 1 map; PandaSet: a frame's 3 pickles, 3 json
+    # nuScenes: 3 sweeps, 1 panoptic file (one key frame), 14 tables, 1 map; PandaSet: a frame's 3 pickles,
+    # 3 json; and the manifest sft3d-sim.json (seed, sequences, scans) in both
     assert len(outs[0]) == n_files and outs[0] == outs[1]
     assert outs[0] != outs[2]
