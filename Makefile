@@ -101,14 +101,11 @@ sim-pandaset: setup
 # The online model on the training split: pseudo-labels → synth → pretrain → train (tiny) → export,
 # then on the development sequence its pseudo-labels and the model's online labels, scored side by side
 # (the ratio model / pseudo-labels). Times: docs/results/train_tiny.md.
-# TRAIN_SETS: scene-mode synthetic sequences (the whole base scene + pasted objects) train the better
-# tiny model: on the development sequence, 3 seeds, same commit, S_assoc^temp 35.2 ± 2.4 against
-# 29.7 ± 3.4 on paper-mode ones (docs/results/synth_mode.md). Making it the plain default (synth.mode)
-# is the next step of the training-cost issue; until then make train names it here.
-TRAIN_SETS ?= --set synth.mode=scene
+# Plain `sft3d train --preset tiny`: the default recipe (scene-mode synthetic sequences, chosen on the
+# development sequence with 3 seeds: docs/results/synth_mode.md).
 train: setup sim sim-dev
-	$(BIN)/sft3d train --dataset sim --root data/sim --store $(STORE) -j $(JOBS) --preset tiny $(TRAIN_SETS)
-	$(BIN)/sft3d export train --dataset sim --root data/sim --store $(STORE) $(TRAIN_SETS) --out models/tiny --force
+	$(BIN)/sft3d train --dataset sim --root data/sim --store $(STORE) -j $(JOBS) --preset tiny
+	$(BIN)/sft3d export train --dataset sim --root data/sim --store $(STORE) --out models/tiny --force
 	$(BIN)/sft3d pseudolabels --dataset sim --root data/sim_dev --store $(STORE) -j $(JOBS) --out exports/link_dev
 	$(MAKE) --no-print-directory scores SCORE_ROOT=data/sim_dev
 

@@ -30,7 +30,15 @@ def real_kitti() -> Path:
 
 
 # The default small run: 6 simulated scans, 3-scan windows, two 6-scan synthetic sequences.
-SIM6_SETS = ("aggregate.window=3", "aggregate.stride=3", "synth.n_objects=150", "synth.length=6", "synth.n_sequences=2")
+# synth.mode=paper: the PCSS tests and digests exercise the paper's mode (the default is scene mode)
+SIM6_SETS = (
+    "aggregate.window=3",
+    "aggregate.stride=3",
+    "synth.mode=paper",
+    "synth.n_objects=150",
+    "synth.length=6",
+    "synth.n_sequences=2",
+)
 
 
 @pytest.fixture(scope="session")

@@ -324,3 +324,11 @@ def test_copy_paste_pastes_each_object_into_one_scan_only(synth_pipe, sim6, tmp_
         b = _boxes(rows, idx)
         for i in range(len(b)):
             assert not overlaps(b[i], np.delete(b, i, axis=0)).any()
+
+
+def test_the_default_synthetic_mode_is_the_one_measured_better():
+    # docs/results/synth_mode.md: scene mode trained the better model on the development sequence
+    from sft3d.stages.synth import SynthParams
+
+    assert SynthParams().mode == "scene"
+    assert SynthParams(mode="paper").occlusion_on is False and SynthParams().occlusion_on is True

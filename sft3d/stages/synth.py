@@ -1,8 +1,9 @@
 """Stage ``synth``: synthetic sequences — database objects pasted, collision-free, into base windows.
 
-Paper mode (default): each scan is its base scan's ground points (label 0) plus objects at their
-recorded place relative to the sensor (``ops.pcss``); scene mode: the whole base scene with its
-pseudo-labels plus objects on random valid cells (``ops.placement``).
+Paper mode: each scan is its base scan's ground points (label 0) plus objects at their recorded place
+relative to the sensor (``ops.pcss``); scene mode (the default since it trains the better model,
+docs/results/synth_mode.md): the whole base scene with its pseudo-labels plus objects on random valid
+cells (``ops.placement``).
 
 Per synthetic sequence ``s<k>``: ``scans.zarr`` (ragged over its scans: ``points`` (N, 4) float32
 sensor frame, ``label`` (N,) int32 — base labels (ground 0; scene mode: the base pseudo-labels), pasted
@@ -41,7 +42,9 @@ class SynthParams(StageParams):
     (sft3d's extension): the whole base scene is kept and ``n_objects`` are tried per synthetic
     sequence, each on a random valid cell with a random yaw and scale, clear of the base scene."""
 
-    mode: Literal["paper", "scene"] = "paper"
+    # the default recipe's (sft3d's extension): on the development sequence, 3 seeds, models trained on
+    # scene-mode sequences scored S_assoc^temp 35.2 ± 2.4 against 29.7 ± 3.4 (docs/results/synth_mode.md)
+    mode: Literal["paper", "scene"] = "scene"
     # paper: at most this many objects in each scan (N_s); scene: objects tried per synthetic sequence
     # (with replacement beyond the database size)
     n_objects: int = Field(600, ge=0)

@@ -28,8 +28,16 @@ GOLDEN = HERE / "digests.json"
 REPO = HERE.parents[1]
 SHARED_KITTI = REPO.parent / "shared" / "data" / "semkitti-seq00-0to5"
 
-SIM_SETS = ("aggregate.window=3", "aggregate.stride=3", "synth.n_objects=150", "synth.length=6", "synth.n_sequences=2")
-REAL_SETS = ("synth.n_objects=150", "synth.length=4", "synth.n_sequences=1")
+# synth.mode=paper: the digests were recorded in the paper's mode (scene mode is the default since)
+SIM_SETS = (
+    "aggregate.window=3",
+    "aggregate.stride=3",
+    "synth.mode=paper",
+    "synth.n_objects=150",
+    "synth.length=6",
+    "synth.n_sequences=2",
+)
+REAL_SETS = ("synth.mode=paper", "synth.n_objects=150", "synth.length=4", "synth.n_sequences=1")
 # Manifest/unit records hold timings, hosts and paths: only these deterministic parts are compared.
 RECORD_FILES = ("unit.json", "manifest.json", "fingerprint.json")
 
