@@ -18,13 +18,12 @@ from sft3d.io.ragged import RaggedGroup
 from sft3d.ops.boxes import min_area_box, overlaps, points_in_box
 from sft3d.ops.occlusion import ray_cells, visible
 
-SETS = ("aggregate.window=3", "aggregate.stride=3", "synth.n_objects=150", "synth.length=6", "synth.n_sequences=2")
+SETS = SIM6_SETS  # the paper's mode (synth.mode=paper): the PCSS placement tests read it
 
 
 @pytest.fixture(scope="module")
 def synth_pipe(sim6_pipeline):
-    """The shared finished pipeline (conftest.SIM6_SETS, the same as SETS here)."""
-    assert tuple(SETS) == SIM6_SETS
+    """The shared finished pipeline (conftest.SIM6_SETS, paper-mode synthetic sequences)."""
     return sim6_pipeline
 
 

@@ -19,6 +19,8 @@ SETS = [
     "--set",
     "aggregate.stride=3",
     "--set",
+    "synth.mode=paper",
+    "--set",
     "synth.n_objects=100",
     "--set",
     "synth.length=6",
