@@ -14,7 +14,7 @@ EXPORT ?= $(if $(filter sim,$(DATASET)),exports/link,exports/link-$(DATASET))
 STORE ?= artifacts
 JOBS ?= 2
 
-.PHONY: setup test check format pseudolabels baselines ground sim sim-dev sim-nuscenes sim-pandaset sim-test train test-scores paper-tables bench clean
+.PHONY: setup test check format docs pseudolabels baselines ground sim sim-dev sim-nuscenes sim-pandaset sim-test train test-scores paper-tables bench clean
 
 setup: $(VENV)/.installed $(VENV)/.kernels
 
@@ -55,6 +55,11 @@ check: setup
 format: setup
 	$(BIN)/ruff check --fix sft3d tests benchmarks
 	$(BIN)/ruff format sft3d tests benchmarks
+
+# The parameter reference, docs/guide/parameters.md, generated from the code (tests/test_docs.py checks
+# that the committed file is what the code generates now).
+docs: setup
+	$(BIN)/sft3d config --markdown > docs/guide/parameters.md.tmp && mv docs/guide/parameters.md.tmp docs/guide/parameters.md
 
 # The main job: pseudo-labels for the default simulated sequence (written first if missing), or
 # `make pseudolabels DATASET=semantickitti ROOT=/path/to/dataset` (nuscenes, pandaset: the same;

@@ -263,17 +263,35 @@ def inspect(opts, stage, as_json, fp):
 
 @main.command("config")
 @json_option
+@click.option(
+    "--markdown",
+    is_flag=True,
+    help="Print every stage's parameters (type, default, bounds, meaning) as Markdown, from the code "
+    "(docs/guide/parameters.md, `make docs`).",
+)
 @with_options
-def config_(opts, as_json):
+def config_(opts, as_json, markdown):
     """Print the resolved configuration (presets, --config file, --set) as TOML for --config.
 
     Every value is validated first: a bad one is one line naming the key, the value and what is allowed.
+    --markdown prints the parameter reference instead: every stage's parameters with their defaults, bounds
+    and meanings, and the dataset presets' values, from the code (docs/guide/parameters.md).
 
     \b
     Example:
         sft3d config --dataset sim --root data/sim --set cluster.min_cluster_size=200 > run.toml
         sft3d run link --config run.toml
+        sft3d config --markdown > docs/guide/parameters.md
     """
+    if markdown:
+        if as_json or opts.sets or opts.config or opts.dataset:
+            raise click.UsageError(
+                "--markdown documents the code's defaults: it takes no --json, --set, --config or --dataset"
+            )
+        from .config.reference import parameters_markdown
+
+        click.echo(parameters_markdown(), nl=False)
+        return
     from .app.configuration import config_toml, resolved_config
 
     if as_json:
