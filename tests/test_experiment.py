@@ -283,3 +283,31 @@ def test_killed_experiment_resumes_where_it_stopped(data, ran, tmp_path):
     resumed = pq.read_table(tmp_path / "out" / "two.runs.parquet").to_pylist()
     uninterrupted = pq.read_table(data / "out" / "two.runs.parquet").to_pylist()
     assert [[r[k] for k in keys] for r in resumed] == [[r[k] for k in keys] for r in uninterrupted]
+
+
+def test_a_development_experiments_tables_say_development_and_name_paths_as_given(tmp_path, monkeypatch):
+    from sft3d.app.experiment_report import accuracy_markdown
+    from sft3d.experiments import DEFINITIONS_DIR
+
+    dev = load(DEFINITIONS_DIR / "dev" / "synth_mode.toml")
+    assert dev.split == "development"
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "data" / "sim_dev").mkdir(parents=True)
+    header = {
+        "command": "sft3d experiment synth_mode",
+        "commit": "abc1234",
+        "date": "2026-12-22 00:00 UTC",
+        "data": {
+            "sim": {"root": exp.shown_path("data/sim_dev"), "preset": "sim", "sequences": {"00": 120}, "digest": "d"}
+        },
+        "note": "",
+        "steps": 0,
+        "budget": None,
+    }
+    row = {"variant": "scene", "label": "scene", "test_set": "sim", "runs": 1, "note": ""}
+    row |= {f"{k}_{s}": (0.5 if s == "mean" else None) for k in METRIC_KEYS for s in ("mean", "std")}
+    md = accuracy_markdown(dev, [row], header, [])
+    assert "## Development set `sim`: the development sequence (choices are made here; not a test set)" in md
+    assert "held-out" not in md and "- development set sim: `data/sim_dev`" in md
+    # a folder outside the working directory stays absolute
+    assert exp.shown_path("/") == "/"

@@ -206,7 +206,7 @@ def data_identity(opts: Options) -> dict:
         h.update(first)
         firsts[seq_id] = hashlib.blake2b(first, digest_size=8).hexdigest()
     return {
-        "root": str(Path(opts.root).resolve()),
+        "root": shown_path(opts.root),
         "preset": opts.dataset,
         "sequences": seqs,
         "digest": h.hexdigest(),
@@ -356,6 +356,16 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child before e
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass
+
+
+def shown_path(path: str | Path) -> str:
+    """``path`` as a table names it: relative to the working directory when inside it (so that the
+    tables' paths mean the same in another checkout), else absolute."""
+    p = Path(path).resolve()
+    try:
+        return str(p.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(p)
 
 
 def cli_args(opts: Options) -> list[str]:

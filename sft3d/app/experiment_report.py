@@ -26,6 +26,8 @@ METRIC_HEADINGS = {
 }
 PAPER_KEYS = ("s_assoc_temp", "iou_star", "s_assoc")
 TEST_SET_WORDS = {"sim": "held-out simulated sequences", "real": "the six real SemanticKITTI scans"}
+# a development experiment's simulated set is where choices are made (sft3d/sim/splits.py), not a test
+DEVELOPMENT_WORDS = "the development sequence (choices are made here; not a test set)"
 
 
 @dataclass
@@ -78,6 +80,11 @@ def fmt_cell(mean: float | None, std: float | None) -> str:
     return f"{100 * mean:.1f}" + ("" if std is None else f" ± {100 * std:.1f}")
 
 
+def _set_kind(exp: Experiment, test_set: str) -> str:
+    """ "development" for the simulated set of a development experiment, else "test"."""
+    return "development" if exp.split == "development" and test_set == "sim" else "test"
+
+
 def _header_lines(exp: Experiment, header: dict, notes: list[str]) -> list[str]:
     lines = [f"# {exp.title}", ""]
     if exp.about:
@@ -86,7 +93,7 @@ def _header_lines(exp: Experiment, header: dict, notes: list[str]) -> list[str]:
     lines.append(f"- commit {header['commit']}, {header['date']}")
     for name, d in header["data"].items():
         seqs = ", ".join(f"{s} ({n} scans)" for s, n in d["sequences"].items())
-        what = "training data" if name == "train" else f"test set {name}"
+        what = "training data" if name == "train" else f"{_set_kind(exp, name)} set {name}"
         lines.append(
             f"- {what}: `{d['root']}` (preset {d['preset']}; sequences {seqs}; first-scan digest {d['digest']})"
         )
@@ -111,7 +118,10 @@ def accuracy_markdown(exp: Experiment, summary: list[dict], header: dict, notes:
     has_paper = any(v.paper for v in exp.variants)
     by_name = {v.name: v for v in exp.variants}
     for test_set in dict.fromkeys(s["test_set"] for s in summary):
-        lines += [f"## Test set `{test_set}`: {TEST_SET_WORDS.get(test_set, test_set)}", ""]
+        words = (
+            DEVELOPMENT_WORDS if _set_kind(exp, test_set) == "development" else TEST_SET_WORDS.get(test_set, test_set)
+        )
+        lines += [f"## {_set_kind(exp, test_set).capitalize()} set `{test_set}`: {words}", ""]
         cols = ["variant", "runs", *METRIC_HEADINGS.values()] + (["paper (SemanticKITTI)"] if has_paper else [])
         lines += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
         for s in (s for s in summary if s["test_set"] == test_set):
