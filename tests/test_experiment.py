@@ -197,7 +197,7 @@ def test_bad_names_and_bad_toml_are_one_line_errors(data, tmp_path):
 
 def test_shipped_experiments_load_and_list(data):
     names = set(known_experiments())
-    assert names == {"main", "components", "n_synthetic", "fts", "dwl", "copy_paste", "efficiency"}
+    assert names == {"main", "components", "n_synthetic", "fts", "dwl", "copy_paste", "efficiency", "recipe"}
     for path in known_experiments().values():
         e = load(path)  # every variant validated against the stages' parameters
         assert e.variants and len({v.name for v in e.variants}) == len(e.variants)
@@ -214,7 +214,7 @@ def test_shipped_experiments_load_and_list(data):
         ["all"],
         exp.Settings(budget=120, train_root=str(data / "train"), test_root=str(data / "test"), real_root=None),
     )
-    # 19 distinct configurations × 3 seeds (copy-paste included): UNIT = components/none; SFT3D = every table's full row and
+    # 19 distinct configurations × 3 seeds (copy-paste included): UNIT = components/none; SFT3D = every table's full row, recipe's model and
     # efficiency's tiny, but not N_s=600 here (SETS' synth.n_objects=100 is SFT3D's, a variant's own
     # value wins); efficiency's paper model fixes its steps and is not in the budget
     assert p.n_runs == 19 * 3 and p.steps == exp.steps_for_budget(120, [TEST_SCANS] * (19 * 3), n_stage1=p.n_stage1)
