@@ -44,7 +44,7 @@ def _commands(line: str, program: str):
         return
     cmd: list[str] = []
     for w in [*words, ";"]:
-        if w in (";", "&&", "||", "|"):
+        if w in (";", "&&", "||", "|", ">", ">>"):
             if cmd:
                 head = Path(cmd[0]).name
                 if head == program:
@@ -98,6 +98,16 @@ def test_every_sft3d_command_in_the_docs_parses():
         seen += 1
         _parse(main, click.Context(main, info_name="sft3d"), args, doc, line)
     assert seen > 20  # the README shows many commands: the scan found them
+
+
+def test_every_example_in_the_readme_commands_table_parses():
+    """The README's commands table shows its examples as inline code in each row's last cell."""
+    rows = [_cells(r) for r in (REPO / "README.md").read_text().splitlines() if r.startswith("| `")]
+    examples = [m for r in rows for m in re.findall(r"`(sft3d [^`]+)`", r[-1])]
+    assert len(examples) >= 15, examples
+    for line in examples:
+        for args in _commands(line, "sft3d"):
+            _parse(main, click.Context(main, info_name="sft3d"), args, REPO / "README.md", line)
 
 
 def test_every_make_target_named_in_the_docs_exists():
