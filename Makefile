@@ -1,4 +1,4 @@
-# sft3d: `make setup ground` does everything on a fresh machine; `make test` runs the tests.
+# sft3d: `make setup pseudolabels` does everything on a fresh machine; `make check test` runs the checks and the tests.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin

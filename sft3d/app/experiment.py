@@ -59,7 +59,8 @@ DEFAULT_SEEDS = 3
 
 # Measured on this machine (2 cores, CPU, float32) in `make train` on the simulated default data (the
 # pseudo-labels' many targets make steps dearer than benchmarks/train.py's): one tiny training step on a
-# single scan / on a scan pair, and online inference per scan (paper: benchmarks/train.py).
+# single scan / on a scan pair, and online inference per scan (paper: benchmarks/train.py); the runs:
+# docs/results/train_tiny.md and docs/results/benchmarks.md.
 STEP_SECONDS = {"tiny": (1.2, 2.1)}
 INFER_SECONDS_PER_SCAN = {"tiny": 0.34, "paper": 4.12}
 RUN_OVERHEAD_S = 10.0  # two processes started per run (train, infer), each importing torch

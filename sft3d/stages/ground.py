@@ -33,7 +33,7 @@ class GroundParams(StageParams):
     """
 
     # the segmenter (ops.ground.GROUND_METHODS); the paper ran Patchwork (v1) on SemanticKITTI, which
-    # has no Python package: sft3d runs Patchwork++ everywhere (README: how they differ)
+    # has no Python package: sft3d runs Patchwork++ everywhere (docs/guide/stages.md: how they differ)
     method: Literal["patchworkpp"] = "patchworkpp"
     sensor_height: float = Field(1.723, gt=0)
     num_iter: int = Field(3, ge=1)

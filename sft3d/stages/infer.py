@@ -40,7 +40,7 @@ class InferParams(StageParams):
     # "link" (sft3d's): each scan's segments linked to earlier ones, first by BEV hull IoU with the previous
     # scan's (as "++" links windows), then by centroid distance, the query's own id as fallback; "query": a
     # query keeps its id while its centroid does not jump (the paper's rule; split and link_* then unused).
-    # Measured (models/tiny, held-out sim, 2026-12-15): S_assoc^temp 0.212 query, 0.365 link
+    # (the two rules' scores: docs/results/train_tiny.md)
     ids: Literal["query", "link"] = "link"
     link_iou: float = Field(0.3, gt=0, lt=1)  # the least BEV hull IoU that links two segments
     link_radius: float = Field(1.0, ge=0)  # metres: then centroids closer than this link (0: hulls only)
@@ -61,10 +61,9 @@ class InferReader(Reader):
 class InferStage(Stage):
     name = "infer"
     upstream = ()
-    # 2: a slot that owned no voxel was re-seeded on the next scan (no better: 0.201 against 0.212
-    # S_assoc^temp held-out — projecting all keys instead of the picked ones alone moved the score by
-    # 0.014, so such differences are rounding); 3: version 1's rule again (its scores to the bit), the
-    # ground slot never re-seeded; 4: ids by linking, masks split into their connected parts (infer.ids)
+    # 2: a slot that owned no voxel was re-seeded on the next scan (no better, within float rounding:
+    # docs/results/train_tiny.md); 3: version 1's rule again (its scores to the bit), the ground slot
+    # never re-seeded; 4: ids by linking, masks split into their connected parts (infer.ids)
     code_version = 4
     Params = InferParams
     Reader = InferReader

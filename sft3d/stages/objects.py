@@ -23,9 +23,8 @@ from .common import sequence_scans, size_histogram, to_frame
 class ObjectsParams(StageParams):
     """Which linked tracks become object snippets.
 
-    Defaults measured on 80 simulated scans against their ground truth (README): of 259 tracks with
-    ≥ 3 frames, 63 are mostly things; extent ≤ 6 m, height 0.5–2.5 m keeps 97 tracks, 56 % of them
-    things and 86 % of all things (extent ≤ 12 m: 45 % / 97 %; height ≤ 4 m: 45 % / 86 %)."""
+    The defaults were chosen on simulated scans against their ground truth
+    (docs/results/synthetic.md, "The object filters")."""
 
     min_points: int = Field(30, ge=1)  # per frame
     min_frames: int = Field(3, ge=1)  # consecutive frames, each with min_points

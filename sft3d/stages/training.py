@@ -58,7 +58,7 @@ class TrainParams(StageParams):
     batch_single: int = Field(0, ge=0)  # scans per stage-1 step; 0: the preset's (tiny 1, paper 3)
     batch_pair: int = Field(0, ge=0)  # pairs per stage-2 step; 0: the preset's (tiny 1, paper 4)
     # 0: the preset's. paper 1e-4 (the paper's); tiny 1e-3, because a CPU run has ~1,000 steps, not
-    # epochs (measured before the collapse fixes below: after 120 steps mean Dice 0.992 at 1e-4, 0.904 at 1e-3)
+    # epochs (docs/results/train_tiny.md)
     lr: float = Field(0.0, ge=0)
     weight_decay: float = Field(1e-2, ge=0)
     pcss: bool = True  # mix the synth stage's synthetic sequences into stage 2
@@ -74,9 +74,8 @@ class TrainParams(StageParams):
     # the pair starts from the queries inference would hand it (sft3d's extension; 0: fresh queries)
     burn_in: int = Field(0, ge=0)
     # stage 2: slots that owned no voxel of a scan start over for the next, as `infer.reseed` does
-    # (sft3d's; false: carried queries as they are, the paper's pairs). Measured (make train, 2026-12-15,
-    # re-seeding then on the next scan itself): on, with or without burn-in, the learned locality
-    # collapsed (median weight 2.3 → 0.005 per metre) and S_assoc^temp fell to 0.004–0.008
+    # (sft3d's; false: carried queries as they are, the paper's pairs). Every run with it on collapsed
+    # (docs/results/train_tiny.md, "Stage 2 closer to inference")
     reseed: bool = False
     # stage 2, metres: an instance is matched only to a query whose centre is within this distance of
     # its centroid (the scan-wide slot: any); 0: Hungarian over all queries (the paper's). Handed-over
