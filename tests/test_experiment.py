@@ -309,5 +309,6 @@ def test_a_development_experiments_tables_say_development_and_name_paths_as_give
     md = accuracy_markdown(dev, [row], header, [])
     assert "## Development set `sim`: the development sequence (choices are made here; not a test set)" in md
     assert "held-out" not in md and "- development set sim: `data/sim_dev`" in md
-    # a folder outside the working directory stays absolute
-    assert exp.shown_path("/") == "/"
+    # a relative path is named as given; an absolute one inside the working directory relative to it
+    assert exp.shown_path("../shared/./data") == "../shared/data" and exp.shown_path("/") == "/"
+    assert exp.shown_path(tmp_path / "data" / "sim_dev") == "data/sim_dev"

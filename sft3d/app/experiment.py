@@ -360,8 +360,11 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child before e
 
 
 def shown_path(path: str | Path) -> str:
-    """``path`` as a table names it: relative to the working directory when inside it (so that the
-    tables' paths mean the same in another checkout), else absolute."""
+    """``path`` as a table names it: a relative path as given (normalised), an absolute one relative to
+    the working directory when inside it (so that the tables' paths mean the same in another
+    checkout), else absolute."""
+    if not Path(path).is_absolute():
+        return os.path.normpath(path)
     p = Path(path).resolve()
     try:
         return str(p.relative_to(Path.cwd().resolve()))
