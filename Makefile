@@ -133,7 +133,7 @@ test-scores: setup sim-test
 	$(BIN)/sft3d pseudolabels --dataset sim --root data/sim_test --store $(STORE) -j $(JOBS) --out exports/link_test
 	$(MAKE) --no-print-directory scores SCORE_ROOT=data/sim_test
 
-# The paper's tables (main, components, n_synthetic, fts, dwl, copy_paste, efficiency) at the tiny
+# The paper's tables (main, components, n_synthetic, fts, dwl, copy_paste, efficiency) and recipe at the tiny
 # scale: every variant × seed trained on data/sim, scored on data/sim_test (and the real scans), in the
 # store (a rerun resumes). BUDGET minutes set the training steps (see `sft3d experiment --help`);
 # `make paper-tables DRY=1` only shows the plan. Tables: docs/results/<experiment>.{md,parquet}.
