@@ -29,16 +29,10 @@ def real_kitti() -> Path:
     return SHARED_KITTI
 
 
-# The default small run: 6 simulated scans, 3-scan windows, two 6-scan synthetic sequences.
-# synth.mode=paper: the PCSS tests and digests exercise the paper's mode (the default is scene mode)
-SIM6_SETS = (
-    "aggregate.window=3",
-    "aggregate.stride=3",
-    "synth.mode=paper",
-    "synth.n_objects=150",
-    "synth.length=6",
-    "synth.n_sequences=2",
-)
+# The default small run (6 simulated scans, 3-scan windows, two 6-scan paper-mode synthetic
+# sequences): the golden digests' settings, one definition (tests/golden/digests.py SIM_SETS)
+sys.path.insert(0, str(REPO / "tests" / "golden"))
+from digests import SIM_SETS as SIM6_SETS  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -34,6 +34,10 @@ _WHAT = {
 }
 
 
+# pydantic's numeric constraints and how a bound reads (errors here, the parameter reference)
+BOUND_SIGNS = (("ge", "≥"), ("gt", ">"), ("le", "≤"), ("lt", "<"))
+
+
 def _allowed(err: Any) -> str:
     ctx = err.get("ctx") or {}
     kind = err["type"]
@@ -41,7 +45,7 @@ def _allowed(err: Any) -> str:
         return _WHAT[kind]
     if kind == "literal_error":
         return f"expected one of {ctx.get('expected')}"
-    for key, sign in (("ge", "≥"), ("gt", ">"), ("le", "≤"), ("lt", "<")):
+    for key, sign in BOUND_SIGNS:
         if key in ctx:
             return f"must be {sign} {ctx[key]}"
     return str(err.get("msg", "not allowed")).removeprefix("Value error, ")

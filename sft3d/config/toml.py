@@ -8,7 +8,8 @@ import math
 from typing import Any
 
 
-def _value(v: Any) -> str:
+def toml_value(v: Any) -> str:
+    """One value as TOML writes it (bool, int, finite float, str, list of those)."""
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, int):
@@ -20,7 +21,7 @@ def _value(v: Any) -> str:
     if isinstance(v, str):
         return json.dumps(v, ensure_ascii=False)  # a TOML basic string is a JSON string
     if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_value(x) for x in v) + "]"
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
     raise TypeError(f"no TOML form for {type(v).__name__} {v!r}")
 
 
@@ -29,12 +30,12 @@ def dumps(doc: dict[str, Any], header: str = "") -> str:
     lines = [f"# {line}" for line in header.splitlines()]
     scalars = {k: v for k, v in doc.items() if not isinstance(v, dict) and v is not None}
     for k, v in scalars.items():
-        lines.append(f"{k} = {_value(v)}")
+        lines.append(f"{k} = {toml_value(v)}")
     for name, table in doc.items():
         if isinstance(table, dict):
             lines.append("")
             lines.append(f"[{name}]")
             for k, v in table.items():
                 if v is not None:
-                    lines.append(f"{k} = {_value(v)}")
+                    lines.append(f"{k} = {toml_value(v)}")
     return "\n".join(lines) + "\n"
