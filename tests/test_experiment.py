@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
@@ -21,6 +22,7 @@ pytest.importorskip("torch")
 from conftest import TRAIN_SETS  # noqa: E402
 
 from sft3d.app import experiment as exp  # noqa: E402
+from sft3d.app.experiment_claims import verdict  # noqa: E402
 from sft3d.app.experiment_defs import known_experiments, load  # noqa: E402
 from sft3d.app.experiment_report import fmt_cell, mean_std  # noqa: E402
 from sft3d.cli import main  # noqa: E402
@@ -33,19 +35,25 @@ TWO = """
 [experiment]
 title = "Two variants"
 about = "PCSS off and on."
+id_rules = ["link", "query"]
 
 [[variant]]
 name = "plain"
-label = "no PCSS, no CLS"
+label = "no PCSS"
 [variant.train]
 pcss = false
-cls = false
 
 [[variant]]
 name = "PCSS"
 [variant.train]
 pcss = true
+
+[[claim]]
+text = "PCSS helps"
+better = "PCSS"
+than = ["plain"]
 """
+RULES = ("link", "query")
 TEST_SCANS = 6
 SEEDS = 2
 STEPS = 2
@@ -60,10 +68,13 @@ def data(tmp_path_factory):
     return root
 
 
-def _budget_for(steps: int, runs: int) -> float:
-    """Minutes that ``steps_for_budget`` maps to ``steps`` for ``runs`` runs of TEST_SCANS test scans."""
-    fixed = runs * (exp.RUN_OVERHEAD_S + TEST_SCANS * exp.INFER_SECONDS_PER_SCAN["tiny"])
-    return (fixed + runs * (steps + 0.5) * exp.mean_step_seconds()) / 60
+def _budget_for(steps: int, runs: int, n_stage1: int, rules: int) -> float:
+    """Minutes that ``steps_for_budget`` maps to ``steps`` for ``runs`` runs, ``n_stage1`` distinct stage
+    1s among them, each run scored with ``rules`` id rules on TEST_SCANS test scans."""
+    fixed = runs * (exp.RUN_OVERHEAD_S + rules * TEST_SCANS * exp.INFER_SECONDS_PER_SCAN["tiny"])
+    single, pair = exp.STEP_SECONDS["tiny"]
+    step_s = n_stage1 * exp.STAGE1_FRACTION * single + runs * (1 - exp.STAGE1_FRACTION) * pair
+    return (fixed + (steps + 0.5) * step_s) / 60
 
 
 def _args(data, *extra):
@@ -84,8 +95,8 @@ def _args(data, *extra):
 
 @pytest.fixture(scope="module")
 def ran(data):
-    budget = _budget_for(STEPS, 2 * SEEDS)
-    assert exp.steps_for_budget(budget, [TEST_SCANS] * (2 * SEEDS)) == STEPS
+    budget = _budget_for(STEPS, 2 * SEEDS, SEEDS, len(RULES))
+    assert exp.steps_for_budget(budget, [len(RULES) * TEST_SCANS] * (2 * SEEDS), n_stage1=SEEDS) == STEPS
     res = CliRunner().invoke(main, _args(data, "--budget", f"{budget:.6f}"))
     assert res.exit_code == 0, res.output
     return res
@@ -93,49 +104,73 @@ def ran(data):
 
 def test_two_variant_experiment_tables_equal_sft3d_eval(data, ran):
     assert "note: the real test set is skipped: no SemanticKITTI scans at" in ran.output
-    # "plain" has cls=false, a stage-1 parameter: no stage 1 is shared
-    assert (
-        f"{STEPS} steps for each of {2 * SEEDS} distinct training runs, which share {2 * SEEDS} stage 1s" in ran.output
-    )
+    # "plain" differs from "PCSS" in a stage-2 parameter only: the two variants of a seed share stage 1
+    assert f"{STEPS} steps for each of {2 * SEEDS} distinct training runs, which share {SEEDS} stage 1s" in ran.output
+    assert "two / plain / seed 0: train (2 steps); training run 1 of 4, ETA " in ran.output
+    assert "two / PCSS / seed 1: train (2 steps); training run 4 of 4, ETA " in ran.output
+    assert "the mean of the runs finished" in ran.output  # after the first run, the ETA is measured
     runs = pq.read_table(data / "out" / "two.runs.parquet").to_pylist()
+    # stage 1 (the pretrain artifact each training run continues from): one per seed, shared by both variants
+    stage1 = {
+        (r["variant"], r["seed"]): json.loads((data / "store" / "train" / r["train_fp"] / "manifest.json").read_text())[
+            "upstream"
+        ]["pretrain"]
+        for r in runs
+    }
+    assert all(stage1[("plain", seed)] == stage1[("PCSS", seed)] for seed in range(SEEDS))
+    assert len(set(stage1.values())) == SEEDS
     summary = pq.read_table(data / "out" / "two.parquet").to_pylist()
-    # shape: one row per variant × seed × test set; one summary row per variant × test set
-    assert [(r["variant"], r["seed"], r["test_set"]) for r in runs] == [
-        ("plain", 0, "sim"),
-        ("plain", 1, "sim"),
-        ("PCSS", 0, "sim"),
-        ("PCSS", 1, "sim"),
+    # shape: one row per variant × seed × test set × id rule; one summary row per variant × test set × rule
+    assert [(r["variant"], r["seed"], r["test_set"], r["ids"]) for r in runs] == [
+        (v, seed, "sim", ids) for v in ("plain", "PCSS") for seed in range(SEEDS) for ids in RULES
     ]
-    assert [(s["variant"], s["test_set"], s["runs"], s["seeds"]) for s in summary] == [
-        ("plain", "sim", 2, "0,1"),
-        ("PCSS", "sim", 2, "0,1"),
+    assert [(s["variant"], s["test_set"], s["ids"], s["runs"], s["seeds"]) for s in summary] == [
+        (v, "sim", ids, 2, "0,1") for v in ("plain", "PCSS") for ids in RULES
     ]
     assert all(r["steps"] == STEPS for r in runs)
-    assert len({r["train_fp"] for r in runs}) == 4 and len({r["pred_fp"] for r in runs}) == 4
+    assert len({r["train_fp"] for r in runs}) == 4 and len({r["pred_fp"] for r in runs}) == 8
     # each row's numbers are what `sft3d eval` says of that run's predictions
     for r in runs:
         cmd = shlex.split(r["eval_command"])
-        assert cmd[:2] == ["sft3d", "eval"] and "--pred-stage" in cmd
+        assert cmd[:2] == ["sft3d", "eval"] and "--pred-stage" in cmd and f"infer.ids={r['ids']}" in cmd
         ev = CliRunner().invoke(main, cmd[1:])
         assert ev.exit_code == 0, ev.output
         scores = json.loads(ev.stdout)
         for k in METRIC_KEYS:
             assert r[k] == scores[k], (r["variant"], r["seed"], k)
         assert r["n_gt"] == scores["n_gt"]
-    # the summary is mean ± sample std over the seeds, and the Markdown shows exactly that
+    # the summary is mean ± sample std over the seeds, and the Markdown shows exactly that, one table
+    # per id rule
     md = (data / "out" / "two.md").read_text()
-    table = [line for line in md.splitlines() if line.startswith("| ") and not line.startswith("| variant")]
-    assert len(table) == 2
-    for s, line in zip(summary, table):
-        mine = [r for r in runs if r["variant"] == s["variant"]]
+    scores_md, claims_md = md.split("## The paper's claims, on paired seeds")
+    assert "### Ids linked scan to scan (infer.ids = link, the default)" in scores_md
+    assert "### The paper's id rule: a query keeps its id (infer.ids = query)" in scores_md
+    table = [line for line in scores_md.splitlines() if line.startswith("| ") and not line.startswith("| variant")]
+    assert len(table) == 4
+    order = [s for ids in RULES for s in summary if s["ids"] == ids]
+    for s, line in zip(order, table):
+        mine = [r for r in runs if r["variant"] == s["variant"] and r["ids"] == s["ids"]]
         cells = [c.strip() for c in line.strip("|").split("|")]
-        assert cells[:2] == [("no PCSS, no CLS" if s["variant"] == "plain" else "PCSS"), "2"]
+        assert cells[:2] == [("no PCSS" if s["variant"] == "plain" else "PCSS"), "2"]
         for k, cell in zip(METRIC_KEYS, cells[2:]):
             m, sd, n = mean_std([r[k] for r in mine])
             assert (s[f"{k}_mean"], s[f"{k}_std"], s[f"{k}_n"]) == (m, sd, n)
             assert cell == fmt_cell(m, sd) and "±" in cell
     assert "- command: `sft3d experiment " in md and "--budget" in md
     assert "- commit " in md and str((data / "test").resolve()) in md and "(6 scans)" in md
+    # one verdict per declared claim, test set and id rule: the paired per-seed differences of the runs
+    claims = pq.read_table(data / "out" / "two.claims.parquet").to_pylist()
+    assert [(c["claim"], c["test_set"], c["ids"], c["seeds"]) for c in claims] == [
+        ("PCSS helps", "sim", ids, "0,1") for ids in RULES
+    ]
+    verdict_rows = [line for line in claims_md.splitlines() if line.startswith("| PCSS helps (PCSS > plain) |")]
+    assert len(verdict_rows) == len(RULES)
+    for c, line in zip(claims, verdict_rows):
+        score = {(r["variant"], r["seed"]): r["s_assoc_temp"] for r in runs if r["ids"] == c["ids"]}
+        d = [score[("PCSS", seed)] - score[("plain", seed)] for seed in range(SEEDS)]
+        assert [float(x) for x in c["differences"].split(",")] == pytest.approx(d, abs=1e-4)
+        assert (c["difference_mean"], c["difference_std"], c["n"]) == mean_std(d)
+        assert c["verdict"] == verdict(d) and line.rstrip().endswith(f"| {c['verdict']} |")
 
 
 def test_rerun_reuses_every_finished_run(data, ran):
@@ -170,6 +205,17 @@ def test_bad_names_and_bad_toml_are_one_line_errors(data, tmp_path):
     assert "unknown parameter train.no_such" in _error(["experiment", str(bad)])
     bad.write_text('[[variant]]\nname = "x"\nbaseline = "5D-Seg"\n')
     assert "unknown baseline '5D-Seg'" in _error(["experiment", str(bad)])
+    one = '[[variant]]\nname = "a"\n[[variant]]\nname = "b"\n'
+    bad.write_text(one + '[[claim]]\ntext = "a wins"\nbetter = "a"\nthan = ["c"]\n')
+    assert "[[claim]] #1: unknown variant(s) c (variants: a, b)" in _error(["experiment", str(bad)])
+    bad.write_text(one + '[[claim]]\nbetter = "a"\nthan = ["b"]\n')
+    assert "[[claim]] #1 has no text" in _error(["experiment", str(bad)])
+    bad.write_text(one + '[[claim]]\ntext = "t"\nbetter = "a"\nthan = "b"\nmetric = "fps"\n')
+    assert "metric = 'fps' (choose from s_assoc_temp" in _error(["experiment", str(bad)])
+    bad.write_text('[experiment]\nid_rules = ["link", "hungarian"]\n' + one)
+    assert "id_rules = ['link', 'hungarian'] (a list of link, query, each once)" in _error(["experiment", str(bad)])
+    bad.write_text('[experiment]\nid_rules = ["link"]\n' + one + '[variant.infer]\nids = "query"\n')
+    assert "no variant or [base] sets infer.ids (b does)" in _error(["experiment", str(bad)])
     bad.write_text('[experiment]\ntitle = "no variants"\n')
     assert "no [[variant]] tables" in _error(["experiment", str(bad)])
     assert "not found" in _error(["experiment", str(tmp_path / "missing.toml")])
@@ -217,7 +263,9 @@ def test_shipped_experiments_load_and_list(data):
     # 19 distinct configurations × 3 seeds (copy-paste included): UNIT = components/none; SFT3D = every table's full row, recipe's model and
     # efficiency's tiny, but not N_s=600 here (SETS' synth.n_objects=100 is SFT3D's, a variant's own
     # value wins); efficiency's paper model fixes its steps and is not in the budget
-    assert p.n_runs == 19 * 3 and p.steps == exp.steps_for_budget(120, [TEST_SCANS] * (19 * 3), n_stage1=p.n_stage1)
+    # every configuration is in a table scored with both id rules: two inferences per run
+    assert p.n_runs == 19 * 3
+    assert p.steps == exp.steps_for_budget(120, [2 * TEST_SCANS] * (19 * 3), n_stage1=p.n_stage1)
     # variants that differ only in stage-2 parameters (PCSS, FTS, the motion weights, …) share stage 1
     assert 3 <= p.n_stage1 < p.n_runs and p.n_stage1 % 3 == 0
 
@@ -246,8 +294,11 @@ def test_efficiency_table_from_the_runs_records(data, ran):
     # the same configuration as variant PCSS, seed 0: its training and inference are reused
     assert ": train (" not in res.output and "infer on" not in res.output
     (row,) = pq.read_table(data / "out" / "cost.parquet").to_pylist()
-    runs = {(r["variant"], r["seed"]): r for r in pq.read_table(data / "out" / "two.runs.parquet").to_pylist()}
-    assert row["train_fp"] == runs[("PCSS", 0)]["train_fp"] and row["infer_fp"] == runs[("PCSS", 0)]["pred_fp"]
+    runs = {
+        (r["variant"], r["seed"], r["ids"]): r for r in pq.read_table(data / "out" / "two.runs.parquet").to_pylist()
+    }
+    pcss = runs[("PCSS", 0, "link")]  # the configuration's id rule (infer.ids = link) is the efficiency run's
+    assert row["train_fp"] == pcss["train_fp"] and row["infer_fp"] == pcss["pred_fp"]
     assert row["test_set"] == "sim" and row["infer_scans"] == TEST_SCANS  # no real scans: the simulated set
     assert row["preset"] == "tiny" and row["train_steps"] == STEPS and row["parameters"] > 100_000
     assert row["s_per_scan"] > 0 and row["fps"] == pytest.approx(1 / row["s_per_scan"])
@@ -279,7 +330,7 @@ def test_killed_experiment_resumes_where_it_stopped(data, ran, tmp_path):
     assert res.exit_code == 0, res.output
     assert "two / plain / seed 0: train (" not in res.output  # finished before the kill: reused
     assert "two / plain / seed 1: train (" in res.output and "two / PCSS / seed 1: train (" in res.output
-    keys = ("variant", "seed", "train_fp", "pred_fp", *METRIC_KEYS)
+    keys = ("variant", "seed", "ids", "train_fp", "pred_fp", *METRIC_KEYS)
     resumed = pq.read_table(tmp_path / "out" / "two.runs.parquet").to_pylist()
     uninterrupted = pq.read_table(data / "out" / "two.runs.parquet").to_pylist()
     assert [[r[k] for k in keys] for r in resumed] == [[r[k] for k in keys] for r in uninterrupted]
@@ -312,3 +363,66 @@ def test_a_development_experiments_tables_say_development_and_name_paths_as_give
     # a relative path is named as given; an absolute one inside the working directory relative to it
     assert exp.shown_path("../shared/./data") == "../shared/data" and exp.shown_path("/") == "/"
     assert exp.shown_path(tmp_path / "data" / "sim_dev") == "data/sim_dev"
+
+
+def test_verdicts_from_paired_seeds_by_hand():
+    """d_s = better − max(than) per seed; reproduced when mean > sd, reversed when mean < −sd."""
+    from sft3d.app.experiment_claims import judge
+    from sft3d.app.experiment_defs import Claim, Experiment, Variant
+
+    def row(variant, seed, score, ids="query", kind="trained"):
+        return {
+            "variant": variant,
+            "seed": seed,
+            "test_set": "sim",
+            "ids": ids,
+            "kind": kind,
+            "note": "",
+            "s_assoc_temp": score,
+        }
+
+    rows = [row("a", s, x) for s, x in enumerate((0.50, 0.60, 0.70))]
+    rows += [row("b", s, x) for s, x in enumerate((0.40, 0.50, 0.75))]
+    rows += [row("c", s, x) for s, x in enumerate((0.45, 0.55, 0.60))]
+    rows += [row("base", -1, 0.30, ids="", kind="baseline")]
+    rows += [row("a", s, 0.1, ids="link") for s in range(3)]  # another rule: not mixed in
+    claims = (
+        Claim("a beats b and c", "a", ("b", "c")),  # per seed against the better of b, c: +0.05, +0.05, −0.05
+        Claim("a beats the baseline", "a", ("base",)),  # +0.2, +0.3, +0.4
+        Claim("b beats a", "b", ("a",)),
+        Claim("a beats b on S_assoc", "a", ("b",), ("s_assoc",)),  # no run has that score here
+    )
+    e = Experiment(
+        "x",
+        Path("x.toml"),
+        "x",
+        variants=tuple(Variant(n, n) for n in ("a", "b", "c", "base")),
+        id_rules=("query",),
+        claims=claims,
+    )
+    got = {c["claim"]: c for c in judge(e, rows)}
+    first = got["a beats b and c"]
+    assert [float(x) for x in first["differences"].split(",")] == pytest.approx([0.05, 0.05, -0.05])
+    assert first["difference_mean"] == pytest.approx(0.05 / 3) and first["verdict"] == "within the spread"
+    assert got["a beats the baseline"]["verdict"] == "reproduced"
+    assert got["a beats the baseline"]["difference_mean"] == pytest.approx(0.3)
+    assert got["a beats the baseline"]["ratio_mean"] == pytest.approx(2.0)  # 0.5/0.3, 0.6/0.3, 0.7/0.3
+    assert got["b beats a"]["verdict"] == "within the spread"  # −0.1, −0.1, +0.05: mean −0.05 < sd 0.087
+    assert got["a beats b on S_assoc"]["verdict"] == "not run" and got["a beats b on S_assoc"]["n"] == 0
+    assert verdict([-0.2, -0.3, -0.25]) == "reversed" and verdict([0.1]) == "one seed: no verdict"
+    assert verdict([]) == "not run"
+    # a seed one variant lacks is left out of the pairing
+    partial = judge(e, [r for r in rows if not (r["variant"] == "b" and r["seed"] == 2)])
+    assert partial[0]["seeds"] == "0,1"
+
+
+def test_eta_line_estimates_then_measures():
+    eta = exp.Eta(3, clock=lambda: 0.0)
+    first = eta.line(100)
+    assert first.startswith("training run 1 of 3, ETA ") and "estimated from the step cost" in first
+    eta.started()
+    eta.finished(600.0)
+    second = eta.line(100)
+    assert second.startswith("training run 2 of 3") and "(2 × 10.0 min, the mean of the runs finished)" in second
+    eta.finished(5.0)  # a reused run (not started by this command) does not count
+    assert eta.durations == [600.0]

@@ -247,7 +247,8 @@ def _apply_budget(p: Plan, settings: Settings) -> None:
             for seed in p.seeds_of(exp, settings):
                 train_fp, pretrain_fp = _train_key(p, exp, v, seed)
                 key = (train_fp, seed)
-                runs[key] = max(runs.get(key, 0), sum(scans[t.name] for t in used))
+                n_rules = max(len(exp.id_rules), 1)  # one inference per id rule
+                runs[key] = max(runs.get(key, 0), n_rules * sum(scans[t.name] for t in used))
                 stage1.add(pretrain_fp)
     p.n_runs = len(runs)
     p.n_stage1 = len(stage1)
@@ -290,6 +291,37 @@ def _test_opts(train_opts: Options, ts: TestSet, sets: tuple[str, ...]) -> Optio
 # --- running --------------------------------------------------------------------------------
 
 
+class Eta:
+    """The progress line's count and finishing time of the training runs still to do: the mean
+    wall time of the runs finished in this command (training and their inferences), else the
+    steps at the machine's measured step cost (``mean_step_seconds``)."""
+
+    def __init__(self, todo: int, clock: Callable[[], float] = time.time):
+        self.todo = todo  # training runs to do when the command started
+        self.started_runs = 0
+        self.durations: list[float] = []
+        self.clock = clock
+
+    def started(self) -> None:
+        self.started_runs += 1
+
+    def finished(self, seconds: float) -> None:
+        if self.started_runs > len(self.durations):  # only runs this command trained count
+            self.durations.append(seconds)
+
+    def line(self, steps: int) -> str:
+        k = self.started_runs + 1
+        left = max(self.todo - self.started_runs, 1)  # this run and the ones after it
+        if self.durations:
+            per_run = sum(self.durations) / len(self.durations)
+            how = "the mean of the runs finished"
+        else:
+            per_run = steps * mean_step_seconds() + RUN_OVERHEAD_S
+            how = "estimated from the step cost"
+        end = time.strftime("%H:%M", time.localtime(self.clock() + left * per_run))
+        return f"training run {k} of {max(self.todo, k)}, ETA {end} ({left} × {per_run / 60:.1f} min, {how})"
+
+
 @dataclass
 class Runner:
     plan: Plan
@@ -297,6 +329,7 @@ class Runner:
     spec: ExecutorSpec = ExecutorSpec()
     progress: Progress = field(default_factory=NullProgress)
     say: Callable[[str], None] = lambda text: None
+    eta: Eta = field(default_factory=lambda: Eta(0))
 
     def train(self, exp: defs.Experiment, v: defs.Variant, seed: int) -> tuple[Options, Pipeline]:
         opts = dataclasses.replace(
@@ -305,7 +338,13 @@ class Runner:
         pipe = open_pipeline(opts)
         if not pipe.artifact("train").is_complete():
             pipe.run("synth", self.spec, None, self.progress)  # pseudo-labels, synthetic sequences: here
-            self.say(f"{exp.name} / {v.name} / seed {seed}: train ({pipe.params['train'].steps} steps)")
+            for note in pipe.artifact("synth").manifest()["summary"].get("notes", []):
+                if note not in self.plan.notes:  # e.g. more objects asked for than the database holds
+                    self.plan.notes.append(f"synth: {note}")
+                    self.say(f"warning: synth: {note}")
+            steps = pipe.params["train"].steps
+            self.say(f"{exp.name} / {v.name} / seed {seed}: train ({steps} steps); {self.eta.line(steps)}")
+            self.eta.started()
             run_in_child("train", opts)
         return opts, pipe
 
@@ -430,18 +469,22 @@ def _trained_rows(runner: Runner, exp: defs.Experiment, v: defs.Variant, seed: i
     train_opts, train_pipe = runner.train(exp, v, seed)
     out = []
     for ts in _used_test_sets(exp, runner.plan):
-        test_opts, pipe = runner.infer(train_pipe, ts, train_opts.sets)
-        scores = evaluate_stage(pipe, "infer").summary()
-        row = _row(exp, v, seed, ts, scores)
-        row.update(
-            steps=int(train_pipe.params["train"].steps),
-            train_fp=train_pipe.artifact("train").short,
-            pred_stage="infer",
-            pred_fp=pipe.artifact("infer").short,
-            eval_command=eval_command(test_opts, "infer"),
-            seconds=round(time.perf_counter() - t0, 1),
-        )
-        out.append(row)
+        for rule in exp.id_rules or (None,):
+            extra = train_opts.sets + ((f"infer.ids={rule}",) if rule else ())
+            test_opts, pipe = runner.infer(train_pipe, ts, extra)
+            scores = evaluate_stage(pipe, "infer").summary()
+            row = _row(exp, v, seed, ts, scores)
+            row.update(
+                ids=pipe.params["infer"].ids,
+                steps=int(train_pipe.params["train"].steps),
+                train_fp=train_pipe.artifact("train").short,
+                pred_stage="infer",
+                pred_fp=pipe.artifact("infer").short,
+                eval_command=eval_command(test_opts, "infer"),
+                seconds=round(time.perf_counter() - t0, 1),
+            )
+            out.append(row)
+    runner.eta.finished(time.perf_counter() - t0)
     return out
 
 
@@ -472,6 +515,7 @@ def _row(exp: defs.Experiment, v: defs.Variant, seed: int | None, ts: TestSet, s
         "seed": -1 if seed is None else seed,
         "test_set": ts.name,
         "test_root": ts.root,
+        "ids": "",  # the trained rows': the infer.ids rule their predictions were made with
         **{k: scores.get(k) for k in METRIC_KEYS},
         "n_gt": scores.get("n_gt"),
         "steps": 0,
@@ -518,7 +562,7 @@ def run_experiments(
     for n in p.notes:
         say(f"note: {n}")
     say(_plan_line(p, settings))
-    runner = Runner(p, settings, spec, progress or NullProgress(), say)
+    runner = Runner(p, settings, spec, progress or NullProgress(), say, Eta(runs_to_do(p, settings)))
     data = {"train": data_identity(p.train_opts)}
     data.update({name: data_identity(_test_opts(p.train_opts, ts, ())) for name, ts in p.test_sets.items()})
     outcomes = []
@@ -542,19 +586,35 @@ def dry_run(opts: Options, names: list[str], settings: Settings) -> list[str]:
     training runs are already complete in the store (nothing is computed)."""
     p = plan(opts, names, settings)
     lines = [f"note: {n}" for n in p.notes] + [_plan_line(p, settings)]
+    runs = _training_runs(p, settings)
     for exp in p.experiments:
-        todo = done = 0
+        mine = runs[exp.name]
+        skipped = [v.name for v in exp.variants if not v.runnable]
+        extra = f"; not runnable: {', '.join(skipped)}" if skipped else ""
+        done = sum(mine.values())
+        lines.append(f"{exp.name}: {done} training runs complete, {len(mine) - done} to run{extra}")
+    return lines
+
+
+def _training_runs(p: Plan, settings: Settings) -> dict[str, dict[str, bool]]:
+    """Per experiment, its distinct training runs (by the train artifact's fingerprint: variants that
+    differ only in inference are one run) and whether each is complete in the store."""
+    out: dict[str, dict[str, bool]] = {}
+    for exp in p.experiments:
+        runs = out.setdefault(exp.name, {})
         for v in exp.variants:
             if not (v.trained and v.runnable):
                 continue
             for seed in p.seeds_of(exp, settings):
                 sets = _train_sets(p.train_opts.sets, exp, v, seed, p.steps)
-                complete = open_pipeline(dataclasses.replace(p.train_opts, sets=sets)).artifact("train").is_complete()
-                done, todo = done + complete, todo + (not complete)
-        skipped = [v.name for v in exp.variants if not v.runnable]
-        extra = f"; not runnable: {', '.join(skipped)}" if skipped else ""
-        lines.append(f"{exp.name}: {done} training runs complete, {todo} to run{extra}")
-    return lines
+                art = open_pipeline(dataclasses.replace(p.train_opts, sets=sets)).artifact("train")
+                runs[art.fp] = art.is_complete()
+    return out
+
+
+def runs_to_do(p: Plan, settings: Settings) -> int:
+    """The training runs the plan still has to do, each counted once however many experiments share it."""
+    return len({fp for runs in _training_runs(p, settings).values() for fp, done in runs.items() if not done})
 
 
 def _plan_line(p: Plan, settings: Settings) -> str:

@@ -10,6 +10,7 @@ Schema (every key but ``[[variant]]`` ``name`` is optional)::
     seeds = 1                            # fixes the number of seeds (else --seeds, default 3)
     test_sets = ["sim", "real"]          # held-out simulated data, the real scans (optional set)
     split = "test"                       # or "development": where a choice is made (sft3d/sim/splits.py)
+    id_rules = ["link", "query"]         # infer.ids values every trained model is scored with (else the config's)
     paper = { s_per_scan = 0.49 }        # the paper's figures for the whole table (efficiency)
 
     [base]                               # overrides for every variant: one table per stage
@@ -23,6 +24,12 @@ Schema (every key but ``[[variant]]`` ``name`` is optional)::
     paper = { s_assoc_temp = 0.482 }     # the paper's numbers for this row
     [variant.train]                      # overrides of stage `train` (any stage: synth, infer, …)
     pcss = true
+
+    [[claim]]                            # one of the paper's claims, judged on paired seeds
+    text = "PCSS helps"                  # the claim in words
+    better = "PCSS"                      # the variant the paper says scores higher …
+    than = ["none"]                      # … than each of these (per seed: against the best of them)
+    metric = "s_assoc_temp"              # optional (default s_assoc_temp; any of eval's scores, or a list)
 """
 
 from __future__ import annotations
@@ -36,13 +43,20 @@ from ..config import stage_params
 from ..config.model import build
 from ..errors import ConfigError
 from ..eval.baselines import BASELINES
+from ..eval.rules import METRIC_KEYS
 from ..experiments import definition_paths
 
-EXPERIMENT_KEYS = {"title", "paper_table", "about", "kind", "seeds", "test_sets", "paper", "split"}
+EXPERIMENT_KEYS = {"title", "paper_table", "about", "kind", "seeds", "test_sets", "paper", "split", "id_rules"}
 SPLITS = ("test", "development")  # which declared simulated split an experiment scores on
 VARIANT_KEYS = {"name", "label", "baseline", "requires", "paper"}
 KINDS = ("accuracy", "efficiency")
 TEST_SETS = ("sim", "real")
+CLAIM_KEYS = {"text", "better", "than", "metric"}
+# the two id rules of `infer.ids`, as the tables name them
+ID_RULE_WORDS = {
+    "link": "ids linked scan to scan (infer.ids = link, the default)",
+    "query": "the paper's id rule: a query keeps its id (infer.ids = query)",
+}
 
 
 @dataclass(frozen=True)
@@ -68,6 +82,16 @@ class Variant:
 
 
 @dataclass(frozen=True)
+class Claim:
+    """The paper says ``better`` scores higher than every variant in ``than`` (on each of ``metrics``)."""
+
+    text: str
+    better: str
+    than: tuple[str, ...]
+    metrics: tuple[str, ...] = ("s_assoc_temp",)
+
+
+@dataclass(frozen=True)
 class Experiment:
     name: str
     path: Path
@@ -81,6 +105,8 @@ class Experiment:
     base_sets: tuple[str, ...] = ()
     variants: tuple[Variant, ...] = ()
     paper: dict[str, float] = field(default_factory=dict)
+    id_rules: tuple[str, ...] = ()  # empty: the configuration's infer.ids only
+    claims: tuple[Claim, ...] = ()
 
 
 def known_experiments() -> dict[str, Path]:
@@ -108,9 +134,9 @@ def load(path: Path) -> Experiment:
         doc = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML ({e})") from None
-    unknown = set(doc) - {"experiment", "base", "variant"}
+    unknown = set(doc) - {"experiment", "base", "variant", "claim"}
     if unknown:
-        raise ConfigError(f"{path}: unknown section(s) {sorted(unknown)} (known: experiment, base, variant)")
+        raise ConfigError(f"{path}: unknown section(s) {sorted(unknown)} (known: experiment, base, variant, claim)")
     head = _table(doc.get("experiment", {}), path, "[experiment]")
     _only(head, EXPERIMENT_KEYS, path, "[experiment]")
     base_sets = _stage_sets(_table(doc.get("base", {}), path, "[base]"), path, "[base]")
@@ -122,10 +148,45 @@ def load(path: Path) -> Experiment:
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:
         raise ConfigError(f"{path}: variant name(s) {', '.join(twice)} given more than once")
-    return _experiment(path, head, base_sets, tuple(out))
+    claims = doc.get("claim", [])
+    if not isinstance(claims, list):
+        raise ConfigError(f"{path}: claim must be a list of [[claim]] tables")
+    found = tuple(_claim(c, path, i, out) for i, c in enumerate(claims))
+    return _experiment(path, head, base_sets, tuple(out), found)
 
 
-def _experiment(path: Path, head: dict, base_sets: tuple[str, ...], variants: tuple[Variant, ...]) -> Experiment:
+def _claim(c: Any, path: Path, i: int, variants: list[Variant]) -> Claim:
+    where = f"[[claim]] #{i + 1}"
+    c = _table(c, path, where)
+    _only(c, CLAIM_KEYS, path, where)
+    text, better, than = c.get("text"), c.get("better"), c.get("than")
+    if isinstance(than, str):
+        than = [than]
+    if not isinstance(text, str) or not text.strip():
+        raise ConfigError(f"{path}: {where} has no text (the claim in words)")
+    if (
+        not isinstance(better, str)
+        or not isinstance(than, list)
+        or not than
+        or not all(isinstance(t, str) for t in than)
+    ):
+        raise ConfigError(f'{path}: {where}: give better = "VARIANT" and than = ["VARIANT", …]')
+    names = [v.name for v in variants]
+    unknown = [n for n in (better, *than) if n not in names]
+    if unknown:
+        raise ConfigError(f"{path}: {where}: unknown variant(s) {', '.join(unknown)} (variants: {', '.join(names)})")
+    if better in than:
+        raise ConfigError(f"{path}: {where}: {better!r} is compared with itself")
+    metrics = c.get("metric", "s_assoc_temp")
+    metrics = [metrics] if isinstance(metrics, str) else metrics
+    if not isinstance(metrics, list) or not metrics or any(m not in METRIC_KEYS for m in metrics):
+        raise ConfigError(f"{path}: {where}: metric = {c.get('metric')!r} (choose from {', '.join(METRIC_KEYS)})")
+    return Claim(text.strip(), better, tuple(than), tuple(metrics))
+
+
+def _experiment(
+    path: Path, head: dict, base_sets: tuple[str, ...], variants: tuple[Variant, ...], claims: tuple[Claim, ...] = ()
+) -> Experiment:
     kind = head.get("kind", "accuracy")
     if kind not in KINDS:
         raise ConfigError(f"{path}: [experiment] kind = {kind!r} (choose from {', '.join(KINDS)})")
@@ -144,6 +205,9 @@ def _experiment(path: Path, head: dict, base_sets: tuple[str, ...], variants: tu
         )
     if kind == "efficiency" and any(not v.trained for v in variants):
         raise ConfigError(f"{path}: an efficiency experiment measures trained models only (no baseline variants)")
+    id_rules = _id_rules(head.get("id_rules", []), path, kind, variants, base_sets)
+    if claims and kind == "efficiency":
+        raise ConfigError(f"{path}: an efficiency experiment has no claims (it measures cost, not scores)")
     return Experiment(
         name=path.stem,
         path=path,
@@ -157,7 +221,31 @@ def _experiment(path: Path, head: dict, base_sets: tuple[str, ...], variants: tu
         base_sets=base_sets,
         variants=variants,
         paper=_numbers(head.get("paper", {}), path, "[experiment] paper"),
+        id_rules=tuple(id_rules),
+        claims=claims,
     )
+
+
+def _id_rules(
+    id_rules: Any, path: Path, kind: str, variants: tuple[Variant, ...], base_sets: tuple[str, ...]
+) -> list[str]:
+    if (
+        not isinstance(id_rules, list)
+        or not all(isinstance(r, str) and r in ID_RULE_WORDS for r in id_rules)
+        or len(set(id_rules)) < len(id_rules)
+    ):
+        raise ConfigError(
+            f"{path}: [experiment] id_rules = {id_rules!r} (a list of {', '.join(ID_RULE_WORDS)}, each once)"
+        )
+    if id_rules and kind == "efficiency":
+        raise ConfigError(f"{path}: an efficiency experiment takes no id_rules (it measures cost, not scores)")
+    fixed = [v.name for v in variants if any(s.startswith("infer.ids=") for s in v.sets)]
+    if id_rules and (fixed or any(s.startswith("infer.ids=") for s in base_sets)):
+        raise ConfigError(
+            f"{path}: id_rules scores every model with each rule: no variant or [base] sets infer.ids "
+            f"({', '.join(fixed) or '[base]'} does)"
+        )
+    return id_rules
 
 
 def _variant(v: Any, path: Path, i: int) -> Variant:

@@ -1,20 +1,21 @@
 """An experiment's tables: per-run rows, mean ± std over seeds, Markdown and Parquet files.
 
 ``<out>/<experiment>.md`` (the table, with the command, commit, date and data), ``<out>/<experiment>.parquet``
-(one row per variant and test set: mean, std and count of every metric) and
+(one row per variant, test set and id rule: mean, std and count of every metric),
 ``<out>/<experiment>.runs.parquet`` (one row per run: its scores, fingerprints and the ``sft3d eval``
-command that gives its numbers).
+command that gives its numbers) and, when the experiment declares claims,
+``<out>/<experiment>.claims.parquet`` (one verdict per claim, test set and id rule).
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..eval.rules import METRIC_KEYS
 from ..pipeline import Pipeline
-from .experiment_defs import Experiment
+from .experiment_claims import claim_lines, judge, mean_std
+from .experiment_defs import ID_RULE_WORDS, Experiment
 
 METRIC_HEADINGS = {
     "s_assoc_temp": "S_assoc^temp",
@@ -36,32 +37,24 @@ class ExperimentTables:
     summary: Path
     runs: Path
     summary_rows: list[dict]
-
-
-def mean_std(values: list[float | None]) -> tuple[float | None, float | None, int]:
-    """Mean and sample standard deviation (n − 1; None below 2 values) of the values that exist."""
-    v = [float(x) for x in values if x is not None and not math.isnan(x)]
-    if not v:
-        return None, None, 0
-    m = sum(v) / len(v)
-    if len(v) < 2:
-        return m, None, len(v)
-    return m, math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1)), len(v)
+    claims: list[dict] = field(default_factory=list)
 
 
 def summarize(rows: list[dict]) -> list[dict]:
-    """One row per (variant, test set), in the order of the runs: mean, std and n of every metric."""
-    groups: dict[tuple[str, str], list[dict]] = {}
+    """One row per (variant, test set, id rule), in the order of the runs: mean, std and n of every
+    metric."""
+    groups: dict[tuple[str, str, str], list[dict]] = {}
     for r in rows:
-        groups.setdefault((r["variant"], r["test_set"]), []).append(r)
+        groups.setdefault((r["variant"], r["test_set"], r.get("ids", "")), []).append(r)
     out = []
-    for (variant, test_set), rs in groups.items():
+    for (variant, test_set, ids), rs in groups.items():
         s = {
             "experiment": rs[0]["experiment"],
             "variant": variant,
             "label": rs[0]["label"],
             "kind": rs[0]["kind"],
             "test_set": test_set,
+            "ids": ids,
             "runs": sum(1 for r in rs if not r["note"]),
             "seeds": ",".join(str(r["seed"]) for r in rs if r["seed"] >= 0),
             "steps": max(r["steps"] for r in rs),
@@ -107,7 +100,10 @@ def _header_lines(exp: Experiment, header: dict, notes: list[str]) -> list[str]:
     return lines + [""]
 
 
-def accuracy_markdown(exp: Experiment, summary: list[dict], header: dict, notes: list[str]) -> str:
+def accuracy_markdown(
+    exp: Experiment, summary: list[dict], header: dict, notes: list[str], claims: list[dict] | None = None
+) -> str:
+    claims = claims or []
     lines = _header_lines(exp, header, notes)
     lines += [
         "Scores ×100, mean ± sample standard deviation (n − 1) over the seeds; a difference smaller than the",
@@ -122,21 +118,31 @@ def accuracy_markdown(exp: Experiment, summary: list[dict], header: dict, notes:
             DEVELOPMENT_WORDS if _set_kind(exp, test_set) == "development" else TEST_SET_WORDS.get(test_set, test_set)
         )
         lines += [f"## {_set_kind(exp, test_set).capitalize()} set `{test_set}`: {words}", ""]
-        cols = ["variant", "runs", *METRIC_HEADINGS.values()] + (["paper (SemanticKITTI)"] if has_paper else [])
-        lines += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-        for s in (s for s in summary if s["test_set"] == test_set):
-            cells = [s["label"], str(s["runs"])]
-            if s["note"]:
-                cells += [s["note"]] + [""] * (len(METRIC_HEADINGS) - 1)
-            else:
-                cells += [fmt_cell(s[f"{k}_mean"], s[f"{k}_std"]) for k in METRIC_KEYS]
-            if has_paper:
-                paper = by_name[s["variant"]].paper
-                cells.append(" / ".join(f"{100 * paper[k]:.1f}" for k in PAPER_KEYS if k in paper) or "")
-            lines.append("| " + " | ".join(cells) + " |")
-        lines.append("")
+        here = [s for s in summary if s["test_set"] == test_set]
+        for ids in exp.id_rules or ("",):
+            if ids:
+                lines += [f"### {ID_RULE_WORDS[ids][0].upper()}{ID_RULE_WORDS[ids][1:]}", ""]
+            rows = [s for s in here if not ids or s["kind"] == "baseline" or s["ids"] == ids]
+            lines += _score_table(rows, has_paper, by_name)
+    lines += claim_lines(claims, METRIC_HEADINGS)
     lines.append(f"Per run (scores, fingerprints, the `sft3d eval` command of each row): `{exp.name}.runs.parquet`.")
     return "\n".join(lines) + "\n"
+
+
+def _score_table(summary: list[dict], has_paper: bool, by_name: dict) -> list[str]:
+    cols = ["variant", "runs", *METRIC_HEADINGS.values()] + (["paper (SemanticKITTI)"] if has_paper else [])
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for s in summary:
+        cells = [s["label"], str(s["runs"])]
+        if s["note"]:
+            cells += [s["note"]] + [""] * (len(METRIC_HEADINGS) - 1)
+        else:
+            cells += [fmt_cell(s[f"{k}_mean"], s[f"{k}_std"]) for k in METRIC_KEYS]
+        if has_paper:
+            paper = by_name[s["variant"]].paper
+            cells.append(" / ".join(f"{100 * paper[k]:.1f}" for k in PAPER_KEYS if k in paper) or "")
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 def efficiency_row(experiment: str, variant: str, seed: int, test_set: str, train: Pipeline, infer: Pipeline) -> dict:
@@ -210,18 +216,24 @@ def write_tables(exp: Experiment, rows: list[dict], out: Path, header: dict, not
     md = out / f"{exp.name}.md"
     runs_path = out / f"{exp.name}.runs.parquet"
     summary_path = out / f"{exp.name}.parquet"
+    claims_path = out / f"{exp.name}.claims.parquet"
+    claims: list[dict] = []
     if exp.kind == "efficiency":
         summary = rows
         md.write_text(efficiency_markdown(exp, rows, header, notes))
     else:
         summary = summarize(rows)
-        md.write_text(accuracy_markdown(exp, summary, header, notes))
+        claims = judge(exp, rows)
+        md.write_text(accuracy_markdown(exp, summary, header, notes, claims))
     meta = {
         b"command": header["command"].encode(),
         b"commit": header["commit"].encode(),
         b"date": header["date"].encode(),
     }
-    for path, table_rows in ((runs_path, rows), (summary_path, summary)):
+    tables = [(runs_path, rows), (summary_path, summary)] + ([(claims_path, claims)] if claims else [])
+    for path, table_rows in tables:
         table = pa.Table.from_pylist(table_rows) if table_rows else pa.table({})
         pq.write_table(table.replace_schema_metadata(meta), path)
-    return ExperimentTables(md, summary_path, runs_path, summary)
+    if not claims:
+        claims_path.unlink(missing_ok=True)  # a table of an earlier definition's claims would be stale
+    return ExperimentTables(md, summary_path, runs_path, summary, claims)
