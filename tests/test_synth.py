@@ -282,6 +282,10 @@ def test_what_synth_built_is_what_export_view_inspect_and_eval_read_without_repe
     r = runner.invoke(main, args)
     assert r.exit_code == 0, r.output
     assert f"exported 12 .seg files and 12 tree scans under {out1}" in r.output
+    # paper mode tries each database object at most once per scan: an N_s beyond the database is said
+    n_db = synth_pipe.artifact("objects").manifest()["summary"]["n_objects"]
+    assert n_db < 150
+    assert f"warning: N_s = 150 objects per scan asked for, the database holds {n_db}: every N_s ≥ {n_db}" in r.output
 
     out2 = tmp_path / "later"
     r = runner.invoke(main, ["export", "synth", "--out", str(out2), *base])

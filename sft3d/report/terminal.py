@@ -191,7 +191,7 @@ def print_pseudolabel_summary(console: Console, s: dict) -> None:
 
 
 def synth_summary_lines(summary: dict) -> list[str]:
-    lines = [f"note: {note}" for note in summary["notes"]]
+    lines = [f"warning: {note}" for note in summary["notes"]]  # fewer objects than asked, none placed, …
     rejected = ", ".join(f"{k} {v}" for k, v in summary["rejected"].items() if v)
     lines.append(
         f"synth ({summary['mode']} mode): {summary['n_accepted']} of {summary['n_sampled']} tried objects placed in "

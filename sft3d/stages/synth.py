@@ -150,6 +150,11 @@ class SynthStage(Stage):
         elif all(len(f.valid.keys) == 0 for f in frames):
             notes.append("no base scan of this window has valid ground: no objects placed")
         elif p.mode == "paper":
+            if p.n_objects > len(db):  # each object is tried at most once per scan
+                notes.append(
+                    f"N_s = {p.n_objects} objects per scan asked for, the database holds {len(db)}: "
+                    f"every N_s ≥ {len(db)} places the same objects"
+                )
             snippets = []
             sources = {q: ctx.dataset.sequence(q) for q in {key[0] for key in db.keys}}
             for j in range(len(db)):
