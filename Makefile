@@ -135,12 +135,13 @@ test-scores: setup sim-test
 
 # The paper's tables (main, components, n_synthetic, fts, dwl, copy_paste, efficiency) and recipe at the tiny
 # scale: every variant × seed trained on data/sim, scored on data/sim_test (and the real scans), in the
-# store (a rerun resumes). BUDGET minutes set the training steps (see `sft3d experiment --help`);
-# `make paper-tables DRY=1` only shows the plan. Tables: docs/results/<experiment>.{md,parquet}.
-BUDGET ?= 90
+# store (a rerun resumes). Every run trains make train's steps (train.steps, 300 + 700); BUDGET=MINUTES
+# instead sets the steps from a time budget (see `sft3d experiment --help`). SEEDS: Tables I, IV and the
+# recipe (V–VIII fix 2). `make paper-tables DRY=1` only shows the plan. Tables: docs/results/<experiment>.{md,parquet}.
+BUDGET ?=
 SEEDS ?= 3
 paper-tables: setup sim sim-test
-	$(BIN)/sft3d experiment all --budget $(BUDGET) --seeds $(SEEDS) --train-root data/sim --test-root data/sim_test \
+	$(BIN)/sft3d experiment all $(if $(BUDGET),--budget $(BUDGET)) --seeds $(SEEDS) --train-root data/sim --test-root data/sim_test \
 		--real-root $(KITTI) --store $(STORE) -j $(JOBS) --out docs/results $(if $(DRY),--dry-run) \
 		--note "simulated with sft3d simulate --split: data/sim seed 0 (training, 1 × 120 scans), data/sim_test seed 200 (test, 3 × 120 scans)"
 
