@@ -260,14 +260,15 @@ def test_shipped_experiments_load_and_list(data):
         ["all"],
         exp.Settings(budget=120, train_root=str(data / "train"), test_root=str(data / "test"), real_root=None),
     )
-    # 19 distinct configurations × 3 seeds (copy-paste included): UNIT = components/none; SFT3D = every table's full row, recipe's model and
-    # efficiency's tiny, but not N_s=600 here (SETS' synth.n_objects=100 is SFT3D's, a variant's own
-    # value wins); efficiency's paper model fixes its steps and is not in the budget
-    # every configuration is in a table scored with both id rules: two inferences per run
-    assert p.n_runs == 19 * 3
-    assert p.steps == exp.steps_for_budget(120, [2 * TEST_SCANS] * (19 * 3), n_stage1=p.n_stage1)
+    # distinct runs: components' 8 configurations × 3 seeds (UNIT = none; SFT3D = every table's full row,
+    # recipe's model and efficiency's tiny), then 2 seeds each (V–VIII fix 2): n_synthetic's 5 (N_s=600 is
+    # not SFT3D here: SETS' synth.n_objects=100 is, and a variant's own value wins), fts' 3, dwl's 2 and
+    # copy_paste's 1 besides SFT3D; efficiency's paper model fixes its steps and is not in the budget.
+    # Every configuration is in a table scored with both id rules: two inferences per run.
+    assert p.n_runs == 8 * 3 + (5 + 3 + 2 + 1) * 2
+    assert p.steps == exp.steps_for_budget(120, [2 * TEST_SCANS] * p.n_runs, n_stage1=p.n_stage1)
     # variants that differ only in stage-2 parameters (PCSS, FTS, the motion weights, …) share stage 1
-    assert 3 <= p.n_stage1 < p.n_runs and p.n_stage1 % 3 == 0
+    assert 3 <= p.n_stage1 < p.n_runs
 
 
 EFFICIENCY = """
