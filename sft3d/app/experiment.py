@@ -339,9 +339,10 @@ class Runner:
         if not pipe.artifact("train").is_complete():
             pipe.run("synth", self.spec, None, self.progress)  # pseudo-labels, synthetic sequences: here
             for note in pipe.artifact("synth").manifest()["summary"].get("notes", []):
-                if note not in self.plan.notes:  # e.g. more objects asked for than the database holds
-                    self.plan.notes.append(f"synth: {note}")
-                    self.say(f"warning: synth: {note}")
+                note = f"synth: {note}"  # e.g. more objects asked for than the database holds
+                if note not in self.plan.notes:
+                    self.plan.notes.append(note)
+                    self.say(f"warning: {note}")
             steps = pipe.params["train"].steps
             self.say(f"{exp.name} / {v.name} / seed {seed}: train ({steps} steps); {self.eta.line(steps)}")
             self.eta.started()
@@ -536,10 +537,12 @@ def run_efficiency(runner: Runner, exp: defs.Experiment) -> list[dict]:
             rows.append({"variant": v.name, "note": v.not_run_reason()})
             continue
         for seed in runner.plan.seeds_of(exp, runner.settings):
+            t0 = time.perf_counter()
             train_opts, train_pipe = runner.train(exp, v, seed)
             for ts in _used_test_sets(exp, runner.plan):
                 _, pipe = runner.infer(train_pipe, ts, train_opts.sets)
                 rows.append(efficiency_row(exp.name, v.name, seed, ts.name, train_pipe, pipe))
+            runner.eta.finished(time.perf_counter() - t0)
     return rows
 
 

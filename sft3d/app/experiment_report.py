@@ -122,7 +122,8 @@ def accuracy_markdown(
         for ids in exp.id_rules or ("",):
             if ids:
                 lines += [f"### {ID_RULE_WORDS[ids][0].upper()}{ID_RULE_WORDS[ids][1:]}", ""]
-            rows = [s for s in here if not ids or s["kind"] == "baseline" or s["ids"] == ids]
+            # baselines and variants not run (no rule of their own) appear under every rule
+            rows = [s for s in here if not ids or s["kind"] == "baseline" or not s["ids"] or s["ids"] == ids]
             lines += _score_table(rows, has_paper, by_name)
     lines += claim_lines(claims, METRIC_HEADINGS)
     lines.append(f"Per run (scores, fingerprints, the `sft3d eval` command of each row): `{exp.name}.runs.parquet`.")
