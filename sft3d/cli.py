@@ -616,18 +616,24 @@ def simulate(out_dir, split, n_sequences, n_scans, seed, trajectory, calib, star
         sft3d simulate --out data/sim --n-sequences 2 --scans 120 --seed 0
         sft3d simulate --out data/sim_nuscenes --format nuscenes --scans 200
     """
+    from .app.simulate import sequences_present, split_settings
     from .app.simulate import simulate as run_simulate
-    from .app.simulate import split_present, split_settings
 
+    first = 0
     if split is not None:
         if trajectory or fmt != "semantickitti":
             raise click.UsageError(
                 "--split writes generated streets in the SemanticKITTI layout: no --trajectory or --format"
             )
         out, declared = split_settings(split, out_dir)
-        if split_present(out, declared):
+        first = sequences_present(out, declared)
+        if first == declared.n_sequences:
             click.echo(f"{out}: already holds the {split} split (seed {declared.seed}); nothing to write")
             return
+        if first:
+            click.echo(
+                f"{out}: holds the first {first} of the {split} split's {declared.n_sequences} sequences: adding the rest"
+            )
         out_dir, seed, n_sequences, n_scans = str(out), declared.seed, declared.n_sequences, declared.n_scans
     elif out_dir is None:
         raise click.UsageError("give --out DIR (or --split NAME)")
@@ -636,7 +642,9 @@ def simulate(out_dir, split, n_sequences, n_scans, seed, trajectory, calib, star
         if not quiet and (done % 20 == 0 or done == total):
             click.echo(f"simulate: {done}/{total} scans (sequence {seq_id})", err=True)
 
-    ids = run_simulate(Path(out_dir), n_sequences, n_scans, seed, trajectory, calib, start, progress, fmt, split)
+    ids = run_simulate(
+        Path(out_dir), n_sequences, n_scans, seed, trajectory, calib, start, progress, fmt, split, first=first
+    )
     where = {"semantickitti": Path(out_dir) / "sequences", "nuscenes": Path(out_dir) / "v1.0-mini"}.get(fmt, out_dir)
     click.echo(f"wrote {len(ids)} sequence(s) × {n_scans} scans under {where} ({fmt} layout)")
 

@@ -55,6 +55,30 @@ def test_simulate_split_writes_a_manifest_once_and_refuses_other_data(tmp_path, 
     assert len(r.output.strip().splitlines()) == 1
 
 
+def test_a_split_that_grew_adds_its_new_sequences_and_keeps_the_old(tmp_path, monkeypatch):
+    """A folder of the split's first sequences (an earlier, smaller declaration: the same seed and
+    scans) gets the missing ones; the ones there are not rewritten, and all equal a fresh write."""
+    out = tmp_path / "train"
+    runner = CliRunner()
+    monkeypatch.setitem(SPLITS, "training", Split("training", 6, 1, 3, str(out), "the earlier declaration"))
+    assert runner.invoke(main, ["simulate", "--split", "training", "-q"]).exit_code == 0
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file() and p.name != MANIFEST}
+    monkeypatch.setitem(SPLITS, "training", Split("training", 6, 3, 3, str(out), "grown to three sequences"))
+    r = runner.invoke(main, ["simulate", "--split", "training", "-q"])
+    assert r.exit_code == 0 and "holds the first 1 of the training split's 3 sequences: adding the rest" in r.output
+    assert {p: p.stat().st_mtime_ns for p in before} == before  # sequence 00 untouched
+    assert read_manifest(out)["n_sequences"] == 3 and split_of(out) == "training"
+    fresh = tmp_path / "fresh"
+    simulate(fresh, 3, 3, seed=6)
+    files = sorted(p.relative_to(fresh) for p in fresh.rglob("*") if p.is_file() and p.name != MANIFEST)
+    assert files == sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file() and p.name != MANIFEST)
+    assert all((fresh / f).read_bytes() == (out / f).read_bytes() for f in files)
+    # another seed's first sequence is no earlier version: refused
+    monkeypatch.setitem(SPLITS, "training", Split("training", 7, 4, 3, str(out), "another seed"))
+    r = runner.invoke(main, ["simulate", "--split", "training", "-q"])
+    assert r.exit_code != 0 and "holds other data than the training split" in r.output
+
+
 def test_a_folder_written_before_manifests_is_adopted_only_if_it_is_the_split(tmp_path):
     small = Split("tiny", 4, 1, 3, str(tmp_path / "x"), "a small stand-in")
     out = Path(small.folder)

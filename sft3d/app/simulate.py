@@ -22,8 +22,10 @@ def simulate(
     progress: Callable[[int, int, str], None] | None = None,
     fmt: str = "semantickitti",
     split: str | None = None,
+    first: int = 0,
 ) -> list[str]:
-    """Write the sequences; ``progress(done, total, sequence)`` after each scan. Returns the sequence ids."""
+    """Write the sequences; ``progress(done, total, sequence)`` after each scan. Returns the sequence
+    ids. ``first`` (SemanticKITTI, a generated street): the sequences before it are there already."""
     from ..errors import ConfigError
     from ..sim.writer import read_kitti_trajectory
 
@@ -34,7 +36,7 @@ def simulate(
     traj = (
         read_kitti_trajectory(Path(trajectory), Path(calib) if calib else None, start, n_scans) if trajectory else None
     )
-    total = n_sequences * n_scans
+    total = (n_sequences - first) * n_scans
     done = [0]
 
     def on_scan(seq_id, i):
@@ -53,7 +55,7 @@ def simulate(
     else:
         from ..sim.writer import simulate as write_sim
 
-        ids = write_sim(Path(out_dir), n_sequences, n_scans, seed, traj, on_scan)
+        ids = write_sim(Path(out_dir), n_sequences, n_scans, seed, traj, on_scan, first=0 if traj else first)
     if traj is None:  # a generated street: the manifest says which sequences these are
         write_manifest(Path(out_dir), manifest(fmt, seed, n_sequences, n_scans, split))
     return ids
@@ -72,16 +74,25 @@ def split_settings(name: str, out_dir: str | None) -> tuple[Path, Split]:
 def split_present(out: Path, split: Split) -> bool:
     """True when ``out`` already holds ``split`` (by its manifest); a ConfigError when it holds
     something else, so a folder of other sequences is never taken for this split."""
+    return sequences_present(out, split) == split.n_sequences
+
+
+def sequences_present(out: Path, split: Split) -> int:
+    """How many of ``split``'s sequences ``out`` holds: all of them, the first k of them (the split
+    grew: the same seed and scans, fewer sequences, by the manifest), or none (empty or missing); a
+    ConfigError when it holds something else."""
     from ..errors import ConfigError
 
     if not out.exists() or not any(out.iterdir()):
-        return False
+        return 0
     if split_of(out) == split.name:
-        return True
+        return split.n_sequences
     record = read_manifest(out)
+    if record is not None and _earlier_version(record, split, out):
+        return int(record["n_sequences"])
     if record is None and _holds_split(out, split):  # written before manifests existed: adopted
         write_manifest(out, manifest("semantickitti", split.seed, split.n_sequences, split.n_scans, split.name))
-        return True
+        return split.n_sequences
     held = (
         f"seed {record.get('seed')}, {record.get('n_sequences')} × {record.get('n_scans')} scans"
         if record
@@ -90,6 +101,17 @@ def split_present(out: Path, split: Split) -> bool:
     raise ConfigError(
         f"{out}: holds other data than the {split.name} split ({held}); remove the folder, or give another --out"
     )
+
+
+def _earlier_version(record: dict, split: Split, out: Path) -> bool:
+    """The manifest names the first sequences of ``split`` (same seed and scans, fewer sequences) and
+    the folder holds exactly those."""
+    n = record.get("n_sequences")
+    same = record.get("format") == "semantickitti" and record.get("seed") == split.seed
+    if not (same and record.get("n_scans") == split.n_scans and isinstance(n, int) and 0 < n < split.n_sequences):
+        return False
+    root = out / "sequences"
+    return root.is_dir() and sorted(p.name for p in root.iterdir()) == [f"{k:02d}" for k in range(n)]
 
 
 def _holds_split(out: Path, split: Split) -> bool:

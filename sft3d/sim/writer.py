@@ -127,13 +127,16 @@ def simulate(
     seed: int,
     trajectory: Trajectory | None = None,
     progress: Callable[[str, int], None] | None = None,
+    first: int = 0,
 ) -> list[str]:
-    """Write sequences 00, 01, … under ``out`` (SemanticKITTI layout); returns their ids."""
+    """Write sequences 00, 01, … under ``out`` (SemanticKITTI layout); returns their ids. Those before
+    ``first`` are taken as written (a sequence's bytes depend on (seed, index, scans) only)."""
     if n_sequences < 1 or n_scans < 1:
         from ..errors import ConfigError
 
         raise ConfigError("--sequences and --scans must be at least 1")
     ids = [f"{k:02d}" for k in range(n_sequences)]
     for k, seq_id in enumerate(ids):
-        write_sequence(out, seq_id, k, n_scans, seed, trajectory, progress=progress)
+        if k >= first:
+            write_sequence(out, seq_id, k, n_scans, seed, trajectory, progress=progress)
     return ids
