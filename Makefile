@@ -84,7 +84,7 @@ ground: setup
 	$(BIN)/sft3d inspect ground --root $(KITTI) --store $(STORE)
 
 # The declared simulated splits (sft3d/sim/splits.py; git-ignored, each written once): training
-# data/sim (seed 0, 1 × 120 scans), development data/sim_dev (seed 100: every choice is made there),
+# data/sim (seed 0, 3 × 120 scans), development data/sim_dev (seed 100: every choice is made there),
 # test data/sim_test (seed 200, 3 × 120 scans: only finished recipes are scored there).
 sim: setup
 	$(BIN)/sft3d simulate --split training
@@ -143,7 +143,7 @@ SEEDS ?= 3
 paper-tables: setup sim sim-test
 	$(BIN)/sft3d experiment all $(if $(BUDGET),--budget $(BUDGET)) --seeds $(SEEDS) --train-root data/sim --test-root data/sim_test \
 		--real-root $(KITTI) --store $(STORE) -j $(JOBS) --out docs/results $(if $(DRY),--dry-run) \
-		--note "simulated with sft3d simulate --split: data/sim seed 0 (training, 1 × 120 scans), data/sim_test seed 200 (test, 3 × 120 scans)"
+		--note "simulated with sft3d simulate --split: data/sim seed 0 (training, 3 × 120 scans), data/sim_test seed 200 (test, 3 × 120 scans)"
 
 bench: setup
 	$(BIN)/python benchmarks/ground.py --root $(KITTI)

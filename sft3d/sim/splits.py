@@ -35,8 +35,11 @@ class Split:
         return {(self.seed, k) for k in range(self.n_sequences)}
 
 
+# 3 × 120: trained on three sequences, the default recipe's model scored +3.5 ± 2.6 S_assoc^temp (×100)
+# higher on the development sequence than on one, the other scores within their spread
+# (docs/results/training_data.md); sequence 00 is the one the earlier 1 × 120 declaration held
 TRAINING = Split(
-    "training", 0, 1, 120, "data/sim", "pseudo-labels, the object database, synthetic sequences and training"
+    "training", 0, 3, 120, "data/sim", "pseudo-labels, the object database, synthetic sequences and training"
 )
 DEVELOPMENT = Split("development", 100, 1, 120, "data/sim_dev", "every choice: parameters, recipes, defaults")
 TEST = Split("test", 200, 3, 120, "data/sim_test", "scores finished recipes only; no choice is made on it")
