@@ -572,3 +572,40 @@ def test_stage2_steps_with_the_scan_cache_equal_steps_without(tmp_path):
     assert c.hits + c.misses == 12 and len(c) == c.misses <= 3 and c.hits >= 9
     assert len(plain.scan_cache) == 0 and plain.scan_cache.misses == 12
     assert c.nbytes > len(c) * 3000 * 8  # at least one int64 per voxel of each scan kept
+
+
+def test_unmatched_queries_are_pushed_toward_the_empty_mask():
+    """Two instances, three queries: query 2 is matched to nothing. With ``unmatched`` = w, each layer
+    adds w · mean over the valid voxels of softplus(query 2's logits) / N (N = min(Q, K) = 2); 0: the
+    loss without it, to the bit. The term's gradient lowers query 2's logits only."""
+    masks = torch.tensor([[1.0, 1.0, 0, 0], [0, 0, 1.0, 1.0]], dtype=torch.float64)
+    tgt = L.ScanTargets(
+        masks=masks,
+        ids=torch.tensor([0, 1]),
+        valid=torch.tensor([True, True, True, False]),  # the last voxel takes no part
+        centroids=torch.zeros(2, 3, dtype=torch.float64),
+    )
+    logits = torch.tensor(
+        [[8.0, -8, 1.0], [8, -8, -2.0], [-8, 8, 0.5], [-8, 8, 30.0]], dtype=torch.float64, requires_grad=True
+    )
+    disp = torch.zeros(2, dtype=torch.float64)
+    plain = L.scan_loss([logits], tgt, disp, L.LossSwitches(cls=False, mwdo=False))
+    off = L.scan_loss([logits], tgt, disp, L.LossSwitches(cls=False, mwdo=False, unmatched=0.0))
+    assert off[0].item() == plain[0].item() and list(plain[2]) == [0, 1]
+    w = 0.5
+    loss, _, q = L.scan_loss([logits], tgt, disp, L.LossSwitches(cls=False, mwdo=False, unmatched=w))
+    by_hand = w * (math.log1p(math.exp(1.0)) + math.log1p(math.exp(-2.0)) + math.log1p(math.exp(0.5))) / 3 / 2
+    assert loss.item() == pytest.approx(plain[0].item() + by_hand, rel=1e-12)
+    extra = loss - L.scan_loss([logits], tgt, disp, L.LossSwitches(cls=False, mwdo=False))[0]
+    (grad,) = torch.autograd.grad(extra, logits)
+    assert (grad[:3, 2] > 0).all() and grad[3, 2] == 0 and (grad[:, :2].abs() < 1e-12).all()
+    # every query matched: nothing to push
+    assert L.unmatched_bce(logits, tgt.valid, np.array([0, 1, 2]), 1.0).item() == 0.0
+
+
+def test_an_added_parameter_at_its_neutral_value_keeps_old_fingerprints():
+    from sft3d.pipeline.runner import fingerprinted_params
+    from sft3d.stages.training import TrainParams
+
+    assert "unmatched" not in fingerprinted_params(TrainParams())  # the runs made before it stay current
+    assert fingerprinted_params(TrainParams(unmatched=1.0))["unmatched"] == 1.0

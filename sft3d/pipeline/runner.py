@@ -151,11 +151,17 @@ def diff_causes(old: dict, new: dict) -> list[str]:
 def fingerprinted_params(params: Any) -> Any:
     """The parameters that decide a stage's output. A Params class may name fields that only say where
     to find an input whose content is fingerprinted otherwise (``UNFINGERPRINTED``, e.g. a model's
-    folder beside its digest): moving the input must not make the artifact stale."""
+    folder beside its digest): moving the input must not make the artifact stale; and fields added
+    after artifacts were made, at the value that changes nothing (``NEUTRAL_DEFAULTS``)."""
     doc = to_jsonable(params)
     for name in getattr(type(params), "UNFINGERPRINTED", ()):
         if isinstance(doc, dict):
             doc.pop(name, None)
+    # parameters added later whose value here reproduces the earlier code (``NEUTRAL_DEFAULTS``: name →
+    # value): left out at that value, so the artifacts made before they existed stay current
+    for name, value in getattr(type(params), "NEUTRAL_DEFAULTS", {}).items():
+        if isinstance(doc, dict) and doc.get(name) == value:
+            doc.pop(name)
     return doc
 
 

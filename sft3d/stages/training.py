@@ -9,7 +9,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import Field
@@ -49,6 +49,9 @@ class TrainParams(StageParams):
     ``preset``: "tiny" (CPU: 0.3 m voxels, 16-32-48-64 U-Net, 100 queries, 3 decoder layers) or
     "paper" (GPU: 0.15 m, Res16UNet34C-sized, 300 queries × 128-d, bf16 autocast on CUDA)."""
 
+    # added after models were trained: at these values the earlier runs' fingerprints stay theirs
+    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"unmatched": 0.0}
+
     preset: Literal["tiny", "paper"] = "tiny"
     # how queries find their masks: "unit" (UNIT's learned queries), "local" (sft3d's FPS-seeded queries
     # with a centre and a locality term, see sft3d/train/model.py); "preset": tiny local, paper unit
@@ -85,6 +88,12 @@ class TrainParams(StageParams):
     # matched to there, at every decoder layer; Hungarian matches the rest (sft3d's, as MOTR's track
     # queries). false: each scan matched on its own (the paper's)
     track_match: bool = False
+    # stage 2: weight of a "no object" term for the queries no instance was matched to: their mask
+    # pushed toward empty, BCE(logit, 0) over the scan's voxels, each counted as one instance (sft3d's;
+    # Mask2Former's no-object class in a class-agnostic model). 0: unmatched queries get no loss (the
+    # paper's), and at inference, where every voxel goes to its arg-max query, they can claim parts of
+    # large objects
+    unmatched: float = Field(0.0, ge=0)
     cls: bool = True  # DWL confidence weights
     mwdo: bool = True  # DWL motion weights
     consistency: bool = True  # time-consistency KL
@@ -139,6 +148,7 @@ def train_config(p: TrainParams):
             beta=p.beta,
             match_radius=p.match_radius,
             track_match=p.track_match,
+            unmatched=p.unmatched,
         ),
         min_voxels=p.min_voxels,
         reseed=p.reseed,

@@ -13,6 +13,8 @@ Formulas (../shared/DESIGN.md, "Training"):
 - consistency: H_o = softmax over queries of the mean logit over o's voxels, KL(H_o^t ‖ H_o^{t+k})
   with stop-gradient on t;
 - loss = (1/N) Σ_o A_norm · (dice + bce + cons), N = min(Q, K). Without MWDO every A_norm is 1.
+- sft3d's option (``unmatched`` = w > 0, stage 2): + (w/N) Σ_{q unmatched} mean_v softplus(logit_qv),
+  the queries no instance was matched to pushed toward the empty mask.
 """
 
 from __future__ import annotations
@@ -52,6 +54,9 @@ class LossSwitches:
     # those the previous scan left unmatched) to the other queries. False: every scan matched on its
     # own (the paper's), so the carried query of an object can be trained toward another
     track_match: bool = False
+    # weight of the "no object" term: each query matched to no instance has its mask pushed toward
+    # empty, BCE(logit, 0) averaged over the valid voxels, counted as one instance (0: no loss on them)
+    unmatched: float = 0.0
 
 
 FAR_COST = 1e4  # added to the cost of pairs beyond the match radius (finite: the assignment stays defined)
@@ -400,11 +405,23 @@ def scan_loss(
                 assert logits_valid is not None and masks_valid is not None
                 dice, bce = matched_mask_losses(logits_valid[:, qi].T, masks_valid[ki], sw)
             total = total + (a_norm[ki] * (dice + bce)).sum() / n
+            total = total + unmatched_bce(logits, valid, q_idx, sw.unmatched) / n
             dice_sum += float(dice.detach().mean())
             bce_sum += float(bce.detach().mean())
             if li == len(layer_logits) - 1:
                 q_final[k_idx] = q_idx
     return total, {"dice": dice_sum, "bce": bce_sum}, q_final
+
+
+def unmatched_bce(logits: torch.Tensor, valid: torch.Tensor, matched: np.ndarray, weight: float) -> torch.Tensor:
+    """``weight`` × Σ over the queries not in ``matched`` of BCE(logit, 0) = softplus(logit) averaged
+    over the ``valid`` voxels of ``logits`` (M, Q): the mask loss of a query whose target is the empty
+    mask (weight 0: nothing computed)."""
+    free = np.setdiff1d(np.arange(logits.shape[1]), matched)
+    if weight <= 0 or len(free) == 0 or not bool(valid.any()):
+        return logits.sum() * 0.0
+    cols = torch.as_tensor(free, device=logits.device)
+    return weight * F.softplus(logits[:, cols][valid]).mean(0).sum()
 
 
 def pair_consistency(
