@@ -646,7 +646,7 @@ def simulate(out_dir, split, n_sequences, n_scans, seed, trajectory, calib, star
         Path(out_dir), n_sequences, n_scans, seed, trajectory, calib, start, progress, fmt, split, first=first
     )
     where = {"semantickitti": Path(out_dir) / "sequences", "nuscenes": Path(out_dir) / "v1.0-mini"}.get(fmt, out_dir)
-    click.echo(f"wrote {len(ids)} sequence(s) × {n_scans} scans under {where} ({fmt} layout)")
+    click.echo(f"wrote {len(ids) - first} sequence(s) × {n_scans} scans under {where} ({fmt} layout)")
 
 
 @main.command()

@@ -7,9 +7,10 @@ synthetic sequences, so per seed s::
     d_s = score(better, s) − max over v in than of score(v, s)      r_s = score(better, s) / that max
 
 (a baseline, deterministic, has one score for every seed). Over the seeds: mean and sample standard
-deviation of d (and of the ratio r, the form the paper's "1.14× its pseudo-labels" takes). The verdict, with the tables' rule that a difference smaller than its spread is no
-ordering: "reproduced" when mean > sd, "reversed" when mean < −sd, else "within the spread"; one
-seed gives no spread ("one seed: no verdict"), no paired seed "not run".
+deviation of d (and of the ratio r, the form the paper's "1.14× its pseudo-labels" takes). The
+verdict, with the tables' rule that a difference smaller than its spread is no ordering:
+"reproduced" when mean > sd, "reversed" when mean < −sd, else "within the spread"; one seed gives no
+spread ("one seed: no verdict"), no paired seed "not run".
 """
 
 from __future__ import annotations
@@ -59,11 +60,6 @@ def paired_scores(claim: Claim, rows: list[dict], test_set: str, ids: str, metri
         return s[seed] if isinstance(s, dict) else s
 
     return {seed: (at(scores[0], seed), max(at(s, seed) for s in scores[1:])) for seed in seeds}
-
-
-def paired_differences(claim: Claim, rows: list[dict], test_set: str, ids: str, metric: str) -> dict[int, float]:
-    """d_s for each paired seed."""
-    return {seed: a - b for seed, (a, b) in paired_scores(claim, rows, test_set, ids, metric).items()}
 
 
 def verdict(diffs: list[float]) -> str:
