@@ -6,7 +6,9 @@ issue 13 for exactly two intended changes, nothing upstream of them: the objects
 ``origin_x`` / ``origin_y`` columns and the synth stage's new default (paper-mode PCSS). Re-recorded
 on 2026-12-21 by deb0b55's code when float columns started being compared to 12 significant digits
 (scipy 1.17.1's qhull starts hulls at another vertex, which moved the links' IoU in its last bits);
-every other digest stayed as it was."""
+every other digest stayed as it was. Re-recorded on 2026-12-22 for one intended change: the synth
+stage's note when paper mode's N_s exceeds the object database (the synth records' unit stats and
+summary; no array, no column changed)."""
 
 from __future__ import annotations
 
