@@ -241,13 +241,13 @@ def _apply_budget(p: Plan, settings: Settings) -> None:
     stage1: set[str] = set()  # distinct stage 1s (pretrain artifacts): shared between their runs
     for exp in p.experiments:
         used = _used_test_sets(exp, p)
+        n_rules = max(len(exp.id_rules), 1)  # one inference per id rule
         for v in exp.variants:
             if not (v.trained and v.runnable) or any(s.startswith("train.steps=") for s in v.sets):
                 continue
             for seed in p.seeds_of(exp, settings):
                 train_fp, pretrain_fp = _train_key(p, exp, v, seed)
                 key = (train_fp, seed)
-                n_rules = max(len(exp.id_rules), 1)  # one inference per id rule
                 runs[key] = max(runs.get(key, 0), n_rules * sum(scans[t.name] for t in used))
                 stage1.add(pretrain_fp)
     p.n_runs = len(runs)

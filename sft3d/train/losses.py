@@ -416,10 +416,13 @@ def scan_loss(
 def unmatched_bce(logits: torch.Tensor, valid: torch.Tensor, matched: np.ndarray, weight: float) -> torch.Tensor:
     """``weight`` × Σ over the queries not in ``matched`` of BCE(logit, 0) = softplus(logit) averaged
     over the ``valid`` voxels of ``logits`` (M, Q): the mask loss of a query whose target is the empty
-    mask (weight 0: nothing computed)."""
+    mask. At weight 0, the default, a constant zero: no pass over the logits on the hot path."""
+    zero = logits.new_zeros(())
+    if weight <= 0:
+        return zero
     free = np.setdiff1d(np.arange(logits.shape[1]), matched)
-    if weight <= 0 or len(free) == 0 or not bool(valid.any()):
-        return logits.sum() * 0.0
+    if len(free) == 0 or not bool(valid.any()):
+        return zero
     cols = torch.as_tensor(free, device=logits.device)
     return weight * F.softplus(logits[:, cols][valid]).mean(0).sum()
 
