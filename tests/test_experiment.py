@@ -421,9 +421,20 @@ def test_eta_line_estimates_then_measures():
     eta = exp.Eta(3, clock=lambda: 0.0)
     first = eta.line(100)
     assert first.startswith("training run 1 of 3, ETA ") and "estimated from the step cost" in first
+    # a run whose stage 1 is stored trains its stage-2 (pair) steps only: 70 × 2.1 s + 10 s
+    assert "(3 × 2.6 min, estimated from the step cost, stage 1 stored)" in eta.line(100, stage1_stored=30)
     eta.started()
     eta.finished(600.0)
     second = eta.line(100)
     assert second.startswith("training run 2 of 3") and "(2 × 10.0 min, the mean of the runs finished)" in second
     eta.finished(5.0)  # a reused run (not started by this command) does not count
     assert eta.durations == [600.0]
+
+
+def test_model_paths_in_the_tables_are_relative_to_the_working_directory(tmp_path, monkeypatch):
+    # the tables' eval commands must run from a fresh checkout beside the same store
+    monkeypatch.chdir(tmp_path)
+    inside = tmp_path / "artifacts" / "train" / "abc" / "model"
+    assert exp._relative(inside) == Path("artifacts/train/abc/model")
+    outside = tmp_path.parent / "elsewhere" / "model"
+    assert exp._relative(outside) == outside

@@ -309,12 +309,17 @@ class Eta:
         if self.started_runs > len(self.durations):  # only runs this command trained count
             self.durations.append(seconds)
 
-    def line(self, steps: int) -> str:
+    def line(self, steps: int, stage1_stored: int = 0) -> str:
+        """``steps``: the run's ``train.steps``; ``stage1_stored``: how many of them are stage-1 steps
+        already in the store (its shared pretrain artifact), which the run does not train again."""
         k = self.started_runs + 1
         left = max(self.todo - self.started_runs, 1)  # this run and the ones after it
         if self.durations:
             per_run = sum(self.durations) / len(self.durations)
             how = "the mean of the runs finished"
+        elif stage1_stored:
+            per_run = (steps - stage1_stored) * STEP_SECONDS["tiny"][1] + RUN_OVERHEAD_S  # pair steps only
+            how = "estimated from the step cost, stage 1 stored"
         else:
             per_run = steps * mean_step_seconds() + RUN_OVERHEAD_S
             how = "estimated from the step cost"
@@ -343,14 +348,17 @@ class Runner:
                 if note not in self.plan.notes:
                     self.plan.notes.append(note)
                     self.say(f"warning: {note}")
-            steps = pipe.params["train"].steps
-            self.say(f"{exp.name} / {v.name} / seed {seed}: train ({steps} steps); {self.eta.line(steps)}")
+            params = pipe.params["train"]
+            stored = pipe.params["pretrain"].steps if pipe.artifact("pretrain").is_complete() else 0
+            self.say(
+                f"{exp.name} / {v.name} / seed {seed}: train ({params.steps} steps); {self.eta.line(params.steps, stored)}"
+            )
             self.eta.started()
             run_in_child("train", opts)
         return opts, pipe
 
     def infer(self, train_pipe: Pipeline, ts: TestSet, sets: tuple[str, ...]) -> tuple[Options, Pipeline]:
-        model = train_pipe.reader("train").model_dir()
+        model = _relative(train_pipe.reader("train").model_dir())
         opts = _test_opts(self.plan.train_opts, ts, sets + (f"infer.model={model}",))
         pipe = open_pipeline(opts)
         if not pipe.artifact("infer").is_complete():
@@ -444,6 +452,15 @@ def command_line(opts: Options, name: str, s: Settings) -> str:
     args += ["--seeds", str(s.seeds)]
     args += ["--real-root", s.real_root] if s.real_root else ["--no-real"]
     return shlex.join(args)
+
+
+def _relative(path: Path) -> Path:
+    """``path`` relative to the working directory when it lies under it: the tables' commands then run
+    from a fresh checkout with the same store (a model's path is not in the infer fingerprint)."""
+    try:
+        return path.resolve().relative_to(Path.cwd().resolve())
+    except ValueError:
+        return path
 
 
 def eval_command(opts: Options, stage: str) -> str:
