@@ -200,6 +200,36 @@ def test_query_parts_split_a_mask_into_its_connected_patches():
     assert (query_parts(vq, xyz, weight, 20.0, ground=0) == 0).all()  # one patch each within 20 m
 
 
+def test_merge_joins_queries_that_claim_each_others_segments():
+    """Query 0 is ground (voxels 0–1). Queries 1 (voxels 2–4) and 2 (voxels 5–6) each have a positive
+    logit on every voxel of the other: one object won by two queries → one segment, query 1's (the
+    heavier). Query 3 (voxel 7) is claimed by query 1 but claims none of query 1's voxels: it stays.
+    Query 4 claims half of ground's voxels and ground all of its own: ground is never merged."""
+    from sft3d.train.online import merge_queries
+
+    vq = np.array([0, 0, 1, 1, 1, 2, 2, 3, 4])
+    logits = np.full((9, 5), -1.0)
+    logits[np.arange(9), vq] = 5.0  # each voxel's own query
+    logits[2:5, 2] = 1.0  # query 2 claims all of query 1's voxels …
+    logits[5:7, 1] = 1.0  # … and query 1 all of query 2's
+    logits[7, 1] = 1.0  # query 1 claims query 3's voxel; query 3 claims nothing of query 1's
+    logits[0, 4], logits[8, 0] = 1.0, 1.0
+    merged = merge_queries(logits, vq, ground=0, share=0.5)
+    assert merged.tolist() == [0, 0, 1, 1, 1, 1, 1, 3, 4]
+    # query 2 claims 2 of query 1's 3 voxels: merged at share 0.6, not at 0.7
+    logits[4, 2] = -1.0
+    assert merge_queries(logits, vq, 0, 0.6).tolist() == [0, 0, 1, 1, 1, 1, 1, 3, 4]
+    assert merge_queries(logits, vq, 0, 0.7).tolist() == vq.tolist()
+
+
+def test_merge_off_keeps_the_infer_artifacts_of_earlier_code_current():
+    from sft3d.pipeline.runner import fingerprinted_params
+    from sft3d.stages.infer import InferParams
+
+    assert "merge" not in fingerprinted_params(InferParams())
+    assert fingerprinted_params(InferParams(merge=0.5))["merge"] == 0.5
+
+
 def test_a_split_off_part_gets_its_own_id_and_keeps_it():
     from sft3d.train.online import LinkingTracker
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import ClassVar, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import Field
@@ -27,6 +27,8 @@ class InferParams(StageParams):
 
     # where the model is (its digest is what counts, so moving the folder keeps the artifact current)
     UNFINGERPRINTED: ClassVar[tuple[str, ...]] = ("model",)
+    # added after artifacts were made, at the value that changes nothing: earlier artifacts stay current
+    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"merge": 0.0}
 
     model: str = ""  # folder with weights.safetensors + config.json; "": this store's current train artifact
     model_digest: str = ""  # filled in from the model's files: a new model is a new artifact
@@ -48,6 +50,9 @@ class InferParams(StageParams):
     # metres, > 0: a query's voxels split into the parts connected within this distance; the heaviest
     # keeps the query, each other is a segment of its own (0: one segment per query)
     split: float = Field(1.0, ge=0)
+    # > 0: two queries whose masks each claim (logit > 0) at least this share of the other's segment are
+    # one segment, under the heavier query's id (0: off; labels only, the queries carried are unchanged)
+    merge: float = Field(0.0, ge=0, le=1)
     device: str = "cpu"
 
 
@@ -111,6 +116,7 @@ class InferStage(Stage):
             p.link_radius,
             p.link_memory,
             p.split,
+            p.merge,
         ):
             ids.update(np.unique(labels[labels > 0]).tolist())
             writer.add(track=labels)

@@ -210,6 +210,40 @@ def query_parts(voxel_query: np.ndarray, xyz: np.ndarray, weight: np.ndarray, ra
     return out
 
 
+def merge_queries(logits: np.ndarray, voxel_query: np.ndarray, ground: int, share: float) -> np.ndarray:
+    """(M,) int64 ``voxel_query`` (each voxel's argmax query) with the segments of queries that claim
+    each other merged into the heaviest of them: queries a and b are one segment when each has a
+    positive mask logit (``logits`` (M, Q)) on at least ``share`` of the other's voxels; merging is
+    transitive. The ground query is never merged.
+
+    One large object is often won by several queries, each on a part (their locality terms split it);
+    their masks then overlap far more than those of two objects side by side."""
+    from scipy.sparse import coo_matrix, csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n_v, n_q = logits.shape
+    owned = np.bincount(voxel_query, minlength=n_q).astype(np.float64)
+    # claims[a, b]: voxels of query a's segment where query b's logit is positive
+    owner = csr_matrix((np.ones(n_v), (voxel_query, np.arange(n_v))), shape=(n_q, n_v))
+    claims = np.asarray((owner @ csr_matrix(logits > 0, dtype=np.float64)).todense())
+    with np.errstate(invalid="ignore", divide="ignore"):
+        claimed = claims / owned[:, None]  # share of a's voxels that b claims
+    mutual = np.minimum(claimed, claimed.T) >= share
+    live = owned > 0
+    live[ground] = False
+    mutual &= live[:, None] & live[None, :]
+    np.fill_diagonal(mutual, False)
+    if not mutual.any():
+        return voxel_query
+    a, b = np.nonzero(mutual)
+    n_comp, comp = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(n_q, n_q)), directed=False)
+    order = np.lexsort((-owned, comp))  # by component, heaviest query first
+    first = np.r_[True, comp[order][1:] != comp[order][:-1]]
+    keeper = np.zeros(n_comp, dtype=np.int64)
+    keeper[comp[order][first]] = order[first]
+    return keeper[comp][voxel_query]
+
+
 CARRY_MODES = ("chain", "hop")
 ID_RULES = ("query", "link")
 
@@ -279,6 +313,7 @@ def segment_sequence(
     link_radius: float = 1.0,
     link_memory: int = 5,
     split: float = 1.0,
+    merge: float = 0.0,
 ) -> Iterator[np.ndarray]:
     """Yield (N,) int32 labels per scan of ``scans`` = ((N, 4) points in the sensor frame, (4, 4) pose)."""
     if carry not in CARRY_MODES:
@@ -308,6 +343,9 @@ def segment_sequence(
             voxel_query = hand.update(
                 pred.layers[-1], out_queries, pose, vb.point_to_voxel[0], functools.partial(model.reseed, vb, feats)
             )
+        if merge > 0:  # labels only: the hand-over keeps every query
+            logits = pred.layers[-1].detach().float().cpu().numpy()
+            voxel_query = torch.from_numpy(merge_queries(logits, voxel_query.cpu().numpy(), int(hand.ground), merge))
         p2v = vb.point_to_voxel[0].cpu().numpy()
         point_query = voxel_query.cpu().numpy()[p2v]
         if split > 0:
