@@ -203,7 +203,7 @@ def test_query_parts_split_a_mask_into_its_connected_patches():
 def test_merge_joins_queries_that_claim_each_others_segments():
     """Query 0 is ground (voxels 0–1). Queries 1 (voxels 2–4) and 2 (voxels 5–6) each have a positive
     logit on every voxel of the other: one object won by two queries → one segment, query 1's (the
-    heavier). Query 3 (voxel 7) is claimed by query 1 but claims none of query 1's voxels: it stays.
+    lower number). Query 3 (voxel 7) is claimed by query 1 but claims none of query 1's voxels: it stays.
     Query 4 claims half of ground's voxels and ground all of its own: ground is never merged."""
     from sft3d.train.online import merge_queries
 
@@ -220,6 +220,13 @@ def test_merge_joins_queries_that_claim_each_others_segments():
     logits[4, 2] = -1.0
     assert merge_queries(logits, vq, 0, 0.6).tolist() == [0, 0, 1, 1, 1, 1, 1, 3, 4]
     assert merge_queries(logits, vq, 0, 0.7).tolist() == vq.tolist()
+    # the lower-numbered query keeps the segment even when the other is heavier (numbers are stable
+    # from scan to scan, weights are not)
+    heavy2 = np.array([0, 0, 1, 2, 2, 2, 2, 3, 4])
+    logits2 = np.full((9, 5), -1.0)
+    logits2[np.arange(9), heavy2] = 5.0
+    logits2[2, 2] = logits2[3:7, 1] = 1.0
+    assert merge_queries(logits2, heavy2, 0, 0.5).tolist() == [0, 0, 1, 1, 1, 1, 1, 3, 4]
 
 
 def test_merge_off_keeps_the_infer_artifacts_of_earlier_code_current():

@@ -212,12 +212,14 @@ def query_parts(voxel_query: np.ndarray, xyz: np.ndarray, weight: np.ndarray, ra
 
 def merge_queries(logits: np.ndarray, voxel_query: np.ndarray, ground: int, share: float) -> np.ndarray:
     """(M,) int64 ``voxel_query`` (each voxel's argmax query) with the segments of queries that claim
-    each other merged into the heaviest of them: queries a and b are one segment when each has a
-    positive mask logit (``logits`` (M, Q)) on at least ``share`` of the other's voxels; merging is
-    transitive. The ground query is never merged.
+    each other merged into the lowest-numbered query among them: queries a and b are one segment when
+    each has a positive mask logit (``logits`` (M, Q)) on at least ``share`` of the other's voxels;
+    merging is transitive. The ground query is never merged.
 
     One large object is often won by several queries, each on a part (their locality terms split it);
-    their masks then overlap far more than those of two objects side by side."""
+    their masks then overlap far more than those of two objects side by side. The lowest-numbered
+    query, not the heaviest, keeps the segment: slots keep their numbers from scan to scan, while
+    which part is heavier can change, and with it, under the query id rule, the object's id."""
     from scipy.sparse import coo_matrix, csr_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -237,10 +239,8 @@ def merge_queries(logits: np.ndarray, voxel_query: np.ndarray, ground: int, shar
         return voxel_query
     a, b = np.nonzero(mutual)
     n_comp, comp = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(n_q, n_q)), directed=False)
-    order = np.lexsort((-owned, comp))  # by component, heaviest query first
-    first = np.r_[True, comp[order][1:] != comp[order][:-1]]
-    keeper = np.zeros(n_comp, dtype=np.int64)
-    keeper[comp[order][first]] = order[first]
+    keeper = np.full(n_comp, n_q, dtype=np.int64)
+    np.minimum.at(keeper, comp, np.arange(n_q))
     return keeper[comp][voxel_query]
 
 
