@@ -178,10 +178,13 @@ def _unit_model():
     return build_model(with_decoder_style(MODEL_PRESETS["tiny"], "unit")).eval()
 
 
-@pytest.mark.parametrize("carry,ids", [("chain", "query"), ("hop", "query"), ("chain", "link")])
-def test_online_causality(trained, sim8, carry, ids):
+@pytest.mark.parametrize(
+    "carry,ids,merge", [("chain", "query", 0.0), ("hop", "query", 0.0), ("chain", "link", 0.0), ("chain", "link", 0.5)]
+)
+def test_online_causality(trained, sim8, carry, ids, merge):
     """Changing the scans after t leaves every label of scans ≤ t unchanged (the trained tiny model
-    for "chain", a learned-query model for "hop"; ids by query or linked scan to scan)."""
+    for "chain", a learned-query model for "hop"; ids by query or linked scan to scan; queries that
+    claim each other merged or not)."""
     from sft3d.train.modelfile import load_model
     from sft3d.train.online import segment_sequence
 
@@ -190,16 +193,38 @@ def test_online_causality(trained, sim8, carry, ids):
     seq = pipe.dataset.open().sequence("00")
     scans = [(seq.points(s), seq.pose(s)) for s in seq.scan_ids]
     split = 1.0 if ids == "link" else 0.0  # masks split into their connected parts, linked
-    a = list(segment_sequence(model, scans, 10.0, carry=carry, ids=ids, split=split))
+    a = list(segment_sequence(model, scans, 10.0, carry=carry, ids=ids, split=split, merge=merge))
     rng = np.random.default_rng(0)
     t = 3
     changed = scans[: t + 1] + [
         (np.asarray(p[rng.permutation(len(p))][: len(p) // 2]), pose) for p, pose in scans[t + 1 :]
     ]
-    b = list(segment_sequence(model, changed, 10.0, carry=carry, ids=ids, split=split))
+    b = list(segment_sequence(model, changed, 10.0, carry=carry, ids=ids, split=split, merge=merge))
     for i in range(t + 1):
         assert np.array_equal(a[i], b[i])
     assert any(len(a[i]) != len(b[i]) for i in range(t + 1, len(scans)))
+
+
+def test_merge_only_joins_segments(trained):
+    """With the query id rule each segment is one query's: merged, every scan has at most as many
+    segments, each a union of unmerged ones (every unmerged segment inside one merged segment)."""
+    from sft3d.train.modelfile import load_model
+    from sft3d.train.online import segment_sequence
+
+    pipe, _ = trained
+    model = load_model(pipe.reader("train").model_dir())
+    seq = pipe.dataset.open().sequence("00")
+    scans = [(seq.points(s), seq.pose(s)) for s in seq.scan_ids]
+    plain = list(segment_sequence(model, scans, 10.0, ids="query", split=0.0))
+    # the fixture's model trained a few steps: its masks claim little of each other's segments
+    merged = list(segment_sequence(model, scans, 10.0, ids="query", split=0.0, merge=0.05))
+    fewer = 0
+    for p, m in zip(plain, merged):
+        assert len(np.unique(m)) <= len(np.unique(p))
+        fewer += len(np.unique(m)) < len(np.unique(p))
+        pairs = np.unique(np.stack([p, m], 1), axis=0)
+        assert len(np.unique(pairs[:, 0])) == len(pairs)  # each unmerged segment in one merged segment
+    assert fewer > 0  # the trained model's queries do claim each other somewhere
 
 
 def test_hop_and_chain_hand_over(trained):
