@@ -233,8 +233,8 @@ def test_merge_off_keeps_the_infer_artifacts_of_earlier_code_current():
     from sft3d.pipeline.runner import fingerprinted_params
     from sft3d.stages.infer import InferParams
 
-    assert "merge" not in fingerprinted_params(InferParams())
-    assert fingerprinted_params(InferParams(merge=0.5))["merge"] == 0.5
+    assert "merge" not in fingerprinted_params(InferParams(merge=0.0))  # the artifacts made before it
+    assert fingerprinted_params(InferParams())["merge"] == 0.7
 
 
 def test_a_split_off_part_gets_its_own_id_and_keeps_it():

@@ -206,8 +206,9 @@ def test_online_causality(trained, sim8, carry, ids, merge):
 
 
 def test_merge_only_joins_segments(trained):
-    """With the query id rule each segment is one query's: merged, every scan has at most as many
-    segments, each a union of unmerged ones (every unmerged segment inside one merged segment)."""
+    """Ids linked (each id one segment of a scan): merged, every scan has at most as many segments,
+    each a union of unmerged ones (every unmerged segment inside one merged segment); with the
+    paper's id rule, merge changes nothing (like split, it is sft3d's rule's)."""
     from sft3d.train.modelfile import load_model
     from sft3d.train.online import segment_sequence
 
@@ -215,9 +216,9 @@ def test_merge_only_joins_segments(trained):
     model = load_model(pipe.reader("train").model_dir())
     seq = pipe.dataset.open().sequence("00")
     scans = [(seq.points(s), seq.pose(s)) for s in seq.scan_ids]
-    plain = list(segment_sequence(model, scans, 10.0, ids="query", split=0.0))
+    plain = list(segment_sequence(model, scans, 10.0, ids="link", merge=0.0))
     # the fixture's model trained a few steps: its masks claim little of each other's segments
-    merged = list(segment_sequence(model, scans, 10.0, ids="query", split=0.0, merge=0.05))
+    merged = list(segment_sequence(model, scans, 10.0, ids="link", merge=0.05))
     fewer = 0
     for p, m in zip(plain, merged):
         assert len(np.unique(m)) <= len(np.unique(p))
@@ -225,6 +226,8 @@ def test_merge_only_joins_segments(trained):
         pairs = np.unique(np.stack([p, m], 1), axis=0)
         assert len(np.unique(pairs[:, 0])) == len(pairs)  # each unmerged segment in one merged segment
     assert fewer > 0  # the trained model's queries do claim each other somewhere
+    by_query = [list(segment_sequence(model, scans, 10.0, ids="query", merge=m)) for m in (0.0, 0.05)]
+    assert all(np.array_equal(a, b) for a, b in zip(*by_query))
 
 
 def test_hop_and_chain_hand_over(trained):

@@ -50,9 +50,10 @@ class InferParams(StageParams):
     # metres, > 0: a query's voxels split into the parts connected within this distance; the heaviest
     # keeps the query, each other is a segment of its own (0: one segment per query)
     split: float = Field(1.0, ge=0)
-    # > 0: two queries whose masks each claim (logit > 0) at least this share of the other's segment are
-    # one segment, under the heavier query's id (0: off; labels only, the queries carried are unchanged)
-    merge: float = Field(0.0, ge=0, le=1)
+    # > 0, ids "link" only (like split): two queries whose masks each claim (logit > 0) at least this share
+    # of the other's segment are one segment, the lower-numbered query's (0: off; labels only, the queries
+    # carried are unchanged). The default's record: docs/results/merge.md
+    merge: float = Field(0.7, ge=0, le=1)
     device: str = "cpu"
 
 

@@ -19,7 +19,8 @@ nor the ground slot — starts over on scan t itself, on its coarse voxel farthe
 queries' centres, and is carried into scan t+1 like the others, with a new id from then on.
 :class:`HandOver` holds this rule; stage 2 of training runs it too with ``train.reseed``.
 
-Ids (``ids``): "query" — a query's id, as above (the paper's rule); "link" (sft3d's) — with ``split``,
+Ids (``ids``): "query" — a query's id, as above (the paper's rule); "link" (sft3d's) — with ``merge``,
+the segments of queries whose masks claim each other are first one (:func:`merge_queries`); with ``split``,
 each query's voxels are first split into their parts connected within that distance (the heaviest
 keeps the query, the others are segments of their own: a mask logit is a feature match minus a
 distance term, so one query can win patches far apart); each segment is then linked to one of the
@@ -313,7 +314,7 @@ def segment_sequence(
     link_radius: float = 1.0,
     link_memory: int = 5,
     split: float = 1.0,
-    merge: float = 0.0,
+    merge: float = 0.7,
 ) -> Iterator[np.ndarray]:
     """Yield (N,) int32 labels per scan of ``scans`` = ((N, 4) points in the sensor frame, (4, 4) pose)."""
     if carry not in CARRY_MODES:
@@ -328,6 +329,7 @@ def segment_sequence(
     linking = LinkingTracker(jump, link_iou, link_radius, link_memory) if ids == "link" else None
     tracker = linking or QueryTracker(jump)
     split = split if ids == "link" else 0.0  # split-off parts have no query to keep an id by
+    merge = merge if ids == "link" else 0.0  # sft3d's, as split: the paper's rule stays the paper's
     hand = HandOver(model, reseed)
     for points, pose in scans:
         inp = make_input(points, pose)
