@@ -421,8 +421,8 @@ def test_eta_line_estimates_then_measures():
     eta = exp.Eta(3, clock=lambda: 0.0)
     first = eta.line(100)
     assert first.startswith("training run 1 of 3, ETA ") and "estimated from the step cost" in first
-    # a run whose stage 1 is stored trains its stage-2 (pair) steps only: 70 × 2.1 s + 10 s
-    assert "(3 × 2.6 min, estimated from the step cost, stage 1 stored)" in eta.line(100, stage1_stored=30)
+    # a run whose stage 1 is stored trains its stage-2 (pair) steps only: 700 × 0.76 s + 10 s = 9.03 min
+    assert "(3 × 9.0 min, estimated from the step cost, stage 1 stored)" in eta.line(1000, stage1_stored=300)
     eta.started()
     eta.finished(600.0)
     second = eta.line(100)
