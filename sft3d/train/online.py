@@ -345,13 +345,12 @@ def segment_sequence(
             voxel_query = hand.update(
                 pred.layers[-1], out_queries, pose, vb.point_to_voxel[0], functools.partial(model.reseed, vb, feats)
             )
+        vq = voxel_query.cpu().numpy()  # (M,) each voxel's query, copied off the device once
         if merge > 0:  # labels only: the hand-over keeps every query
-            logits = pred.layers[-1].detach().float().cpu().numpy()
-            voxel_query = torch.from_numpy(merge_queries(logits, voxel_query.cpu().numpy(), int(hand.ground), merge))
+            vq = merge_queries(pred.layers[-1].detach().float().cpu().numpy(), vq, int(hand.ground), merge)
         p2v = vb.point_to_voxel[0].cpu().numpy()
-        point_query = voxel_query.cpu().numpy()[p2v]
+        point_query = vq[p2v]
         if split > 0:
-            vq = voxel_query.cpu().numpy()
             weight = np.bincount(p2v, minlength=len(vq)).astype(np.float64)
             parts = query_parts(vq, vb.xyz.detach().cpu().double().numpy(), weight, split, int(hand.ground))
             assert linking is not None  # split only with ids "link"
