@@ -19,7 +19,7 @@ from click.testing import CliRunner
 
 pytest.importorskip("torch")
 
-from conftest import TRAIN_SETS  # noqa: E402
+from conftest import REPO, TRAIN_SETS  # noqa: E402
 
 from sft3d.app import experiment as exp  # noqa: E402
 from sft3d.app.experiment_claims import verdict  # noqa: E402
@@ -247,6 +247,11 @@ def test_shipped_experiments_load_and_list(data):
     for path in known_experiments().values():
         e = load(path)  # every variant validated against the stages' parameters
         assert e.variants and len({v.name for v in e.variants}) == len(e.variants)
+    # the development experiments (run by path, not by name) validate too, and say they are development
+    dev = sorted((REPO / "sft3d" / "experiments" / "dev").glob("*.toml"))
+    assert len(dev) >= 9
+    for path in dev:
+        assert load(path).split == "development", path.name
     res = CliRunner().invoke(main, ["experiment", "--list", "--json"])
     assert res.exit_code == 0 and {i["name"] for i in json.loads(res.stdout)} == names
     components = load(known_experiments()["components"])

@@ -32,10 +32,40 @@ def test_pretrain_derives_exactly_stage_1s_parameters_and_cannot_be_set(sim8, tm
         other = pipeline(sim8, tmp_path, s)
         assert other.fingerprint("pretrain") == base.fingerprint("pretrain"), s
         assert other.fingerprint("train") != base.fingerprint("train"), s
-    for s in ("train.lr=2e-3", "train.seed=1", "train.stage1_fraction=0.4", "train.cls=false", "train.min_voxels=5"):
+    stage1 = ("train.lr=2e-3", "train.seed=1", "train.stage1_fraction=0.4", "train.cls=false", "train.min_voxels=5")
+    for s in (*stage1, "train.backbone=tiny-deep"):
         assert pipeline(sim8, tmp_path, s).fingerprint("pretrain") != base.fingerprint("pretrain"), s
     r = CliRunner().invoke(main, ["status", "--dataset", "sim", "--root", str(sim8), "--set", "pretrain.lr=1"])
     assert r.exit_code == 2 and "pretrain's parameters are train's (e.g. --set train.lr=…, or [train])" in r.output
+
+
+def test_a_deeper_backbone_trains_saves_and_segments_and_the_preset_keeps_old_fingerprints(sim8, tmp_path):
+    """``train.backbone``: at "preset" (and "tiny", the tiny preset's own U-Net, the same model) the
+    runs made before it existed keep their fingerprints; "tiny-deep" trains both stages, and its model
+    file loads back as the five-level U-Net and segments a sequence online."""
+    from sft3d.pipeline.runner import fingerprinted_params
+    from sft3d.stages.pretrain import PretrainParams
+    from sft3d.stages.training import TrainParams, train_config
+    from sft3d.train.modelfile import load_model
+    from sft3d.train.online import segment_sequence
+    from sft3d.train.unet import TINY, TINY_DEEP
+
+    for params in (TrainParams(), PretrainParams.derive(TrainParams())):
+        assert "backbone" not in fingerprinted_params(params)
+    assert train_config(TrainParams(backbone="tiny")).model == train_config(TrainParams()).model
+    assert train_config(TrainParams()).model.unet == TINY
+    deep = pipeline(sim8, tmp_path, "train.backbone=tiny-deep")
+    assert fingerprinted_params(deep.params["pretrain"])["backbone"] == "tiny-deep"
+    outcome = deep.run("train")
+    assert outcome["pretrain"] == "ran" and outcome["train"] == "ran"
+    assert deep.reader("train").metrics()["stage"] == [1, 1, 1, 2, 2, 2]
+    model = load_model(deep.reader("train").model_dir())
+    assert model.cfg.unet == TINY_DEEP and model.backbone.out_channels[16] == 96
+    seq = deep.dataset.open().sequence("00")
+    scans = [(seq.points(s), seq.pose(s)) for s in seq.scan_ids[:3]]
+    labels = list(segment_sequence(model, scans, 10.0))
+    assert [len(x) for x in labels] == [len(p) for p, _ in scans]
+    assert all(len(np.unique(x)) > 1 for x in labels)
 
 
 def test_variants_share_stage_1_and_split_training_equals_one_uninterrupted_run(sim8, tmp_path):

@@ -13,7 +13,7 @@ run over both stages would.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import ClassVar, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import Field
@@ -42,9 +42,12 @@ class PretrainParams(StageParams):
     instance weights even on single scans (uniform, but 1 against 1/K)."""
 
     derived_from: ClassVar[str] = "train"
+    # added after models were trained: at this value the earlier runs' fingerprints stay theirs
+    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"backbone": "preset"}
 
     preset: Literal["tiny", "paper"] = "tiny"
     decoder: Literal["preset", "unit", "local"] = "preset"
+    backbone: Literal["preset", "tiny", "tiny-deep", "paper"] = "preset"
     steps: int = Field(300, ge=0)
     batch_single: int = Field(0, ge=0)
     lr: float = Field(0.0, ge=0)

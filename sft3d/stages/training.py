@@ -50,12 +50,15 @@ class TrainParams(StageParams):
     "paper" (GPU: 0.15 m, Res16UNet34C-sized, 300 queries × 128-d, bf16 autocast on CUDA)."""
 
     # added after models were trained: at these values the earlier runs' fingerprints stay theirs
-    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"unmatched": 0.0}
+    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"unmatched": 0.0, "backbone": "preset"}
 
     preset: Literal["tiny", "paper"] = "tiny"
     # how queries find their masks: "unit" (UNIT's learned queries), "local" (sft3d's FPS-seeded queries
     # with a centre and a locality term, see sft3d/train/model.py); "preset": tiny local, paper unit
     decoder: Literal["preset", "unit", "local"] = "preset"
+    # the U-Net: "tiny" (16-32-48-64, strides 1..8), "tiny-deep" (tiny and a stride-16 level of 96
+    # channels: twice the reach of the stride-8 features), "paper" (Res16UNet34C-sized); "preset": the preset's
+    backbone: Literal["preset", "tiny", "tiny-deep", "paper"] = "preset"
     steps: int = Field(1000, ge=1)  # optimisation steps over both stages
     stage1_fraction: float = Field(0.3, ge=0, le=1)  # share of the steps on single augmented scans; the rest on pairs
     batch_single: int = Field(0, ge=0)  # scans per stage-1 step; 0: the preset's (tiny 1, paper 3)
@@ -118,13 +121,13 @@ def train_config(p: TrainParams):
     """The library's TrainConfig from the stage's parameters."""
     from ..train.loop import TrainConfig
     from ..train.losses import LossSwitches
-    from ..train.model import MODEL_PRESETS, with_decoder_style
+    from ..train.model import MODEL_PRESETS, with_backbone, with_decoder_style
     from ..train.sampler import FtsConfig
 
     b1, b2 = PRESET_BATCHES[p.preset]
     style = PRESET_DECODER[p.preset] if p.decoder == "preset" else p.decoder
     return TrainConfig(
-        model=with_decoder_style(MODEL_PRESETS[p.preset], style),
+        model=with_backbone(with_decoder_style(MODEL_PRESETS[p.preset], style), p.backbone),
         steps=p.steps,
         stage1_fraction=p.stage1_fraction,
         batch_single=p.batch_single or b1,

@@ -16,7 +16,7 @@ from torch import nn
 from .data import ScanInput
 from .decoder import DecoderConfig, MaskDecoder
 from .sparse import Geometry, voxel_mean, voxelize
-from .unet import PAPER, TINY, SparseUNet, UNetConfig, UNetOutput
+from .unet import PAPER, TINY, TINY_DEEP, SparseUNet, UNetConfig, UNetOutput
 
 
 @dataclass(frozen=True)
@@ -208,6 +208,19 @@ def with_decoder_style(cfg: ModelConfig, style: str) -> ModelConfig:
     if style not in DECODER_STYLES:
         raise ValueError(f"decoder style must be one of {sorted(DECODER_STYLES)}, got {style!r}")
     return dataclasses.replace(cfg, decoder=dataclasses.replace(cfg.decoder, **DECODER_STYLES[style]))
+
+
+# The U-Nets ``train.backbone`` names ("preset": the preset's own)
+BACKBONES: dict[str, UNetConfig] = {"tiny": TINY, "tiny-deep": TINY_DEEP, "paper": PAPER}
+
+
+def with_backbone(cfg: ModelConfig, name: str) -> ModelConfig:
+    """``cfg`` with the U-Net of a :data:`BACKBONES` entry ("preset": ``cfg`` as it is)."""
+    if name == "preset":
+        return cfg
+    if name not in BACKBONES:
+        raise ValueError(f"backbone must be 'preset' or one of {sorted(BACKBONES)}, got {name!r}")
+    return dataclasses.replace(cfg, unet=BACKBONES[name])
 
 
 def build_model(cfg: ModelConfig) -> OnlineSegmenter:

@@ -22,7 +22,7 @@ from torch.nn import functional as F
 
 from .sparse import DownConv, Geometry, SubMConv3d, UpConv
 
-__all__ = ["UNetConfig", "TINY", "PAPER", "BasicBlock", "UNetOutput", "SparseUNet"]
+__all__ = ["UNetConfig", "TINY", "TINY_DEEP", "PAPER", "BasicBlock", "UNetOutput", "SparseUNet"]
 
 
 @dataclass(frozen=True)
@@ -89,6 +89,18 @@ TINY = UNetConfig(
     dec_blocks=(1, 1, 1),
 )
 """Strides 1, 2, 4, 8; 0.71 M parameters."""
+
+TINY_DEEP = UNetConfig(
+    in_channels=2,
+    stem=16,
+    enc_channels=(32, 48, 64, 96),
+    dec_channels=(64, 48, 32, 16),
+    enc_blocks=(1, 1, 1, 1),
+    dec_blocks=(1, 1, 1, 1),
+)
+"""TINY with a fifth level (stride 16, 4.8 m voxels at 0.3 m): the stride-8 features the decoder reads
+see about twice as far, for objects larger than TINY's receptive field; the added convolutions run
+on the few coarse voxels, so a step costs little more."""
 
 PAPER = UNetConfig(
     in_channels=2,
