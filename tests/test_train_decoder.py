@@ -229,11 +229,56 @@ def test_merge_joins_queries_that_claim_each_others_segments():
     assert merge_queries(logits2, heavy2, 0, 0.5).tolist() == [0, 0, 1, 1, 1, 1, 1, 3, 4]
 
 
+def test_join_segments_on_one_previous_id_by_hand():
+    """BEV cells of 0.5 m. The previous scan: id 7 on cells (0, 0) and (1, 0), id 9 on cell (10, 0)
+    (9 twice against one 7: the majority's), ground (0) on cell (0, 1). This scan: segments 4 and 6
+    each all on id 7's cells → one, segment 4's (the lower number); segment 8 on id 9's alone stays;
+    segment 10 has half its points on id 7's; ground stays ground."""
+    from sft3d.train.online import join_segments
+
+    prev_xy = np.array([[0.25, 0.25], [0.75, 0.25], [0.8, 0.3], [5.25, 0.25], [5.3, 0.3], [5.2, 0.2], [0.2, 0.7]])
+    prev = np.array([7, 7, 7, 9, 9, 7, 0])
+    xy = np.array([[0.2, 0.2], [0.3, 0.3], [0.7, 0.2], [5.2, 0.2], [0.6, 0.1], [9.0, 9.0], [0.25, 0.75], [0.3, 0.3]])
+    seg = np.array([4, 4, 6, 8, 10, 10, 12, 0])
+    assert join_segments(seg, xy, prev_xy, prev, 0.8).tolist() == [4, 4, 4, 8, 10, 10, 12, 0]
+    assert join_segments(seg, xy, prev_xy, prev, 0.5).tolist() == [4, 4, 4, 8, 4, 4, 12, 0]
+    # segment 12 lies on a ground cell (no id): never joined; nothing on one id twice: unchanged
+    assert join_segments(np.array([4, 12]), xy[[0, 6]], prev_xy, prev, 0.5).tolist() == [4, 12]
+    assert join_segments(seg, xy, prev_xy, np.zeros(7, dtype=int), 0.1).tolist() == seg.tolist()
+
+
+def test_a_large_object_won_by_two_queries_keeps_one_id_with_join():
+    """A 4 m box is id 1 on scan 0 (query 1); on scan 1 queries 3 and 4 each win half of it, and a
+    second box stays on query 2. Without join the halves get two ids; with join both keep id 1, and
+    the other box keeps id 2."""
+    from sft3d.train.online import LinkingTracker
+
+    rng = np.random.default_rng(3)
+    ground = np.column_stack([rng.uniform(-30, 30, (300, 2)), np.zeros(300)])
+
+    def box(x0, x1, n):
+        return np.column_stack([rng.uniform(x0, x1, n), rng.uniform(0, 2, n), np.zeros(n)])
+
+    scan0 = np.concatenate([ground, box(0, 4, 100), box(8, 10, 50)])
+    q0 = np.repeat([0, 1, 2], [300, 100, 50])
+    scan1 = np.concatenate([ground, box(0, 2, 50), box(2, 4, 50), box(8, 10, 50)])
+    q1 = np.repeat([0, 3, 4, 2], [300, 50, 50, 50])
+    for join, halves in ((0.0, 2), (0.8, 1)):
+        tr = LinkingTracker(jump=10.0, join=join)
+        first = tr.assign(q0, scan0)
+        assert np.unique(first[300:400]).tolist() == [1] and np.unique(first[400:]).tolist() == [2]
+        second = tr.assign(q1, scan1)
+        assert np.unique(second[:300]).tolist() == [0]
+        assert len(np.unique(second[300:400])) == halves, join
+        assert 1 in second[300:400] and np.unique(second[400:]).tolist() == [2]
+
+
 def test_merge_off_keeps_the_infer_artifacts_of_earlier_code_current():
     from sft3d.pipeline.runner import fingerprinted_params
     from sft3d.stages.infer import InferParams
 
     assert "merge" not in fingerprinted_params(InferParams(merge=0.0))  # the artifacts made before it
+    assert "link_join" not in fingerprinted_params(InferParams())  # off: the artifacts made before it
     assert fingerprinted_params(InferParams())["merge"] == 0.7
 
 

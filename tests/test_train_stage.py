@@ -179,12 +179,19 @@ def _unit_model():
 
 
 @pytest.mark.parametrize(
-    "carry,ids,merge", [("chain", "query", 0.0), ("hop", "query", 0.0), ("chain", "link", 0.0), ("chain", "link", 0.5)]
+    "carry,ids,merge,join",
+    [
+        ("chain", "query", 0.0, 0.0),
+        ("hop", "query", 0.0, 0.0),
+        ("chain", "link", 0.0, 0.0),
+        ("chain", "link", 0.5, 0.0),
+        ("chain", "link", 0.5, 0.5),
+    ],
 )
-def test_online_causality(trained, sim8, carry, ids, merge):
+def test_online_causality(trained, sim8, carry, ids, merge, join):
     """Changing the scans after t leaves every label of scans ≤ t unchanged (the trained tiny model
     for "chain", a learned-query model for "hop"; ids by query or linked scan to scan; queries that
-    claim each other merged or not)."""
+    claim each other merged or not; segments on one previous id joined or not)."""
     from sft3d.train.modelfile import load_model
     from sft3d.train.online import segment_sequence
 
@@ -193,13 +200,13 @@ def test_online_causality(trained, sim8, carry, ids, merge):
     seq = pipe.dataset.open().sequence("00")
     scans = [(seq.points(s), seq.pose(s)) for s in seq.scan_ids]
     split = 1.0 if ids == "link" else 0.0  # masks split into their connected parts, linked
-    a = list(segment_sequence(model, scans, 10.0, carry=carry, ids=ids, split=split, merge=merge))
+    a = list(segment_sequence(model, scans, 10.0, carry=carry, ids=ids, split=split, merge=merge, join=join))
     rng = np.random.default_rng(0)
     t = 3
     changed = scans[: t + 1] + [
         (np.asarray(p[rng.permutation(len(p))][: len(p) // 2]), pose) for p, pose in scans[t + 1 :]
     ]
-    b = list(segment_sequence(model, changed, 10.0, carry=carry, ids=ids, split=split, merge=merge))
+    b = list(segment_sequence(model, changed, 10.0, carry=carry, ids=ids, split=split, merge=merge, join=join))
     for i in range(t + 1):
         assert np.array_equal(a[i], b[i])
     assert any(len(a[i]) != len(b[i]) for i in range(t + 1, len(scans)))

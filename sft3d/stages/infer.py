@@ -28,7 +28,7 @@ class InferParams(StageParams):
     # where the model is (its digest is what counts, so moving the folder keeps the artifact current)
     UNFINGERPRINTED: ClassVar[tuple[str, ...]] = ("model",)
     # added after artifacts were made, at the value that changes nothing: earlier artifacts stay current
-    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"merge": 0.0}
+    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"merge": 0.0, "link_join": 0.0}
 
     model: str = ""  # folder with weights.safetensors + config.json; "": this store's current train artifact
     model_digest: str = ""  # filled in from the model's files: a new model is a new artifact
@@ -54,6 +54,10 @@ class InferParams(StageParams):
     # of the other's segment are one segment, the lower-numbered query's (0: off; labels only, the queries
     # carried are unchanged). The default's record: docs/results/merge.md
     merge: float = Field(0.7, ge=0, le=1)
+    # > 0, ids "link" only: segments with at least this share of their points on the BEV cells (0.5 m)
+    # of one id of the previous scan are one segment (a large object's parts, won by several queries,
+    # lie on the one id it had); 0: off
+    link_join: float = Field(0.0, ge=0, le=1)
     device: str = "cpu"
 
 
@@ -118,6 +122,7 @@ class InferStage(Stage):
             p.link_memory,
             p.split,
             p.merge,
+            p.link_join,
         ):
             ids.update(np.unique(labels[labels > 0]).tolist())
             writer.add(track=labels)

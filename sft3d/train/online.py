@@ -23,7 +23,8 @@ Ids (``ids``): "query" — a query's id, as above (the paper's rule); "link" (sf
 the segments of queries whose masks claim each other are first one (:func:`merge_queries`); with ``split``,
 each query's voxels are first split into their parts connected within that distance (the heaviest
 keeps the query, the others are segments of their own: a mask logit is a feature match minus a
-distance term, so one query can win patches far apart); each segment is then linked to one of the
+distance term, so one query can win patches far apart); with ``join``, segments that lie on the BEV
+cells of one id of the previous scan are then one (:func:`join_segments`); each segment is then linked to one of the
 previous scan's by the IoU of their BEV convex hulls, one to one, each previous hull also tried moved
 by its own last step, as the "++" rule links windows (:func:`~sft3d.ops.linking.boundary_links`);
 what is left, by BEV centroid distance (< ``link_radius``) to where each id seen on the last
@@ -96,12 +97,21 @@ class LinkingTracker(QueryTracker):
     module's docstring); a query's main part falls back on the query's own id, a part split off it
     (``split``) on a new one."""
 
-    def __init__(self, jump: float, iou: float = 0.3, radius: float = 1.0, memory: int = 5, min_points: int = 5):
+    def __init__(
+        self,
+        jump: float,
+        iou: float = 0.3,
+        radius: float = 1.0,
+        memory: int = 5,
+        min_points: int = 5,
+        join: float = 0.0,
+    ):
         super().__init__(jump)
         self.iou = iou
         self.radius = radius
         self.memory = memory
         self.min_points = min_points
+        self.join = join
         self.recent: list[tuple[np.ndarray, np.ndarray]] = []  # (BEV (N, 2), labels (N,)) of the last 2 scans
         # id → (BEV centroid (2,) where last seen, its step per scan (2,), the scan it was last seen on)
         self.tracks: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
@@ -118,6 +128,8 @@ class LinkingTracker(QueryTracker):
         if point_part is not None:
             seg = np.where(point_part > 0, PART_BASE + point_part, seg)
         seg[point_query == self.ground_query] = 0
+        if self.join > 0 and self.recent:
+            seg = join_segments(seg, xy, *self.recent[-1], self.join)
         segs, inv, cent = _means(seg, xyz_seq)
         # BEV centroids of this scan's segments (ground left out), for the centroid links
         seg_xy = {int(sg): cent[j, :2] for j, sg in enumerate(segs.tolist()) if sg != 0}
@@ -177,6 +189,69 @@ class LinkingTracker(QueryTracker):
             return own
         self.next_id += 1
         return self.next_id - 1
+
+
+JOIN_CELL = 0.5  # metres: the BEV cells on which ``join_segments`` compares a scan with the previous one
+
+
+def _cell_keys(xy: np.ndarray) -> np.ndarray:
+    """(N,) int64 a key of each point's BEV cell of ``JOIN_CELL`` metres (``xy`` (N, 2), sequence frame;
+    within ±500 km of the origin)."""
+    cell = np.floor(xy / JOIN_CELL).astype(np.int64) + (1 << 20)
+    return (cell[:, 0] << 21) | cell[:, 1]
+
+
+def join_segments(
+    seg: np.ndarray, xy: np.ndarray, prev_xy: np.ndarray, prev_labels: np.ndarray, share: float
+) -> np.ndarray:
+    """(N,) ``seg`` (this scan's segment of each point, 0 ground) with the segments that lie on one id
+    of the previous scan joined: each BEV cell (``JOIN_CELL``) takes the id most of the previous scan's
+    points in it have (``prev_xy`` (P, 2), ``prev_labels`` (P,), sequence frame; ground cells none);
+    segments with at least ``share`` of their points (``xy`` (N, 2)) on the cells of the same id are one
+    segment, the lowest-numbered one's (a query's main part before a split-off part).
+
+    One large object is often won by several queries, each on a part, and the parts change from scan
+    to scan: on the scan before, where it was one id, its parts lie on that id's cells. Two objects
+    side by side lie on two ids' cells and stay apart; an object that was part of a larger id stays
+    joined to it (the join never undoes the previous scan's errors)."""
+    fg = prev_labels > 0
+    rows = np.flatnonzero(seg != 0)
+    if not fg.any() or len(rows) == 0:
+        return seg
+    # each previous cell's majority id: (key, id) pairs by key, the most frequent first
+    pairs, counts = np.unique(
+        np.stack([_cell_keys(prev_xy[fg]), prev_labels[fg].astype(np.int64)], 1), axis=0, return_counts=True
+    )
+    pairs = pairs[np.lexsort((-counts, pairs[:, 0]))]
+    first = np.r_[True, pairs[1:, 0] != pairs[:-1, 0]]
+    cell_key, cell_id = pairs[first, 0], pairs[first, 1]
+    keys = _cell_keys(xy[rows])
+    at = np.minimum(np.searchsorted(cell_key, keys), len(cell_key) - 1)
+    under = np.where(cell_key[at] == keys, cell_id[at], 0)  # the previous id under each point, 0: none
+    segs, seg_row, size = np.unique(seg[rows], return_inverse=True, return_counts=True)
+    # each segment's most frequent previous id under its points (cells of no id aside), and that id's
+    # share of all its points
+    hit = under > 0
+    if not hit.any():
+        return seg
+    sp, sp_count = np.unique(np.stack([seg_row[hit], under[hit]], 1), axis=0, return_counts=True)
+    sp_order = np.lexsort((-sp_count, sp[:, 0]))
+    sp, sp_count = sp[sp_order], sp_count[sp_order]
+    top = np.r_[True, sp[1:, 0] != sp[:-1, 0]]
+    top_id = np.zeros(len(segs), dtype=np.int64)
+    top_share = np.zeros(len(segs))
+    top_id[sp[top, 0]] = sp[top, 1]
+    top_share[sp[top, 0]] = sp_count[top] / size[sp[top, 0]]
+    on = (top_id > 0) & (top_share >= share)
+    if np.unique(top_id[on]).size == on.sum():  # no two segments on one id
+        return seg
+    # each id's segments → the lowest-numbered of them (segs are sorted: the first of each id)
+    keeper = segs.copy()
+    ids_on, first_of = np.unique(top_id[on], return_index=True)
+    keeper[on] = segs[on][first_of][np.searchsorted(ids_on, top_id[on])]
+    out = seg.copy()
+    out[rows] = keeper[seg_row]
+    return out
 
 
 def query_parts(voxel_query: np.ndarray, xyz: np.ndarray, weight: np.ndarray, radius: float, ground: int) -> np.ndarray:
@@ -315,6 +390,7 @@ def segment_sequence(
     link_memory: int = 5,
     split: float = 1.0,
     merge: float = 0.7,
+    join: float = 0.0,
 ) -> Iterator[np.ndarray]:
     """Yield (N,) int32 labels per scan of ``scans`` = ((N, 4) points in the sensor frame, (4, 4) pose)."""
     if carry not in CARRY_MODES:
@@ -326,7 +402,7 @@ def segment_sequence(
         raise ValueError("carry 'hop' needs learned queries (train.decoder=unit); this model seeds them by FPS")
     device = torch.device(device)
     model.eval()
-    linking = LinkingTracker(jump, link_iou, link_radius, link_memory) if ids == "link" else None
+    linking = LinkingTracker(jump, link_iou, link_radius, link_memory, join=join) if ids == "link" else None
     tracker = linking or QueryTracker(jump)
     split = split if ids == "link" else 0.0  # split-off parts have no query to keep an id by
     merge = merge if ids == "link" else 0.0  # sft3d's, as split: the paper's rule stays the paper's
