@@ -278,7 +278,8 @@ def test_merge_off_keeps_the_infer_artifacts_of_earlier_code_current():
     from sft3d.stages.infer import InferParams
 
     assert "merge" not in fingerprinted_params(InferParams(merge=0.0))  # the artifacts made before it
-    assert "link_join" not in fingerprinted_params(InferParams())  # off: the artifacts made before it
+    assert "link_join" not in fingerprinted_params(InferParams(link_join=0.0))  # off: the artifacts before it
+    assert fingerprinted_params(InferParams())["link_join"] == 0.3
     assert fingerprinted_params(InferParams())["merge"] == 0.7
 
 

@@ -223,9 +223,9 @@ def test_merge_only_joins_segments(trained):
     model = load_model(pipe.reader("train").model_dir())
     seq = pipe.dataset.open().sequence("00")
     scans = [(seq.points(s), seq.pose(s)) for s in seq.scan_ids]
-    plain = list(segment_sequence(model, scans, 10.0, ids="link", merge=0.0))
+    plain = list(segment_sequence(model, scans, 10.0, ids="link", merge=0.0, join=0.0))
     # the fixture's model trained a few steps: its masks claim little of each other's segments
-    merged = list(segment_sequence(model, scans, 10.0, ids="link", merge=0.05))
+    merged = list(segment_sequence(model, scans, 10.0, ids="link", merge=0.05, join=0.0))
     fewer = 0
     for p, m in zip(plain, merged):
         assert len(np.unique(m)) <= len(np.unique(p))

@@ -56,8 +56,8 @@ class InferParams(StageParams):
     merge: float = Field(0.7, ge=0, le=1)
     # > 0, ids "link" only: segments with at least this share of their points on the BEV cells (0.5 m)
     # of one id of the previous scan are one segment (a large object's parts, won by several queries,
-    # lie on the one id it had); 0: off
-    link_join: float = Field(0.0, ge=0, le=1)
+    # lie on the one id it had); 0: off. The default's record: docs/results/link_join.md
+    link_join: float = Field(0.3, ge=0, le=1)
     device: str = "cpu"
 
 

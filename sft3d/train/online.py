@@ -390,7 +390,7 @@ def segment_sequence(
     link_memory: int = 5,
     split: float = 1.0,
     merge: float = 0.7,
-    join: float = 0.0,
+    join: float = 0.3,
 ) -> Iterator[np.ndarray]:
     """Yield (N,) int32 labels per scan of ``scans`` = ((N, 4) points in the sensor frame, (4, 4) pose)."""
     if carry not in CARRY_MODES:
