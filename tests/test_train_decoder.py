@@ -245,6 +245,8 @@ def test_join_segments_on_one_previous_id_by_hand():
     # segment 12 lies on a ground cell (no id): never joined; nothing on one id twice: unchanged
     assert join_segments(np.array([4, 12]), xy[[0, 6]], prev_xy, prev, 0.5).tolist() == [4, 12]
     assert join_segments(seg, xy, prev_xy, np.zeros(7, dtype=int), 0.1).tolist() == seg.tolist()
+    # 6 m cells: segment 8 lies on cell (0, 0) too, where id 7 has 4 points against id 9's 2: joined
+    assert join_segments(seg, xy, prev_xy, prev, 0.8, cell=6.0).tolist() == [4, 4, 4, 4, 10, 10, 4, 0]
 
 
 def test_a_large_object_won_by_two_queries_keeps_one_id_with_join():
@@ -280,6 +282,7 @@ def test_merge_off_keeps_the_infer_artifacts_of_earlier_code_current():
     assert "merge" not in fingerprinted_params(InferParams(merge=0.0))  # the artifacts made before it
     assert "link_join" not in fingerprinted_params(InferParams(link_join=0.0))  # off: the artifacts before it
     assert fingerprinted_params(InferParams())["link_join"] == 0.3
+    assert "link_join_cell" not in fingerprinted_params(InferParams())  # 0.5 m: link_join's first record
     assert fingerprinted_params(InferParams())["merge"] == 0.7
 
 

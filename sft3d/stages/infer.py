@@ -28,7 +28,7 @@ class InferParams(StageParams):
     # where the model is (its digest is what counts, so moving the folder keeps the artifact current)
     UNFINGERPRINTED: ClassVar[tuple[str, ...]] = ("model",)
     # added after artifacts were made, at the value that changes nothing: earlier artifacts stay current
-    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"merge": 0.0, "link_join": 0.0}
+    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"merge": 0.0, "link_join": 0.0, "link_join_cell": 0.5}
 
     model: str = ""  # folder with weights.safetensors + config.json; "": this store's current train artifact
     model_digest: str = ""  # filled in from the model's files: a new model is a new artifact
@@ -58,6 +58,7 @@ class InferParams(StageParams):
     # of one id of the previous scan are one segment (a large object's parts, won by several queries,
     # lie on the one id it had); 0: off. The default's record: docs/results/link_join.md
     link_join: float = Field(0.3, ge=0, le=1)
+    link_join_cell: float = Field(0.5, gt=0)  # metres: the BEV cells of link_join
     device: str = "cpu"
 
 
@@ -123,6 +124,7 @@ class InferStage(Stage):
             p.split,
             p.merge,
             p.link_join,
+            p.link_join_cell,
         ):
             ids.update(np.unique(labels[labels > 0]).tolist())
             writer.add(track=labels)

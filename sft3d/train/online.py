@@ -105,6 +105,7 @@ class LinkingTracker(QueryTracker):
         memory: int = 5,
         min_points: int = 5,
         join: float = 0.0,
+        join_cell: float = 0.5,
     ):
         super().__init__(jump)
         self.iou = iou
@@ -112,6 +113,7 @@ class LinkingTracker(QueryTracker):
         self.memory = memory
         self.min_points = min_points
         self.join = join
+        self.join_cell = join_cell
         self.recent: list[tuple[np.ndarray, np.ndarray]] = []  # (BEV (N, 2), labels (N,)) of the last 2 scans
         # id → (BEV centroid (2,) where last seen, its step per scan (2,), the scan it was last seen on)
         self.tracks: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
@@ -129,7 +131,7 @@ class LinkingTracker(QueryTracker):
             seg = np.where(point_part > 0, PART_BASE + point_part, seg)
         seg[point_query == self.ground_query] = 0
         if self.join > 0 and self.recent:
-            seg = join_segments(seg, xy, *self.recent[-1], self.join)
+            seg = join_segments(seg, xy, *self.recent[-1], self.join, self.join_cell)
         segs, inv, cent = _means(seg, xyz_seq)
         # BEV centroids of this scan's segments (ground left out), for the centroid links
         seg_xy = {int(sg): cent[j, :2] for j, sg in enumerate(segs.tolist()) if sg != 0}
@@ -191,21 +193,18 @@ class LinkingTracker(QueryTracker):
         return self.next_id - 1
 
 
-JOIN_CELL = 0.5  # metres: the BEV cells on which ``join_segments`` compares a scan with the previous one
-
-
-def _cell_keys(xy: np.ndarray) -> np.ndarray:
-    """(N,) int64 a key of each point's BEV cell of ``JOIN_CELL`` metres (``xy`` (N, 2), sequence frame;
-    within ±500 km of the origin)."""
-    cell = np.floor(xy / JOIN_CELL).astype(np.int64) + (1 << 20)
+def _cell_keys(xy: np.ndarray, size: float) -> np.ndarray:
+    """(N,) int64 a key of each point's BEV cell of ``size`` metres (``xy`` (N, 2), sequence frame;
+    within 2**20 cells of the origin: ±500 km at 0.5 m)."""
+    cell = np.floor(xy / size).astype(np.int64) + (1 << 20)
     return (cell[:, 0] << 21) | cell[:, 1]
 
 
 def join_segments(
-    seg: np.ndarray, xy: np.ndarray, prev_xy: np.ndarray, prev_labels: np.ndarray, share: float
+    seg: np.ndarray, xy: np.ndarray, prev_xy: np.ndarray, prev_labels: np.ndarray, share: float, cell: float = 0.5
 ) -> np.ndarray:
     """(N,) ``seg`` (this scan's segment of each point, 0 ground) with the segments that lie on one id
-    of the previous scan joined: each BEV cell (``JOIN_CELL``) takes the id most of the previous scan's
+    of the previous scan joined: each BEV cell (``cell`` metres) takes the id most of the previous scan's
     points in it have (``prev_xy`` (P, 2), ``prev_labels`` (P,), sequence frame; ground cells none);
     segments with at least ``share`` of their points (``xy`` (N, 2)) on the cells of the same id are one
     segment, the lowest-numbered one's (a query's main part before a split-off part).
@@ -220,12 +219,12 @@ def join_segments(
         return seg
     # each previous cell's majority id: (key, id) pairs by key, the most frequent first
     pairs, counts = np.unique(
-        np.stack([_cell_keys(prev_xy[fg]), prev_labels[fg].astype(np.int64)], 1), axis=0, return_counts=True
+        np.stack([_cell_keys(prev_xy[fg], cell), prev_labels[fg].astype(np.int64)], 1), axis=0, return_counts=True
     )
     pairs = pairs[np.lexsort((-counts, pairs[:, 0]))]
     first = np.r_[True, pairs[1:, 0] != pairs[:-1, 0]]
     cell_key, cell_id = pairs[first, 0], pairs[first, 1]
-    keys = _cell_keys(xy[rows])
+    keys = _cell_keys(xy[rows], cell)
     at = np.minimum(np.searchsorted(cell_key, keys), len(cell_key) - 1)
     under = np.where(cell_key[at] == keys, cell_id[at], 0)  # the previous id under each point, 0: none
     segs, seg_row, size = np.unique(seg[rows], return_inverse=True, return_counts=True)
@@ -391,6 +390,7 @@ def segment_sequence(
     split: float = 1.0,
     merge: float = 0.7,
     join: float = 0.3,
+    join_cell: float = 0.5,
 ) -> Iterator[np.ndarray]:
     """Yield (N,) int32 labels per scan of ``scans`` = ((N, 4) points in the sensor frame, (4, 4) pose)."""
     if carry not in CARRY_MODES:
@@ -402,7 +402,11 @@ def segment_sequence(
         raise ValueError("carry 'hop' needs learned queries (train.decoder=unit); this model seeds them by FPS")
     device = torch.device(device)
     model.eval()
-    linking = LinkingTracker(jump, link_iou, link_radius, link_memory, join=join) if ids == "link" else None
+    linking = (
+        LinkingTracker(jump, link_iou, link_radius, link_memory, join=join, join_cell=join_cell)
+        if ids == "link"
+        else None
+    )
     tracker = linking or QueryTracker(jump)
     split = split if ids == "link" else 0.0  # split-off parts have no query to keep an id by
     merge = merge if ids == "link" else 0.0  # sft3d's, as split: the paper's rule stays the paper's
