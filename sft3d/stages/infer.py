@@ -54,8 +54,8 @@ class InferParams(StageParams):
     # of the other's segment are one segment, the lower-numbered query's (0: off; labels only, the queries
     # carried are unchanged). The default's record: docs/results/merge.md
     merge: float = Field(0.7, ge=0, le=1)
-    # > 0, ids "link" only: segments with at least this share of their points on the BEV cells (0.5 m)
-    # of one id of the previous scan are one segment (a large object's parts, won by several queries,
+    # > 0, ids "link" only: segments with at least this share of their points on the BEV cells
+    # (link_join_cell) of one id of the previous scan are one segment (a large object's parts, won by several queries,
     # lie on the one id it had); 0: off. The default's record: docs/results/link_join.md
     link_join: float = Field(0.3, ge=0, le=1)
     link_join_cell: float = Field(0.5, gt=0)  # metres: the BEV cells of link_join
