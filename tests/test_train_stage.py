@@ -149,8 +149,9 @@ def test_infer_online_export_and_eval(trained, sim8, tmp_path):
     other = list(p3.stages["infer"].scan_values(p3.artifact("infer"), p3.units("infer")))
     assert all(np.array_equal(a[2], b[2]) for a, b in zip(values, other))
 
-    # the paper's id rule (a query keeps its id), and links without splitting: the default's segments
-    # are the query rule's split into connected parts, and linking alone only renames the query rule's
+    # the paper's id rule (a query keeps its id), and links without splitting or joining: split, the
+    # segments are the query rule's cut into connected parts; linking alone only renames the query
+    # rule's; the default then joins some of the split segments (unions only)
     def labels_with(*sets):
         res = CliRunner().invoke(
             main, [*_args(sim8, pipe.store.root), "infer", *[a for x in sets for a in ("--set", x)]]
@@ -160,12 +161,14 @@ def test_infer_online_export_and_eval(trained, sim8, tmp_path):
         return [v for _, _, v in p.stages["infer"].scan_values(p.artifact("infer"), p.units("infer"))]
 
     by_query = labels_with("infer.ids=query")
-    unsplit = labels_with("infer.split=0")
-    for a, b, c in zip(by_query, unsplit, (v for _, _, v in values)):
-        assert np.array_equal(a == 0, b == 0) and np.array_equal(a == 0, c == 0)
+    unsplit = labels_with("infer.split=0", "infer.link_join=0")
+    split = labels_with("infer.link_join=0")
+    for a, b, c, d in zip(by_query, unsplit, split, (v for _, _, v in values)):
+        assert np.array_equal(a == 0, b == 0) and np.array_equal(a == 0, c == 0) and np.array_equal(a == 0, d == 0)
         assert len(np.unique(np.stack([a, b], 1), axis=0)) == len(np.unique(a)) == len(np.unique(b))
         assert len(np.unique(np.stack([a, c], 1), axis=0)) == len(np.unique(c)) >= len(np.unique(a))
-    assert sum(len(np.unique(c)) for _, _, c in values) > sum(len(np.unique(a)) for a in by_query)
+        assert len(np.unique(np.stack([c, d], 1), axis=0)) == len(np.unique(c)) >= len(np.unique(d))
+    assert sum(len(np.unique(c)) for c in split) > sum(len(np.unique(a)) for a in by_query)
     bad = CliRunner().invoke(main, [*_args(sim8, pipe.store.root), "infer", "--set", "infer.ids=nearest"])
     assert bad.exit_code != 0 and "infer.ids" in bad.output, bad.output
 
