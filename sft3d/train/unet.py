@@ -14,7 +14,7 @@ classifier: the decoder-path features of every stride are returned for a Mask3D-
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor, nn
@@ -90,13 +90,12 @@ TINY = UNetConfig(
 )
 """Strides 1, 2, 4, 8; 0.71 M parameters."""
 
-TINY_DEEP = UNetConfig(
-    in_channels=2,
-    stem=16,
-    enc_channels=(32, 48, 64, 96),
-    dec_channels=(64, 48, 32, 16),
-    enc_blocks=(1, 1, 1, 1),
-    dec_blocks=(1, 1, 1, 1),
+TINY_DEEP = replace(
+    TINY,
+    enc_channels=(*TINY.enc_channels, 96),
+    dec_channels=(64, *TINY.dec_channels),
+    enc_blocks=(1,) * 4,
+    dec_blocks=(1,) * 4,
 )
 """TINY with a fifth level (stride 16, 4.8 m voxels at 0.3 m): the stride-8 features the decoder reads
 see about twice as far, for objects larger than TINY's receptive field; the added convolutions run
