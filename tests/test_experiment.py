@@ -5,6 +5,7 @@ each run's predictions, resumed from the store (after a finished run and after k
 from __future__ import annotations
 
 import json
+import os
 import shlex
 import shutil
 import signal
@@ -24,7 +25,7 @@ from conftest import REPO, TRAIN_SETS  # noqa: E402
 from sft3d.app import experiment as exp  # noqa: E402
 from sft3d.app.experiment_claims import verdict  # noqa: E402
 from sft3d.app.experiment_defs import known_experiments, load  # noqa: E402
-from sft3d.app.experiment_report import fmt_cell, mean_std  # noqa: E402
+from sft3d.app.experiment_report import busy, efficiency_markdown, fmt_cell, mean_std  # noqa: E402
 from sft3d.cli import main  # noqa: E402
 from sft3d.eval.rules import METRIC_KEYS  # noqa: E402
 from sft3d.sim.splits import DEVELOPMENT, manifest, write_manifest  # noqa: E402
@@ -309,8 +310,28 @@ def test_efficiency_table_from_the_runs_records(data, ran):
     assert row["preset"] == "tiny" and row["train_steps"] == STEPS and row["parameters"] > 100_000
     assert row["s_per_scan"] > 0 and row["fps"] == pytest.approx(1 / row["s_per_scan"])
     assert 0 < row["train_peak_gb"] < 64 and 0 < row["infer_peak_gb"] < 64
+    assert row["cpu_count"] == os.cpu_count() and row["train_load"] >= 0 and row["infer_load"] >= 0
     md = (data / "out" / "cost.md").read_text()
     assert "| sft3d tiny | cpu |" in md and "| UNIT / SFT3D (paper, GPU) | GPU |" in md and "0.49 | 2.01 | 4.16 |" in md
+
+
+def test_efficiency_table_flags_timings_taken_beside_other_work(tmp_path):
+    """A reused inference timed while the machine ran something else is marked, with its folder."""
+    (tmp_path / "cost.toml").write_text(EFFICIENCY)
+    cost = load(tmp_path / "cost.toml")
+    row = {
+        "variant": "tiny", "preset": "tiny", "device": "cpu", "parameters": 910_000, "weights_mb": 3.6,
+        "s_per_step": 0.64, "train_s": 505.0, "train_steps": 1000, "train_peak_gb": 3.3, "test_set": "real",
+        "infer_scans": 6, "s_per_scan": 0.863, "fps": 1.16, "infer_peak_gb": 0.5, "cpu_count": 2,
+        "train_load": 2.1, "infer_load": 3.4, "train_fp": "aaaa", "infer_fp": "bbbb",
+    }  # fmt: skip
+    header = {"command": "", "commit": "c", "date": "d", "data": {}, "note": "", "steps": 0, "budget": None}
+    md = efficiency_markdown(cost, [row], header, [])
+    assert "| 2.1 / 3.4 ⚠; 2 |" in md  # 3.4 > 2 cores + 1; 2.1 is the training's own threads
+    assert "⚠ Timed beside other work: tiny's inference (infer/bbbb)." in md and "train/aaaa" not in md
+    old = efficiency_markdown(cost, [{**row, "train_load": None, "infer_load": None}], header, [])
+    assert "| ? / ?; 2 |" in old and "Timed beside" not in old  # made before the load was recorded
+    assert busy(3.01, 2) and not busy(3.0, 2) and not busy(None, 2) and not busy(9.0, None)
 
 
 def test_killed_experiment_resumes_where_it_stopped(data, ran, tmp_path):

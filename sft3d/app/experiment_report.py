@@ -156,6 +156,8 @@ def efficiency_row(experiment: str, variant: str, seed: int, test_set: str, trai
     n_scans = sum(r["stats"]["n_scans"] for r in recs)
     infer_s = sum(r["timing"]["infer_s"] for r in recs)
     p = train.params["train"]
+    loads = [r["timing"].get("load_1min") for r in recs]  # absent in artifacts made before it was recorded
+    cores = rec["timing"].get("cpu_count")
     return {
         "experiment": experiment,
         "variant": variant,
@@ -173,10 +175,25 @@ def efficiency_row(experiment: str, variant: str, seed: int, test_set: str, trai
         "s_per_scan": infer_s / max(n_scans, 1),
         "fps": n_scans / infer_s if infer_s > 0 else None,
         "infer_peak_gb": round(max(r["timing"]["worker_peak_rss_mb"] for r in recs) / 1024, 3),
+        "train_load": rec["timing"].get("load_1min"),
+        "infer_load": None if None in loads else max(loads),
+        "cpu_count": cores,
         "train_fp": tr.short,
         "infer_fp": inf.short,
         "note": "",
     }
+
+
+def busy(load: float | None, cores: int | None) -> bool:
+    """Whether a timing was taken beside other work: the machine's 1-minute load average at its end
+    above what the timed process itself can use (one thread a core) plus one."""
+    return load is not None and cores is not None and load > cores + 1
+
+
+def _load_cell(load: float | None, cores: int | None) -> str:
+    if load is None:
+        return "?"
+    return f"{load:.1f}" + (" ⚠" if busy(load, cores) else "")
 
 
 def efficiency_markdown(exp: Experiment, rows: list[dict], header: dict, notes: list[str]) -> str:
@@ -184,28 +201,43 @@ def efficiency_markdown(exp: Experiment, rows: list[dict], header: dict, notes: 
     lines += [
         "Peak memory: the peak resident memory (host RSS) of the process that trained or ran the model — on a",
         "CPU the model's memory; the paper's figure is GPU memory. Inference: online, scan by scan, the mean",
-        "over the test set's scans (first scans included).",
+        "over the test set's scans (first scans included). Load: the machine's 1-minute load average when the",
+        'training / the inference ended ("?": not recorded); ⚠ marks more than the cores plus one, a timing',
+        "taken beside other work — not an idle figure.",
         "",
         "| model | device | parameters | weights MB | training s / step | training s (steps) | training peak GB | "
-        "inference s / scan | FPS | inference peak GB |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "inference s / scan | FPS | inference peak GB | load (training / inference; cores) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    flagged = []
     for r in rows:
         if r.get("note"):
-            lines.append(f"| {r['variant']} | {r['note']} |" + " |" * 8)
+            lines.append(f"| {r['variant']} | {r['note']} |" + " |" * 9)
             continue
+        cores = r.get("cpu_count")
+        if busy(r.get("train_load"), cores):
+            flagged.append(f"{r['variant']}'s training (train/{r['train_fp']})")
+        if busy(r.get("infer_load"), cores):
+            flagged.append(f"{r['variant']}'s inference (infer/{r['infer_fp']})")
         lines.append(
             f"| sft3d {r['preset']} | {r['device']} | {r['parameters'] / 1e6:.2f} M | {r['weights_mb']:.1f} | "
             f"{r['s_per_step']:.2f} | {r['train_s']:.0f} ({r['train_steps']}) | {r['train_peak_gb']:.2f} | "
             f"{r['s_per_scan']:.3f} ({r['test_set']}, {r['infer_scans']} scans) | "
-            f"{r['fps']:.2f} | {r['infer_peak_gb']:.2f} |"
+            f"{r['fps']:.2f} | {r['infer_peak_gb']:.2f} | "
+            f"{_load_cell(r.get('train_load'), cores)} / {_load_cell(r.get('infer_load'), cores)}; {cores or '?'} |"
         )
     p = exp.paper
     if p:
         lines.append(
             f"| UNIT / SFT3D (paper, GPU) | GPU | – | – | – | – | – | {p.get('s_per_scan', float('nan')):.2f} | "
-            f"{p.get('fps', float('nan')):.2f} | {p.get('memory_gb', float('nan')):.2f} |"
+            f"{p.get('fps', float('nan')):.2f} | {p.get('memory_gb', float('nan')):.2f} | – |"
         )
+    if flagged:
+        lines += [
+            "",
+            f"⚠ Timed beside other work: {', '.join(flagged)}. A stored artifact is reused as it is: to time it",
+            "idle, move that folder out of the store and run the experiment again on an otherwise idle machine.",
+        ]
     return "\n".join(lines) + "\n"
 
 

@@ -103,6 +103,10 @@ def _compute_and_commit(task: UnitTask, art: Artifact) -> dict:
             "cpu_s": round(time.process_time() - c0, 4),
             # ru_maxrss is the worker's peak so far (KiB on Linux), not this unit's alone.
             "worker_peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            # the machine's 1-minute load average when the unit ended, beside its core count: a timing
+            # taken while other work ran (load well above what the unit itself uses) is not an idle one
+            "load_1min": round(os.getloadavg()[0], 2),
+            "cpu_count": os.cpu_count(),
             "host": socket.gethostname(),
             "pid": os.getpid(),
             **to_jsonable(stage_timing),
