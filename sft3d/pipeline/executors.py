@@ -90,6 +90,19 @@ def _ignore_ctrl_c() -> None:
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
+# loky's resource tracker, a process of its own, warns when it exits about the semaphores of workers
+# that died without unregistering them, then unlinks them itself. A run stopped by Ctrl-C or SIGTERM
+# stops its workers mid-unit, so under load those lines (often for a semaphore already gone) came
+# after the run's one-line message. The tracker takes this process's -W options (sys.warnoptions).
+QUIET_TRACKER = "ignore::UserWarning:joblib.externals.loky.backend.resource_tracker"
+
+
+def quiet_loky_resource_tracker() -> None:
+    """Have the resource tracker loky starts from this process skip its shutdown warnings."""
+    if QUIET_TRACKER not in sys.warnoptions:
+        sys.warnoptions.append(QUIET_TRACKER)
+
+
 def _malloc_trim() -> Callable[[int], int] | None:
     """glibc's ``malloc_trim`` (None elsewhere, e.g. musl or macOS)."""
     try:
@@ -327,6 +340,7 @@ def executor(spec: ExecutorSpec) -> Iterator[Callable[[Callable[[Any], Any], Ite
 
     import joblib
 
+    quiet_loky_resource_tracker()
     with joblib.parallel_config(backend="loky", inner_max_num_threads=1):
 
         def map_unordered(fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[Any]:
