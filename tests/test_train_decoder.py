@@ -229,6 +229,22 @@ def test_merge_joins_queries_that_claim_each_others_segments():
     assert merge_queries(logits2, heavy2, 0, 0.5).tolist() == [0, 0, 1, 1, 1, 1, 1, 3, 4]
 
 
+def test_most_frequent_partner_by_hand_and_beyond_packed_keys():
+    """a = 3: b 5 twice, 2 once → 5 (2 times); a = 1: b 8 and 4 once each → the smaller, 4; a = 7:
+    b 0 once. The same pairs shifted past what one int64 packs (b ≥ 2**21, a ≥ 2**42, negatives)
+    give the same answer through the other path."""
+    from sft3d.train.online import most_frequent_partner
+
+    a = np.array([3, 1, 3, 7, 1, 3], dtype=np.int64)
+    b = np.array([5, 8, 2, 0, 4, 5], dtype=np.int64)
+    pa, pb, n = most_frequent_partner(a, b)
+    assert (pa.tolist(), pb.tolist(), n.tolist()) == ([1, 3, 7], [4, 5, 0], [1, 2, 1])
+    for da, db in ((0, 1 << 21), (1 << 42, 0), (-10, 0), (0, -3)):
+        qa, qb, m = most_frequent_partner(a + da, b + db)
+        assert (qa.tolist(), qb.tolist(), m.tolist()) == ([1 + da, 3 + da, 7 + da], [4 + db, 5 + db, db], [1, 2, 1])
+    assert all(len(x) == 0 for x in most_frequent_partner(a[:0], b[:0]))
+
+
 def test_join_segments_on_one_previous_id_by_hand():
     """BEV cells of 0.5 m. The previous scan: id 7 on cells (0, 0) and (1, 0), id 9 on cell (10, 0)
     (9 twice against one 7: the majority's), ground (0) on cell (0, 1). This scan: segments 4 and 6

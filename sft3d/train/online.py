@@ -200,6 +200,29 @@ def _cell_keys(xy: np.ndarray, size: float) -> np.ndarray:
     return (cell[:, 0] << 21) | cell[:, 1]
 
 
+def most_frequent_partner(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each distinct value of ``a`` ((N,) int64, sorted in the output): the value of ``b`` ((N,)
+    int64) it is paired with most often (ties: the smallest), and how often.
+
+    ``np.unique(axis=0)`` of the (N, 2) pairs gives the same but sorts them as opaque bytes: 20× slower
+    on a scan's 100k points, a third of an online scan's linking."""
+    if len(a) == 0:
+        return a, b, np.zeros(0, dtype=np.int64)
+    if min(a.min(), b.min()) >= 0 and a.max() < 1 << 42 and b.max() < 1 << 21:
+        # one int64 per pair (a cell key has 42 bits), one sort: as fast again as the lexsort
+        pairs, n = np.unique((a << 21) | b, return_counts=True)
+        pa, pb = pairs >> 21, pairs & ((1 << 21) - 1)
+    else:
+        order = np.lexsort((b, a))
+        a, b = a[order], b[order]
+        starts = np.flatnonzero(np.r_[True, (a[1:] != a[:-1]) | (b[1:] != b[:-1])])
+        pa, pb, n = a[starts], b[starts], np.diff(np.r_[starts, len(a)])
+    best = np.lexsort((-n, pa))  # stable: of equal counts, the smallest b (pairs are sorted by b) first
+    pa, pb, n = pa[best], pb[best], n[best]
+    first = np.r_[True, pa[1:] != pa[:-1]]
+    return pa[first], pb[first], n[first]
+
+
 def join_segments(
     seg: np.ndarray, xy: np.ndarray, prev_xy: np.ndarray, prev_labels: np.ndarray, share: float, cell: float = 0.5
 ) -> np.ndarray:
@@ -217,13 +240,8 @@ def join_segments(
     rows = np.flatnonzero(seg != 0)
     if not fg.any() or len(rows) == 0:
         return seg
-    # each previous cell's majority id: (key, id) pairs by key, the most frequent first
-    pairs, counts = np.unique(
-        np.stack([_cell_keys(prev_xy[fg], cell), prev_labels[fg].astype(np.int64)], 1), axis=0, return_counts=True
-    )
-    pairs = pairs[np.lexsort((-counts, pairs[:, 0]))]
-    first = np.r_[True, pairs[1:, 0] != pairs[:-1, 0]]
-    cell_key, cell_id = pairs[first, 0], pairs[first, 1]
+    # each previous cell's majority id (sorted by cell key)
+    cell_key, cell_id, _ = most_frequent_partner(_cell_keys(prev_xy[fg], cell), prev_labels[fg].astype(np.int64))
     keys = _cell_keys(xy[rows], cell)
     at = np.minimum(np.searchsorted(cell_key, keys), len(cell_key) - 1)
     under = np.where(cell_key[at] == keys, cell_id[at], 0)  # the previous id under each point, 0: none
@@ -233,14 +251,11 @@ def join_segments(
     hit = under > 0
     if not hit.any():
         return seg
-    sp, sp_count = np.unique(np.stack([seg_row[hit], under[hit]], 1), axis=0, return_counts=True)
-    sp_order = np.lexsort((-sp_count, sp[:, 0]))
-    sp, sp_count = sp[sp_order], sp_count[sp_order]
-    top = np.r_[True, sp[1:, 0] != sp[:-1, 0]]
+    hit_row, hit_id, hit_count = most_frequent_partner(seg_row[hit].astype(np.int64), under[hit])
     top_id = np.zeros(len(segs), dtype=np.int64)
     top_share = np.zeros(len(segs))
-    top_id[sp[top, 0]] = sp[top, 1]
-    top_share[sp[top, 0]] = sp_count[top] / size[sp[top, 0]]
+    top_id[hit_row] = hit_id
+    top_share[hit_row] = hit_count / size[hit_row]
     on = (top_id > 0) & (top_share >= share)
     if np.unique(top_id[on]).size == on.sum():  # no two segments on one id
         return seg
