@@ -101,13 +101,15 @@ def boundary_links(
     min_points: int,
     before: tuple[np.ndarray, np.ndarray] | None = None,
     steps: int = 1,
+    hulls: tuple[dict[int, Hull] | None, dict[int, Hull] | None] = (None, None),
 ) -> list[tuple[int, int, float]]:
     """Links across a window boundary: segments of window k's last scan (``a``) and window k+1's
     first scan (``b``), BEV points in one frame. ``before``: (xy, labels) of the scan before ``a``; each
     hull of ``a`` is then also tried moved by its segment's centroid step × ``steps`` (scans between
-    the two boundary scans), so moving objects link too. None: the plain rule."""
-    a_hulls = segment_hulls(a_xy, a_labels, min_points)
-    b_hulls = segment_hulls(b_xy, b_labels, min_points)
+    the two boundary scans), so moving objects link too. None: the plain rule. ``hulls``: ``a``'s and
+    ``b``'s :func:`segment_hulls` when the caller has them already (None: computed here)."""
+    a_hulls = segment_hulls(a_xy, a_labels, min_points) if hulls[0] is None else hulls[0]
+    b_hulls = segment_hulls(b_xy, b_labels, min_points) if hulls[1] is None else hulls[1]
     moved = None
     if before is not None:
         now = segment_centroids(a_xy, a_labels)

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 from ..ops.frames import to_frame
-from ..ops.linking import boundary_links, centroid_links
+from ..ops.linking import Hull, boundary_links, centroid_links, segment_hulls
 from .data import make_input
 from .model import OnlineSegmenter
 
@@ -115,6 +115,9 @@ class LinkingTracker(QueryTracker):
         self.join = join
         self.join_cell = join_cell
         self.recent: list[tuple[np.ndarray, np.ndarray]] = []  # (BEV (N, 2), labels (N,)) of the last 2 scans
+        # the BEV hulls of the last scan's ids (None: not computed): its segments' hulls, renamed
+        self.recent_hulls: dict[int, Hull] | None = None
+        self._segment_hulls: dict[int, Hull] | None = None  # this scan's by segment, once computed
         # id → (BEV centroid (2,) where last seen, its step per scan (2,), the scan it was last seen on)
         self.tracks: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
         self.scan = 0
@@ -152,6 +155,13 @@ class LinkingTracker(QueryTracker):
             lut[j] = new
         labels = lut[inv]
         self.recent = (self.recent + [(xy, labels)])[-2:]
+        # an id's points are its segment's, in the same order (ids are one-to-one with segments): the
+        # same hull, so the next scan's links need not recompute it
+        hull_of, fg = self._segment_hulls, lut[segs != 0]
+        self.recent_hulls = None  # recomputed from the labels on the next scan
+        if hull_of is not None and len(np.unique(fg)) == len(fg):
+            self.recent_hulls = {int(lut[j]): hull_of[sg] for j, sg in enumerate(segs.tolist()) if sg in hull_of}
+        self._segment_hulls = None
         self._update_tracks({int(lut[j]): cent[j, :2] for j, sg in enumerate(segs.tolist()) if sg != 0})
         return labels
 
@@ -171,7 +181,9 @@ class LinkingTracker(QueryTracker):
         if not self.recent:
             return linked
         before = self.recent[0] if len(self.recent) == 2 else None
-        for prev_id, b, _ in boundary_links(*self.recent[-1], xy, seg, self.iou, self.min_points, before):
+        self._segment_hulls = segment_hulls(xy, seg, self.min_points)
+        hulls = (self.recent_hulls, self._segment_hulls)
+        for prev_id, b, _ in boundary_links(*self.recent[-1], xy, seg, self.iou, self.min_points, before, hulls=hulls):
             linked[b] = prev_id
         if self.radius > 0:  # small segments' hulls barely overlap from one scan to the next
             taken = set(linked.values())
