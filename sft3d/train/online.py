@@ -216,8 +216,8 @@ def most_frequent_partner(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.
     """For each distinct value of ``a`` ((N,) int64, sorted in the output): the value of ``b`` ((N,)
     int64) it is paired with most often (ties: the smallest), and how often.
 
-    ``np.unique(axis=0)`` of the (N, 2) pairs gives the same but sorts them as opaque bytes: 20× slower
-    on a scan's 100k points, a third of an online scan's linking."""
+    ``np.unique(axis=0)`` of the (N, 2) pairs gives the same but sorts them as opaque bytes, several
+    times slower: in :func:`join_segments` it was a third of the online linking's time."""
     if len(a) == 0:
         return a, b, np.zeros(0, dtype=np.int64)
     if min(a.min(), b.min()) >= 0 and a.max() < 1 << 42 and b.max() < 1 << 21:
