@@ -137,24 +137,20 @@ def test_a_stopped_runs_loky_resource_tracker_prints_nothing(tmp_path):
     semaphore registered and never unregistered stands for that worker's."""
     script = tmp_path / "stopped.py"
     script.write_text(
-        "import os\n"
         "from sft3d.pipeline import ExecutorSpec\n"
         "from sft3d.pipeline.executors import executor\n"
         "from joblib.externals.loky.backend import resource_tracker\n"
         "with executor(ExecutorSpec('local', jobs=2)) as run:\n"
         "    assert sorted(run(abs, [-1, -2])) == [1, 2]\n"
-        "    resource_tracker.register('/sft3d-test-left-behind', 'semlock')\n"
-        "    os._exit(0)\n"
+        "resource_tracker.register('/sft3d-test-left-behind', 'semlock')\n"
     )
     out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0 and out.stderr == ""
+    assert out.returncode == 0 and out.stderr == "", out.stderr
     # the same left-behind semaphore from a process that did not ask: the tracker's warnings
     plain = tmp_path / "plain.py"
     plain.write_text(
-        "import os\n"
         "from joblib.externals.loky.backend import resource_tracker\n"
         "resource_tracker.register('/sft3d-test-left-behind', 'semlock')\n"
-        "os._exit(0)\n"
     )
     out = subprocess.run([sys.executable, str(plain)], capture_output=True, text=True, timeout=120)
     assert "leaked semlock" in out.stderr
