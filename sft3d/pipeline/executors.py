@@ -181,9 +181,23 @@ def _with_worker_env(fn: Callable[[Any], Any], task: Any) -> Any:
         release_memory()
 
 
+@functools.cache
+def one_blas_thread() -> None:
+    """numpy's BLAS (OpenBLAS) on one thread in this process from now on, as in a worker (joblib
+    starts loky workers so); torch's own threads are not touched.
+
+    Every matrix product of the stages is skinny — (N, 3) points times a (3, 3) rotation — and a
+    second BLAS thread only costs: ``to_frame`` of a scan is several times faster on one (the same
+    bits), and an idle BLAS thread spins for a while after each call, on a core torch's threads want."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1, user_api="blas")
+
+
 def map_here(fn: Callable[[Any], Any], tasks: Iterable[Any]) -> Iterator[Any]:
     """The serial map: the tasks one after the other in this process (tuned as a worker would be)."""
     keep_scan_arrays_on_the_heap()
+    one_blas_thread()
     return (fn(t) for t in tasks)
 
 
