@@ -157,7 +157,7 @@ def efficiency_row(experiment: str, variant: str, seed: int, test_set: str, trai
     infer_s = sum(r["timing"]["infer_s"] for r in recs)
     p = train.params["train"]
     loads = [r["timing"].get("load_1min") for r in recs]  # absent in artifacts made before it was recorded
-    cores = rec["timing"].get("cpu_count")
+    cores = rec["timing"].get("cpu_count") or max((r["timing"].get("cpu_count") or 0 for r in recs), default=0) or None
     return {
         "experiment": experiment,
         "variant": variant,
