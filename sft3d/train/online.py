@@ -117,7 +117,6 @@ class LinkingTracker(QueryTracker):
         self.recent: list[tuple[np.ndarray, np.ndarray]] = []  # (BEV (N, 2), labels (N,)) of the last 2 scans
         # the BEV hulls of the last scan's ids (None: not computed): its segments' hulls, renamed
         self.recent_hulls: dict[int, Hull] | None = None
-        self._segment_hulls: dict[int, Hull] | None = None  # this scan's by segment, once computed
         # id → (BEV centroid (2,) where last seen, its step per scan (2,), the scan it was last seen on)
         self.tracks: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
         self.scan = 0
@@ -138,7 +137,7 @@ class LinkingTracker(QueryTracker):
         segs, inv, cent = _means(seg, xyz_seq)
         # BEV centroids of this scan's segments (ground left out), for the centroid links
         seg_xy = {int(sg): cent[j, :2] for j, sg in enumerate(segs.tolist()) if sg != 0}
-        linked = self._links(xy, seg, seg_xy)
+        linked, hull_of = self._links(xy, seg, seg_xy)
         taken = set(linked.values())
         lut = np.zeros(len(segs), dtype=np.int32)
         for j, sg in enumerate(segs.tolist()):
@@ -157,11 +156,10 @@ class LinkingTracker(QueryTracker):
         self.recent = (self.recent + [(xy, labels)])[-2:]
         # an id's points are its segment's, in the same order (ids are one-to-one with segments): the
         # same hull, so the next scan's links need not recompute it
-        hull_of, fg = self._segment_hulls, lut[segs != 0]
+        fg = lut[segs != 0]
         self.recent_hulls = None  # recomputed from the labels on the next scan
         if hull_of is not None and len(np.unique(fg)) == len(fg):
             self.recent_hulls = {int(lut[j]): hull_of[sg] for j, sg in enumerate(segs.tolist()) if sg in hull_of}
-        self._segment_hulls = None
         self._update_tracks({int(lut[j]): cent[j, :2] for j, sg in enumerate(segs.tolist()) if sg != 0})
         return labels
 
@@ -174,15 +172,18 @@ class LinkingTracker(QueryTracker):
         self.tracks = {i: t for i, t in self.tracks.items() if self.scan - t[2] <= self.memory}
         self.scan += 1
 
-    def _links(self, xy: np.ndarray, seg: np.ndarray, seg_xy: dict[int, np.ndarray]) -> dict[int, int]:
+    def _links(
+        self, xy: np.ndarray, seg: np.ndarray, seg_xy: dict[int, np.ndarray]
+    ) -> tuple[dict[int, int], dict[int, Hull] | None]:
         """This scan's segment → an earlier id: BEV hulls against the previous scan first, then centroids
-        (``seg_xy``: each segment's BEV centroid) against every id seen on the last ``memory`` + 1 scans."""
+        (``seg_xy``: each segment's BEV centroid) against every id seen on the last ``memory`` + 1 scans;
+        with this scan's BEV hulls by segment (None on the first scan, which links nothing)."""
         linked: dict[int, int] = {}
         if not self.recent:
-            return linked
+            return linked, None
         before = self.recent[0] if len(self.recent) == 2 else None
-        self._segment_hulls = segment_hulls(xy, seg, self.min_points)
-        hulls = (self.recent_hulls, self._segment_hulls)
+        seg_hulls = segment_hulls(xy, seg, self.min_points)
+        hulls = (self.recent_hulls, seg_hulls)
         for prev_id, b, _ in boundary_links(*self.recent[-1], xy, seg, self.iou, self.min_points, before, hulls=hulls):
             linked[b] = prev_id
         if self.radius > 0:  # small segments' hulls barely overlap from one scan to the next
@@ -193,7 +194,7 @@ class LinkingTracker(QueryTracker):
             unlinked = {b: c for b, c in seg_xy.items() if b not in linked}
             for prev_id, b, _ in centroid_links(expected, unlinked, self.radius):
                 linked[b] = prev_id
-        return linked
+        return linked, seg_hulls
 
     def _own_or_new_id(self, q: int | None, centroid: np.ndarray, taken: set[int]) -> int:
         """An unlinked segment's id: its query's (q; None for a split-off part) when no segment took it
