@@ -172,12 +172,14 @@ def main(ctx, store, dataset, root, sequences, config_file, sets):
 def run(opts, stage, spec, shard, redo, quiet):
     """Run STAGE and whatever it needs upstream; finished units are kept, so a rerun resumes.
 
-    STAGE is one of: ground, aggregate, cluster, link, validmap, objects, synth, pretrain, train, infer.
+    STAGE is one of: ground, aggregate, cluster, link, validmap, objects, synth, pretrain, train, infer,
+    relabel, retrain (the last two: a second round of self-training on the model's own labels).
 
     \b
     Example:
         sft3d run ground --root ../shared/data/semkitti-seq00-0to5 -j 2
         sft3d run link --root data/sim --redo-unit 00
+        sft3d run retrain --root data/sim
     """
     from .app import runs
     from .pipeline.progress import progress_for

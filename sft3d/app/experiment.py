@@ -260,7 +260,7 @@ def _train_key(p: Plan, exp: defs.Experiment, v: defs.Variant, seed: int) -> tup
     are what is decided; any one value tells the same configurations apart)."""
     sets = _train_sets(p.train_opts.sets, exp, v, seed, None) + ("train.steps=1000",)
     pipe = open_pipeline(dataclasses.replace(p.train_opts, sets=sets))
-    return pipe.fingerprint("train"), pipe.fingerprint("pretrain")
+    return pipe.fingerprint(v.model_stage), pipe.fingerprint("pretrain")
 
 
 def _used_test_sets(exp: defs.Experiment, p: Plan) -> list[TestSet]:
@@ -341,7 +341,7 @@ class Runner:
             self.plan.train_opts, sets=_train_sets(self.plan.train_opts.sets, exp, v, seed, self.plan.steps)
         )
         pipe = open_pipeline(opts)
-        if not pipe.artifact("train").is_complete():
+        if not pipe.artifact(v.model_stage).is_complete():
             pipe.run("synth", self.spec, None, self.progress)  # pseudo-labels, synthetic sequences: here
             for note in pipe.artifact("synth").manifest()["summary"].get("notes", []):
                 note = f"synth: {note}"  # e.g. more objects asked for than the database holds
@@ -350,15 +350,19 @@ class Runner:
                     self.say(f"warning: {note}")
             params = pipe.params["train"]
             stored = pipe.params["pretrain"].steps if pipe.artifact("pretrain").is_complete() else 0
+            what = "train" if v.model_stage == "train" else f"train, then {v.model_stage}"
             self.say(
-                f"{exp.name} / {v.name} / seed {seed}: train ({params.steps} steps); {self.eta.line(params.steps, stored)}"
+                f"{exp.name} / {v.name} / seed {seed}: {what} ({params.steps} steps); "
+                f"{self.eta.line(params.steps, stored)}"
             )
             self.eta.started()
-            run_in_child("train", opts)
+            run_in_child(v.model_stage, opts)  # its upstream stages first (train, for retrain)
         return opts, pipe
 
-    def infer(self, train_pipe: Pipeline, ts: TestSet, sets: tuple[str, ...]) -> tuple[Options, Pipeline]:
-        model = _relative(train_pipe.reader("train").model_dir())
+    def infer(
+        self, train_pipe: Pipeline, ts: TestSet, sets: tuple[str, ...], model_stage: str = "train"
+    ) -> tuple[Options, Pipeline]:
+        model = _relative(train_pipe.reader(model_stage).model_dir())
         opts = _test_opts(self.plan.train_opts, ts, sets + (f"infer.model={model}",))
         pipe = open_pipeline(opts)
         if not pipe.artifact("infer").is_complete():
@@ -489,13 +493,13 @@ def _trained_rows(runner: Runner, exp: defs.Experiment, v: defs.Variant, seed: i
     for ts in _used_test_sets(exp, runner.plan):
         for rule in exp.id_rules or (None,):
             extra = train_opts.sets + ((f"infer.ids={rule}",) if rule else ())
-            test_opts, pipe = runner.infer(train_pipe, ts, extra)
+            test_opts, pipe = runner.infer(train_pipe, ts, extra, v.model_stage)
             scores = evaluate_stage(pipe, "infer").summary()
             row = _row(exp, v, seed, ts, scores)
             row.update(
                 ids=pipe.params["infer"].ids,
                 steps=int(train_pipe.params["train"].steps),
-                train_fp=train_pipe.artifact("train").short,
+                train_fp=train_pipe.artifact(v.model_stage).short,
                 pred_stage="infer",
                 pred_fp=pipe.artifact("infer").short,
                 eval_command=eval_command(test_opts, "infer"),
@@ -627,7 +631,7 @@ def _training_runs(p: Plan, settings: Settings) -> dict[str, dict[str, bool]]:
                 continue
             for seed in p.seeds_of(exp, settings):
                 sets = _train_sets(p.train_opts.sets, exp, v, seed, p.steps)
-                art = open_pipeline(dataclasses.replace(p.train_opts, sets=sets)).artifact("train")
+                art = open_pipeline(dataclasses.replace(p.train_opts, sets=sets)).artifact(v.model_stage)
                 runs[art.fp] = art.is_complete()
     return out
 

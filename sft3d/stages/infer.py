@@ -7,66 +7,25 @@ is a parameter, so a new model is a new artifact."""
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import ClassVar
 
-import numpy as np
-from pydantic import Field
-
-from ..config.model import StageParams
 from ..errors import PipelineError
-from ..io.ragged import RaggedGroup, RaggedWriter
-from ..pipeline.stage import Reader, Stage, StageContext
-
-LABELS = "labels.zarr"
+from ..pipeline.stage import Stage, StageContext
+from .online_labels import LabelsReader, OnlineParams, label_sequence, labels_scan_values, summarize_labels
 
 
-class InferParams(StageParams):
+class InferParams(OnlineParams):
     """Online inference with a trained model (``sft3d infer``)."""
 
     # where the model is (its digest is what counts, so moving the folder keeps the artifact current)
     UNFINGERPRINTED: ClassVar[tuple[str, ...]] = ("model",)
-    # added after artifacts were made, at the value that changes nothing: earlier artifacts stay current
-    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"merge": 0.0, "link_join": 0.0, "link_join_cell": 0.5}
 
     model: str = ""  # folder with weights.safetensors + config.json; "": this store's current train artifact
     model_digest: str = ""  # filled in from the model's files: a new model is a new artifact
-    jump: float = Field(10.0, gt=0)  # metres: a query whose centroid moves further between scans gets a new id
-    # "chain": scan t's output queries feed scan t+1 over the whole sequence (the paper's rule);
-    # "hop": scan t+1 gets scan t's queries decoded from the learned ones (what training shows)
-    carry: Literal["chain", "hop"] = "chain"
-    # FPS-seeded models: a query slot (not ground's) that owns no voxel of a scan starts over, for the next
-    # scan, on its coarse voxels farthest from the other queries (objects entering get queries), new id
-    reseed: bool = True
-    # "link" (sft3d's): each scan's segments linked to earlier ones, first by BEV hull IoU with the previous
-    # scan's (as "++" links windows), then by centroid distance, the query's own id as fallback; "query": a
-    # query keeps its id while its centroid does not jump (the paper's rule; split and link_* then unused).
-    # (the two rules' scores: docs/results/train_tiny.md)
-    ids: Literal["query", "link"] = "link"
-    link_iou: float = Field(0.3, gt=0, lt=1)  # the least BEV hull IoU that links two segments
-    link_radius: float = Field(1.0, ge=0)  # metres: then centroids closer than this link (0: hulls only)
-    link_memory: int = Field(5, ge=0)  # scans an id may be missing and still be linked by its centroid
-    # metres, > 0: a query's voxels split into the parts connected within this distance; the heaviest
-    # keeps the query, each other is a segment of its own (0: one segment per query)
-    split: float = Field(1.0, ge=0)
-    # > 0, ids "link" only (like split): two queries whose masks each claim (logit > 0) at least this share
-    # of the other's segment are one segment, the lower-numbered query's (0: off; labels only, the queries
-    # carried are unchanged). The default's record: docs/results/merge.md
-    merge: float = Field(0.7, ge=0, le=1)
-    # > 0, ids "link" only: segments with at least this share of their points on the BEV cells
-    # (link_join_cell) of one id of the previous scan are one segment (a large object's parts, won by several queries,
-    # lie on the one id it had); 0: off. The default's record: docs/results/link_join.md
-    link_join: float = Field(0.3, ge=0, le=1)
-    link_join_cell: float = Field(0.5, gt=0)  # metres: the BEV cells of link_join
-    device: str = "cpu"
 
 
-class InferReader(Reader):
-    """Per sequence: ``labels.zarr`` (``track`` (N,) int32 over the scans in attrs ``scans``), as ``link``."""
-
-    def labels(self, seq_id: str) -> RaggedGroup:
-        return RaggedGroup(self.unit_dir(seq_id) / LABELS)
+InferReader = LabelsReader  # per sequence: labels.zarr, as link's
 
 
 class InferStage(Stage):
@@ -84,9 +43,7 @@ class InferStage(Stage):
         return list(ctx.dataset.sequence_ids)
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
-        from ..train import cpu_kernels
         from ..train.modelfile import load_model
-        from ..train.online import segment_sequence
 
         p: InferParams = ctx.params
         if not p.model:
@@ -94,62 +51,10 @@ class InferStage(Stage):
         model = load_model(Path(p.model), p.device)  # checks the folder: a damaged one is one line here
         if not p.model_digest:
             raise PipelineError(f"{p.model}: the model changed while it was being read; run again")
-        seq = ctx.dataset.sequence(unit)
-        writer = RaggedWriter(
-            out_dir / LABELS,
-            None,
-            {"track": (np.int32, ())},
-            {"stage": self.name, "sequence": unit, "fingerprint": ctx.artifact.fp},
-        )
-        scans: list[str] = []
-        ids: set[int] = set()
-
-        def stream():  # readable scans in order (bad ones skipped by the dataset's policy)
-            for scan, points, _ in seq.iter_scans():
-                scans.append(scan)
-                yield points, seq.pose(scan)
-
-        t0 = time.perf_counter()
-        for labels in segment_sequence(
-            model,
-            stream(),
-            p.jump,
-            p.device,
-            p.carry,
-            p.reseed,
-            p.ids,
-            p.link_iou,
-            p.link_radius,
-            p.link_memory,
-            p.split,
-            p.merge,
-            p.link_join,
-            p.link_join_cell,
-        ):
-            ids.update(np.unique(labels[labels > 0]).tolist())
-            writer.add(track=labels)
-        writer.group.attrs.update({"scans": scans, "skipped": seq.skipped})  # known only now
-        writer.close()
-        seconds = time.perf_counter() - t0
-        return {
-            "n_scans": len(scans),
-            "n_ids": len(ids),
-            "skipped": list(seq.skipped),
-            "timing": {
-                "infer_s": round(seconds, 3),
-                "s_per_scan": round(seconds / max(len(scans), 1), 4),
-                "cpu_kernels": cpu_kernels.active(p.device),
-            },
-        }
+        return label_sequence(ctx, p, model, unit, out_dir)
 
     def summarize(self, ctx, unit_stats):
-        return {
-            "n_scans": int(sum(s["n_scans"] for s in unit_stats.values())),
-            "n_ids": int(sum(s["n_ids"] for s in unit_stats.values())),
-        }
+        return summarize_labels(unit_stats)
 
     def scan_values(self, artifact, units):
-        for seq_id in units:
-            g = InferReader(artifact).labels(seq_id)
-            for i, scan in enumerate(g.attrs["scans"]):
-                yield seq_id, scan, g.scan("track", i)
+        return labels_scan_values(artifact, units)

@@ -14,34 +14,20 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
-from ..io.tables import TRAIN_METRICS_SCHEMA, write_table
 from ..pipeline.stage import StageContext
 from .training import (
-    METRICS_TABLE,
-    UNIT,
-    TrainingReader,
+    ModelReader,
     TrainingStage,
     TrainParams,
-    loss_by_stage,
-    plot_losses,
+    inspect_model,
     real_sources,
     run_training,
     synthetic_sources,
     train_config,
+    write_model_unit,
 )
 
-MODEL_DIR = "model"
-LOSS_PLOT = "loss.png"
-
-
-class TrainReader(TrainingReader):
-    """``model/model/`` (the exported model: ``weights.safetensors``, ``config.json``),
-    ``model/metrics.parquet`` (one row per step) and ``model/loss.png``."""
-
-    def model_dir(self) -> Path:
-        return self.unit_dir(UNIT) / MODEL_DIR
+TrainReader = ModelReader
 
 
 class TrainStage(TrainingStage):
@@ -65,8 +51,6 @@ class TrainStage(TrainingStage):
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
         from ..train.loop import read_checkpoint
-        from ..train.model import n_parameters
-        from ..train.modelfile import save_model
 
         p: TrainParams = ctx.params
         cfg = train_config(p)
@@ -74,36 +58,7 @@ class TrainStage(TrainingStage):
         synth = synthetic_sources(ctx) if p.pcss and p.synthetic_ratio > 0 else []
         start = read_checkpoint(ctx.input("pretrain").state_path(), cfg.device)  # stage 1's end state
         trainer, rows, timing = run_training(ctx, unit, cfg, real, synth, p.steps, start)
-        save_model(trainer.model, out_dir / MODEL_DIR, p.model_dump())
-        write_table(out_dir / METRICS_TABLE, rows, TRAIN_METRICS_SCHEMA)
-        plot_losses(rows, out_dir / LOSS_PLOT)
-        loss = np.asarray(rows["loss"], dtype=np.float64)
-        return {
-            "steps": len(loss),
-            "parameters": n_parameters(trainer.model),
-            "loss_by_stage": loss_by_stage(loss, np.asarray(rows["stage"])),
-            "real_sequences": len(real),
-            "synthetic_sequences": len(synth),
-            "timing": timing,
-        }
+        return write_model_unit(out_dir, trainer, rows, timing, p.model_dump(), real, synth)
 
     def inspect_extra(self, artifact, units):
-        """The loss curve, in tenths of the run."""
-        if UNIT not in units:
-            return {}
-        from ..train.modelfile import read_model_config
-
-        artifact.check_unit(UNIT)  # what inspect shows of the model is what was written
-        weights = read_model_config(TrainReader(artifact).model_dir())["weights"]
-        t = TrainReader(artifact).metrics()
-        n = len(t["step"])
-        if not n:
-            return {}
-        edges = np.linspace(0, n, min(n, 10) + 1).astype(int)
-        curve = {"steps": [], "stage": [], "loss": [], "dice": [], "bce": [], "consistency": []}
-        for a, b in zip(edges[:-1], edges[1:]):
-            curve["steps"].append(f"{t['step'][a]}–{t['step'][b - 1]}")
-            curve["stage"].append(int(t["stage"][b - 1]))
-            for k in ("loss", "dice", "bce", "consistency"):
-                curve[k].append(round(float(np.mean(t[k][a:b])), 4))
-        return {"model": {"weights_sha256": weights["sha256"], "weights_bytes": weights["bytes"]}, "loss_curve": curve}
+        return inspect_model(artifact, units)

@@ -1,6 +1,7 @@
-"""What the two training stages share: ``train.*``'s parameters (``TrainParams``; ``pretrain`` derives
-its own from them), the library configuration they map to, the training sources, the progress line
-and the loss plot. Not a stage: ``pretrain`` and ``train`` both import it, and never each other."""
+"""What the training stages share: ``train.*``'s parameters (``TrainParams``; ``pretrain`` derives
+its own from them, ``retrain`` reads them), the library configuration they map to, the training
+sources, the progress line, the loss plot and the reader of a trained model. Not a stage:
+``pretrain``, ``train`` and ``retrain`` import it, and never each other."""
 
 from __future__ import annotations
 
@@ -15,11 +16,13 @@ import numpy as np
 from pydantic import Field
 
 from ..config.model import StageParams
-from ..io.tables import read_table
+from ..io.tables import TRAIN_METRICS_SCHEMA, read_table, write_table
 from ..pipeline.stage import Reader, Stage, StageContext
 
 UNIT = "model"  # the one unit of both training stages
 METRICS_TABLE = "metrics.parquet"  # one row per step: stage, loss terms, instances, lr, seconds
+MODEL_DIR = "model"  # in the unit: the exported model (weights.safetensors, config.json)
+LOSS_PLOT = "loss.png"
 
 
 class TrainingReader(Reader):
@@ -27,6 +30,14 @@ class TrainingReader(Reader):
 
     def metrics(self) -> dict[str, list]:
         return read_table(self.unit_dir(UNIT) / METRICS_TABLE).to_pydict()
+
+
+class ModelReader(TrainingReader):
+    """``model/model/`` (the exported model: ``weights.safetensors``, ``config.json``),
+    ``model/metrics.parquet`` (one row per step) and ``model/loss.png``."""
+
+    def model_dir(self) -> Path:
+        return self.unit_dir(UNIT) / MODEL_DIR
 
 
 class TrainingStage(Stage):
@@ -181,12 +192,13 @@ class SequenceSource:
         return self.seq.pose(self.scans[i])
 
 
-def real_sources(ctx: StageContext) -> list[SequenceSource]:
-    """One source per sequence: the dataset's scans, the link stage's sequence-long ids as targets."""
-    link = ctx.input("link")
+def real_sources(ctx: StageContext, labels_stage: str = "link") -> list[SequenceSource]:
+    """One source per sequence: the dataset's scans, sequence-long ids as targets — the pseudo-labels
+    (``link``), or another stage's labels in their schema (``relabel``: a model's own)."""
+    labels = ctx.input(labels_stage)
     out = []
     for seq_id in ctx.dataset.sequence_ids:
-        g = link.labels(seq_id)
+        g = labels.labels(seq_id)
         out.append(
             SequenceSource(
                 seq_id, ctx.dataset.sequence(seq_id), list(g.attrs["scans"]), functools.partial(g.scan, "track")
@@ -294,6 +306,58 @@ def run_training(
         "cpu_kernels": backend,
     }
     return trainer, rows, timing
+
+
+def write_model_unit(
+    out_dir: Path,
+    trainer: Any,
+    rows: dict[str, list],
+    timing: dict[str, Any],
+    params: dict,
+    real: list[SequenceSource],
+    synth: list[SequenceSource],
+) -> dict:
+    """Write a finished run's unit — ``model/`` (weights + config.json with ``params``), the metric
+    rows, the loss plot — and return its stats."""
+    from ..train.model import n_parameters
+    from ..train.modelfile import save_model
+
+    save_model(trainer.model, out_dir / MODEL_DIR, params)
+    write_table(out_dir / METRICS_TABLE, rows, TRAIN_METRICS_SCHEMA)
+    plot_losses(rows, out_dir / LOSS_PLOT)
+    loss = np.asarray(rows["loss"], dtype=np.float64)
+    return {
+        "steps": len(loss),
+        "parameters": n_parameters(trainer.model),
+        "loss_by_stage": loss_by_stage(loss, np.asarray(rows["stage"])),
+        "real_sequences": len(real),
+        "synthetic_sequences": len(synth),
+        "timing": timing,
+    }
+
+
+def inspect_model(artifact: Any, units: list[str]) -> dict:
+    """What ``sft3d inspect`` shows of a trained model: its weights' digest and the loss curve, in
+    tenths of the run."""
+    if UNIT not in units:
+        return {}
+    from ..train.modelfile import read_model_config
+
+    artifact.check_unit(UNIT)  # what inspect shows of the model is what was written
+    reader = ModelReader(artifact)
+    weights = read_model_config(reader.model_dir())["weights"]
+    t = reader.metrics()
+    n = len(t["step"])
+    if not n:
+        return {}
+    edges = np.linspace(0, n, min(n, 10) + 1).astype(int)
+    curve: dict[str, list] = {"steps": [], "stage": [], "loss": [], "dice": [], "bce": [], "consistency": []}
+    for a, b in zip(edges[:-1], edges[1:]):
+        curve["steps"].append(f"{t['step'][a]}–{t['step'][b - 1]}")
+        curve["stage"].append(int(t["stage"][b - 1]))
+        for k in ("loss", "dice", "bce", "consistency"):
+            curve[k].append(round(float(np.mean(t[k][a:b])), 4))
+    return {"model": {"weights_sha256": weights["sha256"], "weights_bytes": weights["bytes"]}, "loss_curve": curve}
 
 
 def loss_by_stage(loss: np.ndarray, stage: np.ndarray) -> dict[str, dict[str, float | int]]:

@@ -1,0 +1,93 @@
+"""Stage ``retrain``: a second round of self-training (sft3d's, beyond the paper). Stage 2 again, on
+the labels the round-1 model gives the training sequences online (``relabel``) in place of the
+pseudo-labels; the synthetic sequences stay the ``synth`` stage's (objects from the pseudo-labels'
+database); every training setting is ``train.*``'s. It starts from the shared stage 1 of its seed
+(``pretrain``: the comparison with ``train`` is then the teacher alone) or from the round-1 model.
+
+Writes what ``train`` writes, in the unit ``model/``: ``model/`` (weights.safetensors + config.json),
+``metrics.parquet`` (stage 1's rows, then this round's stage 2) and ``loss.png``; checkpoints in
+``model.work/``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+
+from ..config.model import StageParams
+from ..pipeline.stage import StageContext
+from .training import (
+    ModelReader,
+    TrainingStage,
+    TrainParams,
+    inspect_model,
+    real_sources,
+    run_training,
+    synthetic_sources,
+    train_config,
+    write_model_unit,
+)
+
+
+class RetrainParams(StageParams):
+    """The second round (``sft3d run retrain``); its training settings are ``train.*``'s."""
+
+    # where the round starts: "pretrain", stage 1's end state (weights, optimizer, step), as `train`
+    # does; "train", the round-1 model's weights (the optimizer's state of stage 1's end, stage 2's
+    # learning-rate schedule again)
+    init: Literal["pretrain", "train"] = "pretrain"
+    steps: int = Field(0, ge=0)  # this round's stage-2 steps; 0: as many as train's stage 2
+
+
+class RetrainStage(TrainingStage):
+    name = "retrain"
+    upstream = ("relabel", "synth", "pretrain", "train")
+    code_version = 1
+    Params = RetrainParams
+    Reader = ModelReader
+    description = "a second round of training, on the trained model's own labels (relabel)"
+
+    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
+        from ..train.loop import read_checkpoint
+
+        p: RetrainParams = ctx.params
+        tp: TrainParams = ctx.upstream_params["train"]
+        stage1 = ctx.upstream_params["pretrain"].steps
+        cfg = round_config(tp, stage1, p.steps)
+        real = real_sources(ctx, "relabel")
+        synth = synthetic_sources(ctx) if tp.pcss and tp.synthetic_ratio > 0 else []
+        start = read_checkpoint(ctx.input("pretrain").state_path(), cfg.device)  # stage 1's end state
+        if p.init == "train":
+            start = with_weights_of(start, ctx.input("train").model_dir(), cfg.device)
+        trainer, rows, timing = run_training(ctx, unit, cfg, real, synth, cfg.steps, start)
+        params = {**tp.model_dump(), "retrain": p.model_dump()}
+        return write_model_unit(out_dir, trainer, rows, timing, params, real, synth)
+
+    def inspect_extra(self, artifact, units):
+        return inspect_model(artifact, units)
+
+
+def round_config(tp: TrainParams, stage1_steps: int, stage2_steps: int):
+    """``train.*``'s configuration with stage 1's ``stage1_steps`` and ``stage2_steps`` after them
+    (0: train's own stage 2)."""
+    import dataclasses
+
+    cfg = train_config(tp)
+    if not stage2_steps:
+        return cfg
+    total = stage1_steps + stage2_steps
+    cfg = dataclasses.replace(cfg, steps=total, stage1_fraction=stage1_steps / total)
+    assert cfg.stage1_steps == stage1_steps  # the shared stage 1, whatever the split's rounding
+    return cfg
+
+
+def with_weights_of(state: dict, model_dir: Path, device: str) -> dict:
+    """A training state (``Trainer.state()``) with its model's weights replaced by those of the model
+    in ``model_dir`` (of the same configuration)."""
+    from ..train.modelfile import load_model
+
+    weights = load_model(model_dir, device).state_dict()
+    if set(weights) != set(state["model"]):
+        raise ValueError(f"{model_dir}: not the architecture of the training state")
+    return {**state, "model": weights}

@@ -1,0 +1,107 @@
+"""A second round of self-training end to end on a small simulated sequence: ``relabel`` (the trained
+model online over its own training sequences) equals ``infer`` of that model there; ``retrain`` trains
+stage 2 on those labels from the shared stage 1, or from the round-1 model's weights; an experiment
+variant scores ``retrain``'s model (``model_stage``)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+torch = pytest.importorskip("torch")
+
+from conftest import TRAIN_SETS, sim_args  # noqa: E402
+
+from sft3d.app.project import Options, open_pipeline  # noqa: E402
+from sft3d.cli import main  # noqa: E402
+from sft3d.stages.retrain import with_weights_of  # noqa: E402
+from sft3d.stages.training import real_sources  # noqa: E402
+from sft3d.train.loop import read_checkpoint  # noqa: E402
+from sft3d.train.modelfile import load_model  # noqa: E402
+
+SETS = TRAIN_SETS + ("train.steps=6", "train.lr=1e-3")
+
+
+def _invoke(root, store, *args, sets=()):
+    res = CliRunner().invoke(main, [*sim_args(root, store, SETS + sets), *args])
+    assert res.exit_code == 0, res.output
+    return res
+
+
+def _pipe(root, store, sets=()):
+    return open_pipeline(Options(dataset="sim", root=str(root), store=str(store), sets=SETS + sets))
+
+
+def _labels(pipe, stage):
+    return [v for _, _, v in pipe.stages[stage].scan_values(pipe.artifact(stage), pipe.units(stage))]
+
+
+@pytest.fixture(scope="module")
+def relabelled(sim8, tmp_path_factory):
+    store = tmp_path_factory.mktemp("store")
+    _invoke(sim8, store, "run", "relabel", "-q")  # trains round 1 first (its upstream)
+    return store
+
+
+def test_relabel_is_the_models_online_labels_of_the_training_sequences(sim8, relabelled):
+    pipe = _pipe(sim8, relabelled)
+    assert pipe.artifact("train").is_complete() and pipe.artifact("relabel").is_complete()
+    _invoke(sim8, relabelled, "infer", "--json")  # the same model, the same online rules, the same scans
+    relabel, infer, link = _labels(pipe, "relabel"), _labels(_pipe(sim8, relabelled), "infer"), _labels(pipe, "link")
+    assert len(relabel) == 8 and all(np.array_equal(a, b) for a, b in zip(relabel, infer))
+    assert all(v.dtype == np.int32 and v.min() >= 0 for v in relabel)  # every point ground or an instance
+    assert any(not np.array_equal(a, b) for a, b in zip(relabel, link))  # not the pseudo-labels
+    # scored like any labels of these scans (the teacher's quality where it trains)
+    ev = json.loads(_invoke(sim8, relabelled, "eval", "--pred-stage", "relabel", "--json").stdout)
+    assert 0 <= ev["s_assoc_temp"] <= 1
+    # its own parameters: scoring round 1 with the paper's id rule leaves the labels trained on alone
+    assert _pipe(sim8, relabelled, ("infer.ids=query",)).fingerprint("relabel") == pipe.fingerprint("relabel")
+    assert _pipe(sim8, relabelled, ("relabel.ids=query",)).fingerprint("retrain") != pipe.fingerprint("retrain")
+
+
+def test_retrain_trains_stage_two_on_relabel_from_the_shared_stage_one(sim8, relabelled):
+    _invoke(sim8, relabelled, "run", "retrain", "-q")
+    pipe = _pipe(sim8, relabelled)
+    first, second = pipe.reader("train").metrics(), pipe.reader("retrain").metrics()
+    pre = pipe.reader("pretrain").metrics()
+    assert second["step"] == list(range(6)) and second["stage"] == [1, 1, 1, 2, 2, 2]
+    assert second["loss"][:3] == pre["loss"] == first["loss"][:3]  # stage 1 is the shared one
+    # the same start, the same draws, other targets: other stage-2 losses
+    assert second["loss"][3:] != first["loss"][3:]
+    # its real sequences' targets are relabel's labels
+    ctx = pipe.context("retrain")
+    (source,) = real_sources(ctx, "relabel")
+    relabel = _labels(pipe, "relabel")
+    assert all(np.array_equal(source.targets(i), relabel[i]) for i in range(source.n_scans))
+    summary = pipe.artifact("retrain").manifest()["summary"]
+    assert summary["real_sequences"] == 1 and summary["synthetic_sequences"] >= 1
+    cfg = json.loads((pipe.reader("retrain").model_dir() / "config.json").read_text())
+    assert cfg["train"]["retrain"] == {"init": "pretrain", "steps": 0}
+    # the model runs as train's does: infer --model on it
+    _invoke(sim8, relabelled, "infer", "--model", str(pipe.reader("retrain").model_dir()))
+
+
+def test_retrain_from_the_round_one_model(sim8, relabelled):
+    pipe = _pipe(sim8, relabelled)
+    start = read_checkpoint(pipe.reader("pretrain").state_path())
+    round1 = load_model(pipe.reader("train").model_dir(), "cpu").state_dict()
+    state = with_weights_of(start, pipe.reader("train").model_dir(), "cpu")
+    assert all(torch.equal(state["model"][k], round1[k]) for k in round1)
+    assert state["step"] == start["step"] == 3 and state["rows"] == start["rows"]  # stage 1's end, else
+    assert any(not torch.equal(start["model"][k], round1[k]) for k in round1)
+
+    sets = ("retrain.init=train", "retrain.steps=2")
+    _invoke(sim8, relabelled, "run", "retrain", "-q", sets=sets)
+    p2 = _pipe(sim8, relabelled, sets)
+    m = p2.reader("retrain").metrics()
+    assert m["stage"] == [1, 1, 1, 2, 2]  # stage 1's rows, then this round's 2 stage-2 steps
+    assert m["lr"][3] == pytest.approx(1e-3) and m["lr"][4] < m["lr"][3]  # stage 2's schedule again
+    assert p2.artifact("retrain").fp != pipe.artifact("retrain").fp
+
+
+def test_bad_retrain_values_are_one_line_errors(sim8, tmp_path):
+    res = CliRunner().invoke(main, [*sim_args(sim8, tmp_path, SETS + ("retrain.init=scratch",)), "run", "retrain"])
+    assert res.exit_code != 0 and "retrain.init" in res.output and "Traceback" not in res.output
