@@ -6,6 +6,12 @@ variant scores ``retrain``'s model (``model_stage``)."""
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -13,7 +19,7 @@ from click.testing import CliRunner
 
 torch = pytest.importorskip("torch")
 
-from conftest import TRAIN_SETS, sim_args  # noqa: E402
+from conftest import REPO, TRAIN_SETS, run_sft3d, sim_args  # noqa: E402
 
 from sft3d.app.project import Options, open_pipeline  # noqa: E402
 from sft3d.cli import main  # noqa: E402
@@ -105,3 +111,32 @@ def test_retrain_from_the_round_one_model(sim8, relabelled):
 def test_bad_retrain_values_are_one_line_errors(sim8, tmp_path):
     res = CliRunner().invoke(main, [*sim_args(sim8, tmp_path, SETS + ("retrain.init=scratch",)), "run", "retrain"])
     assert res.exit_code != 0 and "retrain.init" in res.output and "Traceback" not in res.output
+
+
+@pytest.mark.slow
+def test_kill_and_resume_of_the_second_round_repeats_the_uninterrupted_run(sim8, relabelled, tmp_path):
+    """kill -9 inside retrain's stage 2 (from round 1's weights: the start the checkpoint replaces)."""
+    sets = ("retrain.init=train", "retrain.steps=3")
+    stores = [tmp_path / "killed", tmp_path / "whole"]
+    for s in stores:  # round 1 and its labels, as they are: only retrain runs below
+        shutil.copytree(relabelled, s, ignore=shutil.ignore_patterns("retrain"))
+        assert _pipe(sim8, s, sets).artifact("relabel").is_complete()
+    args = [*sim_args(sim8, stores[0], SETS + sets), "run", "retrain", "-q"]
+    env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE")
+    proc = subprocess.Popen([sys.executable, "-m", "sft3d.cli", *args], cwd=REPO, env=env, stderr=subprocess.DEVNULL)
+    pipe = _pipe(sim8, stores[0], sets)
+    ckpt = pipe.artifact("retrain").work_dir("model") / "checkpoint.pt"
+    deadline = time.time() + 300
+    while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert 3 < read_checkpoint(ckpt)["step"] < 6 and not pipe.artifact("retrain").is_complete()
+    for s in stores:
+        res = run_sft3d(*sim_args(sim8, s, SETS + sets), "run", "retrain", "-q", timeout=300)
+        assert res.returncode == 0, res.stderr
+    killed, whole = (_pipe(sim8, s, sets).reader("retrain") for s in stores)
+    assert killed.metrics()["loss"] == whole.metrics()["loss"]  # step for step, bit for bit
+    weights = [(r.model_dir() / "weights.safetensors").read_bytes() for r in (killed, whole)]
+    assert weights[0] == weights[1]
