@@ -172,8 +172,8 @@ def main(ctx, store, dataset, root, sequences, config_file, sets):
 def run(opts, stage, spec, shard, redo, quiet):
     """Run STAGE and whatever it needs upstream; finished units are kept, so a rerun resumes.
 
-    STAGE is one of: ground, aggregate, cluster, link, validmap, objects, synth, pretrain, train, infer,
-    relabel, retrain (the last two: a second round of self-training on the model's own labels).
+    STAGE is one of: ground, aggregate, cluster, link, validmap, objects, synth, pretrain, train, infer, relabel, retrain.
+    relabel and retrain are a second round of self-training, on the model's own labels.
 
     \b
     Example:
@@ -401,27 +401,29 @@ def gc(opts, dry_run, drop_baselines):
     help="seg: int32 per point; label: SemanticKITTI uint32, value in the high 16 bits.",
 )
 @click.option(
-    "--force", is_flag=True, help="Write into OUT even when it holds another dataset's export (or, for train, a model)."
+    "--force",
+    is_flag=True,
+    help="Write into OUT even when it holds another dataset's export (or, for train and retrain, a model).",
 )
 @with_options
 def export(opts, stage, out_dir, fmt, force):
     """Write STAGE's per-point values as one file per scan: OUT/<sequence>/<scan>.seg (or .label).
 
-    `export train` writes the trained model instead (weights.safetensors + config.json).
+    `export train` (and `export retrain`, the second round's) writes the trained model instead
+    (weights.safetensors + config.json).
 
     \b
     Example:
         sft3d export ground --root ../shared/data/semkitti-seq00-0to5 --out exports/ground
     """
     from .app.export import export as run_export
+    from .app.training import MODEL_STAGES, export_trained
 
-    if stage == "train":
-        from .app.training import export_trained
-
-        n, note = export_trained(opts, Path(out_dir), force)
+    if stage in MODEL_STAGES:
+        n, note = export_trained(opts, Path(out_dir), force, stage)
         if note:
             click.echo(f"note: {note}", err=True)
-        click.echo(f"train: wrote the model ({n} files) to {out_dir}  (sft3d infer --model {out_dir})")
+        click.echo(f"{stage}: wrote the model ({n} files) to {out_dir}  (sft3d infer --model {out_dir})")
         return
     res = run_export(opts, stage, Path(out_dir), fmt, force)
     if res.note:

@@ -68,7 +68,7 @@ def test_relabel_is_the_models_online_labels_of_the_training_sequences(sim8, rel
     assert _pipe(sim8, relabelled, ("relabel.ids=query",)).fingerprint("retrain") != pipe.fingerprint("retrain")
 
 
-def test_retrain_trains_stage_two_on_relabel_from_the_shared_stage_one(sim8, relabelled):
+def test_retrain_trains_stage_two_on_relabel_from_the_shared_stage_one(sim8, relabelled, tmp_path):
     _invoke(sim8, relabelled, "run", "retrain", "-q")
     pipe = _pipe(sim8, relabelled)
     first, second = pipe.reader("train").metrics(), pipe.reader("retrain").metrics()
@@ -86,8 +86,14 @@ def test_retrain_trains_stage_two_on_relabel_from_the_shared_stage_one(sim8, rel
     assert summary["real_sequences"] == 1 and summary["synthetic_sequences"] >= 1
     cfg = json.loads((pipe.reader("retrain").model_dir() / "config.json").read_text())
     assert cfg["train"]["retrain"] == {"init": "pretrain", "steps": 0}
-    # the model runs as train's does: infer --model on it
-    _invoke(sim8, relabelled, "infer", "--model", str(pipe.reader("retrain").model_dir()))
+    # exported and run as train's model is
+    out = tmp_path / "round2"
+    res = _invoke(sim8, relabelled, "export", "retrain", "--out", str(out))
+    assert "retrain: wrote the model (2 files)" in res.output
+    assert (out / "weights.safetensors").read_bytes() == (
+        pipe.reader("retrain").model_dir() / "weights.safetensors"
+    ).read_bytes()
+    _invoke(sim8, relabelled, "infer", "--model", str(out))
 
 
 def test_retrain_from_the_round_one_model(sim8, relabelled):

@@ -47,11 +47,11 @@ from ..errors import ConfigError
 from ..eval.baselines import BASELINES
 from ..eval.rules import METRIC_KEYS
 from ..experiments import definition_paths
+from .training import MODEL_STAGES  # the stages that write a model a variant may score
 
 EXPERIMENT_KEYS = {"title", "paper_table", "about", "kind", "seeds", "test_sets", "paper", "split", "id_rules"}
 SPLITS = ("test", "development")  # which declared simulated split an experiment scores on
 VARIANT_KEYS = {"name", "label", "baseline", "requires", "paper", "model_stage"}
-MODEL_STAGES = ("train", "retrain")  # the stages that write a model a variant may score
 KINDS = ("accuracy", "efficiency")
 TEST_SETS = ("sim", "real")
 CLAIM_KEYS = {"text", "better", "than", "metric"}

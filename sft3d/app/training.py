@@ -1,4 +1,5 @@
-"""``sft3d train``, ``sft3d infer`` and ``sft3d export train``: run the stage, say what came out."""
+"""``sft3d train``, ``sft3d infer`` and ``sft3d export train`` (or ``retrain``): run the stage, say what
+came out."""
 
 from __future__ import annotations
 
@@ -57,21 +58,24 @@ def check_device(device: str, option: str) -> None:
         raise ConfigError(f"{option}={device}: {problem}")
 
 
-def export_trained(opts: Options, out: Path, force: bool = False) -> tuple[int, str]:
-    """``sft3d export train``: the model of the last `sft3d train` (given no --set / --config), else
-    of the given configuration; files written and the note saying which it was."""
-    chosen = with_last(opts, "train")
-    return export_model(open_pipeline(chosen.opts), out, force), chosen.note
+MODEL_STAGES = ("train", "retrain")  # the stages whose artifact is a model (`export` copies it)
 
 
-def export_model(pipe: Pipeline, out: Path, force: bool = False) -> int:
-    """Copy the current ``train`` artifact's model (weights + config), checked against the digests the
+def export_trained(opts: Options, out: Path, force: bool = False, stage: str = "train") -> tuple[int, str]:
+    """``sft3d export train`` (or ``retrain``): the model of the last run of the stage (given no --set
+    / --config), else of the given configuration; files written and the note saying which it was."""
+    chosen = with_last(opts, stage)
+    return export_model(open_pipeline(chosen.opts), out, force, stage), chosen.note
+
+
+def export_model(pipe: Pipeline, out: Path, force: bool = False, stage: str = "train") -> int:
+    """Copy the current ``stage`` artifact's model (weights + config), checked against the digests the
     store recorded, into ``out``; files written."""
     from ..train.modelfile import copy_model
 
-    require_complete(pipe, "train")
-    pipe.artifact("train").check_unit(TRAIN_UNIT)
-    return copy_model(pipe.reader("train").model_dir(), out, force)
+    require_complete(pipe, stage)
+    pipe.artifact(stage).check_unit(TRAIN_UNIT)
+    return copy_model(pipe.reader(stage).model_dir(), out, force)
 
 
 @dataclass
