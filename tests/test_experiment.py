@@ -221,7 +221,7 @@ def test_a_variant_scores_the_model_of_the_second_round(data, ran, tmp_path):
     assert res.exit_code == 0, res.output
     # round 1 is the two-variant experiment's PCSS run of seed 0 (the same configuration): reused
     assert "self / round 1" not in res.output
-    assert "self / round 2 / seed 0: train, then retrain (2 steps); training run 1 of 1" in res.output
+    assert "self / round 2 / seed 0: retrain (2 steps); training run 1 of 1" in res.output  # round 1 stored
     runs = pq.read_table(tmp_path / "out" / "self.runs.parquet").to_pylist()
     two = pq.read_table(data / "out" / "two.runs.parquet").to_pylist()
     by = {r["variant"]: r for r in runs if r["ids"] == "link"}
@@ -244,6 +244,13 @@ def test_a_variant_scores_the_model_of_the_second_round(data, ran, tmp_path):
     assert all(by["round 2"][k] == ev[k] for k in METRIC_KEYS)
     claims = pq.read_table(tmp_path / "out" / "self.claims.parquet").to_pylist()
     assert {c["claim"] for c in claims} == {"a second round helps"}
+    # a budget counts round 1 and round 2 as two runs of one stage 1
+    plan = CliRunner().invoke(
+        main, [*args[: args.index("--steps")], *args[args.index("--steps") + 2 :], "--budget", "9", "--dry-run"]
+    )
+    assert plan.exit_code == 0 and "for each of 2 distinct training runs, which share 1 stage 1s" in plan.output, (
+        plan.output
+    )
     # a second run computes nothing
     again = CliRunner().invoke(main, args)
     assert again.exit_code == 0 and ": train" not in again.output and "infer on" not in again.output

@@ -111,6 +111,10 @@ def test_retrain_from_the_round_one_model(sim8, relabelled):
     m = p2.reader("retrain").metrics()
     assert m["stage"] == [1, 1, 1, 2, 2]  # stage 1's rows, then this round's 2 stage-2 steps
     assert m["lr"][3] == pytest.approx(1e-3) and m["lr"][4] < m["lr"][3]  # stage 2's schedule again
+    # the same draws and targets as the round started from stage 1, other weights: another first loss
+    _invoke(sim8, relabelled, "run", "retrain", "-q")
+    from_stage1 = pipe.reader("retrain").metrics()
+    assert m["loss"][:3] == from_stage1["loss"][:3] and m["loss"][3] != from_stage1["loss"][3]
     assert p2.artifact("retrain").fp != pipe.artifact("retrain").fp
 
 
@@ -122,7 +126,7 @@ def test_bad_retrain_values_are_one_line_errors(sim8, tmp_path):
 @pytest.mark.slow
 def test_kill_and_resume_of_the_second_round_repeats_the_uninterrupted_run(sim8, relabelled, tmp_path):
     """kill -9 inside retrain's stage 2 (from round 1's weights: the start the checkpoint replaces)."""
-    sets = ("retrain.init=train", "retrain.steps=3")
+    sets = ("retrain.init=train", "retrain.steps=5")
     stores = [tmp_path / "killed", tmp_path / "whole"]
     for s in stores:  # round 1 and its labels, as they are: only retrain runs below
         shutil.copytree(relabelled, s, ignore=shutil.ignore_patterns("retrain"))
@@ -138,7 +142,7 @@ def test_kill_and_resume_of_the_second_round_repeats_the_uninterrupted_run(sim8,
     assert proc.poll() is None, "the run finished before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    assert 3 < read_checkpoint(ckpt)["step"] < 6 and not pipe.artifact("retrain").is_complete()
+    assert 3 < read_checkpoint(ckpt)["step"] < 8 and not pipe.artifact("retrain").is_complete()
     for s in stores:
         res = run_sft3d(*sim_args(sim8, s, SETS + sets), "run", "retrain", "-q", timeout=300)
         assert res.returncode == 0, res.stderr
@@ -146,3 +150,12 @@ def test_kill_and_resume_of_the_second_round_repeats_the_uninterrupted_run(sim8,
     assert killed.metrics()["loss"] == whole.metrics()["loss"]  # step for step, bit for bit
     weights = [(r.model_dir() / "weights.safetensors").read_bytes() for r in (killed, whole)]
     assert weights[0] == weights[1]
+
+
+def test_every_dataset_preset_relabels_with_its_online_rules():
+    """A preset's online rules (e.g. nuScenes' 5 m jump) hold for the model labelling its training
+    sequences as for its inference."""
+    from sft3d.data.registry import presets
+
+    for name, p in presets().items():
+        assert p.params.get("relabel", {}) == p.params.get("infer", {}), name

@@ -5,7 +5,9 @@ a ``train`` on the training data (with its pseudo-labels and synthetic sequences
 --model`` on each held-out test set, then ``eval`` against that set's ground truth. Every step is a
 stage of the store, so a killed experiment resumes (training from its checkpoint) and a finished
 variant is never computed again: the same configuration anywhere (in another experiment, too) has
-the same fingerprint. ``train`` and ``infer`` run in a process of their own (``sft3d run STAGE``),
+the same fingerprint. A variant with ``model_stage = "retrain"`` scores the second round of
+self-training instead (``train`` → ``relabel`` → ``retrain``, round 1 shared with the variants that
+score it). ``train`` and ``infer`` run in a process of their own (``sft3d run STAGE``),
 so the peak memory their units record is theirs; pseudo-labels and synthetic sequences run here
 first, with the ``-j`` workers.
 
@@ -17,7 +19,8 @@ the step and inference costs measured on this machine (``STEP_SECONDS``, ``INFER
                   / (stage 1s · stage1_fraction · single-scan step + runs · (1 − stage1_fraction) · pair step))
 
 over the distinct training runs of all experiments asked for (a configuration shared by two
-experiments counts once), of which variants that differ only in stage-2 parameters share one stage
+experiments counts once; a second round is a run of its own, its relabel's training scans among its
+inferred scans, and its round 1 another), of which variants that differ only in stage-2 parameters share one stage
 1 (the ``pretrain`` stage's artifact, trained once). Runs whose variant fixes ``train.steps`` (the paper-sized model of
 ``efficiency``) and the baselines are not in the sum; neither are the pseudo-labels and synthetic
 sequences, computed once for all variants.
@@ -237,30 +240,37 @@ def _apply_budget(p: Plan, settings: Settings) -> None:
         name: sum(data_identity(_test_opts(p.train_opts, ts, ()))["sequences"].values())
         for name, ts in p.test_sets.items()
     }
-    runs: dict[tuple[str, int], int] = {}  # distinct (training configuration, seed) → test scans
+    training_scans = sum(data_identity(p.train_opts)["sequences"].values())  # what relabel runs over
+    runs: dict[tuple[str, int], int] = {}  # distinct (training run, seed) → scans inferred for it
     stage1: set[str] = set()  # distinct stage 1s (pretrain artifacts): shared between their runs
     for exp in p.experiments:
         used = _used_test_sets(exp, p)
         n_rules = max(len(exp.id_rules), 1)  # one inference per id rule
         for v in exp.variants:
-            if not (v.trained and v.runnable) or any(s.startswith("train.steps=") for s in v.sets):
+            fixed = any(s.startswith(("train.steps=", "retrain.steps=")) for s in v.sets)
+            if not (v.trained and v.runnable) or fixed:
                 continue
             for seed in p.seeds_of(exp, settings):
-                train_fp, pretrain_fp = _train_key(p, exp, v, seed)
-                key = (train_fp, seed)
-                runs[key] = max(runs.get(key, 0), n_rules * sum(scans[t.name] for t in used))
+                model_fp, train_fp, pretrain_fp = _train_key(p, exp, v, seed)
+                key = (model_fp, seed)
+                tested = n_rules * sum(scans[t.name] for t in used)
+                if v.model_stage != "train":  # round 1 is a run too, and relabel infers its training scans
+                    runs.setdefault((train_fp, seed), 0)
+                    tested += training_scans
+                runs[key] = max(runs.get(key, 0), tested)
                 stage1.add(pretrain_fp)
     p.n_runs = len(runs)
     p.n_stage1 = len(stage1)
     p.steps = steps_for_budget(settings.budget, list(runs.values()), n_stage1=p.n_stage1)
 
 
-def _train_key(p: Plan, exp: defs.Experiment, v: defs.Variant, seed: int) -> tuple[str, str]:
-    """The fingerprints of the training configuration and of its stage 1, with the steps fixed (they
-    are what is decided; any one value tells the same configurations apart)."""
+def _train_key(p: Plan, exp: defs.Experiment, v: defs.Variant, seed: int) -> tuple[str, str, str]:
+    """The fingerprints of the variant's model (its ``model_stage``), of round 1's training and of
+    its stage 1, with the steps fixed (they are what is decided; any one value tells the same
+    configurations apart)."""
     sets = _train_sets(p.train_opts.sets, exp, v, seed, None) + ("train.steps=1000",)
     pipe = open_pipeline(dataclasses.replace(p.train_opts, sets=sets))
-    return pipe.fingerprint(v.model_stage), pipe.fingerprint("pretrain")
+    return pipe.fingerprint(v.model_stage), pipe.fingerprint("train"), pipe.fingerprint("pretrain")
 
 
 def _used_test_sets(exp: defs.Experiment, p: Plan) -> list[TestSet]:
@@ -350,7 +360,9 @@ class Runner:
                     self.say(f"warning: {note}")
             params = pipe.params["train"]
             stored = pipe.params["pretrain"].steps if pipe.artifact("pretrain").is_complete() else 0
-            what = "train" if v.model_stage == "train" else f"train, then {v.model_stage}"
+            what = v.model_stage
+            if v.model_stage != "train" and not pipe.artifact("train").is_complete():
+                what = f"train, then {v.model_stage}"  # round 1 first
             self.say(
                 f"{exp.name} / {v.name} / seed {seed}: {what} ({params.steps} steps); "
                 f"{self.eta.line(params.steps, stored)}"
@@ -649,7 +661,8 @@ def _plan_line(p: Plan, settings: Settings) -> str:
     return (
         f"experiments {names}: budget {settings.budget:g} min → {p.steps} steps for each of {p.n_runs} "
         f"distinct training runs, which share {p.n_stage1} stage 1s (≈{mean_step_seconds():.2f} s per step "
-        "here; baselines, pseudo-labels and synthetic sequences not counted)"
+        "here, with the test inferences and relabel's; baselines, pseudo-labels and synthetic sequences "
+        "not counted)"
     )
 
 

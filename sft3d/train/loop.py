@@ -195,7 +195,7 @@ class Trainer:
         self.opt.load_state_dict(state["optimizer"])
         self.rows = {c: list(v) for c, v in state["rows"].items()}
         self.step = int(state["step"])
-        torch.set_rng_state(state["torch_rng"])
+        torch.set_rng_state(state["torch_rng"].cpu())  # a state read onto a GPU: torch's RNG is the CPU's
 
     def save_checkpoint(self) -> None:
         write_checkpoint(self.checkpoint_path, self.state())
