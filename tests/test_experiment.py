@@ -447,11 +447,14 @@ def test_a_development_experiments_tables_say_development_and_name_paths_as_give
         "steps": 0,
         "budget": None,
     }
-    row = {"variant": "scene", "label": "scene", "test_set": "sim", "runs": 1, "note": ""}
+    row = {"variant": "scene", "label": "scene", "test_set": "sim", "runs": 1, "note": "", "kind": "trained"}
+    row["steps"] = 1000
     row |= {f"{k}_{s}": (0.5 if s == "mean" else None) for k in METRIC_KEYS for s in ("mean", "std")}
     md = accuracy_markdown(dev, [row], header, [])
     assert "## Development set `sim`: the development sequence (choices are made here; not a test set)" in md
     assert "held-out" not in md and "- development set sim: `data/sim_dev`" in md
+    # no --steps or --budget: the runs' own steps are said
+    assert "- 1000 training steps per run (train.steps of the configuration)" in md
     # a relative path is named as given; an absolute one inside the working directory relative to it
     assert exp.shown_path("../shared/./data") == "../shared/data" and exp.shown_path("/") == "/"
     assert exp.shown_path(tmp_path / "data" / "sim_dev") == "data/sim_dev"

@@ -78,7 +78,8 @@ def _set_kind(exp: Experiment, test_set: str) -> str:
     return "development" if exp.split == "development" and test_set == "sim" else "test"
 
 
-def _header_lines(exp: Experiment, header: dict, notes: list[str]) -> list[str]:
+def _header_lines(exp: Experiment, header: dict, notes: list[str], run_steps: list[int] | None = None) -> list[str]:
+    """``run_steps``: the trained runs' ``train.steps``, said when the command fixed none."""
     lines = [f"# {exp.title}", ""]
     if exp.about:
         lines += [exp.about, ""]
@@ -92,7 +93,13 @@ def _header_lines(exp: Experiment, header: dict, notes: list[str]) -> list[str]:
         )
     if header["note"]:
         lines.append(f"- data note: {header['note']}")
-    steps = f"{header['steps']} training steps per run" if header["steps"] else "train.steps of the configuration"
+    if header["steps"]:
+        steps = f"{header['steps']} training steps per run"
+    elif run_steps:
+        values = " / ".join(str(n) for n in sorted(set(run_steps)))
+        steps = f"{values} training steps per run (train.steps of the configuration)"
+    else:
+        steps = "train.steps of the configuration"
     if header["budget"] is not None:
         steps += f" (from --budget {header['budget']:g} minutes for all experiments of the command)"
     lines.append(f"- {steps}")
@@ -104,7 +111,8 @@ def accuracy_markdown(
     exp: Experiment, summary: list[dict], header: dict, notes: list[str], claims: list[dict] | None = None
 ) -> str:
     claims = claims or []
-    lines = _header_lines(exp, header, notes)
+    run_steps = [s["steps"] for s in summary if s.get("kind") == "trained" and s.get("steps")]
+    lines = _header_lines(exp, header, notes, run_steps)
     lines += [
         "Scores ×100, mean ± sample standard deviation (n − 1) over the seeds; a difference smaller than the",
         "standard deviation is no ordering. Filtered: ground-truth instances with ≤ 50 points in a scan left out.",
