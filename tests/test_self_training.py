@@ -23,8 +23,7 @@ from conftest import REPO, TRAIN_SETS, run_sft3d, sim_args  # noqa: E402
 
 from sft3d.app.project import Options, open_pipeline  # noqa: E402
 from sft3d.cli import main  # noqa: E402
-from sft3d.stages.retrain import with_weights_of  # noqa: E402
-from sft3d.stages.training import real_sources  # noqa: E402
+from sft3d.stages.training import real_sources, with_weights_of  # noqa: E402
 from sft3d.train.loop import read_checkpoint  # noqa: E402
 from sft3d.train.modelfile import load_model  # noqa: E402
 

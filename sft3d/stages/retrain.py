@@ -22,11 +22,8 @@ from .training import (
     TrainingStage,
     TrainParams,
     inspect_model,
-    real_sources,
-    run_training,
-    synthetic_sources,
     train_config,
-    write_model_unit,
+    train_stage2,
 )
 
 
@@ -49,20 +46,12 @@ class RetrainStage(TrainingStage):
     description = "a second round of training, on the trained model's own labels (relabel)"
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
-        from ..train.loop import read_checkpoint
-
         p: RetrainParams = ctx.params
         tp: TrainParams = ctx.upstream_params["train"]
-        stage1 = ctx.upstream_params["pretrain"].steps
-        cfg = round_config(tp, stage1, p.steps)
-        real = real_sources(ctx, "relabel")
-        synth = synthetic_sources(ctx) if tp.pcss and tp.synthetic_ratio > 0 else []
-        start = read_checkpoint(ctx.input("pretrain").state_path(), cfg.device)  # stage 1's end state
-        if p.init == "train":
-            start = with_weights_of(start, ctx.input("train").model_dir(), cfg.device)
-        trainer, rows, timing = run_training(ctx, unit, cfg, real, synth, cfg.steps, start)
+        cfg = round_config(tp, ctx.upstream_params["pretrain"].steps, p.steps)
+        weights = ctx.input("train").model_dir() if p.init == "train" else None
         params = {**tp.model_dump(), "retrain": p.model_dump()}
-        return write_model_unit(out_dir, trainer, rows, timing, params, real, synth)
+        return train_stage2(ctx, unit, out_dir, tp, cfg, "relabel", weights, params)
 
     def inspect_extra(self, artifact, units):
         return inspect_model(artifact, units)
@@ -80,14 +69,3 @@ def round_config(tp: TrainParams, stage1_steps: int, stage2_steps: int):
     cfg = dataclasses.replace(cfg, steps=total, stage1_fraction=stage1_steps / total)
     assert cfg.stage1_steps == stage1_steps  # the shared stage 1, whatever the split's rounding
     return cfg
-
-
-def with_weights_of(state: dict, model_dir: Path, device: str) -> dict:
-    """A training state (``Trainer.state()``) with its model's weights replaced by those of the model
-    in ``model_dir`` (of the same configuration)."""
-    from ..train.modelfile import load_model
-
-    weights = load_model(model_dir, device).state_dict()
-    if set(weights) != set(state["model"]):
-        raise ValueError(f"{model_dir}: not the architecture of the training state")
-    return {**state, "model": weights}

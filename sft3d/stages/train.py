@@ -20,11 +20,8 @@ from .training import (
     TrainingStage,
     TrainParams,
     inspect_model,
-    real_sources,
-    run_training,
-    synthetic_sources,
     train_config,
-    write_model_unit,
+    train_stage2,
 )
 
 TrainReader = ModelReader
@@ -50,15 +47,8 @@ class TrainStage(TrainingStage):
     description = "the online segmenter, trained on pseudo-labels and synthetic sequences"
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
-        from ..train.loop import read_checkpoint
-
         p: TrainParams = ctx.params
-        cfg = train_config(p)
-        real = real_sources(ctx)
-        synth = synthetic_sources(ctx) if p.pcss and p.synthetic_ratio > 0 else []
-        start = read_checkpoint(ctx.input("pretrain").state_path(), cfg.device)  # stage 1's end state
-        trainer, rows, timing = run_training(ctx, unit, cfg, real, synth, p.steps, start)
-        return write_model_unit(out_dir, trainer, rows, timing, p.model_dump(), real, synth)
+        return train_stage2(ctx, unit, out_dir, p, train_config(p))
 
     def inspect_extra(self, artifact, units):
         return inspect_model(artifact, units)

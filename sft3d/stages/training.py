@@ -308,6 +308,41 @@ def run_training(
     return trainer, rows, timing
 
 
+def train_stage2(
+    ctx: StageContext,
+    unit: str,
+    out_dir: Path,
+    p: TrainParams,
+    cfg: Any,
+    labels_stage: str = "link",
+    weights_from: Path | None = None,
+    params: dict | None = None,
+) -> dict:
+    """Stage 2 of ``train.*``'s recipe (``cfg``: its ``TrainConfig``) from the ``pretrain`` stage's end
+    state — with the weights of the model in ``weights_from`` when given — on ``labels_stage``'s labels
+    of the real sequences and the synth stage's sequences; the unit written, its stats returned."""
+    from ..train.loop import read_checkpoint
+
+    real = real_sources(ctx, labels_stage)
+    synth = synthetic_sources(ctx) if p.pcss and p.synthetic_ratio > 0 else []
+    start = read_checkpoint(ctx.input("pretrain").state_path(), cfg.device)  # stage 1's end state
+    if weights_from is not None:
+        start = with_weights_of(start, weights_from, cfg.device)
+    trainer, rows, timing = run_training(ctx, unit, cfg, real, synth, cfg.steps, start)
+    return write_model_unit(out_dir, trainer, rows, timing, p.model_dump() if params is None else params, real, synth)
+
+
+def with_weights_of(state: dict, model_dir: Path, device: str) -> dict:
+    """A training state (``Trainer.state()``) with its model's weights replaced by those of the model
+    in ``model_dir`` (of the same configuration)."""
+    from ..train.modelfile import load_model
+
+    weights = load_model(model_dir, device).state_dict()
+    if set(weights) != set(state["model"]):
+        raise ValueError(f"{model_dir}: not the architecture of the training state")
+    return {**state, "model": weights}
+
+
 def write_model_unit(
     out_dir: Path,
     trainer: Any,
