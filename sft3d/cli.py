@@ -880,6 +880,14 @@ def eval_(opts, pred_stage, pred_dir, against_stage, against_dir, oracle_ids, as
     help="Where the tables go [default: STORE/experiments; make paper-tables: docs/results].",
 )
 @click.option("--note", default="", help="A line about the data for the tables (e.g. the simulation seeds).")
+@click.option(
+    "--reuse-runs",
+    "reuse",
+    multiple=True,
+    metavar="RECORD",
+    help="An earlier record (NAME.runs.parquet) whose rows stand in for the trained runs of the same "
+    "model fingerprint that the store does not hold (repeatable).",
+)
 @click.option("--dry-run", is_flag=True, help="Only show the plan: steps per run, runs complete and to run.")
 @executor_options
 @json_option
@@ -897,6 +905,7 @@ def experiment(
     no_real,
     out_dir,
     note,
+    reuse,
     dry_run,
     spec,
     as_json,
@@ -911,6 +920,7 @@ def experiment(
     Example:
         sft3d experiment --list
         sft3d experiment components --budget 30 --seeds 3 --train-root data/sim --test-root data/sim_test
+        sft3d experiment components --seeds 3 --reuse-runs docs/results/components.runs.parquet
     """
     from .app import experiment as exp
 
@@ -935,6 +945,7 @@ def experiment(
         real_root=None if no_real else real_root,
         out=out_dir,
         note=note,
+        reuse=tuple(reuse),
     )
     settings.command = exp.command_line(opts, name, settings)
     if dry_run:

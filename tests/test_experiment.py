@@ -399,6 +399,63 @@ def test_efficiency_table_flags_timings_taken_beside_other_work(tmp_path):
     assert busy(3.01, 2) and not busy(3.0, 2) and not busy(None, 2) and not busy(9.0, None)
 
 
+def _with_meta(src: Path, dst: Path, key: str, change) -> Path:
+    t = pq.read_table(src)
+    meta = dict(t.schema.metadata)
+    meta[key.encode()] = json.dumps(change(json.loads(meta[key.encode()]))).encode()
+    pq.write_table(t.replace_schema_metadata(meta), dst)
+    return dst
+
+
+def test_a_record_stands_in_for_the_runs_a_fresh_store_lacks(data, ran, tmp_path):
+    """A store without the trained models (another machine): --reuse-runs takes seeds 0 and 1 from the
+    record by their models' fingerprints, trains only seed 2, and the tables say where rows came from."""
+    record = tmp_path / "record.runs.parquet"
+    shutil.copy(data / "out" / "two.runs.parquet", record)
+    before = pq.read_table(record).to_pylist()
+    store = tmp_path / "store"
+    shutil.copytree(data / "store", store)
+    shutil.rmtree(store / "train")  # the pseudo-labels stay, every model is gone
+    args = _args(data, "--steps", str(STEPS), "--reuse-runs", str(record))
+    args[args.index("--store") + 1] = str(store)
+    args[args.index("--out") + 1] = str(tmp_path / "out")
+    args[args.index("--seeds") + 1] = "3"
+    dry = CliRunner().invoke(main, [*args, "--dry-run"])
+    assert dry.exit_code == 0, dry.output
+    assert "two: 4 training runs complete (in the store or a record given), 2 to run" in dry.output
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 0, res.output
+    assert f"two / plain / seed 0: rows from {record} @ " in res.output
+    assert "seed 0: train (" not in res.output and "seed 1: train (" not in res.output
+    assert "two / plain / seed 2: train (" in res.output and "two / PCSS / seed 2: train (" in res.output
+    assert not [p for r in before for p in (store / "train").glob(f"{r['train_fp']}*")]  # none trained again
+    runs = pq.read_table(tmp_path / "out" / "two.runs.parquet").to_pylist()
+    keys = ("variant", "seed", "ids", "train_fp", "pred_fp", *METRIC_KEYS)
+    taken = [r for r in runs if r["seed"] < 2]
+    assert [[r[k] for k in keys] for r in taken] == [[r[k] for k in keys] for r in before]
+    commit = pq.read_table(record).schema.metadata[b"commit"].decode()
+    assert {r["reused_from"] for r in taken} == {f"{record} @ {commit}"}
+    assert {r["reused_from"] for r in runs if r["seed"] == 2} == {""} and len(runs) == 3 * 4
+    md = (tmp_path / "out" / "two.md").read_text()
+    assert f"- note: the rows of 4 trained run(s) come from {record} (commit {commit}, " in md
+    assert "--reuse-runs" in md  # the command that remakes the tables says so
+    claims = pq.read_table(tmp_path / "out" / "two.claims.parquet").to_pylist()
+    assert {c["seeds"] for c in claims} == {"0,1,2"}
+    # a record that scored other test data, or with another inference code, cannot stand in
+    other = _with_meta(
+        record, tmp_path / "other.runs.parquet", "data", lambda d: {**d, "sim": {**d["sim"], "digest": "0" * 16}}
+    )
+    line = _error([*args[:-2], "--reuse-runs", str(other), "--dry-run"])
+    assert f"{other}: its test set sim" in line and "other data" in line
+    older = _with_meta(record, tmp_path / "older.runs.parquet", "code_versions", lambda c: {**c, "infer": 0})
+    line = _error([*args[:-2], "--reuse-runs", str(older), "--dry-run"])
+    assert f"{older}: scored with infer code version 0" in line
+    line = _error([*args[:-2], "--reuse-runs", str(tmp_path / "none.runs.parquet"), "--dry-run"])
+    assert "no such record" in line
+    line = _error([*args[:-2], "--reuse-runs", str(data / "out" / "two.parquet"), "--dry-run"])
+    assert "not an experiment's runs table" in line
+
+
 def test_killed_experiment_resumes_where_it_stopped(data, ran, tmp_path):
     """kill -9 of `sft3d experiment` once its first run is done and the second is training: the same
     command again trains only what was not finished, and the tables equal an uninterrupted run's."""

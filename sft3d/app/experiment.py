@@ -11,6 +11,9 @@ score it). ``train`` and ``infer`` run in a process of their own (``sft3d run ST
 so the peak memory their units record is theirs; pseudo-labels and synthetic sequences run here
 first, with the ``-j`` workers.
 
+A store that lacks a run (another machine, a cleaned store) can take its rows from an earlier record
+instead (``--reuse-runs RECORD``: the same model fingerprint, test set and id rule; ``experiment_reuse``).
+
 ``--budget MINUTES`` sets the training steps of every trained run from the time it may take, with
 the step and inference costs measured on this machine (``STEP_SECONDS``, ``INFER_SECONDS_PER_SCAN``,
 ``RUN_OVERHEAD_S``)::
@@ -50,6 +53,7 @@ from ..sim.splits import SPLITS, TEST, TRAINING, split_of
 from . import experiment_defs as defs
 from .evaluation import evaluate_stage
 from .experiment_report import ExperimentTables, efficiency_row, write_tables
+from .experiment_reuse import ReusedRuns
 from .project import Options, open_pipeline, store_path
 
 DEFAULT_TRAIN_ROOT = TRAINING.folder
@@ -90,6 +94,7 @@ class Settings:
     out: str | None = None  # None: <store>/experiments
     command: str = ""  # the command line, for the tables
     note: str = ""  # free text for the tables (e.g. the simulation seeds)
+    reuse: tuple[str, ...] = ()  # earlier records (NAME.runs.parquet) whose trained rows may stand in
 
 
 @dataclass
@@ -101,6 +106,7 @@ class Plan:
     notes: list[str] = field(default_factory=list)
     n_runs: int = 0  # distinct training runs the budget is shared by
     n_stage1: int = 0  # distinct stage 1s among them (pretrain artifacts, each trained once)
+    reuse: ReusedRuns = field(default_factory=ReusedRuns)
 
     def seeds_of(self, exp: defs.Experiment, settings: Settings) -> list[int]:
         return list(range(exp.seeds or settings.seeds))
@@ -165,8 +171,23 @@ def plan(opts: Options, names: list[str], settings: Settings) -> Plan:
         raise ConfigError("these experiments score different splits (test and development): run them apart")
     p.test_sets = _test_sets(train_opts, settings, p.notes, splits[0])
     _check_held_out(train_opts, p.test_sets)
+    if settings.reuse:
+        p.reuse = ReusedRuns.load(settings.reuse)
+        p.reuse.check(data_identities(p), code_versions(train_opts))
     _apply_budget(p, settings)
     return p
+
+
+def data_identities(p: Plan) -> dict[str, dict]:
+    """The training data's and each test set's identity (``data_identity``), as the tables name them."""
+    data = {"train": data_identity(p.train_opts)}
+    data.update({name: data_identity(_test_opts(p.train_opts, ts, ())) for name, ts in p.test_sets.items()})
+    return data
+
+
+def code_versions(opts: Options) -> dict[str, int | str]:
+    """Every stage's code version here (the tables' records carry them)."""
+    return {name: st.code_version for name, st in open_pipeline(opts).stages.items()}
 
 
 def _test_sets(train_opts: Options, settings: Settings, notes: list[str], split: str = "test") -> dict[str, TestSet]:
@@ -346,11 +367,15 @@ class Runner:
     say: Callable[[str], None] = lambda text: None
     eta: Eta = field(default_factory=lambda: Eta(0))
 
-    def train(self, exp: defs.Experiment, v: defs.Variant, seed: int) -> tuple[Options, Pipeline]:
+    def pipeline(self, exp: defs.Experiment, v: defs.Variant, seed: int) -> tuple[Options, Pipeline]:
+        """The options and pipeline of the variant's training run (nothing is run)."""
         opts = dataclasses.replace(
             self.plan.train_opts, sets=_train_sets(self.plan.train_opts.sets, exp, v, seed, self.plan.steps)
         )
-        pipe = open_pipeline(opts)
+        return opts, open_pipeline(opts)
+
+    def train(self, exp: defs.Experiment, v: defs.Variant, seed: int) -> tuple[Options, Pipeline]:
+        opts, pipe = self.pipeline(exp, v, seed)
         if not pipe.artifact(v.model_stage).is_complete():
             pipe.run("synth", self.spec, None, self.progress)  # pseudo-labels, synthetic sequences: here
             for note in pipe.artifact("synth").manifest()["summary"].get("notes", []):
@@ -467,6 +492,8 @@ def command_line(opts: Options, name: str, s: Settings) -> str:
             args += [flag, f"{value:g}" if isinstance(value, float) else str(value)]
     args += ["--seeds", str(s.seeds)]
     args += ["--real-root", s.real_root] if s.real_root else ["--no-real"]
+    for record in s.reuse:
+        args += ["--reuse-runs", shown_path(record)]
     return shlex.join(args)
 
 
@@ -498,8 +525,34 @@ def run_accuracy(runner: Runner, exp: defs.Experiment) -> list[dict]:
     return rows
 
 
+def _wanted_rows(p: Plan, exp: defs.Experiment, train_opts: Options) -> list[tuple[str, str, str]]:
+    """(test-set name, test root, id rule) of each row a trained run gives, in their order."""
+    out = []
+    for ts in _used_test_sets(exp, p):
+        for rule in exp.id_rules or (None,):
+            ids = rule or open_pipeline(_test_opts(train_opts, ts, train_opts.sets)).params["infer"].ids
+            out.append((ts.name, ts.root, ids))
+    return out
+
+
+def _reused_rows(p: Plan, exp: defs.Experiment, v: defs.Variant, opts: Options, pipe: Pipeline) -> list[dict] | None:
+    """The run's rows from a record given with ``--reuse-runs``, when the store does not hold its model."""
+    if not p.reuse.records or pipe.artifact(v.model_stage).is_complete():
+        return None
+    steps = int(pipe.params["train"].steps)
+    rows = p.reuse.rows_for(pipe.artifact(v.model_stage).short, _wanted_rows(p, exp, opts), steps)
+    if rows is None:
+        return None
+    return [{**r, "experiment": exp.name, "variant": v.name, "label": v.label} for r in rows]
+
+
 def _trained_rows(runner: Runner, exp: defs.Experiment, v: defs.Variant, seed: int) -> list[dict]:
     t0 = time.perf_counter()
+    opts, pipe = runner.pipeline(exp, v, seed)
+    reused = _reused_rows(runner.plan, exp, v, opts, pipe)
+    if reused is not None:
+        runner.say(f"{exp.name} / {v.name} / seed {seed}: rows from {reused[0]['reused_from']} (not trained here)")
+        return reused
     train_opts, train_pipe = runner.train(exp, v, seed)
     out = []
     for ts in _used_test_sets(exp, runner.plan):
@@ -559,6 +612,7 @@ def _row(exp: defs.Experiment, v: defs.Variant, seed: int | None, ts: TestSet, s
         "eval_command": "",
         "seconds": 0.0,
         "note": note,
+        "reused_from": "",  # "RECORD @ commit" when the row comes from an earlier record (--reuse-runs)
     }
     return row
 
@@ -599,12 +653,12 @@ def run_experiments(
         say(f"note: {n}")
     say(_plan_line(p, settings))
     runner = Runner(p, settings, spec, progress or NullProgress(), say, Eta(runs_to_do(p, settings)))
-    data = {"train": data_identity(p.train_opts)}
-    data.update({name: data_identity(_test_opts(p.train_opts, ts, ())) for name, ts in p.test_sets.items()})
+    data = data_identities(p)
     outcomes = []
     for exp in p.experiments:
         rows = run_efficiency(runner, exp) if exp.kind == "efficiency" else run_accuracy(runner, exp)
-        tables = write_tables(exp, rows, tables_dir(opts, settings), _header(p, settings, data), p.notes)
+        notes = p.notes + p.reuse.notes()
+        tables = write_tables(exp, rows, tables_dir(opts, settings), _header(p, settings, data), notes)
         say(f"{exp.name}: {tables.markdown}")
         outcomes.append(ExperimentOutcome(exp, tables))
     return p, outcomes
@@ -628,13 +682,15 @@ def dry_run(opts: Options, names: list[str], settings: Settings) -> list[str]:
         skipped = [v.name for v in exp.variants if not v.runnable]
         extra = f"; not runnable: {', '.join(skipped)}" if skipped else ""
         done = sum(mine.values())
-        lines.append(f"{exp.name}: {done} training runs complete, {len(mine) - done} to run{extra}")
+        where = " (in the store or a record given)" if p.reuse.records else ""
+        lines.append(f"{exp.name}: {done} training runs complete{where}, {len(mine) - done} to run{extra}")
     return lines
 
 
 def _training_runs(p: Plan, settings: Settings) -> dict[str, dict[str, bool]]:
     """Per experiment, its distinct training runs (by the train artifact's fingerprint: variants that
-    differ only in inference are one run) and whether each is complete in the store."""
+    differ only in inference are one run) and whether each is done: complete in the store, or its rows
+    in a record given with ``--reuse-runs``."""
     out: dict[str, dict[str, bool]] = {}
     for exp in p.experiments:
         runs = out.setdefault(exp.name, {})
@@ -643,8 +699,12 @@ def _training_runs(p: Plan, settings: Settings) -> dict[str, dict[str, bool]]:
                 continue
             for seed in p.seeds_of(exp, settings):
                 sets = _train_sets(p.train_opts.sets, exp, v, seed, p.steps)
-                art = open_pipeline(dataclasses.replace(p.train_opts, sets=sets)).artifact(v.model_stage)
-                runs[art.fp] = art.is_complete()
+                opts = dataclasses.replace(p.train_opts, sets=sets)
+                pipe = open_pipeline(opts)
+                art = pipe.artifact(v.model_stage)
+                steps = int(pipe.params["train"].steps)
+                reused = p.reuse.has(art.short, _wanted_rows(p, exp, opts), steps) if p.reuse.records else False
+                runs[art.fp] = art.is_complete() or reused
     return out
 
 
@@ -675,6 +735,7 @@ def _header(p: Plan, settings: Settings, data: dict) -> dict:
         "steps": p.steps,
         "budget": settings.budget,
         "note": settings.note,
+        "code_versions": code_versions(p.train_opts),
     }
 
 

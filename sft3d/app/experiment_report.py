@@ -9,6 +9,7 @@ command that gives its numbers) and, when the experiment declares claims,
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -270,6 +271,9 @@ def write_tables(exp: Experiment, rows: list[dict], out: Path, header: dict, not
         b"command": header["command"].encode(),
         b"commit": header["commit"].encode(),
         b"date": header["date"].encode(),
+        # what --reuse-runs checks before a row of this record stands in for a run (experiment_reuse)
+        b"data": json.dumps(header["data"]).encode(),
+        b"code_versions": json.dumps(header.get("code_versions", {})).encode(),
     }
     tables = [(runs_path, rows), (summary_path, summary)] + ([(claims_path, claims)] if claims else [])
     for path, table_rows in tables:
