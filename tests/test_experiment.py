@@ -450,6 +450,27 @@ def test_a_record_stands_in_for_the_runs_a_fresh_store_lacks(data, ran, tmp_path
     older = _with_meta(record, tmp_path / "older.runs.parquet", "code_versions", lambda c: {**c, "infer": 0})
     line = _error([*args[:-2], "--reuse-runs", str(older), "--dry-run"])
     assert f"{older}: scored with infer code version 0" in line
+    # other inference parameters (the same models): not the record's rows; seed 2's models are stored
+    res = CliRunner().invoke(main, [*args, "--set", "infer.link_iou=0.45", "--dry-run"])
+    assert "two: 2 training runs complete (in the store or a record given), 4 to run" in res.output, res.output
+    # a record written before records carried their data: the data lines of the NAME.md beside it
+    t = pq.read_table(record)
+    meta = {k: v for k, v in t.schema.metadata.items() if k in (b"commit", b"date")}
+    old = tmp_path / "old" / "two.runs.parquet"
+    old.parent.mkdir()
+    pq.write_table(t.drop_columns(["infer_params"]).replace_schema_metadata(meta), old)
+    line = _error([*args[:-2], "--reuse-runs", str(old), "--dry-run"])
+    assert f"{old}: does not say which data it scored (no metadata, no two.md beside it)" in line
+    shutil.copy(data / "out" / "two.md", old.parent / "two.md")
+    res = CliRunner().invoke(main, [*args[:-2], "--reuse-runs", str(old), "--dry-run"])
+    assert "two: 6 training runs complete (in the store or a record given), 0 to run" in res.output, res.output
+    # its rows' inference parameters: the infer.* settings of their eval commands
+    res = CliRunner().invoke(main, [*args[:-2], "--reuse-runs", str(old), "--set", "infer.link_iou=0.45", "--dry-run"])
+    assert "two: 2 training runs complete (in the store or a record given), 4 to run" in res.output, res.output
+    (old.parent / "two.md").write_text(
+        (data / "out" / "two.md").read_text().replace("first-scan digest ", "first-scan digest 0")
+    )
+    assert "other data, its rows cannot stand in" in _error([*args[:-2], "--reuse-runs", str(old), "--dry-run"])
     line = _error([*args[:-2], "--reuse-runs", str(tmp_path / "none.runs.parquet"), "--dry-run"])
     assert "no such record" in line
     line = _error([*args[:-2], "--reuse-runs", str(data / "out" / "two.parquet"), "--dry-run"])

@@ -23,6 +23,7 @@ from conftest import REPO, TRAIN_SETS, run_sft3d, sim_args  # noqa: E402
 
 from sft3d.app.project import Options, open_pipeline  # noqa: E402
 from sft3d.cli import main  # noqa: E402
+from sft3d.stages.mixed_targets import kept_instances, mixed_sources, mixed_targets  # noqa: E402
 from sft3d.stages.training import real_sources, with_weights_of  # noqa: E402
 from sft3d.train.loop import read_checkpoint  # noqa: E402
 from sft3d.train.modelfile import load_model  # noqa: E402
@@ -84,7 +85,7 @@ def test_retrain_trains_stage_two_on_relabel_from_the_shared_stage_one(sim8, rel
     summary = pipe.artifact("retrain").manifest()["summary"]
     assert summary["real_sequences"] == 1 and summary["synthetic_sequences"] >= 1
     cfg = json.loads((pipe.reader("retrain").model_dir() / "config.json").read_text())
-    assert cfg["train"]["retrain"] == {"init": "pretrain", "steps": 0}
+    assert cfg["train"]["retrain"] == {"init": "pretrain", "steps": 0, "keep_pseudo_points": 0}
     # exported and run as train's model is
     out = tmp_path / "round2"
     res = _invoke(sim8, relabelled, "export", "retrain", "--out", str(out))
@@ -115,6 +116,44 @@ def test_retrain_from_the_round_one_model(sim8, relabelled):
     from_stage1 = pipe.reader("retrain").metrics()
     assert m["loss"][:3] == from_stage1["loss"][:3] and m["loss"][3] != from_stage1["loss"][3]
     assert p2.artifact("retrain").fp != pipe.artifact("retrain").fp
+
+
+def test_mixed_targets_by_hand():
+    """Instance 1 has 3 points in its largest scan (kept at > 2), 2 and 3 have fewer: the model's."""
+    pseudo = [np.array([1, 1, 1, 2, 0, -1]), np.array([1, 1, 2, 2, 3, 0])]
+    model = [np.array([5, 5, 0, 5, 7, 7]), np.array([0, 2, 2, 2, 2, 0])]
+    kept = kept_instances(pseudo, 2)
+    assert kept.tolist() == [False, True, False, False]
+    # pseudo id 1 where it lies (ground or not under the model), else the model's ids shifted by 4
+    assert mixed_targets(pseudo[0], model[0], kept).tolist() == [1, 1, 1, 9, 11, 11]
+    # in the second scan instance 1 has 2 points only, and keeps its teacher and its id
+    assert mixed_targets(pseudo[1], model[1], kept).tolist() == [1, 1, 6, 6, 6, 0]
+    assert kept_instances(pseudo, 0).tolist() == [False, True, True, True]
+    assert not kept_instances([np.array([0, -1])], 0).any()
+    with pytest.raises(ValueError, match="6 pseudo-labels against 5 model labels"):
+        mixed_targets(pseudo[0], model[0][:5], kept)
+
+
+def test_retrain_on_mixed_targets(sim8, relabelled):
+    sets = ("retrain.keep_pseudo_points=40",)
+    # 0, the default, is the round on the model's labels alone: the same fingerprint as before the option
+    assert _pipe(sim8, relabelled, ("retrain.keep_pseudo_points=0",)).fingerprint("retrain") == _pipe(
+        sim8, relabelled
+    ).fingerprint("retrain")
+    _invoke(sim8, relabelled, "run", "retrain", "-q", sets=sets)
+    pipe = _pipe(sim8, relabelled, sets)
+    (source,) = mixed_sources(pipe.context("retrain"), 40)
+    link, relabel = _labels(pipe, "link"), _labels(pipe, "relabel")
+    kept = kept_instances(link, 40)
+    assert kept.any() and not kept.all()  # some instances of this sequence are large, some small
+    targets = [source.targets(i) for i in range(source.n_scans)]
+    assert all(np.array_equal(t, mixed_targets(a, b, kept)) for t, a, b in zip(targets, link, relabel))
+    assert any(not np.array_equal(t, r) for t, r in zip(targets, relabel))
+    assert any(not np.array_equal(t, a) for t, a in zip(targets, link))
+    # trained on them: the same stage 1 and draws as the plain round, other stage-2 losses
+    _invoke(sim8, relabelled, "run", "retrain", "-q")
+    plain, mixed = _pipe(sim8, relabelled).reader("retrain").metrics(), pipe.reader("retrain").metrics()
+    assert mixed["loss"][:3] == plain["loss"][:3] and mixed["loss"][3:] != plain["loss"][3:]
 
 
 def test_bad_retrain_values_are_one_line_errors(sim8, tmp_path):

@@ -53,7 +53,7 @@ from ..sim.splits import SPLITS, TEST, TRAINING, split_of
 from . import experiment_defs as defs
 from .evaluation import evaluate_stage
 from .experiment_report import ExperimentTables, efficiency_row, write_tables
-from .experiment_reuse import ReusedRuns
+from .experiment_reuse import ReusedRuns, Wanted, infer_digest, infer_overrides
 from .project import Options, open_pipeline, store_path
 
 DEFAULT_TRAIN_ROOT = TRAINING.folder
@@ -525,31 +525,46 @@ def run_accuracy(runner: Runner, exp: defs.Experiment) -> list[dict]:
     return rows
 
 
-def _wanted_rows(p: Plan, exp: defs.Experiment, train_opts: Options) -> list[tuple[str, str, str]]:
-    """(test-set name, test root, id rule) of each row a trained run gives, in their order."""
+def _infer_sets(train_opts: Options, rule: str | None) -> tuple[str, ...]:
+    """The ``--set`` of a trained run's inference with id rule ``rule`` (None: the configuration's),
+    its model left out."""
+    return train_opts.sets + ((f"infer.ids={rule}",) if rule else ())
+
+
+def _wanted_rows(p: Plan, exp: defs.Experiment, train_opts: Options) -> list[Wanted]:
+    """Each row a trained run gives (test set × id rule, in their order), as a record must match it."""
     out = []
     for ts in _used_test_sets(exp, p):
         for rule in exp.id_rules or (None,):
-            ids = rule or open_pipeline(_test_opts(train_opts, ts, train_opts.sets)).params["infer"].ids
-            out.append((ts.name, ts.root, ids))
+            sets = _infer_sets(train_opts, rule)
+            params = open_pipeline(_test_opts(train_opts, ts, sets)).params["infer"]
+            out.append(Wanted(ts.name, shown_path(ts.root), params.ids, infer_overrides(sets), infer_digest(params)))
     return out
 
 
-def _reused_rows(p: Plan, exp: defs.Experiment, v: defs.Variant, opts: Options, pipe: Pipeline) -> list[dict] | None:
-    """The run's rows from a record given with ``--reuse-runs``, when the store does not hold its model."""
-    if not p.reuse.records or pipe.artifact(v.model_stage).is_complete():
+def _reused_rows(
+    p: Plan, exp: defs.Experiment, v: defs.Variant, seed: int, opts: Options, pipe: Pipeline
+) -> list[dict] | None:
+    """The run's rows from a record given with ``--reuse-runs``, when the store does not hold its model:
+    on this command's columns (a record's older or newer columns left out), named as this variant."""
+    if not p.reuse.records or exp.kind == "efficiency" or pipe.artifact(v.model_stage).is_complete():
         return None
     steps = int(pipe.params["train"].steps)
-    rows = p.reuse.rows_for(pipe.artifact(v.model_stage).short, _wanted_rows(p, exp, opts), steps)
+    rows = p.reuse.rows_for(exp.name, pipe.artifact(v.model_stage).short, _wanted_rows(p, exp, opts), steps)
     if rows is None:
         return None
-    return [{**r, "experiment": exp.name, "variant": v.name, "label": v.label} for r in rows]
+    out = []
+    for r in rows:
+        row = _row(exp, v, seed, p.test_sets[r["test_set"]], {})
+        row.update({k: r[k] for k in row if k in r and k not in ("experiment", "variant", "label")})
+        out.append(row)
+    return out
 
 
 def _trained_rows(runner: Runner, exp: defs.Experiment, v: defs.Variant, seed: int) -> list[dict]:
     t0 = time.perf_counter()
     opts, pipe = runner.pipeline(exp, v, seed)
-    reused = _reused_rows(runner.plan, exp, v, opts, pipe)
+    reused = _reused_rows(runner.plan, exp, v, seed, opts, pipe)
     if reused is not None:
         runner.say(f"{exp.name} / {v.name} / seed {seed}: rows from {reused[0]['reused_from']} (not trained here)")
         return reused
@@ -557,8 +572,7 @@ def _trained_rows(runner: Runner, exp: defs.Experiment, v: defs.Variant, seed: i
     out = []
     for ts in _used_test_sets(exp, runner.plan):
         for rule in exp.id_rules or (None,):
-            extra = train_opts.sets + ((f"infer.ids={rule}",) if rule else ())
-            test_opts, pipe = runner.infer(train_pipe, ts, extra, v.model_stage)
+            test_opts, pipe = runner.infer(train_pipe, ts, _infer_sets(train_opts, rule), v.model_stage)
             scores = evaluate_stage(pipe, "infer").summary()
             row = _row(exp, v, seed, ts, scores)
             row.update(
@@ -567,6 +581,7 @@ def _trained_rows(runner: Runner, exp: defs.Experiment, v: defs.Variant, seed: i
                 train_fp=train_pipe.artifact(v.model_stage).short,
                 pred_stage="infer",
                 pred_fp=pipe.artifact("infer").short,
+                infer_params=infer_digest(pipe.params["infer"]),
                 eval_command=eval_command(test_opts, "infer"),
                 seconds=round(time.perf_counter() - t0, 1),
             )
@@ -609,6 +624,7 @@ def _row(exp: defs.Experiment, v: defs.Variant, seed: int | None, ts: TestSet, s
         "train_fp": "",
         "pred_stage": "",
         "pred_fp": "",
+        "infer_params": "",  # the trained rows': a digest of the inference's parameters, its model left out
         "eval_command": "",
         "seconds": 0.0,
         "note": note,
@@ -657,7 +673,7 @@ def run_experiments(
     outcomes = []
     for exp in p.experiments:
         rows = run_efficiency(runner, exp) if exp.kind == "efficiency" else run_accuracy(runner, exp)
-        notes = p.notes + p.reuse.notes()
+        notes = p.notes + p.reuse.notes(exp.name)
         tables = write_tables(exp, rows, tables_dir(opts, settings), _header(p, settings, data), notes)
         say(f"{exp.name}: {tables.markdown}")
         outcomes.append(ExperimentOutcome(exp, tables))
@@ -703,8 +719,10 @@ def _training_runs(p: Plan, settings: Settings) -> dict[str, dict[str, bool]]:
                 pipe = open_pipeline(opts)
                 art = pipe.artifact(v.model_stage)
                 steps = int(pipe.params["train"].steps)
-                reused = p.reuse.has(art.short, _wanted_rows(p, exp, opts), steps) if p.reuse.records else False
-                runs[art.fp] = art.is_complete() or reused
+                reusable = bool(p.reuse.records) and exp.kind != "efficiency"
+                reused = reusable and p.reuse.has(art.short, _wanted_rows(p, exp, opts), steps)
+                # a run shared by several variants is done when every one of them finds it
+                runs[art.fp] = art.is_complete() or (runs.get(art.fp, True) and reused)
     return out
 
 

@@ -1,6 +1,6 @@
 """Stage ``retrain``: a second round of self-training (sft3d's, beyond the paper). Stage 2 again, on
 the labels the round-1 model gives the training sequences online (``relabel``) in place of the
-pseudo-labels; the synthetic sequences stay the ``synth`` stage's (objects from the pseudo-labels'
+pseudo-labels (or mixed with their large instances: ``keep_pseudo_points``, ``mixed_targets``); the synthetic sequences stay the ``synth`` stage's (objects from the pseudo-labels'
 database); every training setting is ``train.*``'s. It starts from the shared stage 1 of its seed
 (``pretrain``: the comparison with ``train`` is then the teacher alone) or from the round-1 model.
 
@@ -11,12 +11,13 @@ Writes what ``train`` writes, in the unit ``model/``: ``model/`` (weights.safete
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Any, ClassVar, Literal
 
 from pydantic import Field
 
 from ..config.model import StageParams
 from ..pipeline.stage import StageContext
+from .mixed_targets import mixed_sources
 from .training import (
     ModelReader,
     TrainingStage,
@@ -35,6 +36,12 @@ class RetrainParams(StageParams):
     # learning-rate schedule again)
     init: Literal["pretrain", "train"] = "pretrain"
     steps: int = Field(0, ge=0)  # this round's stage-2 steps; 0: as many as train's stage 2
+    # the pseudo-labels' instances with more than this many points in their largest scan are kept over
+    # the model's labels where they lie (mixed_targets); 0: the model's labels alone
+    keep_pseudo_points: int = Field(0, ge=0)
+
+    # added after the first retrain artifacts, at the value that reproduces them
+    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"keep_pseudo_points": 0}
 
 
 class RetrainStage(TrainingStage):
@@ -51,7 +58,8 @@ class RetrainStage(TrainingStage):
         cfg = round_config(tp, ctx.upstream_params["pretrain"].steps, p.steps)
         weights = ctx.input("train").model_dir() if p.init == "train" else None
         params = {**tp.model_dump(), "retrain": p.model_dump()}
-        return train_stage2(ctx, unit, out_dir, tp, cfg, "relabel", weights, params)
+        real = mixed_sources(ctx, p.keep_pseudo_points) if p.keep_pseudo_points else None
+        return train_stage2(ctx, unit, out_dir, tp, cfg, "relabel", weights, params, real)
 
     def inspect_extra(self, artifact, units):
         return inspect_model(artifact, units)

@@ -317,13 +317,15 @@ def train_stage2(
     labels_stage: str = "link",
     weights_from: Path | None = None,
     params: dict | None = None,
+    real: list[SequenceSource] | None = None,
 ) -> dict:
     """Stage 2 of ``train.*``'s recipe (``cfg``: its ``TrainConfig``) from the ``pretrain`` stage's end
     state — with the weights of the model in ``weights_from`` when given — on ``labels_stage``'s labels
-    of the real sequences and the synth stage's sequences; the unit written, its stats returned."""
+    of the real sequences (or the ``real`` sources given) and the synth stage's sequences; the unit
+    written, its stats returned."""
     from ..train.loop import read_checkpoint
 
-    real = real_sources(ctx, labels_stage)
+    real = real_sources(ctx, labels_stage) if real is None else real
     synth = synthetic_sources(ctx) if p.pcss and p.synthetic_ratio > 0 else []
     start = read_checkpoint(ctx.input("pretrain").state_path(), cfg.device)  # stage 1's end state
     if weights_from is not None:
