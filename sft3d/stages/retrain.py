@@ -1,7 +1,8 @@
 """Stage ``retrain``: a second round of self-training (sft3d's, beyond the paper). Stage 2 again, on
 the labels the round-1 model gives the training sequences online (``relabel``) in place of the
-pseudo-labels (or mixed with their large instances: ``keep_pseudo_points``, ``mixed_targets``); the synthetic sequences stay the ``synth`` stage's (objects from the pseudo-labels'
-database); every training setting is ``train.*``'s. It starts from the shared stage 1 of its seed
+pseudo-labels (or mixed with their large instances: ``keep_pseudo_points``, ``mixed_targets``); the
+synthetic sequences stay the ``synth`` stage's (objects from the pseudo-labels' database); every
+training setting is ``train.*``'s. It starts from the shared stage 1 of its seed
 (``pretrain``: the comparison with ``train`` is then the teacher alone) or from the round-1 model.
 
 Writes what ``train`` writes, in the unit ``model/``: ``model/`` (weights.safetensors + config.json),
