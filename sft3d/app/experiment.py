@@ -52,7 +52,7 @@ from ..pipeline.progress import NullProgress, Progress
 from ..sim.splits import SPLITS, TEST, TRAINING, split_of
 from . import experiment_defs as defs
 from .evaluation import evaluate_stage
-from .experiment_report import ExperimentTables, efficiency_row, write_tables
+from .experiment_report import ExperimentTables, efficiency_row, shown_path, write_tables
 from .experiment_reuse import ReusedRuns, Wanted, infer_digest, infer_overrides
 from .project import Options, open_pipeline, store_path
 
@@ -106,6 +106,7 @@ class Plan:
     notes: list[str] = field(default_factory=list)
     n_runs: int = 0  # distinct training runs the budget is shared by
     n_stage1: int = 0  # distinct stage 1s among them (pretrain artifacts, each trained once)
+    data: dict[str, dict] = field(default_factory=dict)  # "train" / test-set name → data_identity, read once
     reuse: ReusedRuns = field(default_factory=ReusedRuns)
 
     def seeds_of(self, exp: defs.Experiment, settings: Settings) -> list[int]:
@@ -170,10 +171,11 @@ def plan(opts: Options, names: list[str], settings: Settings) -> Plan:
     if len(splits) > 1:
         raise ConfigError("these experiments score different splits (test and development): run them apart")
     p.test_sets = _test_sets(train_opts, settings, p.notes, splits[0])
-    _check_held_out(train_opts, p.test_sets)
+    p.data = data_identities(p)
+    _check_held_out(p)
     if settings.reuse:
         p.reuse = ReusedRuns.load(settings.reuse)
-        p.reuse.check(data_identities(p), code_versions(train_opts))
+        p.reuse.check(p.data, code_versions(train_opts))
     _apply_budget(p, settings)
     return p
 
@@ -239,17 +241,15 @@ def data_identity(opts: Options) -> dict:
     }
 
 
-def _check_held_out(train_opts: Options, test_sets: dict[str, TestSet]) -> None:
+def _check_held_out(p: Plan) -> None:
     """No test sequence is one of the training sequences (by the digest of each one's first scan)."""
-    train_id = data_identity(train_opts)
-    trained_on = {d: s for s, d in train_id["first_scans"].items()}
-    for ts in test_sets.values():
-        test_id = data_identity(_test_opts(train_opts, ts, ()))
-        shared = [(s, trained_on[d]) for s, d in test_id["first_scans"].items() if d in trained_on]
+    trained_on = {d: s for s, d in p.data["train"]["first_scans"].items()}
+    for name, ts in p.test_sets.items():
+        shared = [(s, trained_on[d]) for s, d in p.data[name]["first_scans"].items() if d in trained_on]
         if shared:
             pairs = ", ".join(f"{s} = training {t}" for s, t in shared)
             raise ConfigError(
-                f"{ts.root}: test sequence(s) {pairs} of {train_opts.root}: held-out sequences must come "
+                f"{ts.root}: test sequence(s) {pairs} of {p.train_opts.root}: held-out sequences must come "
                 "from other seeds (make sim-test)"
             )
 
@@ -257,11 +257,8 @@ def _check_held_out(train_opts: Options, test_sets: dict[str, TestSet]) -> None:
 def _apply_budget(p: Plan, settings: Settings) -> None:
     if settings.budget is None:
         return
-    scans = {
-        name: sum(data_identity(_test_opts(p.train_opts, ts, ()))["sequences"].values())
-        for name, ts in p.test_sets.items()
-    }
-    training_scans = sum(data_identity(p.train_opts)["sequences"].values())  # what relabel runs over
+    scans = {name: sum(p.data[name]["sequences"].values()) for name in p.test_sets}
+    training_scans = sum(p.data["train"]["sequences"].values())  # what relabel runs over
     runs: dict[tuple[str, int], int] = {}  # distinct (training run, seed) → scans inferred for it
     stage1: set[str] = set()  # distinct stage 1s (pretrain artifacts): shared between their runs
     for exp in p.experiments:
@@ -446,19 +443,6 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child before e
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass
-
-
-def shown_path(path: str | Path) -> str:
-    """``path`` as a table names it: a relative path as given (normalised), an absolute one relative to
-    the working directory when inside it (so that the tables' paths mean the same in another
-    checkout), else absolute."""
-    if not Path(path).is_absolute():
-        return os.path.normpath(path)
-    p = Path(path).resolve()
-    try:
-        return str(p.relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return str(p)
 
 
 def cli_args(opts: Options) -> list[str]:
@@ -669,12 +653,11 @@ def run_experiments(
         say(f"note: {n}")
     say(_plan_line(p, settings))
     runner = Runner(p, settings, spec, progress or NullProgress(), say, Eta(runs_to_do(p, settings)))
-    data = data_identities(p)
     outcomes = []
     for exp in p.experiments:
         rows = run_efficiency(runner, exp) if exp.kind == "efficiency" else run_accuracy(runner, exp)
         notes = p.notes + p.reuse.notes(exp.name)
-        tables = write_tables(exp, rows, tables_dir(opts, settings), _header(p, settings, data), notes)
+        tables = write_tables(exp, rows, tables_dir(opts, settings), _header(p, settings, p.data), notes)
         say(f"{exp.name}: {tables.markdown}")
         outcomes.append(ExperimentOutcome(exp, tables))
     return p, outcomes

@@ -10,6 +10,7 @@ command that gives its numbers) and, when the experiment declares claims,
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,6 +40,19 @@ class ExperimentTables:
     runs: Path
     summary_rows: list[dict]
     claims: list[dict] = field(default_factory=list)
+
+
+def shown_path(path: str | Path) -> str:
+    """``path`` as a table names it: a relative path as given (normalised), an absolute one relative to
+    the working directory when inside it (so that the tables' paths mean the same in another
+    checkout), else absolute."""
+    if not Path(path).is_absolute():
+        return os.path.normpath(path)
+    p = Path(path).resolve()
+    try:
+        return str(p.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(p)
 
 
 def summarize(rows: list[dict]) -> list[dict]:

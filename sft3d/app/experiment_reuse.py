@@ -28,6 +28,7 @@ from typing import Any
 from ..errors import ConfigError
 from ..pipeline.fingerprint import fingerprint
 from ..pipeline.runner import fingerprinted_params
+from .experiment_report import shown_path
 
 # the stages whose code decides a trained row's scores after its training (its model's fingerprint
 # covers the rest)
@@ -171,8 +172,6 @@ def _same_inference(row: dict, w: Wanted) -> bool:
 
 
 def _key(row: dict) -> tuple:
-    from .experiment import shown_path
-
     return (row["train_fp"], row["test_set"], shown_path(row["test_root"]), row["ids"], int(row["steps"]))
 
 
