@@ -13,7 +13,7 @@ import functools
 import numpy as np
 
 from ..pipeline.stage import StageContext
-from .training import SequenceSource
+from .training import SequenceSource, real_sources
 
 
 def kept_instances(pseudo_scans: list[np.ndarray], min_points: int) -> np.ndarray:
@@ -48,18 +48,15 @@ def _scan_targets(pseudo, model, kept: np.ndarray, i: int) -> np.ndarray:
 
 
 def mixed_sources(ctx: StageContext, min_points: int, model_stage: str = "relabel") -> list[SequenceSource]:
-    """One source per sequence, as ``training.real_sources``, with ``mixed_targets`` of link's
-    pseudo-labels and ``model_stage``'s labels (the same scans, checked)."""
+    """One source per sequence, as ``training.real_sources`` of ``model_stage``, with ``mixed_targets``
+    of link's pseudo-labels and ``model_stage``'s labels (the same scans, checked)."""
     pseudo_labels = ctx.input("link")
-    model_labels = ctx.input(model_stage)
-    out = []
-    for seq_id in ctx.dataset.sequence_ids:
+
+    def targets_of(seq_id: str, model) -> functools.partial:
         pseudo = pseudo_labels.labels(seq_id)
-        model = model_labels.labels(seq_id)
-        scans = list(pseudo.attrs["scans"])
-        if list(model.attrs["scans"]) != scans:
+        if list(model.attrs["scans"]) != list(pseudo.attrs["scans"]):
             raise ValueError(f"sequence {seq_id}: {model_stage}'s labels are not over link's scans")
         kept = kept_instances(pseudo.split("track"), min_points)
-        targets = functools.partial(_scan_targets, pseudo, model, kept)
-        out.append(SequenceSource(seq_id, ctx.dataset.sequence(seq_id), scans, targets))
-    return out
+        return functools.partial(_scan_targets, pseudo, model, kept)
+
+    return real_sources(ctx, model_stage, targets_of)

@@ -24,6 +24,7 @@ from .training import (
     TrainingStage,
     TrainParams,
     inspect_model,
+    real_sources,
     train_config,
     train_stage2,
 )
@@ -59,8 +60,11 @@ class RetrainStage(TrainingStage):
         cfg = round_config(tp, ctx.upstream_params["pretrain"].steps, p.steps)
         weights = ctx.input("train").model_dir() if p.init == "train" else None
         params = {**tp.model_dump(), "retrain": p.model_dump()}
-        real = mixed_sources(ctx, p.keep_pseudo_points) if p.keep_pseudo_points else None
-        return train_stage2(ctx, unit, out_dir, tp, cfg, "relabel", weights, params, real)
+        if p.keep_pseudo_points:
+            real = mixed_sources(ctx, p.keep_pseudo_points)
+        else:
+            real = real_sources(ctx, "relabel")
+        return train_stage2(ctx, unit, out_dir, tp, cfg, real, weights, params)
 
     def inspect_extra(self, artifact, units):
         return inspect_model(artifact, units)

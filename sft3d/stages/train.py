@@ -20,6 +20,7 @@ from .training import (
     TrainingStage,
     TrainParams,
     inspect_model,
+    real_sources,
     train_config,
     train_stage2,
 )
@@ -48,7 +49,7 @@ class TrainStage(TrainingStage):
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
         p: TrainParams = ctx.params
-        return train_stage2(ctx, unit, out_dir, p, train_config(p))
+        return train_stage2(ctx, unit, out_dir, p, train_config(p), real_sources(ctx))
 
     def inspect_extra(self, artifact, units):
         return inspect_model(artifact, units)

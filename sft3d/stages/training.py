@@ -192,18 +192,19 @@ class SequenceSource:
         return self.seq.pose(self.scans[i])
 
 
-def real_sources(ctx: StageContext, labels_stage: str = "link") -> list[SequenceSource]:
+def real_sources(
+    ctx: StageContext, labels_stage: str = "link", targets_of: Callable[[str, Any], Callable] | None = None
+) -> list[SequenceSource]:
     """One source per sequence: the dataset's scans, sequence-long ids as targets — the pseudo-labels
-    (``link``), or another stage's labels in their schema (``relabel``: a model's own)."""
+    (``link``), or another stage's labels in their schema (``relabel``: a model's own). ``targets_of``
+    (sequence id, its labels group) → a scan index's targets replaces the labels' own ``track`` ids
+    (``mixed_targets``: two teachers')."""
     labels = ctx.input(labels_stage)
     out = []
     for seq_id in ctx.dataset.sequence_ids:
         g = labels.labels(seq_id)
-        out.append(
-            SequenceSource(
-                seq_id, ctx.dataset.sequence(seq_id), list(g.attrs["scans"]), functools.partial(g.scan, "track")
-            )
-        )
+        targets = functools.partial(g.scan, "track") if targets_of is None else targets_of(seq_id, g)
+        out.append(SequenceSource(seq_id, ctx.dataset.sequence(seq_id), list(g.attrs["scans"]), targets))
     return out
 
 
@@ -314,18 +315,15 @@ def train_stage2(
     out_dir: Path,
     p: TrainParams,
     cfg: Any,
-    labels_stage: str = "link",
+    real: list[SequenceSource],
     weights_from: Path | None = None,
     params: dict | None = None,
-    real: list[SequenceSource] | None = None,
 ) -> dict:
     """Stage 2 of ``train.*``'s recipe (``cfg``: its ``TrainConfig``) from the ``pretrain`` stage's end
-    state — with the weights of the model in ``weights_from`` when given — on ``labels_stage``'s labels
-    of the real sequences (or the ``real`` sources given) and the synth stage's sequences; the unit
-    written, its stats returned."""
+    state — with the weights of the model in ``weights_from`` when given — on the ``real`` sequences'
+    targets (``real_sources``) and the synth stage's sequences; the unit written, its stats returned."""
     from ..train.loop import read_checkpoint
 
-    real = real_sources(ctx, labels_stage) if real is None else real
     synth = synthetic_sources(ctx) if p.pcss and p.synthetic_ratio > 0 else []
     start = read_checkpoint(ctx.input("pretrain").state_path(), cfg.device)  # stage 1's end state
     if weights_from is not None:
