@@ -61,7 +61,7 @@ format: setup
 docs: setup
 	$(BIN)/sft3d config --markdown > docs/guide/parameters.md.tmp && mv docs/guide/parameters.md.tmp docs/guide/parameters.md
 
-# The main job: pseudo-labels for the default simulated sequence (written first if missing), or
+# The main job: pseudo-labels for the simulated training split (3 × 120 scans, written first if missing), or
 # `make pseudolabels DATASET=semantickitti ROOT=/path/to/dataset` (nuscenes, pandaset: the same;
 # without ROOT, their simulated layouts, written first if missing).
 pseudolabels: setup simulated-root

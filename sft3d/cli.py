@@ -195,7 +195,7 @@ def run(opts, stage, spec, shard, redo, quiet):
 @json_option
 @with_options
 def status(opts, as_json):
-    """Show every stage as FRESH, PARTIAL k/n, STALE (with the cause) or MISSING.
+    """Show every stage as FRESH, CORRUPT, PARTIAL k/n, STALE (with the cause) or MISSING.
 
     \b
     Example:
