@@ -200,6 +200,23 @@ def test_query_parts_split_a_mask_into_its_connected_patches():
     assert (query_parts(vq, xyz, weight, 20.0, ground=0) == 0).all()  # one patch each within 20 m
 
 
+def test_query_parts_grow_the_distance_with_range():
+    """grow_from = 20 m: two patches of one query 1.5 m apart stay one part at 40 m (they connect within
+    1 m × 40 / 20 = 2 m), split at 5 m and at 25 m (1.25 m); without it each pair is split."""
+    from sft3d.train.online import query_parts
+
+    def pair(r):  # two 3-voxel patches 1.5 m apart along y at BEV range r
+        return np.column_stack([np.full(6, r), [0, 0.3, 0.6, 2.1, 2.4, 2.7], np.zeros(6)])
+
+    xyz = np.concatenate([pair(5.0), pair(25.0), pair(40.0)])
+    vq = np.repeat([1, 2, 3], 6)
+    weight = np.tile([2.0, 2, 2, 1, 1, 1], 3)  # the first patch of each pair is the heavier
+    fixed = query_parts(vq, xyz, weight, 1.0, ground=0)
+    grown = query_parts(vq, xyz, weight, 1.0, ground=0, grow_from=20.0)
+    assert fixed.tolist() == [0, 0, 0, 1, 1, 1, 0, 0, 0, 2, 2, 2, 0, 0, 0, 3, 3, 3]
+    assert grown.tolist() == [0, 0, 0, 1, 1, 1, 0, 0, 0, 2, 2, 2, 0, 0, 0, 0, 0, 0]
+
+
 def test_merge_joins_queries_that_claim_each_others_segments():
     """Query 0 is ground (voxels 0–1). Queries 1 (voxels 2–4) and 2 (voxels 5–6) each have a positive
     logit on every voxel of the other: one object won by two queries → one segment, query 1's (the

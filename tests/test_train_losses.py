@@ -609,3 +609,13 @@ def test_an_added_parameter_at_its_neutral_value_keeps_old_fingerprints():
 
     assert "unmatched" not in fingerprinted_params(TrainParams())  # the runs made before it stay current
     assert fingerprinted_params(TrainParams(unmatched=1.0))["unmatched"] == 1.0
+
+
+def test_split_grow_at_its_neutral_value_keeps_infer_and_relabel_fingerprints():
+    from sft3d.pipeline.runner import fingerprinted_params
+    from sft3d.stages.infer import InferParams
+    from sft3d.stages.relabel import RelabelParams
+
+    for params in (InferParams, RelabelParams):
+        assert "split_grow" not in fingerprinted_params(params())  # earlier infer / relabel artifacts stay current
+        assert fingerprinted_params(params(split_grow=25.0))["split_grow"] == 25.0

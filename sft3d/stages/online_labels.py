@@ -24,7 +24,12 @@ class OnlineParams(StageParams):
     """How a trained model is run over a sequence, scan t seeing only scans ≤ t."""
 
     # added after artifacts were made, at the value that changes nothing: earlier artifacts stay current
-    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"merge": 0.0, "link_join": 0.0, "link_join_cell": 0.5}
+    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {
+        "merge": 0.0,
+        "link_join": 0.0,
+        "link_join_cell": 0.5,
+        "split_grow": 0.0,
+    }
 
     jump: float = Field(10.0, gt=0)  # metres: a query whose centroid moves further between scans gets a new id
     # "chain": scan t's output queries feed scan t+1 over the whole sequence (the paper's rule);
@@ -44,6 +49,9 @@ class OnlineParams(StageParams):
     # metres, > 0: a query's voxels split into the parts connected within this distance; the heaviest
     # keeps the query, each other is a segment of its own (0: one segment per query)
     split: float = Field(1.0, ge=0)
+    # metres, > 0: beyond this range from the sensor the split's distance grows with the range (split ×
+    # range / split_grow: a far object's points lie sparser); 0: the same distance everywhere
+    split_grow: float = Field(0.0, ge=0)
     # > 0, ids "link" only (like split): two queries whose masks each claim (logit > 0) at least this share
     # of the other's segment are one segment, the lower-numbered query's (0: off; labels only, the queries
     # carried are unchanged). The default's record: docs/results/merge.md
@@ -100,6 +108,7 @@ def label_sequence(ctx: StageContext, p: OnlineParams, model: Any, seq_id: str, 
         p.merge,
         p.link_join,
         p.link_join_cell,
+        p.split_grow,
     ):
         ids.update(np.unique(labels[labels > 0]).tolist())
         writer.add(track=labels)

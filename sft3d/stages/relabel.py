@@ -17,7 +17,8 @@ class RelabelParams(OnlineParams):
     """How the round-1 model labels the training sequences: the same online rules as ``infer.*``, set
     apart (``relabel.*``) so that scoring with another id rule never changes the labels trained on."""
 
-    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {}  # a new stage: every value is fingerprinted
+    # a new stage, every value fingerprinted but those added after its artifacts were made
+    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"split_grow": 0.0}
 
 
 class RelabelStage(Stage):

@@ -281,13 +281,18 @@ def join_segments(
     return out
 
 
-def query_parts(voxel_query: np.ndarray, xyz: np.ndarray, weight: np.ndarray, radius: float, ground: int) -> np.ndarray:
+def query_parts(
+    voxel_query: np.ndarray, xyz: np.ndarray, weight: np.ndarray, radius: float, ground: int, grow_from: float = 0.0
+) -> np.ndarray:
     """(M,) int64 each voxel's part of its query's mask: 0 in the heaviest part (``weight`` (M,), points
     per voxel) of the voxels that query owns, connected through voxels of the same query closer than
-    ``radius`` metres (``xyz`` (M, 3)); k ≥ 1 numbers the scan's other parts. Ground voxels: 0.
+    ``radius`` metres (``xyz`` (M, 3), sensor frame); k ≥ 1 numbers the scan's other parts. Ground
+    voxels: 0. With ``grow_from`` > 0 (metres), two voxels beyond that range from the sensor (BEV)
+    connect closer than ``radius`` × the nearer one's range / ``grow_from``.
 
     A mask logit is a feature match minus a distance term, so one query can win the argmax on patches
-    far apart; split, each patch is a segment of its own."""
+    far apart; split, each patch is a segment of its own. A far object's points lie sparser (the beams
+    fan out), so a fixed radius cuts it into pieces that ``grow_from`` keeps together."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
@@ -298,6 +303,8 @@ def query_parts(voxel_query: np.ndarray, xyz: np.ndarray, weight: np.ndarray, ra
         return out
     q = voxel_query[rows]
     pairs = cKDTree(xyz[rows]).query_pairs(radius, output_type="ndarray")
+    if grow_from > 0:
+        pairs = np.concatenate([pairs, _far_pairs(xyz[rows], radius, grow_from)])
     pairs = pairs[q[pairs[:, 0]] == q[pairs[:, 1]]]
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(rows), len(rows)))
     n_parts, part = connected_components(graph, directed=False)
@@ -311,6 +318,22 @@ def query_parts(voxel_query: np.ndarray, xyz: np.ndarray, weight: np.ndarray, ra
     number[~main] = np.arange(1, int((~main).sum()) + 1)
     out[rows] = number[part]
     return out
+
+
+def _far_pairs(xyz: np.ndarray, radius: float, grow_from: float) -> np.ndarray:
+    """(P, 2) int64 index pairs of ``xyz`` (M, 3) both beyond ``grow_from`` metres (BEV range) and
+    closer than ``radius`` × the nearer one's range / ``grow_from``."""
+    from scipy.spatial import cKDTree
+
+    rng = np.hypot(xyz[:, 0], xyz[:, 1])
+    far = np.flatnonzero(rng > grow_from)
+    if len(far) < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    pairs = cKDTree(xyz[far]).query_pairs(radius * float(rng[far].max()) / grow_from, output_type="ndarray")
+    a, b = far[pairs[:, 0]], far[pairs[:, 1]]
+    reach = radius * np.minimum(rng[a], rng[b]) / grow_from
+    close = np.linalg.norm(xyz[a] - xyz[b], axis=1) < reach
+    return np.column_stack([a[close], b[close]]).astype(np.int64)
 
 
 def merge_queries(logits: np.ndarray, voxel_query: np.ndarray, ground: int, share: float) -> np.ndarray:
@@ -419,6 +442,7 @@ def segment_sequence(
     merge: float = 0.7,
     join: float = 0.3,
     join_cell: float = 0.5,
+    split_grow: float = 0.0,
 ) -> Iterator[np.ndarray]:
     """Yield (N,) int32 labels per scan of ``scans`` = ((N, 4) points in the sensor frame, (4, 4) pose)."""
     if carry not in CARRY_MODES:
@@ -460,7 +484,8 @@ def segment_sequence(
         point_query = vq[p2v]
         if split > 0:
             weight = np.bincount(p2v, minlength=len(vq)).astype(np.float64)
-            parts = query_parts(vq, vb.xyz.detach().cpu().double().numpy(), weight, split, int(hand.ground))
+            xyz = vb.xyz.detach().cpu().double().numpy()
+            parts = query_parts(vq, xyz, weight, split, int(hand.ground), split_grow)
             assert linking is not None  # split only with ids "link"
             labels = linking.assign(point_query, to_frame(points[:, :3], pose), parts[p2v])
         else:
