@@ -217,6 +217,32 @@ def test_query_parts_grow_the_distance_with_range():
     assert grown.tolist() == [0, 0, 0, 1, 1, 1, 0, 0, 0, 2, 2, 2, 0, 0, 0, 0, 0, 0]
 
 
+def test_query_parts_grow_within_a_box_joins_pieces_not_neighbours():
+    """At 40 m with grow_from = 20 m (2 m reach): query 1 holds one car in two pieces 1.2 m apart (box
+    4.5 × 1.8 m, diagonal 4.85), query 2 two cars side by side 1.2 m apart (box 4.5 × 3 + 1.8 = 4.8 m,
+    diagonal 6.6). Bounded at 5.5 m the pieces join and the cars stay apart; unbounded both join."""
+    from sft3d.train.online import query_parts
+
+    def grid(x0, x1, y0):  # voxels every 0.5 m in x, 0.6 m in y over 1.8 m
+        xs, ys = np.meshgrid(np.arange(x0, x1 + 1e-9, 0.5), y0 + np.arange(4) * 0.6)
+        return np.column_stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)])
+
+    pieces = [grid(40.0, 41.5, 0.0), grid(42.7, 44.7, 0.0), grid(40.0, 44.5, 10.0), grid(40.0, 44.5, 13.0)]
+    xyz = np.concatenate(pieces)
+    vq = np.repeat([1, 1, 2, 2], [len(g) for g in pieces])
+    weight = np.ones(len(xyz))
+    spans = np.cumsum([0] + [len(g) for g in pieces])
+    piece = lambda parts, k: np.unique(parts[spans[k] : spans[k + 1]])  # noqa: E731
+    fixed = query_parts(vq, xyz, weight, 1.0, ground=0)
+    assert piece(fixed, 0) != piece(fixed, 1) and piece(fixed, 2) != piece(fixed, 3)  # 1.2 m > 1 m: four parts
+    bounded = query_parts(vq, xyz, weight, 1.0, ground=0, grow_from=20.0, grow_max=5.5)
+    assert piece(bounded, 0) == piece(bounded, 1) == [0]  # one car's pieces: one part
+    assert sorted([piece(bounded, 2)[0], piece(bounded, 3)[0]])[0] == 0  # two cars: one main part,
+    assert piece(bounded, 2) != piece(bounded, 3)  # the other split off
+    unbounded = query_parts(vq, xyz, weight, 1.0, ground=0, grow_from=20.0)
+    assert (unbounded == 0).all()  # the grown reach alone joins the neighbours too
+
+
 def test_merge_joins_queries_that_claim_each_others_segments():
     """Query 0 is ground (voxels 0–1). Queries 1 (voxels 2–4) and 2 (voxels 5–6) each have a positive
     logit on every voxel of the other: one object won by two queries → one segment, query 1's (the

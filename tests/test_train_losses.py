@@ -617,5 +617,7 @@ def test_split_grow_at_its_neutral_value_keeps_infer_and_relabel_fingerprints():
     from sft3d.stages.relabel import RelabelParams
 
     for params in (InferParams, RelabelParams):
-        assert "split_grow" not in fingerprinted_params(params())  # earlier infer / relabel artifacts stay current
-        assert fingerprinted_params(params(split_grow=25.0))["split_grow"] == 25.0
+        assert not {"split_grow", "split_grow_max"} & set(
+            fingerprinted_params(params())
+        )  # earlier artifacts stay current
+        assert fingerprinted_params(params(split_grow=25.0, split_grow_max=5.5))["split_grow_max"] == 5.5

@@ -29,6 +29,7 @@ class OnlineParams(StageParams):
         "link_join": 0.0,
         "link_join_cell": 0.5,
         "split_grow": 0.0,
+        "split_grow_max": 0.0,
     }
 
     jump: float = Field(10.0, gt=0)  # metres: a query whose centroid moves further between scans gets a new id
@@ -52,6 +53,9 @@ class OnlineParams(StageParams):
     # metres, > 0: beyond this range from the sensor the split's distance grows with the range (split ×
     # range / split_grow: a far object's points lie sparser); 0: the same distance everywhere
     split_grow: float = Field(0.0, ge=0)
+    # metres, > 0: the grown distance joins two parts only while the joined part's BEV box diagonal stays
+    # within this (a far object's pieces, not its neighbours); 0: no bound
+    split_grow_max: float = Field(0.0, ge=0)
     # > 0, ids "link" only (like split): two queries whose masks each claim (logit > 0) at least this share
     # of the other's segment are one segment, the lower-numbered query's (0: off; labels only, the queries
     # carried are unchanged). The default's record: docs/results/merge.md
@@ -109,6 +113,7 @@ def label_sequence(ctx: StageContext, p: OnlineParams, model: Any, seq_id: str, 
         p.link_join,
         p.link_join_cell,
         p.split_grow,
+        p.split_grow_max,
     ):
         ids.update(np.unique(labels[labels > 0]).tolist())
         writer.add(track=labels)

@@ -18,7 +18,7 @@ class RelabelParams(OnlineParams):
     apart (``relabel.*``) so that scoring with another id rule never changes the labels trained on."""
 
     # a new stage, every value fingerprinted but those added after its artifacts were made
-    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"split_grow": 0.0}
+    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"split_grow": 0.0, "split_grow_max": 0.0}
 
 
 class RelabelStage(Stage):

@@ -282,13 +282,22 @@ def join_segments(
 
 
 def query_parts(
-    voxel_query: np.ndarray, xyz: np.ndarray, weight: np.ndarray, radius: float, ground: int, grow_from: float = 0.0
+    voxel_query: np.ndarray,
+    xyz: np.ndarray,
+    weight: np.ndarray,
+    radius: float,
+    ground: int,
+    grow_from: float = 0.0,
+    grow_max: float = 0.0,
 ) -> np.ndarray:
     """(M,) int64 each voxel's part of its query's mask: 0 in the heaviest part (``weight`` (M,), points
     per voxel) of the voxels that query owns, connected through voxels of the same query closer than
     ``radius`` metres (``xyz`` (M, 3), sensor frame); k ≥ 1 numbers the scan's other parts. Ground
     voxels: 0. With ``grow_from`` > 0 (metres), two voxels beyond that range from the sensor (BEV)
-    connect closer than ``radius`` × the nearer one's range / ``grow_from``.
+    connect closer than ``radius`` × the nearer one's range / ``grow_from``; with ``grow_max`` > 0 too
+    (metres), those farther connections join two parts only while the joined part's BEV box (axis-aligned,
+    sensor frame) stays within that diagonal, the nearest pairs first — a far object's pieces, not its
+    neighbours.
 
     A mask logit is a feature match minus a distance term, so one query can win the argmax on patches
     far apart; split, each patch is a segment of its own. A far object's points lie sparser (the beams
@@ -303,11 +312,15 @@ def query_parts(
         return out
     q = voxel_query[rows]
     pairs = cKDTree(xyz[rows]).query_pairs(radius, output_type="ndarray")
-    if grow_from > 0:
-        pairs = np.concatenate([pairs, _far_pairs(xyz[rows], radius, grow_from)])
+    far = _far_pairs(xyz[rows], radius, grow_from) if grow_from > 0 else np.zeros((0, 2), dtype=np.int64)
+    if grow_max <= 0:
+        pairs = np.concatenate([pairs, far])
     pairs = pairs[q[pairs[:, 0]] == q[pairs[:, 1]]]
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(rows), len(rows)))
     n_parts, part = connected_components(graph, directed=False)
+    if grow_max > 0 and len(far):
+        far = far[q[far[:, 0]] == q[far[:, 1]]]
+        n_parts, part = _join_within_box(part, far, xyz[rows], grow_max)
     size = np.bincount(part, weights=weight[rows], minlength=n_parts)
     part_query = np.zeros(n_parts, dtype=np.int64)
     part_query[part] = q
@@ -334,6 +347,45 @@ def _far_pairs(xyz: np.ndarray, radius: float, grow_from: float) -> np.ndarray:
     reach = radius * np.minimum(rng[a], rng[b]) / grow_from
     close = np.linalg.norm(xyz[a] - xyz[b], axis=1) < reach
     return np.column_stack([a[close], b[close]]).astype(np.int64)
+
+
+def _join_within_box(
+    part: np.ndarray, pairs: np.ndarray, xyz: np.ndarray, max_diagonal: float
+) -> tuple[int, np.ndarray]:
+    """``(n, (M,) int64)`` the parts ``part`` (M,) joined along ``pairs`` (P, 2) of voxel indices, the
+    closest pair of two parts first, each join kept only if the joined BEV box's diagonal stays within
+    ``max_diagonal`` metres (``xyz`` (M, 3)); parts renumbered 0..n-1."""
+    a, b = part[pairs[:, 0]], part[pairs[:, 1]]
+    apart = a != b
+    dist = np.linalg.norm(xyz[pairs[apart, 0]] - xyz[pairs[apart, 1]], axis=1)
+    key = np.sort(np.column_stack([a[apart], b[apart]]), axis=1)
+    order = np.argsort(dist, kind="stable")
+    _, first = np.unique(key[order], axis=0, return_index=True)  # each two parts' closest pair
+    n = int(part.max()) + 1
+    lo = np.full((n, 2), np.inf)
+    hi = np.full((n, 2), -np.inf)
+    np.minimum.at(lo, part, xyz[:, :2])
+    np.maximum.at(hi, part, xyz[:, :2])
+    root = np.arange(n)
+
+    def find(i: int) -> int:
+        while root[i] != i:
+            root[i] = root[root[i]]
+            i = int(root[i])
+        return i
+
+    for i, j in key[order][np.sort(first)]:
+        ri, rj = find(int(i)), find(int(j))
+        if ri == rj:
+            continue
+        box_lo, box_hi = np.minimum(lo[ri], lo[rj]), np.maximum(hi[ri], hi[rj])
+        if float(np.hypot(*(box_hi - box_lo))) > max_diagonal:
+            continue
+        root[rj] = ri
+        lo[ri], hi[ri] = box_lo, box_hi
+    roots = np.array([find(i) for i in range(n)])
+    _, joined = np.unique(roots[part], return_inverse=True)
+    return int(joined.max()) + 1, joined.astype(np.int64)
 
 
 def merge_queries(logits: np.ndarray, voxel_query: np.ndarray, ground: int, share: float) -> np.ndarray:
@@ -443,6 +495,7 @@ def segment_sequence(
     join: float = 0.3,
     join_cell: float = 0.5,
     split_grow: float = 0.0,
+    split_grow_max: float = 0.0,
 ) -> Iterator[np.ndarray]:
     """Yield (N,) int32 labels per scan of ``scans`` = ((N, 4) points in the sensor frame, (4, 4) pose)."""
     if carry not in CARRY_MODES:
@@ -485,7 +538,7 @@ def segment_sequence(
         if split > 0:
             weight = np.bincount(p2v, minlength=len(vq)).astype(np.float64)
             xyz = vb.xyz.detach().cpu().double().numpy()
-            parts = query_parts(vq, xyz, weight, split, int(hand.ground), split_grow)
+            parts = query_parts(vq, xyz, weight, split, int(hand.ground), split_grow, split_grow_max)
             assert linking is not None  # split only with ids "link"
             labels = linking.assign(point_query, to_frame(points[:, :3], pose), parts[p2v])
         else:
