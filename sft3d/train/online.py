@@ -301,7 +301,8 @@ def query_parts(
 
     A mask logit is a feature match minus a distance term, so one query can win the argmax on patches
     far apart; split, each patch is a segment of its own. A far object's points lie sparser (the beams
-    fan out), so a fixed radius cuts it into pieces that ``grow_from`` keeps together."""
+    fan out), so a fixed radius cuts it into pieces that ``grow_from`` keeps together — and, measured,
+    its neighbours too (docs/results/split_grow.md, split_grow_box.md: off by default)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
