@@ -217,30 +217,56 @@ def test_query_parts_grow_the_distance_with_range():
     assert grown.tolist() == [0, 0, 0, 1, 1, 1, 0, 0, 0, 2, 2, 2, 0, 0, 0, 0, 0, 0]
 
 
-def test_query_parts_grow_within_a_box_joins_pieces_not_neighbours():
-    """At 40 m with grow_from = 20 m (2 m reach): query 1 holds one car in two pieces 1.2 m apart (box
-    4.5 × 1.8 m, diagonal 4.85), query 2 two cars side by side 1.2 m apart (box 4.5 × 3 + 1.8 = 4.8 m,
-    diagonal 6.6). Bounded at 5.5 m the pieces join and the cars stay apart; unbounded both join."""
+def _grid(x0, x1, y0):
+    """(K, 3) voxels every 0.5 m in x over [x0, x1], 0.6 m in y over 1.8 m from y0: a car's footprint."""
+    xs, ys = np.meshgrid(np.arange(x0, x1 + 1e-9, 0.5), y0 + np.arange(4) * 0.6)
+    return np.column_stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)])
+
+
+def _grown_parts(pieces, queries, weights=None, **grow):
+    """query_parts (1 m) of the concatenated ``pieces``, one query each, and each piece's part ids."""
     from sft3d.train.online import query_parts
 
-    def grid(x0, x1, y0):  # voxels every 0.5 m in x, 0.6 m in y over 1.8 m
-        xs, ys = np.meshgrid(np.arange(x0, x1 + 1e-9, 0.5), y0 + np.arange(4) * 0.6)
-        return np.column_stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)])
-
-    pieces = [grid(40.0, 41.5, 0.0), grid(42.7, 44.7, 0.0), grid(40.0, 44.5, 10.0), grid(40.0, 44.5, 13.0)]
     xyz = np.concatenate(pieces)
-    vq = np.repeat([1, 1, 2, 2], [len(g) for g in pieces])
-    weight = np.ones(len(xyz))
-    spans = np.cumsum([0] + [len(g) for g in pieces])
-    piece = lambda parts, k: np.unique(parts[spans[k] : spans[k + 1]])  # noqa: E731
-    fixed = query_parts(vq, xyz, weight, 1.0, ground=0)
-    assert piece(fixed, 0) != piece(fixed, 1) and piece(fixed, 2) != piece(fixed, 3)  # 1.2 m > 1 m: four parts
-    bounded = query_parts(vq, xyz, weight, 1.0, ground=0, grow_from=20.0, grow_max=5.5)
-    assert piece(bounded, 0) == piece(bounded, 1) == [0]  # one car's pieces: one part
-    assert sorted([piece(bounded, 2)[0], piece(bounded, 3)[0]])[0] == 0  # two cars: one main part,
-    assert piece(bounded, 2) != piece(bounded, 3)  # the other split off
-    unbounded = query_parts(vq, xyz, weight, 1.0, ground=0, grow_from=20.0)
-    assert (unbounded == 0).all()  # the grown reach alone joins the neighbours too
+    sizes = [len(g) for g in pieces]
+    vq = np.repeat(queries, sizes)
+    weight = np.repeat(weights if weights is not None else np.ones(len(pieces)), sizes)
+    parts = query_parts(vq, xyz, weight, 1.0, ground=0, **grow)
+    spans = np.cumsum([0] + sizes)
+    return [set(parts[spans[k] : spans[k + 1]].tolist()) for k in range(len(pieces))]
+
+
+def test_query_parts_grow_within_a_box_joins_pieces_not_neighbours():
+    """At 40 m with grow_from = 20 m (≥ 2 m reach): query 1 holds one car in two pieces 1.2 m apart (box
+    4.7 × 1.8 m, diagonal 5.03), query 2 two cars side by side 1.2 m apart (box 4.5 × 4.8 m, diagonal
+    6.58). Bounded at 5.5 m the pieces join and the cars stay apart; unbounded both join."""
+    pieces = [_grid(40.0, 41.5, 0.0), _grid(42.7, 44.7, 0.0), _grid(40.0, 44.5, 10.0), _grid(40.0, 44.5, 13.0)]
+    queries = [1, 1, 2, 2]
+    fixed = _grown_parts(pieces, queries)
+    assert fixed[0] != fixed[1] and fixed[2] != fixed[3]  # 1.2 m > 1 m: four parts
+    bounded = _grown_parts(pieces, queries, grow_from=20.0, grow_max=5.5)
+    assert bounded[0] == bounded[1] == {0}  # one car's pieces: one part
+    assert {0} in (bounded[2], bounded[3]) and bounded[2] != bounded[3]  # two cars: one keeps the query
+    unbounded = _grown_parts(pieces, queries, grow_from=20.0)
+    assert all(b == {0} for b in unbounded)  # the grown reach alone joins the neighbours too
+
+
+def test_query_parts_grow_within_a_box_joins_nearest_first_and_grows_the_box():
+    """Three pieces of one query in a row at 40 m, gaps 1.1 m (A–B) then 1.3 m (B–C): A+B's box
+    (3.6 × 1.8, diagonal 4.0) and B+C's (3.8 × 1.8, 4.2) fit 5 m, A+B+C's (6.4 × 1.8, 6.6) does not.
+    The nearer pair joins first; C is then judged against the joined box, and stays apart."""
+    pieces = [_grid(40.0, 41.5, 0.0), _grid(42.6, 43.6, 0.0), _grid(44.9, 46.4, 0.0)]
+    a, b, c = _grown_parts(pieces, [1, 1, 1], grow_from=20.0, grow_max=5.0)
+    assert a == b and b != c
+
+
+def test_query_parts_grow_within_a_box_never_joins_two_queries():
+    """Query 3's light piece lies 1.2 m from query 1's car (within the grown reach, and their joined
+    box, 4.7 × 4.2 m, within 8 m); its heavy piece is far off. The join is per query: query 1's pieces
+    keep the query (part 0), query 3's light piece is split off its heavy one."""
+    pieces = [_grid(40.0, 41.5, 0.0), _grid(42.7, 44.7, 0.0), _grid(41.0, 42.0, 3.0), _grid(60.0, 62.0, 30.0)]
+    q1a, q1b, light, heavy = _grown_parts(pieces, [1, 1, 3, 3], [1, 1, 1, 10], grow_from=20.0, grow_max=8.0)
+    assert q1a == q1b == {0} and heavy == {0} and light != {0}
 
 
 def test_merge_joins_queries_that_claim_each_others_segments():
