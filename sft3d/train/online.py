@@ -313,13 +313,13 @@ def query_parts(
         return out
     q = voxel_query[rows]
     pairs = cKDTree(xyz[rows]).query_pairs(radius, output_type="ndarray")
-    far = _far_pairs(xyz[rows], radius, grow_from) if grow_from > 0 else np.zeros((0, 2), dtype=np.int64)
-    if grow_max <= 0:
+    far = _far_pairs(xyz[rows], radius, grow_from) if grow_from > 0 else None
+    if far is not None and grow_max <= 0:
         pairs = np.concatenate([pairs, far])
     pairs = pairs[q[pairs[:, 0]] == q[pairs[:, 1]]]
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(rows), len(rows)))
     n_parts, part = connected_components(graph, directed=False)
-    if grow_max > 0 and len(far):
+    if far is not None and grow_max > 0 and len(far):
         far = far[q[far[:, 0]] == q[far[:, 1]]]
         n_parts, part = _join_within_box(part, far, xyz[rows], grow_max)
     size = np.bincount(part, weights=weight[rows], minlength=n_parts)
