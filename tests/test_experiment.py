@@ -174,8 +174,15 @@ def test_two_variant_experiment_tables_equal_sft3d_eval(data, ran):
         assert c["verdict"] == verdict(d) and line.rstrip().endswith(f"| {c['verdict']} |")
 
 
+def _synth_notes(md: Path) -> list[str]:
+    return [line for line in md.read_text().splitlines() if line.startswith("- note: synth: ")]
+
+
 def test_rerun_reuses_every_finished_run(data, ran):
     before = pq.read_table(data / "out" / "two.runs.parquet").to_pylist()
+    # the tiny database holds fewer objects than synth.n_objects = 100: the header says so
+    notes = _synth_notes(data / "out" / "two.md")
+    assert any("objects asked for, the database holds" in n for n in notes), notes
     # --steps 2 is the configuration --budget chose: the same fingerprints, nothing to compute
     res = CliRunner().invoke(main, _args(data, "--steps", str(STEPS)))
     assert res.exit_code == 0, res.output
@@ -183,6 +190,7 @@ def test_rerun_reuses_every_finished_run(data, ran):
     after = pq.read_table(data / "out" / "two.runs.parquet").to_pylist()
     keys = ("train_fp", "pred_fp", *METRIC_KEYS)
     assert [[r[k] for k in keys] for r in after] == [[r[k] for k in keys] for r in before]
+    assert _synth_notes(data / "out" / "two.md") == notes  # runs found in the store keep their notes
 
 
 def _error(args):

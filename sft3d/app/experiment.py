@@ -371,15 +371,22 @@ class Runner:
         )
         return opts, open_pipeline(opts)
 
+    def note_synth(self, pipe: Pipeline) -> None:
+        """The run's synthetic sequences' notes (e.g. more objects asked for than the database holds) into
+        the tables' header, whenever the store holds them: a run found finished keeps its note too."""
+        if not pipe.artifact("synth").is_complete():
+            return  # a run taken from a record, its synthetic sequences not made here
+        for note in pipe.artifact("synth").manifest()["summary"].get("notes", []):
+            note = f"synth: {note}"
+            if note not in self.plan.notes:
+                self.plan.notes.append(note)
+                self.say(f"warning: {note}")
+
     def train(self, exp: defs.Experiment, v: defs.Variant, seed: int) -> tuple[Options, Pipeline]:
         opts, pipe = self.pipeline(exp, v, seed)
         if not pipe.artifact(v.model_stage).is_complete():
             pipe.run("synth", self.spec, None, self.progress)  # pseudo-labels, synthetic sequences: here
-            for note in pipe.artifact("synth").manifest()["summary"].get("notes", []):
-                note = f"synth: {note}"  # e.g. more objects asked for than the database holds
-                if note not in self.plan.notes:
-                    self.plan.notes.append(note)
-                    self.say(f"warning: {note}")
+            self.note_synth(pipe)
             params = pipe.params["train"]
             stored = pipe.params["pretrain"].steps if pipe.artifact("pretrain").is_complete() else 0
             what = v.model_stage
@@ -391,6 +398,7 @@ class Runner:
             )
             self.eta.started()
             run_in_child(v.model_stage, opts)  # its upstream stages first (train, for retrain)
+        self.note_synth(pipe)  # found finished in the store: its notes are the table's all the same
         return opts, pipe
 
     def infer(
@@ -551,6 +559,7 @@ def _trained_rows(runner: Runner, exp: defs.Experiment, v: defs.Variant, seed: i
     reused = _reused_rows(runner.plan, exp, v, seed, opts, pipe)
     if reused is not None:
         runner.say(f"{exp.name} / {v.name} / seed {seed}: rows from {reused[0]['reused_from']} (not trained here)")
+        runner.note_synth(pipe)
         return reused
     train_opts, train_pipe = runner.train(exp, v, seed)
     out = []
