@@ -15,8 +15,8 @@ from click.testing import CliRunner
 from pydantic import Field
 
 from sft3d.cli import main
-from sft3d.config.model import StageParams
 from sft3d.config.reference import field_comments, parameter_table, parameters_markdown
+from sft3d.params import StageParams
 
 REPO = Path(__file__).resolve().parents[1]
 DOCS = [REPO / "README.md", REPO / "CONTRIBUTING.md", *sorted((REPO / "docs").rglob("*.md"))]

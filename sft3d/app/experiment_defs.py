@@ -42,11 +42,11 @@ from pathlib import Path
 from typing import Any
 
 from ..config import stage_params
-from ..config.model import build
 from ..errors import ConfigError
 from ..eval.baselines import BASELINES
 from ..eval.rules import METRIC_KEYS
 from ..experiments import definition_paths
+from ..params import build
 from .training import MODEL_STAGES  # the stages that write a model a variant may score
 
 EXPERIMENT_KEYS = {"title", "paper_table", "about", "kind", "seeds", "test_sets", "paper", "split", "id_rules"}

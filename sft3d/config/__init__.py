@@ -3,7 +3,7 @@ configuration before any unit runs.
 
 Resolution order (later wins): the stage's defaults → the dataset preset (declared by its adapter in
 ``sft3d/data/``) → the ``--config`` TOML file → ``--set stage.param=value`` overrides. Each stage's
-parameters are a typed, frozen model beside the stage (``Stage.Params``, a ``config.model.StageParams``);
+parameters are a typed, frozen model beside the stage (``Stage.Params``, a ``sft3d.params.StageParams``);
 a bad value is one line naming the key, the value and what is allowed.
 """
 
@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError
-from .model import StageParams, build
+from ..params import StageParams, build
 
 
 def stage_params() -> dict[str, type[StageParams]]:

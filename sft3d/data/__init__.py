@@ -30,7 +30,7 @@ def reader_options(a: Adapter, given: dict | None, source: str = "--set") -> dic
         if given:
             raise ConfigError(f"{source}: dataset {a.name!r} takes no options (got dataset.{next(iter(given))})")
         return {}
-    from ..config.model import build
+    from ..params import build
 
     return dict(build(a.options, None, given, "dataset", source))
 

@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field
 
-from ..config.model import StageParams
+from ..params import StageParams
 from ..errors import InputError
 from ..ops.frames import pose_matrix
 from .base import Dataset, EvalRules, Sequence, check_points

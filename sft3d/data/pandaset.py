@@ -37,7 +37,7 @@ from typing import Literal
 
 import numpy as np
 
-from ..config.model import StageParams
+from ..params import StageParams
 from ..errors import InputError
 from ..ops.boxes import cuboid_members
 from ..ops.frames import pose_matrix

@@ -14,11 +14,11 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from ..config.model import StageParams
 from ..errors import InputError
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
 from ..ops.voxel import cells_from_keys, elliptic_ego_distance, pack_keys, point_cells
 from ..ops.windows import window_bounds
+from ..params import StageParams
 from ..pipeline.stage import Reader, Stage, StageContext
 from .common import ground_group, parse_window_unit, to_frame, window_units
 

@@ -14,12 +14,12 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from ..config.model import StageParams
 from ..io.ragged import RaggedGroup, write_ragged
 from ..io.tables import SEGMENTS_SCHEMA, read_table, write_table
 from ..ops.clustering import cluster_cells
 from ..ops.segments import keep_largest, segment_rows, window_labels
 from ..ops.windows import nearest_window
+from ..params import StageParams
 from ..pipeline.stage import Reader, Stage, StageContext
 from .common import parse_window_unit, size_histogram, window_units
 

@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field
 
-from ..config.model import StageParams
 from ..io.ragged import RaggedGroup, RaggedWriter
 from ..io.tables import LINKS_SCHEMA, read_table, write_table
 from ..ops.linking import boundary_links, overlap_links
 from ..ops.windows import nearest_window, window_bounds
+from ..params import StageParams
 from ..pipeline.stage import Reader, Stage, StageContext
 from .common import sequence_scans, size_histogram, to_frame, window_unit
 

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field
 
-from ..config.model import StageParams
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
 from ..io.tables import OBJECT_FRAMES_SCHEMA, OBJECTS_SCHEMA, read_table, write_table
 from ..ops.snippets import build_snippet, choose_spans, group_labels, track_extents
+from ..params import StageParams
 from ..pipeline.stage import Reader, Stage, StageContext
 from .common import sequence_scans, size_histogram, to_frame
 

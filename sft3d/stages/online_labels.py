@@ -13,8 +13,8 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 from pydantic import Field
 
-from ..config.model import StageParams
 from ..io.ragged import RaggedGroup, RaggedWriter
+from ..params import StageParams
 from ..pipeline.stage import Reader, StageContext
 
 LABELS = "labels.zarr"

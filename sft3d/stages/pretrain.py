@@ -18,8 +18,8 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 from pydantic import Field
 
-from ..config.model import StageParams
 from ..io.tables import TRAIN_METRICS_SCHEMA, write_table
+from ..params import StageParams
 from ..pipeline.stage import StageContext
 from .training import (
     METRICS_TABLE,

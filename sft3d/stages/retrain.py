@@ -16,7 +16,7 @@ from typing import Any, ClassVar, Literal
 
 from pydantic import Field
 
-from ..config.model import StageParams
+from ..params import StageParams
 from ..pipeline.stage import StageContext
 from .mixed_targets import mixed_sources
 from .training import (

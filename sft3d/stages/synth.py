@@ -21,7 +21,6 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from ..config.model import StageParams
 from ..data.synthetic import SCANS, SyntheticDataset
 from ..errors import PipelineError
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
@@ -29,6 +28,7 @@ from ..io.tables import PLACEMENTS_SCHEMA, read_table, write_table
 from ..ops.bev import pack_cells, unpack_cells
 from ..ops.pcss import RecordedSnippet, place_recorded
 from ..ops.placement import SceneFrame, compose_scan, place
+from ..params import StageParams
 from ..pipeline.stage import Reader, Stage, StageContext
 from .common import ground_group, sequence_scans, to_frame
 

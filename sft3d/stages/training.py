@@ -15,8 +15,8 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 from pydantic import Field
 
-from ..config.model import StageParams
 from ..io.tables import TRAIN_METRICS_SCHEMA, read_table, write_table
+from ..params import StageParams
 from ..pipeline.stage import Reader, Stage, StageContext
 
 UNIT = "model"  # the one unit of both training stages

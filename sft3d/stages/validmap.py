@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field
 
-from ..config.model import StageParams
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
 from ..ops.validmap import ValidMapLookup, ground_cells
+from ..params import StageParams
 from ..pipeline.stage import Reader, Stage, StageContext
 from .common import ground_group, to_frame
 
