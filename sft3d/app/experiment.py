@@ -384,21 +384,21 @@ class Runner:
 
     def train(self, exp: defs.Experiment, v: defs.Variant, seed: int) -> tuple[Options, Pipeline]:
         opts, pipe = self.pipeline(exp, v, seed)
-        if not pipe.artifact(v.model_stage).is_complete():
-            pipe.run("synth", self.spec, None, self.progress)  # pseudo-labels, synthetic sequences: here
-            self.note_synth(pipe)
-            params = pipe.params["train"]
-            stored = pipe.params["pretrain"].steps if pipe.artifact("pretrain").is_complete() else 0
-            what = v.model_stage
-            if v.model_stage != "train" and not pipe.artifact("train").is_complete():
-                what = f"train, then {v.model_stage}"  # round 1 first
-            self.say(
-                f"{exp.name} / {v.name} / seed {seed}: {what} ({params.steps} steps); "
-                f"{self.eta.line(params.steps, stored)}"
-            )
-            self.eta.started()
-            run_in_child(v.model_stage, opts)  # its upstream stages first (train, for retrain)
-        self.note_synth(pipe)  # found finished in the store: its notes are the table's all the same
+        if pipe.artifact(v.model_stage).is_complete():
+            self.note_synth(pipe)  # a run found finished in the store: its notes are the table's too
+            return opts, pipe
+        pipe.run("synth", self.spec, None, self.progress)  # pseudo-labels, synthetic sequences: here
+        self.note_synth(pipe)  # before the training starts
+        params = pipe.params["train"]
+        stored = pipe.params["pretrain"].steps if pipe.artifact("pretrain").is_complete() else 0
+        what = v.model_stage
+        if v.model_stage != "train" and not pipe.artifact("train").is_complete():
+            what = f"train, then {v.model_stage}"  # round 1 first
+        self.say(
+            f"{exp.name} / {v.name} / seed {seed}: {what} ({params.steps} steps); {self.eta.line(params.steps, stored)}"
+        )
+        self.eta.started()
+        run_in_child(v.model_stage, opts)  # its upstream stages first (train, for retrain)
         return opts, pipe
 
     def infer(
