@@ -39,9 +39,9 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field
 
-from ..params import StageParams
 from ..errors import InputError
 from ..ops.frames import pose_matrix
+from ..params import StageParams
 from .base import Dataset, EvalRules, Sequence, check_points
 from .registry import Adapter
 

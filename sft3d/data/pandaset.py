@@ -37,10 +37,10 @@ from typing import Literal
 
 import numpy as np
 
-from ..params import StageParams
 from ..errors import InputError
 from ..ops.boxes import cuboid_members
 from ..ops.frames import pose_matrix
+from ..params import StageParams
 from .base import Dataset, EvalRules, Sequence, check_points
 from .registry import Adapter
 
