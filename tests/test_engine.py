@@ -191,7 +191,7 @@ def test_gc_removes_other_fingerprints_and_abandoned_temporaries(tmp_path):
     junk = art.path / ".tmp" / "i01-999999-deadbeef"
     junk.mkdir(parents=True)
     found = pipe.gc(dry_run=True)
-    reasons = sorted(why for _, _, why in found)
+    reasons = sorted(item.why for item in found)
     assert reasons == ["abandoned temporary unit", "complete, not the current configuration"]
     assert junk.exists()
     pipe.gc(dry_run=False)
@@ -263,5 +263,5 @@ def test_results_dirs_are_declared_and_left_alone_by_gc(tmp_path):
     d = pipe.store.results_dir("eval")
     (d / "x.parquet").write_bytes(b"table")
     assert pipe.store.results_dirs() == ["eval"] and "eval" not in pipe.store.stage_dirs()
-    assert all("eval" not in str(p) for p, _, _ in pipe.gc(dry_run=False))
+    assert all("eval" not in str(p) for p, *_ in pipe.gc(dry_run=False))
     assert (d / "x.parquet").exists()

@@ -170,16 +170,16 @@ def test_gc_during_a_run_of_another_configuration_leaves_the_run_intact(tmp_path
     (stray / ".tmp").mkdir(parents=True)
 
     listed = other.gc(dry_run=True)
-    assert [(p, why.split(" (")[0]) for p, _, why in listed] == [(stray, "not an artifact")]
+    assert [(p, why.split(" (")[0]) for p, _, why, _ in listed] == [(stray, "not an artifact")]
     removed = other.gc(dry_run=False)
-    assert [p for p, _, _ in removed] == [stray] and not stray.exists()
+    assert [(p, gone) for p, _, _, gone in removed] == [(stray, True)] and not stray.exists()
 
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
     (running,) = [d for d in (store / "source").iterdir() if d.is_dir()]
     assert (running / "manifest.json").exists() and len(list(running.glob("i*/unit.json"))) == 4
     # once the run is over, the same gc removes that configuration's artifact
-    assert [p for p, _, _ in other.gc(dry_run=False)] == [running]
+    assert [p for p, *_ in other.gc(dry_run=False)] == [running]
 
 
 def test_sigterm_to_a_run_with_workers_keeps_finished_units_and_exits_143(tree, clean_outputs, tmp_path):

@@ -9,6 +9,7 @@ import json
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from ..pipeline.safefs import check_name, mkdirs
 from ..pipeline.store import write_json_atomic
 from .project import Options, store_path
 
@@ -24,7 +25,7 @@ class Chosen:
 
 
 def _record_path(opts: Options, stage: str) -> Path:
-    return store_path(opts) / LAST_DIR / f"{stage}.json"
+    return store_path(opts) / LAST_DIR / f"{check_name(stage, 'stage')}.json"
 
 
 def _where(opts: Options) -> dict:
@@ -42,7 +43,8 @@ def record_last(opts: Options, stages: tuple[str, ...]) -> None:
     for stage in stages:
         path = _record_path(opts, stage)
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
+            root = Path(store_path(opts)).resolve()
+            mkdirs(root, root / LAST_DIR)
             write_json_atomic(path, doc)
         except OSError:
             return

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ..pipeline import ExecutorSpec, Shard, Store
 from ..pipeline.progress import NullProgress, Progress
-from ..pipeline.runner import StageStatus
+from ..pipeline.runner import GcItem, StageStatus
 from ..pipeline.verify import ArtifactCheck
 from .last import record_last, with_last
 from .project import Options, open_pipeline, store_path
@@ -41,10 +41,10 @@ def status(opts: Options) -> list[StageStatus]:
     return open_pipeline(opts).status()
 
 
-def verify(opts: Options, stage: str | None = None) -> list[ArtifactCheck]:
+def verify(opts: Options, stage: str | None = None, inputs: bool = False) -> list[ArtifactCheck]:
     """Re-check every byte of the current configuration's artifacts (of ``stage``, or all) against
-    the digests their units recorded."""
-    return open_pipeline(opts).verify([stage] if stage else None, full=True)
+    the digests their units recorded; ``inputs``: also every dataset file their units read."""
+    return open_pipeline(opts).verify([stage] if stage else None, full=True, inputs=inputs)
 
 
 def inspect(opts: Options, stage: str, fp: str | None = None) -> dict:
@@ -70,7 +70,7 @@ def commit(opts: Options, stage: str) -> tuple[dict, Path]:
     return manifest, pipe.artifact(stage).path
 
 
-def gc(opts: Options, dry_run: bool = True, drop_baselines: bool = False) -> list[tuple[Path, int, str]]:
+def gc(opts: Options, dry_run: bool = True, drop_baselines: bool = False) -> list[GcItem]:
     """What the current configuration (and, unless ``drop_baselines``, its baselines) does not use."""
     pipe = open_pipeline(opts)
     keep = []

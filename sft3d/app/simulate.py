@@ -61,6 +61,45 @@ def simulate(
     return ids
 
 
+def held_dataset(out: Path) -> str | None:
+    """What dataset ``out`` holds already (a description naming it), or None (missing, empty, or
+    holding no dataset): ``simulate`` writing over one would replace its scans without a word."""
+    out = Path(out)
+    if not out.is_dir():
+        return None
+    record = read_manifest(out)
+    if record is not None:
+        return (
+            f"a simulated {record.get('format')} dataset (seed {record.get('seed')}, "
+            f"{record.get('n_sequences')} × {record.get('n_scans')} scans)"
+        )
+    seqs = sorted(p.name for p in (out / "sequences").glob("*") if (p / "velodyne").is_dir())
+    if seqs:
+        return f"a SemanticKITTI tree (sequences {', '.join(seqs[:6])}{' …' if len(seqs) > 6 else ''})"
+    if any(out.glob("v1.0-*")):
+        return "a nuScenes tree (" + ", ".join(sorted(p.name for p in out.glob("v1.0-*"))) + ")"
+    scenes = sorted(p.name for p in out.iterdir() if (p / "lidar").is_dir())
+    if scenes:
+        return f"a PandaSet tree (scenes {', '.join(scenes[:6])}{' …' if len(scenes) > 6 else ''})"
+    return None
+
+
+def check_out(out: Path, force: bool) -> str:
+    """Refuse (one line) to write into a folder that holds a dataset unless ``force``; with it, the
+    note saying what is replaced ("" when nothing is)."""
+    from ..errors import ConfigError
+
+    held = held_dataset(out)
+    if held is None:
+        return ""
+    if not force:
+        raise ConfigError(
+            f"{out}: already holds {held}; simulating into it would overwrite its scans (and make every "
+            "artifact built from it stale): choose another --out, or pass --force to replace it"
+        )
+    return f"{out}: --force: replacing {held} (scans of sequences not written again stay as they are)"
+
+
 def split_settings(name: str, out_dir: str | None) -> tuple[Path, Split]:
     """The declared split ``name`` and the folder it goes to (``out_dir``, else its own folder)."""
     from ..errors import ConfigError

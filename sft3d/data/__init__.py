@@ -5,7 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..errors import ConfigError
+from ..errors import ConfigError, InputError
+from ..pipeline.safefs import NAME_RULE, is_name
 from ..pipeline.stage import DatasetRef
 from .base import BAD_SCAN_POLICIES, Dataset, EvalRules, Sequence
 from .registry import Adapter, Preset, adapter, adapters, module_of, preset, presets, register
@@ -35,6 +36,15 @@ def reader_options(a: Adapter, given: dict | None, source: str = "--set") -> dic
     return dict(build(a.options, None, given, "dataset", source))
 
 
+def check_sequence_name(name: str, root: Path) -> None:
+    """A sequence name becomes a unit name and a folder of every artifact and export: a folder called
+    ``a b``, ``.hid`` or ``-x`` is refused with one line before anything runs."""
+    if not is_name(name):
+        raise InputError(
+            root, f"sequence {name!r}: not usable as a sequence name ({NAME_RULE}); rename the folder or leave it out"
+        )
+
+
 def _reader(a: Adapter):
     if a.dataset is None:
         raise ConfigError(f"dataset {a.name!r}: its presets exist, its reader is not written yet")
@@ -56,7 +66,11 @@ def dataset_ref(
         raise ConfigError(f"--on-bad-scan must be one of {', '.join(BAD_SCAN_POLICIES)}, got {on_bad_scan!r}")
     a = adapter(adapter_name)
     opts = reader_options(a, options)
+    for s in sequences or ():
+        check_sequence_name(s, Path(root))
     ds = _reader(a)(Path(root).resolve(), sequences, on_bad_scan=on_bad_scan, **opts)
+    for s in ds.sequence_ids:
+        check_sequence_name(s, ds.root)
     identity: dict = {"adapter": a.name, "root": str(ds.root), "sequences": list(ds.sequence_ids)}
     if a.options is not None:  # only adapters with options carry them (older identities unchanged)
         identity["options"] = dict(ds.options)

@@ -14,6 +14,7 @@ None on the others, which are then used for aggregation and not scored.
 
 from __future__ import annotations
 
+import functools
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -22,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..pipeline.inputs import note_read
 
 BAD_SCAN_POLICIES = ("fail", "skip")
 
@@ -38,16 +40,56 @@ class EvalRules:
     no_instance: tuple[int, ...]
 
 
+def _noting_scan_file(read, file_of: str):
+    """``read(self, scan)``, first noting the file it reads (``file_of(scan)``) for the running unit."""
+
+    @functools.wraps(read)
+    def noted(self, scan):
+        note_read(getattr(self, file_of)(scan))
+        return read(self, scan)
+
+    return noted
+
+
+def _noting_sequence_files(open_sequence):
+    """``Dataset.sequence``, noting the files the opened sequence read on opening (poses, calib, …)."""
+
+    @functools.wraps(open_sequence)
+    def noted(self, seq_id):
+        seq = open_sequence(self, seq_id)
+        for f in seq.metadata_files():
+            note_read(f)
+        return seq
+
+    return noted
+
+
 class Sequence(ABC):
-    """One sequence of scans. ``scan_ids`` are the usable scans in time order."""
+    """One sequence of scans. ``scan_ids`` are the usable scans in time order.
+
+    Every adapter's ``points`` and ``labels`` note the file they read (``scan_file`` / ``label_file``)
+    for the unit that runs, and ``metadata_files`` names what opening the sequence read: the engine
+    records those files' digests, so that an edited input makes the units that read it stale. This is
+    done here, for every subclass (plugins too), so an adapter cannot forget it."""
 
     id: str
     scan_ids: list[str]
     has_labels: bool
     on_bad_scan: str = "fail"
 
+    def __init_subclass__(cls, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        for method, file_of in (("points", "scan_file"), ("labels", "label_file")):
+            if method in cls.__dict__ and not getattr(cls.__dict__[method], "__isabstractmethod__", False):
+                setattr(cls, method, _noting_scan_file(cls.__dict__[method], file_of))
+
     def __init__(self) -> None:
         self.skipped: list[dict] = []
+
+    def metadata_files(self) -> list[Path]:
+        """The files opening the sequence read (poses, calibration, times, tables), other than the
+        scans' own: their edits make what was computed from the sequence stale."""
+        return []
 
     @abstractmethod
     def points(self, scan: str) -> np.ndarray:
@@ -109,6 +151,11 @@ class Dataset(ABC):
     # the reader's options as resolved (e.g. nuScenes' version found in the folder): part of the
     # dataset's identity, so another value is another dataset for every fingerprint
     options: dict = {}
+
+    def __init_subclass__(cls, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        if "sequence" in cls.__dict__ and not getattr(cls.__dict__["sequence"], "__isabstractmethod__", False):
+            cls.sequence = _noting_sequence_files(cls.__dict__["sequence"])  # type: ignore[method-assign]
 
     @abstractmethod
     def sequence(self, seq_id: str) -> Sequence:

@@ -44,13 +44,26 @@ def digest_files(root: Path, skip: tuple[str, ...] = ()) -> dict[str, dict]:
     }
 
 
+def _plain_relpath(rel: object) -> bool:
+    """A recorded file must be a relative path below its unit: no ``..``, no absolute path."""
+    if not isinstance(rel, str) or not rel or rel.startswith("/"):
+        return False
+    return all(part not in ("", ".", "..") for part in rel.split("/"))
+
+
 def check_files(root: Path, files: dict[str, dict], full: bool) -> list[str]:
     """Problems of the recorded ``files`` under ``root``, one short phrase each (empty: intact).
 
     ``full=False`` checks existence and sizes; ``full=True`` also every byte against the digests."""
     problems = []
     for rel, want in sorted(files.items()):
+        if not _plain_relpath(rel) or not isinstance(want, dict):
+            problems.append(f"{rel!r} is recorded, which is no file of the unit (not a plain relative path)")
+            continue
         p = root / rel
+        if any(q.is_symlink() for q in (p, *p.parents) if q != root and root in q.parents):
+            problems.append(f"{rel} is a symbolic link, which the store never writes")
+            continue
         try:
             size = p.stat().st_size
         except OSError:

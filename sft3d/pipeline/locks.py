@@ -12,17 +12,22 @@ import os
 import socket
 from pathlib import Path
 
+from .safefs import check_inside, mkdirs, open_nofollow
+
 
 class _FlockFile:
     """A lock file held through ``flock`` by this process: open, try exclusive without waiting, release."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, root: Path | None = None):
+        """``root``: the store the lock file lives in; no link between it and the file is followed
+        (a lock file made a link to a user's file would otherwise be truncated by its holder)."""
         self.path = path
+        self.root = root if root is not None else path.parent
         self._fd: int | None = None
 
     def _open(self) -> int:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        return os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        mkdirs(self.root, self.path.parent)
+        return open_nofollow(self.root, self.path, os.O_RDWR | os.O_CREAT)
 
     def _try_exclusive(self) -> int | None:
         """The open descriptor, locked exclusively; None (closed) when another process holds it."""
@@ -38,7 +43,7 @@ class _FlockFile:
         """Whether another process holds the lock now, found without creating or writing anything
         (a lock file that does not exist is held by nobody): what a dry run may ask."""
         try:
-            fd = os.open(self.path, os.O_RDONLY)
+            fd = open_nofollow(self.root, self.path, os.O_RDONLY)
         except FileNotFoundError:
             return False
         try:
@@ -76,6 +81,7 @@ class UnitLock(_FlockFile):
     def holder(self) -> str:
         """Who holds the lock, as written by its holder ("pid 123 on host"), or "unknown"."""
         try:
+            check_inside(self.root, self.path, "read a lock")
             info = json.loads(self.path.read_text() or "{}")
             return f"pid {info['pid']} on {info['host']}"
         except (OSError, ValueError, KeyError):

@@ -11,12 +11,15 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from ..errors import PipelineError
 from .executors import ExecutorSpec, executor, map_here
 from .fingerprint import fingerprint, to_jsonable
+from .freshness import INPUTS, UPSTREAM, Staleness, UpstreamState, stale_units
+from .inputs import SeenDigests, digest_inputs, recording
 from .progress import NullProgress, Progress
+from .safefs import UnsafePathError, check_inside, remove_tree
 from .stage import DatasetRef, Stage, StageContext
 from .store import (
     FINGERPRINT,
@@ -89,10 +92,18 @@ def _compute_and_commit(task: UnitTask, art: Artifact) -> dict:
     tmp = art.new_tmp_dir(task.unit)
     t0, c0 = time.perf_counter(), time.process_time()
     try:
-        stats = task.stage.run_unit(task.ctx, task.unit, tmp)
+        with recording() as reads:
+            stats = task.stage.run_unit(task.ctx, task.unit, tmp)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    t_inputs = time.perf_counter()
+    # what the unit stands on, so that an edited input or a recomputed upstream unit makes it stale
+    provenance = {
+        INPUTS: digest_inputs(reads),
+        UPSTREAM: UpstreamState({k: a for k, a in task.ctx.upstream.items()}).digests(task.unit),
+    }
+    inputs_s = time.perf_counter() - t_inputs
     stats = dict(stats or {})
     stage_timing = stats.pop("timing", {})  # timings a stage measured inside its unit
     record = {
@@ -109,8 +120,10 @@ def _compute_and_commit(task: UnitTask, art: Artifact) -> dict:
             "cpu_count": os.cpu_count(),
             "host": socket.gethostname(),
             "pid": os.getpid(),
+            "inputs_digest_s": round(inputs_s, 4),
             **to_jsonable(stage_timing),
         },
+        **provenance,
     }
     computed = art.commit_unit(tmp, task.unit, record)
     return {"unit": task.unit, "record": art.unit_record(task.unit), "computed": computed}
@@ -186,6 +199,7 @@ class Pipeline:
         self.dataset = dataset
         self.versions = versions or {}
         self._fp: dict[str, str] = {}
+        self._stale_memo: dict[tuple, Staleness] | None = None
         for name, st in stages.items():
             for up in st.upstream:
                 if up not in stages:
@@ -227,6 +241,8 @@ class Pipeline:
         }
 
     def fingerprint(self, name: str) -> str:
+        if name not in self.stages:
+            raise PipelineError(f"unknown stage {name!r} (stages: {', '.join(self.order())})")
         if name not in self._fp:
             self._fp[name] = fingerprint(self.fingerprint_inputs(name))
         return self._fp[name]
@@ -279,7 +295,7 @@ class Pipeline:
         outcomes: dict[str, str] = {}
         for name in self.closure(target):
             art = self.artifact(name)
-            if art.is_complete():
+            if art.is_complete() and not self._discard_stale(name, shard, progress):
                 outcomes[name] = "fresh"
                 continue
             if shard is not None and name != target:
@@ -290,6 +306,33 @@ class Pipeline:
                 )
             outcomes[name] = self._run_stage(name, pool, shard, progress)
         return outcomes
+
+    def _discard_stale(self, name: str, shard: Shard | None, progress: Progress) -> bool:
+        """Discard the units of a complete stage that read edited inputs or stand on recomputed upstream
+        units (those of this shard only), so that the run computes them again; whether there were any."""
+        units = shard.select(self.units(name)) if shard is not None else None
+        stale = self.staleness(name, units)
+        if not stale:
+            return False
+        for line in stale.causes():
+            progress.message(f"{name}: stale: {line}")
+        self.redo_units(name, sorted(stale.units))
+        return True
+
+    def staleness(self, name: str, units: list[str] | None = None, rehash: bool = False) -> Staleness:
+        """The units of ``name``'s complete artifact that are no longer what their inputs make."""
+        memo = self._stale_memo
+        if memo is not None and (name, units is None, rehash) in memo:
+            return memo[(name, units is None, rehash)]
+        seen = SeenDigests(self.store.root)
+        try:
+            ctx = self.context(name)
+            stale = stale_units(ctx.artifact, ctx.upstream, seen, units, rehash)
+        finally:
+            seen.save()
+        if memo is not None and units is None:
+            memo[(name, True, rehash)] = stale
+        return stale
 
     def _run_stage(self, name: str, pool: _RunExecutor, shard: Shard | None, progress: Progress) -> str:
         stage = self.stages[name]
@@ -419,13 +462,25 @@ class Pipeline:
         return removed
 
     # --- status, verify and gc ---------------------------------------------------------------
-    def verify(self, names: Sequence[str] | None = None, full: bool = True) -> list[ArtifactCheck]:
-        """Check every existing artifact of ``names`` (default: every stage) of this configuration."""
+    def verify(
+        self, names: Sequence[str] | None = None, full: bool = True, inputs: bool = False
+    ) -> list[ArtifactCheck]:
+        """Check every existing artifact of ``names`` (default: every stage) of this configuration;
+        ``inputs``: also hash again every file its units read outside the store (``verify --inputs``)."""
         names = list(names) if names else self.order()
         for n in names:
             if n not in self.stages:
                 raise PipelineError(f"unknown stage {n!r} (stages: {', '.join(self.order())})")
-        return [check_artifact(self.artifact(n), full) for n in names if self.artifact(n).exists()]
+        checks = []
+        for n in names:
+            if not self.artifact(n).exists():
+                continue
+            check = check_artifact(self.artifact(n), full)
+            if inputs and self.artifact(n).is_complete():
+                check.stale = self.staleness(n, rehash=True).units
+                check.inputs_checked = True
+            checks.append(check)
+        return checks
 
     def status_of(self, name: str) -> StageStatus:
         art = self.artifact(name)
@@ -436,8 +491,10 @@ class Pipeline:
                 st.state = "CORRUPT"
                 st.causes = [_damage_line(check)]
                 return st
-            st.state = "FRESH"
             st.total = st.done = (art.manifest() or {}).get("n_units")
+            stale = self._stale_causes(name)
+            st.state = "STALE" if stale else "FRESH"
+            st.causes = stale
             return st
         if art.exists():
             st.state = "PARTIAL"
@@ -460,8 +517,23 @@ class Pipeline:
             st.path = str(baseline.path)
         return st
 
+    def _stale_causes(self, name: str) -> list[str]:
+        """Why a complete artifact is stale although its fingerprint is current: its own units' inputs
+        or upstream units changed, or an upstream stage is stale so (it will be recomputed first)."""
+        own = self.staleness(name)
+        if own:
+            return [*own.causes(), f"sft3d run {name} recomputes those units"]
+        for up in self.closure(name)[:-1]:
+            if self.artifact(up).is_complete() and (stale := self.staleness(up)):
+                return [f"upstream {up} is stale: {stale.causes()[0]}"]
+        return []
+
     def status(self) -> list[StageStatus]:
-        return [self.status_of(n) for n in self.order()]
+        self._stale_memo = {}  # each stage's staleness found once for the whole table
+        try:
+            return [self.status_of(n) for n in self.order()]
+        finally:
+            self._stale_memo = None
 
     @contextlib.contextmanager
     def using(self, names: Sequence[str]) -> Iterator[None]:
@@ -473,13 +545,14 @@ class Pipeline:
                 stack.callback(lk.release)
             yield
 
-    def gc(self, dry_run: bool = True, also_keep: Sequence[Pipeline] = ()) -> list[tuple[Path, int, str]]:
+    def gc(self, dry_run: bool = True, also_keep: Sequence[Pipeline] = ()) -> list[GcItem]:
         """Remove what the current configuration (and the ``also_keep`` ones) does not reach: other
         fingerprints, directories the engine left without a fingerprint record, abandoned temporary
         units. Never an artifact a live run uses or whose units are being computed, and never anything
-        the store did not make: gc refuses a folder that is not a store, looks only into stage folders
-        the store made or the configuration declares, and leaves alone whatever in them it cannot
-        prove it wrote. A dry run creates and writes nothing."""
+        the store did not make: gc refuses a folder that is not a store or a store holding a link where
+        a stage folder would be, looks only into stage folders the store made or the configuration
+        declares, never through a link, and leaves alone whatever in them it cannot prove it wrote. A
+        dry run creates and writes nothing. Each item says whether it is gone (``removed``)."""
         root = self.store.root
         if not root.is_dir():
             return []
@@ -491,16 +564,19 @@ class Pipeline:
         pipes = (self, *also_keep)
         keep = {p.artifact(n).path for p in pipes for n in p.stages}
         known = {n for p in pipes for n in p.stages}
-        found: list[tuple[Path, int, str]] = []
+        for link in self.store.linked_stage_dirs(known):
+            raise UnsafePathError(
+                f"{link}: a symbolic link where a stage folder would be (sft3d never makes one); gc removes "
+                "nothing — replace it with the folder it points to, or remove the link"
+            )
+        found: list[GcItem] = []
         for stage_name in self.store.stage_dirs(known):
             for d in sorted(x for x in (root / stage_name).iterdir() if x.is_dir() and not x.is_symlink()):
                 if d in keep and (d / FINGERPRINT).exists():
                     found += self._abandoned_tmp(d, stage_name)
                 elif (why := self._why_remove(d, stage_name)) is not None:
-                    found.append((d, dir_size(d), why))
-        if not dry_run:
-            self._remove(found)
-        return found
+                    found.append(GcItem(d, dir_size(d), why))
+        return found if dry_run else self._remove(found)
 
     def _why_remove(self, d: Path, stage_name: str) -> str | None:
         """Why gc may remove ``d`` (not kept by the configuration), or None when it is in use or is not
@@ -521,36 +597,54 @@ class Pipeline:
             return True
         return bool(Artifact(d.parents[1], stage_name, d.name).units_locked())
 
-    def _abandoned_tmp(self, d: Path, stage_name: str) -> list[tuple[Path, int, str]]:
+    def _abandoned_tmp(self, d: Path, stage_name: str) -> list[GcItem]:
         art = Artifact(self.store.root, stage_name, self.fingerprint(stage_name))
-        tmp_root = d / TMP
+        tmp_root = check_inside(self.store.root, d / TMP, "look into temporary units")
         found = []
         if tmp_root.is_dir():
             for t in sorted(tmp_root.iterdir()):
                 unit = t.name.rsplit("-", 2)[0].replace("__", "/")
-                if not art.lock(unit).is_held_elsewhere():  # nobody is writing it
-                    found.append((t, dir_size(t), "abandoned temporary unit"))
+                if t.is_dir() and not t.is_symlink() and not art.lock(unit).is_held_elsewhere():  # nobody writes it
+                    found.append(GcItem(t, dir_size(t), "abandoned temporary unit"))
         return found
 
-    def _remove(self, found: list[tuple[Path, int, str]]) -> None:
+    def _remove(self, found: list[GcItem]) -> list[GcItem]:
         """Remove what gc found, each artifact while holding its in-use lock exclusively (a run that
-        starts meanwhile waits, then finds it gone and starts afresh)."""
-        for path, _, _ in found:
-            if path.parent.name == TMP:
-                shutil.rmtree(path, ignore_errors=True)
-                continue
-            lk = use_lock(path.parents[1], path.parent.name, path.name)
-            if not lk.try_exclusive():
-                continue  # a run started using it since the listing
-            try:
-                if not Artifact(path.parents[1], path.parent.name, path.name).units_locked():
-                    shutil.rmtree(path, ignore_errors=True)
-            finally:
-                lk.release()
+        starts meanwhile waits, then finds it gone and starts afresh); returns every item with whether
+        it is really gone (one in use since the listing, or holding files it may not delete, stays)."""
+        root = self.store.root
+        out = []
+        for item in found:
+            out.append(item._replace(removed=self._remove_one(item.path)))
         for stage_name in self.store.stage_dirs():
-            sd = self.store.root / stage_name
-            if sd.is_dir() and all(e.name == STAGE_MARKER for e in sd.iterdir()):
-                shutil.rmtree(sd, ignore_errors=True)
+            sd = root / stage_name
+            if sd.is_dir() and all(e.name == STAGE_MARKER and not e.is_symlink() for e in sd.iterdir()):
+                remove_tree(root, sd)
+        return out
+
+    def _remove_one(self, path: Path) -> bool:
+        root = self.store.root
+        if path.parent.name == TMP:
+            return remove_tree(root, path)
+        lk = use_lock(path.parents[1], path.parent.name, path.name)
+        if not lk.try_exclusive():
+            return False  # a run started using it since the listing
+        try:
+            if Artifact(path.parents[1], path.parent.name, path.name).units_locked():
+                return False
+            return remove_tree(root, path)
+        finally:
+            lk.release()
+
+
+class GcItem(NamedTuple):
+    """One thing gc found: where, its size in bytes, why it may go, and (after a real gc) whether it
+    is gone."""
+
+    path: Path
+    size: int
+    why: str
+    removed: bool = False
 
 
 class _RunExecutor:

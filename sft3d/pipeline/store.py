@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shutil
 import time
 import uuid
@@ -28,6 +27,7 @@ from ..errors import DamagedFileError, PipelineError
 from .digests import check_files, digest_files
 from .fingerprint import canonical_json
 from .locks import UnitLock, UseLock
+from .safefs import UnsafePathError, check_inside, is_name, mkdirs, remove_tree, write_exclusive
 
 MANIFEST = "manifest.json"
 FINGERPRINT = "fingerprint.json"
@@ -47,23 +47,23 @@ ENGINE_LEFTOVERS = (TMP, LOCKS)
 WORK_SUFFIX = ".work"
 FP_DIGITS = 12
 
-_UNIT_PART = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")
 
-
-def check_unit_name(unit: str) -> None:
-    """Unit names are relative paths of plain components, e.g. ``00`` or ``00/w0003``."""
-    parts = unit.split("/")
-    if not parts or not all(_UNIT_PART.match(p) for p in parts) or parts[0] in (TMP, LOCKS):
-        raise ValueError(f"invalid unit name {unit!r}")
+def check_unit_name(unit: object, where: str | Path = "") -> None:
+    """Unit names are relative paths of plain components, e.g. ``00`` or ``00/w0003`` (names from a
+    manifest or a stage's declaration: never ``..``, an absolute path or an empty part)."""
+    parts = unit.split("/") if isinstance(unit, str) else []
+    if not parts or not all(is_name(p) for p in parts):
+        place = f"{where}: " if where else ""
+        raise UnsafePathError(f"{place}invalid unit name {unit!r} (plain names joined by '/', e.g. 00/w0003)")
 
 
 def write_json_atomic(path: Path, doc: Any) -> None:
-    """Write JSON to a temporary sibling, fsync, then rename over ``path``."""
+    """Write JSON to a temporary sibling (created exclusively, never through a link), fsync, then
+    rename over ``path`` (a link at ``path`` is replaced, never written through)."""
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(doc, f, indent=2, sort_keys=True)
-        f.write("\n")
-        f.flush()
+    data = (json.dumps(doc, indent=2, sort_keys=True) + "\n").encode("utf-8")
+    write_exclusive(path.parent, tmp, data)
+    with open(tmp, "rb+") as f:
         os.fsync(f.fileno())
     os.replace(tmp, path)
 
@@ -115,20 +115,32 @@ def redo_hint(path: Path) -> str:
 def mark_store(root: Path) -> None:
     """Make ``root`` (and its marker) if it is not a store yet; a store is a folder with the marker."""
     marker = Path(root) / STORE_MARKER
-    if not marker.exists():
+    check_inside(root, marker, "mark the store")
+    if not os.path.lexists(marker):
         Path(root).mkdir(parents=True, exist_ok=True)
         write_json_atomic(marker, {"sft3d_store": 1, "created": time.time()})
 
 
 def is_store(root: Path) -> bool:
-    return (Path(root) / STORE_MARKER).is_file()
+    marker = Path(root) / STORE_MARKER
+    return marker.is_file() and not marker.is_symlink()
 
 
-def mark_stage_dir(stage_dir: Path) -> None:
-    marker = stage_dir / STAGE_MARKER
-    if not marker.exists():
-        stage_dir.mkdir(parents=True, exist_ok=True)
-        marker.write_text("a stage folder of an sft3d store\n")
+def mark_folder(root: Path, folder: Path, marker_name: str, text: str) -> None:
+    """``folder`` (made inside ``root``, never through a link) with its marker file, created
+    exclusively: a dangling link in the marker's place is refused, not followed."""
+    mkdirs(root, folder)
+    marker = folder / marker_name
+    if not os.path.lexists(marker):
+        try:
+            write_exclusive(root, marker, text.encode())
+        except FileExistsError:
+            pass  # another run marked it meanwhile
+    check_inside(root, marker, "mark a folder")
+
+
+def mark_stage_dir(root: Path, stage_dir: Path) -> None:
+    mark_folder(root, stage_dir, STAGE_MARKER, "a stage folder of an sft3d store\n")
 
 
 def made_by_engine(d: Path) -> bool:
@@ -140,7 +152,10 @@ def made_by_engine(d: Path) -> bool:
         entries = list(d.iterdir())
     except OSError:
         return False
-    return all(e.is_dir() and (e.name in ENGINE_LEFTOVERS or e.name.endswith(WORK_SUFFIX)) for e in entries)
+    return all(
+        e.is_dir() and not e.is_symlink() and (e.name in ENGINE_LEFTOVERS or e.name.endswith(WORK_SUFFIX))
+        for e in entries
+    )
 
 
 def dir_size(path: Path) -> int:
@@ -192,9 +207,7 @@ class Artifact:
         """``<artifact>/<unit>.work/``, created on demand: a unit's working files (e.g. training
         checkpoints). Never renamed, never removed by resume or by gc while the artifact is current."""
         check_unit_name(unit)
-        d = self.path / f"{unit}{WORK_SUFFIX}"
-        d.mkdir(parents=True, exist_ok=True)
-        return d
+        return mkdirs(self.store_root, self.path / f"{unit}{WORK_SUFFIX}")
 
     def is_unit_done(self, unit: str) -> bool:
         return (self.unit_dir(unit) / UNIT_RECORD).exists()
@@ -217,6 +230,8 @@ class Artifact:
             return [f"{UNIT_RECORD} is not valid JSON"]
         if not self.is_unit_done(unit):
             return [f"{UNIT_RECORD} is missing"]
+        if self.unit_dir(unit).is_symlink():
+            return ["the unit's folder is a symbolic link, which the store never makes"]
         return check_files(self.unit_dir(unit), record.get("files", {}), full)
 
     def check_unit(self, unit: str) -> None:
@@ -232,16 +247,16 @@ class Artifact:
         """Take a finished unit out (renamed aside first, so a reader never sees half of it); the
         stage is no longer complete. The caller holds the unit's lock."""
         check_unit_name(unit)
-        final = self.unit_dir(unit)
+        final = check_inside(self.store_root, self.unit_dir(unit), "remove a unit")
         if final.exists():
             aside = self.path / TMP / f"{unit.replace('/', '__')}-removed-{uuid.uuid4().hex[:8]}"
-            aside.parent.mkdir(parents=True, exist_ok=True)
+            mkdirs(self.store_root, aside.parent)
             os.rename(final, aside)
-            shutil.rmtree(aside, ignore_errors=True)
-        (self.path / MANIFEST).unlink(missing_ok=True)
+            remove_tree(self.store_root, aside)
+        check_inside(self.store_root, self.path / MANIFEST, "remove the manifest").unlink(missing_ok=True)
 
     def lock(self, unit: str) -> UnitLock:
-        return UnitLock(self.path / LOCKS / (unit.replace("/", "__") + ".lock"))
+        return UnitLock(self.path / LOCKS / (unit.replace("/", "__") + ".lock"), self.store_root)
 
     def use_lock(self) -> UseLock:
         """Held shared by every run that reads or writes this artifact; gc removes it only when it
@@ -250,18 +265,18 @@ class Artifact:
 
     def units_locked(self) -> list[str]:
         """Lock files of units that some process holds now (their units are being computed)."""
-        lock_dir = self.path / LOCKS
+        lock_dir = check_inside(self.store_root, self.path / LOCKS, "read the locks")
         if not lock_dir.is_dir():
             return []
-        return [f.name for f in sorted(lock_dir.glob("*.lock")) if UnitLock(f).is_held_elsewhere()]
+        return [f.name for f in sorted(lock_dir.glob("*.lock")) if UnitLock(f, self.store_root).is_held_elsewhere()]
 
     # --- writing -------------------------------------------------------------------------------
     def begin(self, doc: dict) -> None:
         """Create the artifact directory and record the fingerprint inputs (idempotent); the store and
         the stage folder get their markers on the way."""
         mark_store(self.store_root)
-        mark_stage_dir(self.path.parent)
-        self.path.mkdir(parents=True, exist_ok=True)
+        mark_stage_dir(self.store_root, self.path.parent)
+        mkdirs(self.store_root, self.path)
         existing = self.fingerprint_doc()
         if existing is None:
             write_json_atomic(self.path / FINGERPRINT, {"fingerprint": self.fp, "created": time.time(), "inputs": doc})
@@ -273,7 +288,8 @@ class Artifact:
 
     def new_tmp_dir(self, unit: str) -> Path:
         tmp = self.path / TMP / f"{unit.replace('/', '__')}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        tmp.mkdir(parents=True)
+        mkdirs(self.store_root, tmp.parent)
+        tmp.mkdir()  # new and ours: what the unit writes below it is never a link we follow
         return tmp
 
     def commit_unit(self, tmp: Path, unit: str, record: dict) -> bool:
@@ -290,8 +306,8 @@ class Artifact:
         record = {**record, "files": files, "timing": timing}
         write_json_atomic(tmp / UNIT_RECORD, record)
         final = self.unit_dir(unit)
-        final.parent.mkdir(parents=True, exist_ok=True)
-        if final.exists():
+        mkdirs(self.store_root, final.parent)
+        if os.path.lexists(final):
             shutil.rmtree(tmp, ignore_errors=True)
             return False
         try:
@@ -304,19 +320,21 @@ class Artifact:
         return True
 
     def write_manifest(self, doc: dict) -> None:
-        write_json_atomic(self.path / MANIFEST, doc)
+        write_json_atomic(check_inside(self.store_root, self.path / MANIFEST, "write the manifest"), doc)
 
 
 def use_lock(store_root: Path, stage: str, dir_name: str) -> UseLock:
     """The in-use lock of the directory ``<store>/<stage>/<dir_name>`` (an artifact or a leftover)."""
-    return UseLock(store_root / LOCKS / f"{stage}--{dir_name}.lock")
+    return UseLock(store_root / LOCKS / f"{stage}--{dir_name}.lock", store_root)
 
 
 class Store:
     """A directory of artifacts, one subdirectory per stage."""
 
     def __init__(self, root: str | Path):
-        self.root = Path(root).absolute()
+        # resolved once: the root may itself be a link (a scratch folder on a cluster); nothing below
+        # it may be one
+        self.root = Path(root).resolve()
 
     def artifact(self, stage: str, fp: str) -> Artifact:
         return Artifact(self.root, stage, fp)
@@ -348,9 +366,21 @@ class Store:
             d.name
             for d in self.root.iterdir()
             if d.is_dir()
+            and not d.is_symlink()
             and not d.name.startswith(".")
             and not (d / RESULTS_MARKER).exists()
             and ((d / STAGE_MARKER).exists() or d.name in known)
+        )
+
+    def linked_stage_dirs(self, known: frozenset[str] | set[str] = frozenset()) -> list[Path]:
+        """Symbolic links in the store's root that stand where a stage folder would (a known stage's
+        name, or a link to a marked stage folder): sft3d never makes them, and gc refuses to act."""
+        if not self.root.is_dir():
+            return []
+        return sorted(
+            d
+            for d in self.root.iterdir()
+            if d.is_symlink() and (d.name in known or (d / STAGE_MARKER).exists() or (d / FINGERPRINT).exists())
         )
 
     def results_dir(self, name: str) -> Path:
@@ -360,10 +390,7 @@ class Store:
         check_unit_name(name)
         mark_store(self.root)
         d = self.root / name
-        d.mkdir(parents=True, exist_ok=True)
-        marker = d / RESULTS_MARKER
-        if not marker.exists():
-            marker.write_text("results, not artifacts: gc leaves this folder alone\n")
+        mark_folder(self.root, d, RESULTS_MARKER, "results, not artifacts: gc leaves this folder alone\n")
         return d
 
     def results_dirs(self) -> list[str]:

@@ -6,7 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from ..errors import DamagedFileError
-from .store import LOCKS, MANIFEST, TMP, UNIT_RECORD, Artifact
+from .safefs import UnsafePathError
+from .store import LOCKS, MANIFEST, TMP, UNIT_RECORD, Artifact, check_unit_name
 
 
 @dataclass
@@ -28,6 +29,9 @@ class ArtifactCheck:
     checked: int = 0
     damaged: list[Damage] = field(default_factory=list)
     undigested: list[str] = field(default_factory=list)
+    # ``verify --inputs``: units whose inputs (files read outside the store) or upstream units changed
+    stale: dict[str, list[str]] = field(default_factory=dict)
+    inputs_checked: bool = False
 
     def redo_command(self) -> str:
         """The command that recomputes exactly the damaged units (and rewrites the manifest)."""
@@ -53,10 +57,26 @@ def _records(art: Artifact, check: ArtifactCheck) -> dict[str, dict | None]:
     if art.is_complete():
         try:
             manifest = art.manifest() or {}
-            return dict(manifest["units"])
-        except (DamagedFileError, KeyError, TypeError):
+            units = dict(manifest["units"])
+        except (DamagedFileError, KeyError, TypeError, ValueError):
             check.damaged.append(Damage(art.stage, None, [f"{MANIFEST} is not valid JSON"]))
+        else:
+            return _named_units(art, check, units)
     return dict.fromkeys(units_on_disk(art))
+
+
+def _named_units(art: Artifact, check: ArtifactCheck, units: dict) -> dict[str, dict | None]:
+    """The manifest's units whose names are unit names; any other (``../../etc``, an absolute path)
+    is damage of the manifest, never a path that is read."""
+    good = {}
+    for unit, record in units.items():
+        try:
+            check_unit_name(unit)
+        except UnsafePathError:
+            check.damaged.append(Damage(art.stage, None, [f"{MANIFEST} names unit {unit!r}, not a unit name"]))
+            continue
+        good[unit] = record if isinstance(record, dict) else None
+    return good
 
 
 def check_artifact(art: Artifact, full: bool) -> ArtifactCheck:

@@ -40,11 +40,17 @@ def verify_lines(checks) -> list[str]:
     for c in checks:
         for d in c.damaged:
             lines.append(f"{c.stage} {d.unit or '(manifest)'}: DAMAGED: {'; '.join(d.problems)}")
+        for unit, causes in sorted(c.stale.items()):
+            lines.append(f"{c.stage} {unit}: STALE: {'; '.join(causes)}")
         state = f"{len(c.damaged)} damaged" if c.damaged else "intact"
         note = f", {len(c.undigested)} without digests (written before they were recorded)" if c.undigested else ""
+        if c.inputs_checked:
+            note += f", {len(c.stale)} stale (inputs or upstream changed)" if c.stale else ", inputs unchanged"
         lines.append(f"{c.stage}: {c.checked} unit(s) checked, {state}{note}  {c.path}")
         if c.damaged:
             lines.append(f"{c.stage}: recompute the damaged units with `{c.redo_command()}` (same dataset options)")
+        if c.stale:
+            lines.append(f"{c.stage}: `sft3d run {c.stage}` recomputes the stale units (same dataset options)")
     if not checks:
         lines.append("nothing to verify: no artifacts for the current configuration")
     return lines
