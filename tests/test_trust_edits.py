@@ -147,3 +147,18 @@ def test_simulate_refuses_a_folder_that_holds_a_dataset_unless_forced(tmp_path):
     write_kitti_tree(kitti, n_sequences=1, n_scans=2, seed=0)
     r = runner.invoke(main, ["simulate", "--out", str(kitti), "--scans", "2", "-q"])
     assert r.exit_code == 2 and "already holds a SemanticKITTI tree (sequences 00)" in r.output
+
+
+def test_a_shard_of_a_stage_above_a_stale_one_refuses_and_discards_nothing(cli):
+    """A SLURM array task runs one slice of one stage: it must not discard (and leave PARTIAL) the
+    upstream stage that the other tasks read; the target's own stale units are its slice's only."""
+    scan = cli.root / "sequences" / "01" / "velodyne" / "000000.bin"
+    edit_scan(scan)
+    r = cli("run", "aggregate", "--shard", "0/2", expect=1)
+    line = r.output.strip().splitlines()[-1]
+    assert line.startswith("error: upstream 'ground' of 'aggregate' is STALE (input ") and "run ground first" in line
+    assert states(cli)["ground"]["state"] == "STALE"  # still complete, nothing discarded
+    cli("run", "ground", "--shard", "0/2", "-q")  # sequence 00's slice: its units are not stale
+    assert states(cli)["ground"]["state"] == "STALE"
+    cli("run", "ground", "--shard", "1/2", "-q")
+    assert states(cli)["ground"]["state"] == "FRESH"

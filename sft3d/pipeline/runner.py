@@ -295,6 +295,8 @@ class Pipeline:
         outcomes: dict[str, str] = {}
         for name in self.closure(target):
             art = self.artifact(name)
+            if art.is_complete() and shard is not None and name != target and (stale := self.staleness(name)):
+                raise PipelineError(f"upstream {name!r} of {target!r} is STALE ({stale.causes()[0]}): run {name} first")
             if art.is_complete() and not self._discard_stale(name, shard, progress):
                 outcomes[name] = "fresh"
                 continue
@@ -317,6 +319,9 @@ class Pipeline:
         for line in stale.causes():
             progress.message(f"{name}: stale: {line}")
         self.redo_units(name, sorted(stale.units))
+        art = self.artifact(name)
+        for unit in stale.units:  # a checkpoint of a training on the old inputs must not be resumed
+            art.remove_work_dir(unit)
         return True
 
     def staleness(self, name: str, units: list[str] | None = None, rehash: bool = False) -> Staleness:

@@ -209,6 +209,11 @@ class Artifact:
         check_unit_name(unit)
         return mkdirs(self.store_root, self.path / f"{unit}{WORK_SUFFIX}")
 
+    def remove_work_dir(self, unit: str) -> None:
+        """Remove ``<unit>.work/`` (when the unit's inputs changed, its checkpoints are of other data)."""
+        check_unit_name(unit)
+        remove_tree(self.store_root, self.path / f"{unit}{WORK_SUFFIX}")
+
     def is_unit_done(self, unit: str) -> bool:
         return (self.unit_dir(unit) / UNIT_RECORD).exists()
 
