@@ -301,3 +301,47 @@ def test_experiment_tables_go_under_the_store_unless_asked(tmp_path):
     d = tables_dir(Options(store=str(store)), Settings())
     assert d == store / "experiments" and (d / ".results").exists()  # a results folder gc leaves alone
     assert tables_dir(Options(store=str(store)), Settings(out=str(tmp_path / "docs"))) == tmp_path / "docs"
+
+
+# --- 6. counts in config.json (issue "trust the store, part three") ---------------------------------
+def test_a_resigned_config_with_huge_or_odd_counts_is_one_line_before_anything_is_built(sim8, store, tmp_path):
+    """``d_model = 1e6`` asked for a 4 TB allocation (and a traceback): every count is bounded, and the
+    parameters of counts within their bounds are counted (on torch's meta device) against a fixed cap
+    before the model is built. Each is refused before any stage of the fresh store runs."""
+    good = tmp_path / "good"
+    cli(*_args(sim8, store), "export", "train", "--out", good)
+    huge = {"decoder__d_model": 4096, "decoder__ffn": 65536, "decoder__layer_strides": [8] * 64}
+    cases = {
+        "float": ({"decoder__d_model": 1e6}, "model.decoder.d_model = 1000000.0: must be an integer in 1..4096"),
+        "int": ({"decoder__d_model": 10**6}, "model.decoder.d_model = 1000000: must be an integer in 1..4096"),
+        "bool": ({"unet__stem": True}, "model.unet.stem = True: must be an integer in 1..4096"),
+        "entry": ({"unet__enc_channels": [32, 48, 10**9]}, "model.unet.enc_channels[2] = 1000000000: must be"),
+        "layers": ({"decoder__layer_strides": [8] * 65}, "model.decoder.layer_strides has 65 entries: must have 1..64"),
+        "heads": ({"decoder__n_heads": 3}, "model.decoder.n_heads = 3: must divide model.decoder.d_model = 64"),
+        "stride": ({"decoder__layer_strides": [3]}, "model configuration is incomplete or wrong"),
+        "huge": (
+            huge,
+            "the model it describes has 43.0 G parameters (160 GiB of float32 weights), over the fixed cap of "
+            "2**30 (1.07 G): model.decoder.d_model = 4096, model.decoder.ffn = 65536, "
+            "model.decoder.layer_strides = [8, 8, 8, …] (64 entries)",
+        ),
+    }
+    for name, (changes, want) in cases.items():
+        folder = tmp_path / name
+        shutil.copytree(good, folder)
+        resign(folder, **changes)
+        fresh = tmp_path / f"s-{name}"
+        r = cli(*_args(sim8, fresh), "infer", "--model", folder, expect=2)
+        (line,) = r.output.strip().splitlines()
+        assert line.startswith(f"error: {folder / 'config.json'}: ") and want in line, (name, line)
+        assert not (fresh / "ground").exists(), name  # refused before the pseudo-labels were computed
+    # the voxel too (a float: metres)
+    folder = tmp_path / "voxel"
+    shutil.copytree(good, folder)
+    doc = json.loads((folder / "config.json").read_text())
+    doc["model"]["voxel"] = float("nan")
+    text = json.dumps({"model": doc["model"], "train": doc["train"]}, sort_keys=True, separators=(",", ":"))
+    doc["digest"] = hashlib.sha256(text.encode()).hexdigest()
+    (folder / "config.json").write_text(json.dumps(doc))
+    r = cli(*_args(sim8, tmp_path / "s-voxel"), "infer", "--model", folder, expect=2)
+    assert "model.voxel = nan: must be 0.01..10.0 (metres)" in r.output

@@ -12,7 +12,6 @@ import contextlib
 import dataclasses
 import functools
 import hashlib
-import io
 import json
 import math
 import os
@@ -21,12 +20,14 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 from ..errors import InputError, PipelineError, Terminated
 from ..ops.frames import to_frame
+from ..pipeline.store import redo_hint
 from .data import ScanInput, ScanSource, VoxelTargets, make_input, voxel_targets
 from .losses import LossSwitches, NonFiniteLoss, ScanTargets, displacements, kept_queries, pair_consistency, scan_loss
 from .model import ModelConfig, OnlineSegmenter, VoxelBatch, build_model
@@ -35,7 +36,10 @@ from .sampler import FtsConfig, Sample, draw_step, step_rng
 from .scan_cache import ScanCache
 
 CHECKPOINT = "checkpoint.pt"
-CHECKPOINT_MAGIC = "sft3d-checkpoint/1"
+# 2: the state's tree as JSON + its tensors as safetensors (nothing is unpickled); 1: a torch pickle
+#    after the header, refused (OldCheckpointFormat)
+CHECKPOINT_MAGIC = "sft3d-checkpoint/2"
+PICKLED_MAGIC = "sft3d-checkpoint/1"
 METRIC_COLUMNS = ("step", "stage", "loss", "dice", "bce", "consistency", "instances", "lr", "seconds")
 
 
@@ -190,12 +194,18 @@ class Trainer:
             "torch_rng": torch.get_rng_state(),
         }
 
-    def _restore(self, state: dict) -> None:
-        self.model.load_state_dict(state["model"])
-        self.opt.load_state_dict(state["optimizer"])
-        self.rows = {c: list(v) for c, v in state["rows"].items()}
-        self.step = int(state["step"])
-        torch.set_rng_state(state["torch_rng"].cpu())  # a state read onto a GPU: torch's RNG is the CPU's
+    def _restore(self, state: dict, source: str | Path, fix: str = "delete it to start over") -> None:
+        """Continue from ``state`` (of :meth:`state`); a state that does not fit this model and
+        optimizer (another shape, a missing field) is one line naming ``source`` and the ``fix``."""
+        try:
+            self.model.load_state_dict(state["model"])
+            self.opt.load_state_dict(state["optimizer"])
+            self.rows = {c: list(state["rows"][c]) for c in METRIC_COLUMNS}
+            self.step = int(state["step"])
+            torch.set_rng_state(state["torch_rng"].cpu())  # a state read onto a GPU: torch's RNG is the CPU's
+        except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as err:
+            what = str(err).strip().splitlines()[0][:200] if str(err).strip() else type(err).__name__
+            raise InputError(source, f"training state does not fit this model ({what}); {fix}") from None
 
     def save_checkpoint(self) -> None:
         write_checkpoint(self.checkpoint_path, self.state())
@@ -206,10 +216,8 @@ class Trainer:
         path = self.checkpoint_path
         if not path.is_file():
             return False
-        state = read_checkpoint(path, self.device)
-        if not isinstance(state, dict) or state.get("config_digest") != self.cfg.digest():
-            raise InputError(path, "checkpoint was written for another training configuration; delete it to start over")
-        self._restore(state)
+        # the configuration is checked before any tensor is parsed
+        self._restore(read_checkpoint(path, self.device, self.cfg.digest()), path)
         self.saved_step = self.step
         self.on_resume(self.step, path.stat().st_mtime)
         return True
@@ -398,7 +406,7 @@ class Trainer:
         (``Terminated`` for SIGTERM). A step whose loss or weights are not finite stops the run with
         ``TrainingDiverged``; the last checkpoint (of finite weights) stays as it was."""
         if not self.load_checkpoint() and self.start is not None:
-            self._restore(self.start)
+            self._restore(self.start, f"{self.name}: its starting state", "recompute the state it starts from")
         end = self.cfg.steps if until is None else until
         with _deferred_stop() as stop_signal:
             while self.step < end:
@@ -436,18 +444,35 @@ class Trainer:
 
 
 def write_checkpoint(path: Path, state: dict) -> None:
-    """``path``: a header line with the blake2b digest and size of the torch payload that follows,
-    written aside and renamed into place; a failed write (a full disk) leaves nothing behind."""
+    """``path``: a header line (the format, then the blake2b-128 digest and the size of the body), then
+    the body: the state's tree as one line of JSON (counters, metric rows, the optimizer's settings;
+    each tensor replaced by its name) and its tensors as safetensors. Nothing in it is a pickle, so
+    reading it runs no code. Written aside and renamed into place: a failed write (a full disk) leaves
+    nothing behind."""
+    from safetensors.torch import save
+
+    tensors: dict[str, torch.Tensor] = {}
+    tree = json.dumps(_encode(state, (), tensors), separators=(",", ":")).encode()  # one line: no raw newline
+    weights = save(tensors)
+    digest = hashlib.blake2b(digest_size=16)  # the store's file digest (blake2b-128)
+    for part in (tree, b"\n", weights):
+        digest.update(part)
+    header = f"{CHECKPOINT_MAGIC} {digest.hexdigest()} {len(tree) + 1 + len(weights)}\n"
+    _write_aside(path, (header.encode(), tree, b"\n", weights))
+
+
+def _write_aside(path: Path, parts: Sequence[bytes]) -> None:
+    """``parts`` into ``path`` + ``.tmp``, fsynced, renamed onto ``path``. The temporary file is created
+    exclusively (a leftover, or a symlink planted there, is unlinked first: the write never lands in
+    another file)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    buf = io.BytesIO()
-    torch.save(state, buf)
-    payload = buf.getbuffer()
-    header = f"{CHECKPOINT_MAGIC} {_payload_digest(payload)} {len(payload)}\n"
-    tmp = path.with_suffix(".pt.tmp")
+    tmp = path.with_name(path.name + ".tmp")
     try:
-        with open(tmp, "wb") as f:
-            f.write(header.encode())
-            f.write(payload)
+        tmp.unlink(missing_ok=True)  # a symlink itself is removed, never its target
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o666)
+        with open(fd, "wb") as f:
+            for part in parts:
+                f.write(part)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -457,24 +482,147 @@ def write_checkpoint(path: Path, state: dict) -> None:
         tmp.unlink(missing_ok=True)  # gone after the rename; what a failed write left otherwise
 
 
-def _payload_digest(payload: bytes | memoryview) -> str:
-    return hashlib.blake2b(payload, digest_size=16).hexdigest()  # the store's file digest (blake2b-128)
-
-
-def read_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict:
-    """A checkpoint's state after its header's digest and size are checked; one line otherwise."""
+def read_checkpoint(path: Path, device: torch.device | str = "cpu", config_digest: str | None = None) -> dict:
+    """A checkpoint's state, its tensors on ``device``. Checked in this order, each failure one line
+    naming ``path``: the format (an old, pickled checkpoint is refused, never loaded), the body's size
+    and digest, the JSON tree, and — when ``config_digest`` is given — the training configuration it
+    was written for. Only then are the tensors parsed (safetensors: a format that runs no code)."""
     data = path.read_bytes()
-    head, _, payload = data.partition(b"\n")
-    parts = head.decode("ascii", "replace").split(" ")
+    nl = _find_newline(data, 0)
+    _check_body(path, data[:nl], memoryview(data)[nl + 1 :])  # hashed in place: no copy of the body
+    split = _find_newline(data, nl + 1)
+    tree = _parse_tree(path, data[nl + 1 : split])
+    if config_digest is not None and tree.get("config_digest") != config_digest:
+        raise InputError(path, "checkpoint was written for another training configuration; delete it to start over")
+    tensors = _parse_tensors(path, data[split + 1 :], device)
+    try:
+        state = _decode(tree, tensors)
+    except (_BadTree, RecursionError) as err:
+        raise _unreadable(path, str(err) or type(err).__name__) from None
+    if tensors:  # left over: a tensor the tree does not name, not a state this code wrote
+        raise _unreadable(path, f"tensor {sorted(tensors)[0]!r} belongs to no field")
+    return state
+
+
+def _find_newline(data: bytes, start: int) -> int:
+    """The index of the first newline at or after ``start``; ``len(data)`` when there is none."""
+    i = data.find(b"\n", start)
+    return len(data) if i < 0 else i
+
+
+def _unreadable(path: Path, why: str) -> InputError:
+    return InputError(path, f"unreadable checkpoint ({why}); delete it to start over")
+
+
+class OldCheckpointFormat(InputError):
+    """A checkpoint of format 1 (a torch pickle after the digest header): never unpickled, since a
+    pickle can run any code and a plain digest anyone can recompute; one line saying how to remake it."""
+
+    def __init__(self, path: str | Path, problem: str = ""):
+        path = Path(path)
+        if not problem:
+            redo = "delete it to start over" if path.name == CHECKPOINT else (redo_hint(path) or "recompute it")
+            problem = (
+                f"a checkpoint in the old pickled format ({PICKLED_MAGIC}), which sft3d no longer loads "
+                f"(a pickle can run code); {redo}"
+            )
+        super().__init__(path, problem)
+
+
+def _check_body(path: Path, head: bytes, body: memoryview) -> None:
+    """The header line ``head`` names this format and the size and digest of ``body``."""
+    parts = head[:200].decode("ascii", "replace").split(" ")
+    if parts[0] == PICKLED_MAGIC:
+        raise OldCheckpointFormat(path)
     if len(parts) != 3 or parts[0] != CHECKPOINT_MAGIC:
         raise InputError(path, "not an sft3d checkpoint (no digest header); delete it to start over")
-    digest, size = parts[1], parts[2]
-    if str(len(payload)) != size or _payload_digest(payload) != digest:
+    if parts[2] != str(len(body)) or hashlib.blake2b(body, digest_size=16).hexdigest() != parts[1]:
         raise InputError(path, "damaged checkpoint (its digest does not match its bytes); delete it to start over")
+
+
+def _parse_tree(path: Path, line: bytes) -> dict:
+    """The state's JSON tree (a dict), or one line."""
     try:
-        return torch.load(io.BytesIO(payload), map_location=device, weights_only=False)
-    except Exception as err:  # a digest that holds over bytes torch cannot read: say which, never a traceback
-        raise InputError(path, f"unreadable checkpoint ({type(err).__name__}); delete it to start over") from None
+        tree = json.loads(line)
+    except (ValueError, RecursionError):  # UnicodeDecodeError and JSONDecodeError are ValueErrors
+        raise _unreadable(path, "its state line is not JSON") from None
+    if not isinstance(tree, dict):
+        raise _unreadable(path, "its state is not a JSON object")
+    return tree
+
+
+def _parse_tensors(path: Path, weights: bytes, device: torch.device | str) -> dict[str, torch.Tensor]:
+    """The safetensors part, on ``device``, or one line."""
+    from safetensors.torch import load
+
+    try:
+        return {k: v.to(device) for k, v in load(weights).items()}
+    except Exception as err:  # whatever safetensors or the device says: one line, never a traceback
+        raise _unreadable(path, type(err).__name__) from None
+
+
+class _BadTree(ValueError):
+    """A checkpoint's JSON tree that :func:`_encode` cannot have written."""
+
+
+_TAGS = ("$tensor", "$tuple", "$int_keys")  # a JSON object with one of these as its only key is a tag
+
+
+def _encode(value: Any, where: tuple[str, ...], tensors: dict[str, torch.Tensor]) -> Any:
+    """``value`` as JSON: each tensor moved (on the CPU, contiguous) into ``tensors`` under its path in
+    the tree (e.g. ``model/decoder.query_feat``, ``optimizer/state/3/exp_avg``) and replaced by
+    ``{"$tensor": name}``; tuples and dicts with int keys (the optimizer's state) tagged so that they
+    come back as they were; numpy scalars as Python numbers. Anything else is a programming error."""
+    if isinstance(value, torch.Tensor):
+        name = "/".join(where)
+        if name in tensors:
+            raise TypeError(f"checkpoint state: two tensors at {name!r}")
+        tensors[name] = value.detach().cpu().contiguous()
+        return {"$tensor": name}
+    if isinstance(value, dict):
+        return _encode_dict(value, where, tensors)
+    if isinstance(value, (list, tuple)):
+        items = [_encode(v, (*where, str(i)), tensors) for i, v in enumerate(value)]
+        return {"$tuple": items} if isinstance(value, tuple) else items
+    if isinstance(value, np.generic):
+        return value.item()
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise TypeError(f"checkpoint state at {'/'.join(where)!r}: a {type(value).__name__} is neither a tensor nor JSON")
+
+
+def _encode_dict(value: dict, where: tuple[str, ...], tensors: dict[str, torch.Tensor]) -> Any:
+    if all(isinstance(k, str) and not k.startswith("$") for k in value):
+        return {k: _encode(v, (*where, k), tensors) for k, v in value.items()}
+    if all(isinstance(k, int) and not isinstance(k, bool) for k in value):
+        return {"$int_keys": [[k, _encode(v, (*where, str(k)), tensors)] for k, v in value.items()]}
+    raise TypeError(f"checkpoint state at {'/'.join(where)!r}: keys must be all str (not '$…') or all int")
+
+
+def _decode(value: Any, tensors: dict[str, torch.Tensor]) -> Any:
+    """The inverse of :func:`_encode`; each tensor named is taken out of ``tensors`` (what is left was
+    named by nobody). Raises :class:`_BadTree` for what ``_encode`` never writes."""
+    if isinstance(value, list):
+        return [_decode(v, tensors) for v in value]
+    if not isinstance(value, dict):
+        return value  # str, int, float, bool, None
+    tag = next(iter(value)) if len(value) == 1 and next(iter(value)) in _TAGS else None
+    if tag is None:
+        if any(k.startswith("$") for k in value):
+            raise _BadTree(f"unknown tag in {sorted(value)[:3]}")
+        return {k: _decode(v, tensors) for k, v in value.items()}
+    body = value[tag]
+    if tag == "$tensor":
+        if not isinstance(body, str) or body not in tensors:
+            raise _BadTree(f"no tensor {str(body)[:80]!r}")
+        return tensors.pop(body)
+    if not isinstance(body, list):
+        raise _BadTree(f"{tag} of a {type(body).__name__}")
+    if tag == "$tuple":
+        return tuple(_decode(v, tensors) for v in body)
+    if not all(isinstance(p, list) and len(p) == 2 and type(p[0]) is int for p in body):
+        raise _BadTree("$int_keys without [int, value] pairs")
+    return {k: _decode(v, tensors) for k, v in body}
 
 
 @contextlib.contextmanager
