@@ -15,6 +15,14 @@ _HINTS = {
     errno.EFBIG: "a file exceeds the file size limit (ulimit -f)",
     errno.EDQUOT: "the disk quota is exhausted: free space or pass --store DIR",
 }
+# the same failures while writing into a folder the user named (``--out``): that folder is to blame
+_OUT_HINTS = {
+    errno.EROFS: "--out is on a read-only file system: pass --out DIR on a writable one",
+    errno.EACCES: "no permission: pass --out DIR where you may write",
+    errno.ENOSPC: "the disk is full: free space or pass --out DIR on another disk",
+    errno.EFBIG: _HINTS[errno.EFBIG],
+    errno.EDQUOT: "the disk quota is exhausted: free space or pass --out DIR on another disk",
+}
 
 
 class Sft3dError(Exception):
@@ -66,9 +74,23 @@ def raise_terminated(signum, frame) -> None:
     raise Terminated()
 
 
-def os_error_line(err: OSError) -> str:
-    """``PATH: cause[; what to do]`` for an I/O failure (the exception's own text when it names no path)."""
+def os_error_line(err: OSError, hints: dict[int, str] | None = None, place: str | Path | None = None) -> str:
+    """``PATH: cause[; what to do]`` for an I/O failure (the exception's own text when it names no
+    path): the store's hints unless ``hints`` are given; ``place`` names where it happened when the
+    exception names no file (a write on an open file, e.g. a full disk)."""
     cause = err.strerror or str(err)
-    where = " → ".join(str(f) for f in (err.filename, err.filename2) if f is not None)
-    hint = _HINTS.get(err.errno or 0)
+    where = " → ".join(str(f) for f in (err.filename, err.filename2) if f is not None) or str(place or "")
+    hint = (_HINTS if hints is None else hints).get(err.errno or 0)
     return (f"{where}: {cause}" if where else cause) + (f" ({hint})" if hint else "")
+
+
+class OutputError(Sft3dError):
+    """An I/O failure writing into a folder the user named (``--out``), not the store: one line naming
+    the path, the cause and what to do about that folder; the exit code of an I/O failure."""
+
+    exit_code = IO_EXIT_CODE
+
+
+def output_error(err: OSError, out: str | Path) -> OutputError:
+    """The one-line ``OutputError`` of an I/O failure while writing into ``out``."""
+    return OutputError(os_error_line(err, _OUT_HINTS, out))

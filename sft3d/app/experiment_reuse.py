@@ -19,6 +19,7 @@ commit scored it.
 from __future__ import annotations
 
 import json
+import math
 import re
 import shlex
 from dataclasses import dataclass, field
@@ -177,22 +178,39 @@ def _key(row: dict) -> tuple:
 
 def _read(path: str) -> tuple[Record, list[dict]]:
     """The record's metadata and rows; one-line errors for what is not a readable runs record."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{path}: no such record (give an experiment's NAME.runs.parquet)")
+    table = _table(path)
+    data, code_versions, meta = _metadata(path, table)
+    rec = Record(path, meta.get("commit", "unknown"), meta.get("date", "unknown"), data, code_versions)
+    rows = table.to_pylist()
+    for n, row in enumerate(rows, 1):
+        if row.get("kind") == "trained" and row.get("train_fp"):  # the rows that may stand in
+            _check_row(path, n, row)
+    return rec, rows
+
+
+def _table(path: str):
     import pyarrow.parquet as pq
 
     from ..eval.rules import METRIC_KEYS
 
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"{path}: no such record (give an experiment's NAME.runs.parquet)")
     try:
-        table = pq.read_table(p)
+        table = pq.read_table(path)
     except Exception as e:  # noqa: BLE001 - any unreadable file is the same user error
         raise ConfigError(f"{path}: not a Parquet table ({type(e).__name__}: {e})") from None
     missing = sorted((NEEDED_COLUMNS | set(METRIC_KEYS)) - set(table.column_names))
     if missing:
         raise ConfigError(f"{path}: not an experiment's runs table (no column {', '.join(missing)})")
-    meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
+    return table
+
+
+def _metadata(path: str, table) -> tuple[dict, dict, dict[str, str]]:
+    """The record's data identities and code versions (checked to be JSON objects), and its metadata."""
+    p = Path(path)
     try:
+        meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
         data = json.loads(meta["data"]) if "data" in meta else _data_of_markdown(p)
         code_versions = json.loads(meta.get("code_versions", "{}"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -202,8 +220,57 @@ def _read(path: str) -> tuple[Record, list[dict]]:
             f"{path}: does not say which data it scored (no metadata, no {_markdown_of(p).name} beside it): "
             "its rows cannot stand in"
         )
-    rec = Record(path, meta.get("commit", "unknown"), meta.get("date", "unknown"), data, code_versions)
-    return rec, table.to_pylist()
+    if not isinstance(data, dict) or not all(isinstance(d, dict) for d in data.values()):
+        raise ConfigError(f"{path}: its metadata 'data' is not an object of data identities ({{name: {{root, …}}}})")
+    if not isinstance(code_versions, dict):
+        raise ConfigError(f"{path}: its metadata 'code_versions' is not an object ({{stage: version}})")
+    return data, code_versions, meta
+
+
+def _is_text(v: object) -> bool:
+    return isinstance(v, str)
+
+
+def _is_text_or_empty(v: object) -> bool:
+    return v is None or isinstance(v, str)
+
+
+def _is_count(v: object) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def _is_number_or_empty(v: object) -> bool:
+    """A score, a count or a time as the tables hold them: empty (None, NaN) or a finite number."""
+    if v is None:
+        return True
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and not math.isinf(v)
+
+
+def _row_columns() -> dict[str, tuple[Any, str]]:
+    """Column → (check, what it must hold) of a trained row that may stand in for a run: the columns
+    it is found by and those copied into this command's tables (optional ones only where present)."""
+    from ..eval.rules import METRIC_KEYS
+
+    text = (_is_text, "text")
+    out: dict[str, tuple[Any, str]] = {c: text for c in ("train_fp", "test_set", "test_root", "ids", "eval_command")}
+    out.update({c: (_is_text_or_empty, "text or empty") for c in ("infer_params", "pred_stage", "pred_fp", "note")})
+    out["steps"] = (_is_count, "a whole number of training steps")
+    out["seed"] = (_is_count, "a seed: a whole number ≥ 0")
+    out.update({c: (_is_number_or_empty, "a finite number or empty") for c in (*METRIC_KEYS, "n_gt", "seconds")})
+    return out
+
+
+def _check_row(path: str, n: int, row: dict) -> None:
+    """One line naming the record, the row (from 1) and the column of a value this command cannot use."""
+    for col, (ok, what) in _row_columns().items():
+        if col in row and not ok(row[col]):
+            held = "is empty" if row[col] is None else f"holds {repr(row[col])[:40]}"
+            raise ConfigError(f"{path}: row {n}: column {col!r} {held} (expected {what})")
+    if not row.get("infer_params"):  # its inference is then read from its command line
+        try:
+            shlex.split(row["eval_command"])
+        except ValueError as e:
+            raise ConfigError(f"{path}: row {n}: column 'eval_command' is not a command line ({e})") from None
 
 
 def _markdown_of(runs: Path) -> Path:

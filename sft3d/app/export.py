@@ -8,7 +8,7 @@ from pathlib import Path
 from ..io.export import export_scans
 from ..stages.protocols import TreeExport
 from .common import point_values, require_complete
-from .export_dir import claim, export_source
+from .export_dir import claim, export_source, writing_into
 from .last import with_last
 from .project import Options, open_pipeline
 
@@ -27,7 +27,9 @@ def export(opts: Options, stage: str, out_dir: Path, fmt: str = "seg", force: bo
     pipe = open_pipeline(chosen.opts)
     require_complete(pipe, stage)
     claim(Path(out_dir), export_source(pipe, stage), force)
-    n = export_scans(point_values(pipe, stage), Path(out_dir), fmt)
     st = pipe.stages[stage]
-    trees = st.export_tree(pipe.context(stage), pipe.units(stage), Path(out_dir)) if isinstance(st, TreeExport) else 0
+    out = Path(out_dir).resolve()
+    with writing_into(out):
+        n = export_scans(point_values(pipe, stage), Path(out_dir), fmt)
+        trees = st.export_tree(pipe.context(stage), pipe.units(stage), out) if isinstance(st, TreeExport) else 0
     return ExportResult(n, trees, chosen.note)

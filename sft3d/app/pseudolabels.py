@@ -10,7 +10,7 @@ from ..pipeline.progress import NullProgress, Progress
 from ..report.summary import pseudolabel_summary
 from .common import point_values
 from .evaluation import evaluate_stage
-from .export_dir import claim, export_source
+from .export_dir import claim, export_source, writing_into
 from .last import record_last
 from .project import Options, open_pipeline
 
@@ -29,7 +29,8 @@ def pseudolabels(
     claim(Path(out_dir), export_source(pipe, "link"), force)  # before the run: a refusal costs nothing
     pipe.run("link", spec, None, progress or NullProgress())
     record_last(opts, tuple(pipe.closure("link")))
-    n = export_scans(point_values(pipe, "link"), Path(out_dir), fmt)
+    with writing_into(Path(out_dir)):
+        n = export_scans(point_values(pipe, "link"), Path(out_dir), fmt)
     scores = None
     dataset = pipe.dataset.open()
     if all(dataset.sequence(s).has_labels for s in dataset.sequence_ids):

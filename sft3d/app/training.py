@@ -12,6 +12,7 @@ from ..pipeline import ExecutorSpec, Pipeline
 from ..pipeline.progress import Progress
 from ..stages.training import UNIT as TRAIN_UNIT
 from .common import require_complete
+from .export_dir import writing_into
 from .last import Chosen, record_last, with_last
 from .project import Options, open_pipeline
 
@@ -75,7 +76,8 @@ def export_model(pipe: Pipeline, out: Path, force: bool = False, stage: str = "t
 
     require_complete(pipe, stage)
     pipe.artifact(stage).check_unit(TRAIN_UNIT)
-    return copy_model(pipe.reader(stage).model_dir(), out, force)
+    with writing_into(Path(out)):
+        return copy_model(pipe.reader(stage).model_dir(), out, force)
 
 
 @dataclass

@@ -27,18 +27,42 @@ class Cells:
     point_cell: np.ndarray
 
 
+class GridRangeError(ValueError):
+    """Points beyond what the packed keys can hold on one axis: ``axis`` ("x", "y", "z" or "time"),
+    ``reach`` (the largest |coordinate| that fits: metres, or frames for time) and ``worst`` (the
+    farthest value given)."""
+
+    def __init__(self, axis: str, reach: float, worst: float):
+        unit = "frames" if axis == "time" else "m"
+        super().__init__(
+            f"{axis} coordinates out of the packable range of the cell grid (±{reach:.6g} {unit}; "
+            f"one at {worst:.6g} {unit})"
+        )
+        self.axis, self.reach, self.worst = axis, reach, worst
+
+
+def grid_reach(voxel: float, frames_per_cell: int) -> tuple[float, float, float, float]:
+    """The largest |x|, |y|, |z| (metres) and frame index that ``pack_keys`` can hold."""
+    x, y, z = (float(off) * voxel for off in _OFFSETS[:3])
+    return x, y, z, float((1 << _BITS[3]) - 1) * frames_per_cell
+
+
 def pack_keys(xyz: np.ndarray, frame: np.ndarray, voxel: float, frames_per_cell: int) -> np.ndarray:
-    """(N,) int64 packed cell keys of (N, 3) float64 points (sequence frame) and their frame indices.
+    """(N,) int64 packed cell keys of (N, 3) float64 points (sequence frame) and their frame indices;
+    ``GridRangeError`` when a point lies beyond the grid's reach.
 
     The grid is cubic in raw metres whatever the z scale: the reference grids first and scales z in
     the clustering features only (``cells_from_keys``), so nuScenes' z / 4 never merges cells."""
-    kx = np.round(xyz[:, 0] / voxel).astype(np.int64) + _OFFSETS[0]
-    ky = np.round(xyz[:, 1] / voxel).astype(np.int64) + _OFFSETS[1]
-    kz = np.round(xyz[:, 2] / voxel).astype(np.int64) + _OFFSETS[2]
-    kt = np.round(np.asarray(frame, dtype=np.float64) / frames_per_cell).astype(np.int64)
-    for k, bits, name in ((kx, _BITS[0], "x"), (ky, _BITS[1], "y"), (kz, _BITS[2], "z"), (kt, _BITS[3], "time")):
-        if len(k) and (k.min() < 0 or k.max() >= (1 << bits)):
-            raise ValueError(f"{name} coordinates out of the packable range of the cell grid")
+    fr = np.asarray(frame, dtype=np.float64)
+    scaled = ((xyz[:, 0], voxel), (xyz[:, 1], voxel), (xyz[:, 2], voxel), (fr, float(frames_per_cell)))
+    reach = grid_reach(voxel, frames_per_cell)
+    keys = []
+    for (v, res), bits, off, name, r in zip(scaled, _BITS, _OFFSETS, ("x", "y", "z", "time"), reach):
+        q = np.round(v / res)  # checked as floats: a tiny voxel must not overflow int64 before the check
+        if len(q) and (q.min() + off < 0 or q.max() + off >= (1 << bits)):
+            raise GridRangeError(name, r, float(v[np.argmax(np.abs(v))]))
+        keys.append(q.astype(np.int64) + off)
+    kx, ky, kz, kt = keys
     return (((kx << _BITS[1] | ky) << _BITS[2] | kz) << _BITS[3]) | kt
 
 
