@@ -45,9 +45,14 @@ def _allowed(err: Any) -> str:
         return _WHAT[kind]
     if kind == "literal_error":
         return f"expected one of {ctx.get('expected')}"
+    if kind == "too_short":
+        return f"expected at least {ctx.get('min_length')} values, got {ctx.get('actual_length')}"
+    if kind == "too_long":
+        return f"expected at most {ctx.get('max_length')} values, got {ctx.get('actual_length')}"
+    each = "each value " if len(err.get("loc") or ()) > 1 else ""  # a list's element: loc (key, index)
     for key, sign in BOUND_SIGNS:
         if key in ctx:
-            return f"must be {sign} {ctx[key]}"
+            return f"{each}must be {sign} {ctx[key]}"
     return str(err.get("msg", "not allowed")).removeprefix("Value error, ")
 
 

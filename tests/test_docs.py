@@ -144,9 +144,9 @@ def _row(text: str, stage: str, param: str) -> list[str]:
 
 def test_the_parameter_reference_reads_defaults_bounds_choices_and_comments_from_the_code():
     text = parameters_markdown()
-    # the comment lines above the field; Field(600, ge=0)
+    # the comment lines above the field; Field(600, ge=0, le=10_000)
     name, typ, default, bounds, meaning = _row(text, "synth", "n_objects")
-    assert (name, typ, default, bounds) == ("`n_objects`", "int", "`600`", "≥ 0")
+    assert (name, typ, default, bounds) == ("`n_objects`", "int", "`600`", "≥ 0, ≤ 10000")
     assert meaning.startswith("paper: at most this many objects in each scan (N_s); scene: objects tried")
     assert _row(text, "infer", "carry")[1:4] == ["str", '`"chain"`', 'one of `"chain"`, `"hop"`']  # Literal
     assert _row(text, "infer", "link_iou")[3] == "> 0, < 1"

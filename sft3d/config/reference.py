@@ -89,6 +89,8 @@ def _type_name(annotation: Any) -> str:
     """The type as a user writes the value (``--set``, TOML): int, float, bool, str, list of int…"""
     origin = typing.get_origin(annotation)
     args = typing.get_args(annotation)
+    if origin is typing.Annotated:  # a list element's bounds (shown under "bounds")
+        return _type_name(args[0])
     if origin is Literal:
         return " or ".join(dict.fromkeys(type(a).__name__ for a in args))
     if origin is tuple:
@@ -106,11 +108,35 @@ def _bounds(info: FieldInfo) -> str:
     choices = typing.get_args(info.annotation) if typing.get_origin(info.annotation) is Literal else ()
     if choices:
         parts.append("one of " + ", ".join(f"`{_value(c)}`" for c in choices))
-    for constraint in info.metadata:
-        for key, sign in BOUND_SIGNS:
-            if getattr(constraint, key, None) is not None:
-                parts.append(f"{sign} {_value(getattr(constraint, key))}")
+    parts += _signs(info.metadata)
+    if typing.get_origin(info.annotation) is tuple:
+        parts += _list_bounds(info)
     return ", ".join(parts)
+
+
+def _signs(metadata: list) -> list[str]:
+    """``≥ 1``, ``≤ 100``… of a field's (or a list element's) constraints."""
+    return [
+        f"{sign} {_value(getattr(c, key))}"
+        for c in metadata
+        for key, sign in BOUND_SIGNS
+        if getattr(c, key, None) is not None
+    ]
+
+
+def _list_bounds(info: FieldInfo) -> list[str]:
+    """A list's length (``4 values``) and its elements' bounds (``each ≥ 1, ≤ 1000``)."""
+    lengths = {k: getattr(c, k) for c in info.metadata for k in ("min_length", "max_length") if hasattr(c, k)}
+    lo, hi = lengths.get("min_length"), lengths.get("max_length")
+    parts = []
+    if lo is not None and lo == hi:
+        parts.append(f"{lo} values")
+    else:
+        parts += [f"at least {lo} values"] if lo is not None else []
+        parts += [f"at most {hi} values"] if hi is not None else []
+    element = next(iter(typing.get_args(info.annotation)), None)
+    signs = _signs([m for f in getattr(element, "__metadata__", ()) for m in getattr(f, "metadata", [f])])
+    return parts + (["each " + ", ".join(signs)] if signs else [])
 
 
 def _value(v: Any) -> str:

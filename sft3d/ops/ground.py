@@ -31,32 +31,61 @@ def _quiet_stdout() -> Iterator[None]:
         os.close(devnull)
 
 
-def make_patchwork(params) -> object:
-    """A ``pypatchworkpp.patchworkpp`` with every parameter set from ``params`` (a GroundParams)."""
+# GroundParams fields that are sft3d's own, not Patchwork++'s
+_NOT_PATCHWORK = {"method", "stateful", "ground_classes", "unscored_classes"}
+
+
+def patchwork_settings(params) -> dict:
+    """``pypatchworkpp.Parameters``' attributes from ``params`` (a GroundParams): every one set (the
+    binding leaves some uninitialised), lists as lists, quiet."""
+    settings = {
+        name: list(value) if isinstance(value, tuple) else value
+        for name, value in dict(params).items()  # a GroundParams model iterates as (field, value)
+        if name not in _NOT_PATCHWORK
+    }
+    settings["verbose"] = False
+    return settings
+
+
+def patchwork_from_settings(settings: dict) -> object:
+    """A ``pypatchworkpp.patchworkpp`` with ``settings`` (``patchwork_settings``)."""
     import pypatchworkpp
 
     p = pypatchworkpp.Parameters()
-    skip = {"method", "stateful", "ground_classes", "unscored_classes"}
-    for name, value in dict(params).items():  # a GroundParams model iterates as (field, value)
-        if name in skip:
-            continue
-        setattr(p, name, list(value) if isinstance(value, tuple) else value)
-    p.verbose = False
+    for name, value in settings.items():
+        setattr(p, name, value)
     with _quiet_stdout():
         return pypatchworkpp.patchworkpp(p)
 
 
+def make_patchwork(params) -> object:
+    """A ``pypatchworkpp.patchworkpp`` in this process with every parameter set from ``params`` (a
+    GroundParams)."""
+    return patchwork_from_settings(patchwork_settings(params))
+
+
+def ground_indices(pp, points: np.ndarray) -> np.ndarray:
+    """The indices of the ground points of (N, 4) float32 points in the sensor frame (x forward, y
+    left, z up)."""
+    pp.estimateGround(points)
+    return pp.getGroundIndices()
+
+
 def ground_mask(pp, points: np.ndarray) -> np.ndarray:
     """(N,) bool ground mask for (N, 4) float32 points in the sensor frame (x forward, y left, z up)."""
-    pp.estimateGround(points)
     mask = np.zeros(len(points), dtype=bool)
-    mask[pp.getGroundIndices()] = True
+    mask[ground_indices(pp, points)] = True
     return mask
 
 
 def patchworkpp_segmenter(params) -> Callable[[np.ndarray], np.ndarray]:
-    pp = make_patchwork(params)
-    return lambda points: ground_mask(pp, points)
+    """Patchwork++ in a child process (``ground_process``): its C++ calls hold the GIL until they
+    return, and there a signal can still stop the run."""
+    from .ground_process import shared_process
+
+    process = shared_process()
+    process.configure(patchwork_settings(params))
+    return process.ground
 
 
 GROUND_METHODS: dict[str, Callable[..., Callable[[np.ndarray], np.ndarray]]] = {
@@ -65,7 +94,7 @@ GROUND_METHODS: dict[str, Callable[..., Callable[[np.ndarray], np.ndarray]]] = {
 
 
 def make_segmenter(params) -> Callable[[np.ndarray], np.ndarray]:
-    """The segmenter of ``params.method`` (a GroundParams)."""
+    """The segmenter of ``params.method`` (a GroundParams): a fresh state (Patchwork++: a new object)."""
     return GROUND_METHODS[params.method](params)
 
 

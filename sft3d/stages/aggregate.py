@@ -27,20 +27,24 @@ class AggregateParams(StageParams):
     """Windows of scans in the sequence frame, grouped into 4D cells (the reference's grid_sample).
 
     Every point (ground included) goes into a cell; a cell's ground flag and ego distance are those
-    of its first point, as in the reference."""
+    of its first point, as in the reference.
 
-    window: int = Field(40, ge=1)  # scans per window
-    stride: int = Field(40, ge=1)  # scans between window starts (< window: overlapping windows)
-    voxel: float = Field(0.05, gt=0)  # metres, x, y and z
-    frames_per_cell: int = Field(5, ge=1)
-    time_scale: float = Field(0.03, ge=0)  # the 4th coordinate is (mean frame index in the window) × time_scale
+    Bounds: a window holds every point of its scans in memory (40 KITTI scans ≈ 5 M points; the bound
+    of 1,000 scans ≈ 125 M), cells are at least 1 cm (finer than any LiDAR's range noise; the packed
+    cell keys hold z within ±41 m and x, y within ±10 km at 1 cm), distances within 100 m of the sensor."""
+
+    window: int = Field(40, ge=1, le=1000)  # scans per window
+    stride: int = Field(40, ge=1, le=1000)  # scans between window starts (< window: overlapping windows)
+    voxel: float = Field(0.05, ge=0.01, le=100)  # metres, x, y and z
+    frames_per_cell: int = Field(5, ge=1, le=1000)
+    time_scale: float = Field(0.03, ge=0, le=100)  # the 4th coordinate is (mean frame index in the window) × time_scale
     # z of the cell means is multiplied by this for clustering, after gridding on raw metres (nuScenes: 0.25)
-    z_scale: float = Field(1.0, gt=0)
+    z_scale: float = Field(1.0, gt=0, le=100)
     # non-ground cells nearer the sensor than this (metres of ‖((x − ego_center_x) · ego_x_scale, y)‖,
     # sensor frame) are the ego vehicle: SemanticKITTI's ellipse; nuScenes' preset is a 2 m circle; 0: off
-    ego_radius: float = Field(2.2, ge=0)
-    ego_center_x: float = 0.5
-    ego_x_scale: float = Field(0.75, gt=0)
+    ego_radius: float = Field(2.2, ge=0, le=100)
+    ego_center_x: float = Field(0.5, ge=-100, le=100)
+    ego_x_scale: float = Field(0.75, gt=0, le=100)
     # False: no grid, every point is its own cell (TARL-Seg's full-resolution clustering)
     grid: bool = True
     # "sequence": the sequence frame (the reference's); "last": the frame of the window's last scan (TARL)

@@ -21,7 +21,7 @@ from ..ops.segments import keep_largest, segment_rows, window_labels
 from ..ops.windows import nearest_window
 from ..params import StageParams
 from ..pipeline.stage import Reader, Stage, StageContext
-from .common import parse_window_unit, size_histogram, window_units
+from .common import parse_window_unit, refuse_unless_it_fits, size_histogram, window_units
 
 
 class ClusterParams(StageParams):
@@ -30,23 +30,43 @@ class ClusterParams(StageParams):
     method: "sft3d" (exact minimum spanning tree + the library's condensed-tree rules, in numba: the
     same clustering as exact hdbscan, >10× faster: docs/results/pseudolabels.md), "hdbscan" (the library, exact tree),
     "hdbscan-approx" (the library's default approximate tree, which the original scripts ran) or
-    "fast_hdbscan"."""
+    "fast_hdbscan".
+
+    Bounds: a window has at most a few million cells; the "sft3d" method holds ``knn`` + 1 neighbours
+    of every cell (20 bytes each: 1,000 neighbours of 1 M cells is 20 GB, checked against the memory
+    free before the search), and the library methods' cost grows with ``min_samples`` and ``leaf_size``."""
 
     method: Literal["sft3d", "hdbscan", "hdbscan-approx", "fast_hdbscan"] = "sft3d"
-    min_cluster_size: int = Field(300, ge=2)  # cells
-    min_samples: int = Field(1, ge=1)
-    min_points: int = Field(50, ge=0)  # segments with fewer points over the window become noise (−1)
+    min_cluster_size: int = Field(300, ge=2, le=10_000_000)  # cells
+    min_samples: int = Field(1, ge=1, le=1000)
+    min_points: int = Field(50, ge=0, le=100_000_000)  # segments with fewer points over the window become noise (−1)
     knn: int = Field(
-        6, ge=1
+        6, ge=1, le=1000
     )  # neighbours per cell that resolve most of the spanning tree's searches ("sft3d"; measured fastest)
     max_segments: int = Field(
-        0, ge=0
+        0, ge=0, le=10_000_000
     )  # keep only this many largest clusters (by cells) per window; 0 keeps all (TARL: 50)
-    leaf_size: int = Field(100, ge=1)  # KD-tree leaf size of the hdbscan library methods, as in the reference
+    # KD-tree leaf size of the hdbscan library methods, as in the reference
+    leaf_size: int = Field(100, ge=1, le=100_000)
 
 
 SEGMENTS = "segments.zarr"
 SEGMENTS_TABLE = "segments.parquet"
+
+
+# Bytes per neighbour of every cell in the search: "sft3d" holds float64 distances and int64 indices
+# (scipy's cKDTree.query) and an int32 copy of the indices; the hdbscan library's core distances the
+# first two
+NEIGHBOUR_BYTES = {"sft3d": 8 + 8 + 4, "hdbscan": 8 + 8, "hdbscan-approx": 8 + 8, "fast_hdbscan": 8 + 8}
+
+
+def _check_neighbour_memory(unit: str, n_cells: int, p: ClusterParams) -> None:
+    """Refuse a neighbour search that cannot fit (``knn`` + 1 neighbours of every cell), with one line."""
+    key, k = ("knn", p.knn) if p.method == "sft3d" else ("min_samples", p.min_samples)
+    need = n_cells * (min(k, max(n_cells - 1, 0)) + 1) * NEIGHBOUR_BYTES[p.method]
+    refuse_unless_it_fits(
+        need, f"cluster.{key}={k}: the neighbours of window {unit}'s {n_cells:,} cells", f"lower cluster.{key}"
+    )
 
 
 class ClusterReader(Reader):
@@ -78,6 +98,7 @@ class ClusterStage(Stage):
         cells = agg.cells(unit)
         points = agg.points(unit)
         X = cells["xyzt"]
+        _check_neighbour_memory(unit, len(X), p)
         t0 = time.perf_counter()
         labels = cluster_cells(X, p.method, p.min_cluster_size, p.min_samples, p.knn, p.leaf_size)
         cluster_s = time.perf_counter() - t0

@@ -1,9 +1,16 @@
-"""Helpers the LiDAR stages share: reading the ground artifact, window units, transforms."""
+"""Helpers the LiDAR stages share: reading the ground artifact, window units, transforms, and the
+memory check before a big allocation."""
 
 from __future__ import annotations
 
+import contextlib
+import re
+import resource
+from pathlib import Path
+
 import numpy as np
 
+from ..errors import ConfigError
 from ..io.ragged import RaggedGroup
 from ..ops.frames import to_frame  # noqa: F401  (re-exported for the stages)
 from ..ops.windows import window_bounds
@@ -52,3 +59,57 @@ def size_histogram(values: np.ndarray, edges: tuple) -> dict[str, list]:
         labels.insert(0, f"< {int(edges[0])}")
         counts.insert(0, int((values < edges[0]).sum()))
     return {"bin": labels, "count": counts}
+
+
+# -- memory ----------------------------------------------------------------------------------------
+_NO_LIMIT = 1 << 60  # cgroup v1 writes "no limit" as a number near 2⁶³
+
+
+def _read_int(path: str | Path, pattern: str | None = None) -> int | None:
+    """An integer from a /proc or /sys file (the first match of ``pattern``'s group), None if absent."""
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        text = Path(path).read_text()
+        return int(re.search(pattern, text).group(1) if pattern else text.strip())
+    return None
+
+
+def _cgroup_room() -> int | None:
+    """Bytes the cgroup (SLURM's --mem, a container's limit) still allows, v2 or v1."""
+    for limit, usage in (
+        ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+        ("/sys/fs/cgroup/memory/memory.limit_in_bytes", "/sys/fs/cgroup/memory/memory.usage_in_bytes"),
+    ):
+        lim, used = _read_int(limit), _read_int(usage)
+        if lim is not None and used is not None and lim < _NO_LIMIT:
+            return max(lim - used, 0)
+    return None
+
+
+def _address_space_room() -> int | None:
+    """Bytes ``ulimit -v`` (RLIMIT_AS) still lets this process map."""
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    mapped = _read_int("/proc/self/status", r"VmSize:\s+(\d+) kB")
+    if soft == resource.RLIM_INFINITY or mapped is None:
+        return None
+    return max(soft - 1024 * mapped, 0)
+
+
+def free_memory() -> int | None:
+    """Bytes this process can still allocate: the least of the machine's available memory, the cgroup's
+    room and the address-space limit's; None where none is known (not Linux)."""
+    available = _read_int("/proc/meminfo", r"MemAvailable:\s+(\d+) kB")
+    rooms = [1024 * available if available is not None else None, _cgroup_room(), _address_space_room()]
+    known = [r for r in rooms if r is not None]
+    return min(known) if known else None
+
+
+def gigabytes(n: float) -> str:
+    return f"{n / 1e9:.1f} GB"
+
+
+def refuse_unless_it_fits(need: int, what: str, advice: str) -> None:
+    """ConfigError (one line: ``what`` need ≈ X GB and Y GB is free: ``advice``) when ``need`` bytes exceed
+    the memory free, before the allocation would end the run with a MemoryError or the OOM killer."""
+    free = free_memory()
+    if free is not None and need > free:
+        raise ConfigError(f"{what} need ≈ {gigabytes(need)} of memory and {gigabytes(free)} is free: {advice}")

@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from ..io.ragged import RaggedGroup, RaggedWriter
 from ..io.tables import SCANS_SCHEMA, read_table, write_table
@@ -24,51 +24,75 @@ from ..ops.labels import GROUND_CLASSES
 from ..params import StageParams
 from ..pipeline.stage import Reader, Stage, StageContext
 
+Sectors = Annotated[int, Field(ge=1, le=1000)]
+Rings = Annotated[int, Field(ge=1, le=100)]
+Elevation = Annotated[float, Field(ge=-10, le=10)]
+Flatness = Annotated[float, Field(ge=0, le=10)]
+ClassId = Annotated[int, Field(ge=0, le=65_535)]
+
 
 class GroundParams(StageParams):
     """The ground method and its parameters: Patchwork++'s names as in ``pypatchworkpp.Parameters``
     (defaults = the library's).
 
     Distances in metres, angles in degrees; the zone model is centred on the sensor.
+
+    Bounds: what a LiDAR on a vehicle or a mast can be (heights and thresholds within 10 m, ranges
+    within 1 km, angles within ±90°, 16-bit intensities and class ids) and what keeps a call short (the
+    plane fit costs ≈ 1.1 ms per iteration on a 124k-point scan: 0.13 s at the bound of 100). The C++
+    code sizes its zone model for exactly 4 zones and 4 rings of interest (fixed arrays, read and
+    written out of bounds for other counts): hence the fixed counts and the lists of 4 values.
     """
 
     # the segmenter (ops.ground.GROUND_METHODS); the paper ran Patchwork (v1) on SemanticKITTI, which
     # has no Python package: sft3d runs Patchwork++ everywhere (docs/guide/stages.md: how they differ)
     method: Literal["patchworkpp"] = "patchworkpp"
-    sensor_height: float = Field(1.723, gt=0)
-    num_iter: int = Field(3, ge=1)
-    num_lpr: int = Field(20, ge=1)
-    num_min_pts: int = Field(10, ge=1)
-    th_seeds: float = 0.125
-    th_dist: float = Field(0.125, gt=0)
-    th_seeds_v: float = 0.25
-    th_dist_v: float = Field(0.1, gt=0)
-    max_range: float = Field(80.0, gt=0)
-    min_range: float = Field(2.7, ge=0)
+    sensor_height: float = Field(1.723, gt=0, le=10)
+    # plane-fit iterations per patch (converged after the library's 3)
+    num_iter: int = Field(3, ge=1, le=100)
+    num_lpr: int = Field(20, ge=1, le=10_000)  # lowest points per patch averaged for the seed height
+    num_min_pts: int = Field(10, ge=1, le=10_000)  # patches with fewer points are not ground
+    th_seeds: float = Field(0.125, ge=0, le=10)  # metres
+    th_dist: float = Field(0.125, gt=0, le=10)  # metres
+    th_seeds_v: float = Field(0.25, ge=0, le=10)  # metres
+    th_dist_v: float = Field(0.1, gt=0, le=10)  # metres
+    max_range: float = Field(80.0, gt=0, le=1000)  # metres (automotive LiDARs reach 200–300 m)
+    min_range: float = Field(2.7, ge=0, le=1000)  # metres, < max_range
     uprightness_thr: float = Field(0.707, ge=0, le=1)
-    adaptive_seed_selection_margin: float = -1.2
-    RNR_ver_angle_thr: float = -15.0
-    RNR_intensity_thr: float = 0.2
+    adaptive_seed_selection_margin: float = Field(-1.2, ge=-10, le=10)  # × sensor_height
+    RNR_ver_angle_thr: float = Field(-15.0, ge=-90, le=90)  # degrees
+    RNR_intensity_thr: float = Field(0.2, ge=0, le=65_535)
     # Not initialised by the Python binding (reads garbage if left unset), so set explicitly.
-    intensity_thr: float = 0.0
-    max_flatness_storage: int = Field(1000, ge=1)
-    max_elevation_storage: int = Field(1000, ge=1)
+    intensity_thr: float = Field(0.0, ge=0, le=65_535)
+    # patches remembered for the adaptive thresholds (8 bytes each)
+    max_flatness_storage: int = Field(1000, ge=1, le=1_000_000)
+    max_elevation_storage: int = Field(1000, ge=1, le=1_000_000)  # as max_flatness_storage
     enable_RNR: bool = True
     enable_RVPF: bool = True
     enable_TGR: bool = True
-    num_zones: int = Field(4, ge=1)
-    num_rings_of_interest: int = Field(4, ge=1)
-    num_sectors_each_zone: tuple[int, ...] = (16, 32, 54, 32)
-    num_rings_each_zone: tuple[int, ...] = (2, 4, 4, 4)
-    elevation_thr: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
-    flatness_thr: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
+    num_zones: int = Field(4, ge=4, le=4)  # the C++ code's zone model has exactly 4 zones
+    num_rings_of_interest: int = Field(4, ge=1, le=4)  # the C++ code keeps 4 rings' thresholds
+    # per zone (4 values); a patch is one ring × one sector of a zone
+    num_sectors_each_zone: tuple[Sectors, ...] = Field((16, 32, 54, 32), min_length=4, max_length=4)
+    num_rings_each_zone: tuple[Rings, ...] = Field((2, 4, 4, 4), min_length=4, max_length=4)  # per zone (4 values)
+    # per ring of interest (4 values), metres relative to the sensor; adapted from scan to scan
+    elevation_thr: tuple[Elevation, ...] = Field((0.0, 0.0, 0.0, 0.0), min_length=4, max_length=4)
+    # per ring of interest (4 values), a patch's smallest covariance eigenvalue (m²); adapted from scan to scan
+    flatness_thr: tuple[Flatness, ...] = Field((0.0, 0.0, 0.0, 0.0), min_length=4, max_length=4)
     # True: one Patchwork++ object per sequence, scans in order, so its thresholds adapt from scan to
     # scan as in the reference. False: a fresh object per scan (every scan independent of the others).
     stateful: bool = True
     # Classes counted as ground when scoring against labels (the dataset's own class ids: the presets
     # of nuScenes and PandaSet name theirs), and classes left out of that score (no ground truth).
-    ground_classes: tuple[int, ...] = GROUND_CLASSES
-    unscored_classes: tuple[int, ...] = UNSCORED_CLASSES
+    # Class ids are 16-bit (the semantic half of a SemanticKITTI label).
+    ground_classes: tuple[ClassId, ...] = GROUND_CLASSES
+    unscored_classes: tuple[ClassId, ...] = UNSCORED_CLASSES
+
+    @model_validator(mode="after")
+    def _ranges(self) -> GroundParams:
+        if self.min_range >= self.max_range:
+            raise ValueError(f"ground.min_range ({self.min_range}) must be < ground.max_range ({self.max_range})")
+        return self
 
 
 GROUP = "ground.zarr"

@@ -26,10 +26,12 @@ from .common import sequence_scans, size_histogram, to_frame, window_unit
 
 
 class LinkParams(StageParams):
-    """Window-local segments → sequence-long ids ("++" linking)."""
+    """Window-local segments → sequence-long ids ("++" linking). ``min_points`` is bounded by a scan's
+    points (≤ 10 M)."""
 
     iou_threshold: float = Field(0.5, ge=0, le=1)  # BEV convex-hull IoU (or point IoU with overlapping windows) to link
-    min_points: int = Field(5, ge=0)  # a segment needs this many points in the boundary scan to be linked
+    # a segment needs this many points in the boundary scan to be linked
+    min_points: int = Field(5, ge=0, le=10_000_000)
     # Move each hull of window k by its segment's centroid step between the window's last two scans
     # before comparing it with window k+1's first scan: moving objects then overlap themselves.
     # False: the plain rule (no motion model).

@@ -24,13 +24,16 @@ class ObjectsParams(StageParams):
     """Which linked tracks become object snippets.
 
     The defaults were chosen on simulated scans against their ground truth
-    (docs/results/synthetic.md, "The object filters")."""
+    (docs/results/synthetic.md, "The object filters").
 
-    min_points: int = Field(30, ge=1)  # per frame
-    min_frames: int = Field(3, ge=1)  # consecutive frames, each with min_points
-    max_extent: float = Field(6.0, gt=0)  # metres, longest side of the BEV box in any frame (walls, buildings)
-    max_height: float = Field(2.5, gt=0)  # metres above the local ground (trees, facades)
-    min_height: float = Field(0.5, ge=0)  # metres: flatter segments are ground remnants, curbs, road markings
+    Bounds: counts within a scan's points (≤ 10 M) and a sequence's scans (≤ 100,000), sizes within
+    what stands on a road (1 km long, 100 m high)."""
+
+    min_points: int = Field(30, ge=1, le=10_000_000)  # per frame
+    min_frames: int = Field(3, ge=1, le=100_000)  # consecutive frames, each with min_points
+    max_extent: float = Field(6.0, gt=0, le=1000)  # metres, longest side of the BEV box in any frame (walls, buildings)
+    max_height: float = Field(2.5, gt=0, le=100)  # metres above the local ground (trees, facades)
+    min_height: float = Field(0.5, ge=0, le=100)  # metres: flatter segments are ground remnants, curbs, road markings
 
 
 POOL = "points.zarr"

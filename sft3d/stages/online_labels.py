@@ -21,7 +21,10 @@ LABELS = "labels.zarr"
 
 
 class OnlineParams(StageParams):
-    """How a trained model is run over a sequence, scan t seeing only scans ≤ t."""
+    """How a trained model is run over a sequence, scan t seeing only scans ≤ t.
+
+    Bounds: distances within 1 km of the sensor (split distances within 100 m, cells from 1 cm),
+    memories within a sequence's scans (≤ 100,000)."""
 
     # added after artifacts were made, at the value that changes nothing: earlier artifacts stay current
     NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {
@@ -32,7 +35,7 @@ class OnlineParams(StageParams):
         "split_grow_max": 0.0,
     }
 
-    jump: float = Field(10.0, gt=0)  # metres: a query whose centroid moves further between scans gets a new id
+    jump: float = Field(10.0, gt=0, le=1000)  # metres: a query whose centroid moves further between scans gets a new id
     # "chain": scan t's output queries feed scan t+1 over the whole sequence (the paper's rule);
     # "hop": scan t+1 gets scan t's queries decoded from the learned ones (what training shows)
     carry: Literal["chain", "hop"] = "chain"
@@ -45,17 +48,17 @@ class OnlineParams(StageParams):
     # (the two rules' scores: docs/results/train_tiny.md)
     ids: Literal["query", "link"] = "link"
     link_iou: float = Field(0.3, gt=0, lt=1)  # the least BEV hull IoU that links two segments
-    link_radius: float = Field(1.0, ge=0)  # metres: then centroids closer than this link (0: hulls only)
-    link_memory: int = Field(5, ge=0)  # scans an id may be missing and still be linked by its centroid
+    link_radius: float = Field(1.0, ge=0, le=1000)  # metres: then centroids closer than this link (0: hulls only)
+    link_memory: int = Field(5, ge=0, le=100_000)  # scans an id may be missing and still be linked by its centroid
     # metres, > 0: a query's voxels split into the parts connected within this distance; the heaviest
     # keeps the query, each other is a segment of its own (0: one segment per query)
-    split: float = Field(1.0, ge=0)
+    split: float = Field(1.0, ge=0, le=100)
     # metres, > 0: beyond this range from the sensor the split's distance grows with the range (split ×
     # range / split_grow: a far object's points lie sparser); 0: the same distance everywhere
-    split_grow: float = Field(0.0, ge=0)
+    split_grow: float = Field(0.0, ge=0, le=1000)
     # metres, > 0: the grown distance joins two parts only while the joined part's BEV box diagonal stays
     # within this (a far object's pieces, not its neighbours); 0: no bound
-    split_grow_max: float = Field(0.0, ge=0)
+    split_grow_max: float = Field(0.0, ge=0, le=1000)
     # > 0, ids "link" only (like split): two queries whose masks each claim (logit > 0) at least this share
     # of the other's segment are one segment, the lower-numbered query's (0: off; labels only, the queries
     # carried are unchanged). The default's record: docs/results/merge.md
@@ -64,7 +67,7 @@ class OnlineParams(StageParams):
     # (link_join_cell) of one id of the previous scan are one segment (a large object's parts, won by several queries,
     # lie on the one id it had); 0: off. The default's record: docs/results/link_join.md
     link_join: float = Field(0.3, ge=0, le=1)
-    link_join_cell: float = Field(0.5, gt=0)  # metres: the BEV cells of link_join
+    link_join_cell: float = Field(0.5, ge=0.01, le=100)  # metres: the BEV cells of link_join
     device: str = "cpu"
 
 

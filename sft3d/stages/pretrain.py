@@ -39,7 +39,7 @@ STATE = "state.pt"
 class PretrainParams(StageParams):
     """What stage 1 reads of ``train.*`` (set them there: ``--set train.lr=…``). ``steps`` is stage 1's
     share of ``train.steps`` (``round(steps × stage1_fraction)``); ``mwdo`` and ``beta`` shape the
-    instance weights even on single scans (uniform, but 1 against 1/K)."""
+    instance weights even on single scans (uniform, but 1 against 1/K). Bounds: ``train.*``'s."""
 
     derived_from: ClassVar[str] = "train"
     # added after models were trained: at this value the earlier runs' fingerprints stay theirs
@@ -48,18 +48,18 @@ class PretrainParams(StageParams):
     preset: Literal["tiny", "paper"] = "tiny"
     decoder: Literal["preset", "unit", "local"] = "preset"
     backbone: Literal["preset", "tiny", "tiny-deep", "paper"] = "preset"
-    steps: int = Field(300, ge=0)
-    batch_single: int = Field(0, ge=0)
-    lr: float = Field(0.0, ge=0)
-    weight_decay: float = Field(1e-2, ge=0)
+    steps: int = Field(300, ge=0, le=10_000_000)
+    batch_single: int = Field(0, ge=0, le=256)
+    lr: float = Field(0.0, ge=0, le=1)
+    weight_decay: float = Field(1e-2, ge=0, le=1)
     cls: bool = True
     mwdo: bool = True
     alpha: float = Field(0.6, ge=0, le=1)
     eps: float = Field(0.1, ge=0, le=1)
-    beta: float = Field(0.2, gt=0)
-    min_voxels: int = Field(20, ge=0)
-    seed: int = 0
-    checkpoint_every: int = Field(100, ge=1)
+    beta: float = Field(0.2, ge=1e-6, le=100)  # m², added to every squared displacement (MWDO); ≥ 1 mm²
+    min_voxels: int = Field(20, ge=0, le=10_000_000)
+    seed: int = Field(0, ge=0, le=2**32 - 1)
+    checkpoint_every: int = Field(100, ge=1, le=10_000_000)
     device: str = "cpu"
 
     @classmethod

@@ -37,10 +37,10 @@ class RetrainParams(StageParams):
     # does; "train", the round-1 model's weights (the optimizer's state of stage 1's end, stage 2's
     # learning-rate schedule again)
     init: Literal["pretrain", "train"] = "pretrain"
-    steps: int = Field(0, ge=0)  # this round's stage-2 steps; 0: as many as train's stage 2
+    steps: int = Field(0, ge=0, le=10_000_000)  # this round's stage-2 steps; 0: as many as train's stage 2
     # the pseudo-labels' instances with more than this many points in their largest scan are kept over
     # the model's labels where they lie (mixed_targets); 0: the model's labels alone
-    keep_pseudo_points: int = Field(0, ge=0)
+    keep_pseudo_points: int = Field(0, ge=0, le=10_000_000)
 
     # added after the first retrain artifacts, at the value that reproduces them
     NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"keep_pseudo_points": 0}

@@ -30,7 +30,7 @@ from ..ops.pcss import RecordedSnippet, place_recorded
 from ..ops.placement import SceneFrame, compose_scan, place
 from ..params import StageParams
 from ..pipeline.stage import Reader, Stage, StageContext
-from .common import ground_group, sequence_scans, to_frame
+from .common import ground_group, refuse_unless_it_fits, sequence_scans, to_frame
 
 
 class SynthParams(StageParams):
@@ -40,26 +40,31 @@ class SynthParams(StageParams):
     plus objects pasted where they were recorded relative to their sensor, up to ``n_objects`` per scan;
     the ValidMap and the boxes already placed (padded by ``box_padding``) only reject. ``mode = "scene"``
     (sft3d's extension): the whole base scene is kept and ``n_objects`` are tried per synthetic
-    sequence, each on a random valid cell with a random yaw and scale, clear of the base scene."""
+    sequence, each on a random valid cell with a random yaw and scale, clear of the base scene.
+
+    Bounds: a synthetic sequence is built in memory (its scans, the objects pasted into them: checked
+    against the memory free before it is built) and written to the store (~2.6 MB per 124k-point scan:
+    10,000 sequences of 40 scans ≈ 1 TB); 10,000 objects is 10× the largest N_s of the paper's Table V
+    (1,000); scales, margins and cells within what a road scene holds (10×, 100 m, from 1 cm)."""
 
     # the default recipe's (sft3d's extension): on the development sequence, 3 seeds, models trained on
     # scene-mode sequences scored S_assoc^temp 35.2 ± 2.4 against 29.7 ± 3.4 (docs/results/synth_mode.md)
     mode: Literal["paper", "scene"] = "scene"
     # paper: at most this many objects in each scan (N_s); scene: objects tried per synthetic sequence
     # (with replacement beyond the database size)
-    n_objects: int = Field(600, ge=0)
-    n_sequences: int = Field(1, ge=1)
-    length: int = Field(40, ge=1)  # scans per synthetic sequence
-    seed: int = Field(0, ge=0)
-    box_padding: float = Field(0.1, ge=0)  # paper: metres added on every side of a box in the collision test
-    scale_min: float = Field(0.9, gt=0)  # scene only
-    scale_max: float = Field(1.1, gt=0)  # scene only
+    n_objects: int = Field(600, ge=0, le=10_000)
+    n_sequences: int = Field(1, ge=1, le=10_000)
+    length: int = Field(40, ge=1, le=1000)  # scans per synthetic sequence
+    seed: int = Field(0, ge=0, le=2**32 - 1)
+    box_padding: float = Field(0.1, ge=0, le=10)  # paper: metres added on every side of a box in the collision test
+    scale_min: float = Field(0.9, gt=0, le=10)  # scene only
+    scale_max: float = Field(1.1, gt=0, le=10)  # scene only
     # range-image line of sight between base and pasted points; unset: on in scene mode, off in paper
     # mode (the paper pastes without it)
     occlusion: bool | None = None
-    occlusion_margin: float = Field(0.25, ge=0)  # metres nearer another surface must be to hide a point
-    ego_clearance: float = Field(3.0, ge=0)  # scene only: metres kept free around the sensor
-    obstacle_cell: float = Field(0.2, gt=0)  # scene only: metres, BEV raster of the base's non-ground points
+    occlusion_margin: float = Field(0.25, ge=0, le=100)  # metres nearer another surface must be to hide a point
+    ego_clearance: float = Field(3.0, ge=0, le=100)  # scene only: metres kept free around the sensor
+    obstacle_cell: float = Field(0.2, ge=0.01, le=100)  # scene only: metres, BEV raster of the base's non-ground points
     # True: PCSS, each object pasted as its temporal snippet, frame after frame; False: plain per-scan
     # copy-paste (the paper's Table VIII baseline), each object one frame of its snippet in one scan
     snippets: bool = True
@@ -76,6 +81,27 @@ class SynthParams(StageParams):
 
 
 PLACEMENTS_TABLE = "placements.parquet"
+
+
+# Bytes per point of a synthetic sequence while it is built: its scans (float32 x, y, z, intensity,
+# int32 label, bool synthetic) held scan by scan and once more concatenated, and the base scans read
+SEQUENCE_BYTES_PER_POINT = 2 * (16 + 4 + 1) + 16 + 4
+
+
+def _check_sequence_memory(unit: str, p: SynthParams, db, placements: list, base_points: list[int]) -> None:
+    """Refuse, with one line, a synthetic sequence that cannot fit: its base scans' points and every
+    placed object's points in every scan it is in (an upper bound: occlusion only hides some)."""
+    n = sum(base_points)
+    for pl in placements:
+        seq_id = db.keys[pl.source][0]
+        per_frame = np.diff(db.pools[seq_id].offsets)[db.pool_rows[pl.source][: len(pl.boxes)]]
+        first, last = max(0, -pl.t0), min(len(pl.boxes), len(base_points) - pl.t0)
+        n += int(per_frame[first:last].sum())
+    refuse_unless_it_fits(
+        n * SEQUENCE_BYTES_PER_POINT,
+        f"synth.n_objects={p.n_objects}: the {len(base_points)} scans of synthetic sequence {unit} ({n:,} points)",
+        "lower synth.n_objects or synth.length",
+    )
 
 
 class SynthReader(Reader):
@@ -176,6 +202,7 @@ class SynthStage(Stage):
             placements, reasons = place(
                 boxes, order, frames, rng, (p.scale_min, p.scale_max), p.ego_clearance, first_id
             )
+        _check_sequence_memory(unit, p, db, placements, [len(b[0]) for b in base])
         object_points = db.recorded_points if p.mode == "paper" else db.points
 
         rows = {f.name: [] for f in PLACEMENTS_SCHEMA}

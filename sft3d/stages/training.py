@@ -18,6 +18,7 @@ from pydantic import Field
 from ..io.tables import TRAIN_METRICS_SCHEMA, read_table, write_table
 from ..params import StageParams
 from ..pipeline.stage import Reader, Stage, StageContext
+from .common import refuse_unless_it_fits
 
 UNIT = "model"  # the one unit of both training stages
 METRICS_TABLE = "metrics.parquet"  # one row per step: stage, loss terms, instances, lr, seconds
@@ -58,7 +59,13 @@ class TrainParams(StageParams):
     """The online segmenter's training (``sft3d train``); formulas in DESIGN.md, "Training".
 
     ``preset``: "tiny" (CPU: 0.3 m voxels, 16-32-48-64 U-Net, 100 queries, 3 decoder layers) or
-    "paper" (GPU: 0.15 m, Res16UNet34C-sized, 300 queries × 128-d, bf16 autocast on CUDA)."""
+    "paper" (GPU: 0.15 m, Res16UNet34C-sized, 300 queries × 128-d, bf16 autocast on CUDA).
+
+    Bounds: a batch of 256 scans (or pairs) is 64× the paper's and holds ≈ 35 GB on the tiny preset
+    (≈ 7 kB per voxel, 0.14 GB per 19k-voxel scan: checked against the memory free before training);
+    AdamW's learning rate and weight decay at most 1 (the presets' rates are 1e-3 and 1e-4; at 1e300
+    the first update overflows); gaps, chains and burn-in within a sequence's scans; distances within
+    1 km; seeds 32-bit."""
 
     # added after models were trained: at these values the earlier runs' fingerprints stay theirs
     NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"unmatched": 0.0, "backbone": "preset"}
@@ -70,26 +77,26 @@ class TrainParams(StageParams):
     # the U-Net: "tiny" (16-32-48-64, strides 1..8), "tiny-deep" (tiny and a stride-16 level of 96
     # channels: twice the reach of the stride-8 features), "paper" (Res16UNet34C-sized); "preset": the preset's
     backbone: Literal["preset", "tiny", "tiny-deep", "paper"] = "preset"
-    steps: int = Field(1000, ge=1)  # optimisation steps over both stages
+    steps: int = Field(1000, ge=1, le=10_000_000)  # optimisation steps over both stages
     stage1_fraction: float = Field(0.3, ge=0, le=1)  # share of the steps on single augmented scans; the rest on pairs
-    batch_single: int = Field(0, ge=0)  # scans per stage-1 step; 0: the preset's (tiny 1, paper 3)
-    batch_pair: int = Field(0, ge=0)  # pairs per stage-2 step; 0: the preset's (tiny 1, paper 4)
+    batch_single: int = Field(0, ge=0, le=256)  # scans per stage-1 step; 0: the preset's (tiny 1, paper 3)
+    batch_pair: int = Field(0, ge=0, le=256)  # pairs per stage-2 step; 0: the preset's (tiny 1, paper 4)
     # 0: the preset's. paper 1e-4 (the paper's); tiny 1e-3, because a CPU run has ~1,000 steps, not
     # epochs (docs/results/train_tiny.md)
-    lr: float = Field(0.0, ge=0)
-    weight_decay: float = Field(1e-2, ge=0)
+    lr: float = Field(0.0, ge=0, le=1)
+    weight_decay: float = Field(1e-2, ge=0, le=1)
     pcss: bool = True  # mix the synth stage's synthetic sequences into stage 2
     synthetic_ratio: float = Field(0.5, ge=0, le=1)  # share of stage-2 pairs drawn from synthetic sequences
-    fts_max_gap: int = Field(4, ge=1)  # FTS: k uniform in 1..max_gap (1: adjacent scans only)
+    fts_max_gap: int = Field(4, ge=1, le=1000)  # FTS: k uniform in 1..max_gap (1: adjacent scans only)
     fts_reverse: bool = True  # FTS: reversed order with p = 0.5
-    fts_fixed_gap: int = Field(0, ge=0)  # > 0: always this gap
+    fts_fixed_gap: int = Field(0, ge=0, le=1000)  # > 0: always this gap
     # scans per stage-2 sample, each scan's queries carried into the next (2: the paper's pairs; more:
     # sft3d's extension, chains whose every gap is drawn as FTS draws k, so training sees several hops)
-    fts_chain: int = Field(2, ge=2)
+    fts_chain: int = Field(2, ge=2, le=100)
     # stage 2: before each pair (or chain), up to this many scans (uniform 0..burn_in) that precede it in
     # its direction of travel run without gradient as inference runs a sequence (carry, re-seeding), so
     # the pair starts from the queries inference would hand it (sft3d's extension; 0: fresh queries)
-    burn_in: int = Field(0, ge=0)
+    burn_in: int = Field(0, ge=0, le=1000)
     # stage 2: slots that owned no voxel of a scan start over for the next, as `infer.reseed` does
     # (sft3d's; false: carried queries as they are, the paper's pairs). Every run with it on collapsed
     # (docs/results/train_tiny.md, "Stage 2 closer to inference")
@@ -97,7 +104,7 @@ class TrainParams(StageParams):
     # stage 2, metres: an instance is matched only to a query whose centre is within this distance of
     # its centroid (the scan-wide slot: any); 0: Hungarian over all queries (the paper's). Handed-over
     # queries can all be far from an object, and matching one anyway teaches every query to reach far
-    match_radius: float = Field(0.0, ge=0)
+    match_radius: float = Field(0.0, ge=0, le=1000)
     # stage 2: an instance the previous scan of its pair (or chain) also has keeps the query it was
     # matched to there, at every decoder layer; Hungarian matches the rest (sft3d's, as MOTR's track
     # queries). false: each scan matched on its own (the paper's)
@@ -107,19 +114,19 @@ class TrainParams(StageParams):
     # Mask2Former's no-object class in a class-agnostic model). 0: unmatched queries get no loss (the
     # paper's), and at inference, where every voxel goes to its arg-max query, they can claim parts of
     # large objects
-    unmatched: float = Field(0.0, ge=0)
+    unmatched: float = Field(0.0, ge=0, le=100)
     cls: bool = True  # DWL confidence weights
     mwdo: bool = True  # DWL motion weights
     consistency: bool = True  # time-consistency KL
     alpha: float = Field(0.6, ge=0, le=1)
     eps: float = Field(0.1, ge=0, le=1)
-    beta: float = Field(0.2, gt=0)
+    beta: float = Field(0.2, ge=1e-6, le=100)  # m², added to every squared displacement (MWDO); ≥ 1 mm²
     # instances (not ground) with fewer stride-1 voxels are left out of the loss, their voxels ignored.
     # Pseudo-labels have 118–175 ids per scan, half of them < 20 voxels at 0.3 m, more than the 100
     # queries: Hungarian then leaves the large masks (ground) unmatched and the masks collapse
-    min_voxels: int = Field(20, ge=0)
-    seed: int = 0
-    checkpoint_every: int = Field(100, ge=1)  # steps between checkpoints in the working folder
+    min_voxels: int = Field(20, ge=0, le=10_000_000)
+    seed: int = Field(0, ge=0, le=2**32 - 1)
+    checkpoint_every: int = Field(100, ge=1, le=10_000_000)  # steps between checkpoints in the working folder
     device: str = "cpu"  # "cuda" where a GPU exists (part of the fingerprint: it changes the weights)
 
 
@@ -274,6 +281,36 @@ class StepBar:
             self.bar.stop()
 
 
+# Bytes a training step holds per stride-1 voxel of every scan it trains on (forward and backward),
+# measured on the smallest model (tiny, 0.3 m), so about a lower bound for the others: stage-1 steps of
+# 1, 4 and 8 simulated scans of 19,219 voxels peaked at 687, 1,095 and 1,656 MB (7.1–7.3 kB per voxel)
+STEP_BYTES_PER_VOXEL = 7_000
+
+
+def check_step_memory(cfg: Any, sources: list[SequenceSource]) -> None:
+    """Refuse, with one line, a training step whose batch cannot fit in memory (CPU; a GPU's memory is
+    its own): the scans of a step (a batch of single scans, or of pairs or chains) × the voxels of the
+    data's first scans × what a step holds per voxel."""
+    if not str(cfg.device).startswith("cpu") or not sources:
+        return
+    voxels = max((_voxels(s.points(0), cfg.model.voxel) for s in sources[:4] if s.n_scans), default=0)
+    steps = [
+        ("batch_single", cfg.batch_single, cfg.batch_single),
+        ("batch_pair", cfg.batch_pair, cfg.batch_pair * cfg.fts.chain),
+    ]
+    key, value, scans = max(steps, key=lambda s: s[2])
+    refuse_unless_it_fits(
+        scans * voxels * STEP_BYTES_PER_VOXEL,
+        f"train.{key}={value}: training steps on {scans} scans of ≈ {voxels:,} voxels",
+        f"lower train.{key}",
+    )
+
+
+def _voxels(points: np.ndarray, voxel: float) -> int:
+    """Occupied voxels of one scan's points."""
+    return len(np.unique(np.floor(points[:, :3] / voxel).astype(np.int64), axis=0))
+
+
 def run_training(
     ctx: StageContext,
     unit: str,
@@ -289,6 +326,7 @@ def run_training(
     from ..train import cpu_kernels
     from ..train.loop import Trainer
 
+    check_step_memory(cfg, real or synth)
     backend = cpu_kernels.active(cfg.device)
     if backend == "torch" and str(cfg.device).startswith("cpu") and cpu_kernels.backend() == "auto":
         print(f"{ctx.stage}: note: {cpu_kernels.describe()}", file=sys.stderr, flush=True)

@@ -23,10 +23,11 @@ class ValidMapParams(StageParams):
     """BEV grid per scan in the sequence frame; a cell is valid when it holds ground points.
 
     0.5 m: at 20–30 m a 64-beam scan's ground rings are ~0.5–1 m apart, so finer cells leave the
-    road riddled with holes between rings, and coarser ones smear curbs and road edges."""
+    road riddled with holes between rings, and coarser ones smear curbs and road edges. Bounds: cells
+    of 1 cm (finer than any LiDAR's range noise) to 100 m, point counts within a scan's (≤ 10 M)."""
 
-    cell: float = Field(0.5, gt=0)  # metres
-    min_points: int = Field(1, ge=1)  # ground points for a cell to be valid
+    cell: float = Field(0.5, ge=0.01, le=100)  # metres
+    min_points: int = Field(1, ge=1, le=10_000_000)  # ground points for a cell to be valid
 
 
 GROUP = "validmap.zarr"
