@@ -255,13 +255,29 @@ def test_a_full_disk_while_checkpointing_is_one_line_exit_4_and_no_leftover(sim8
 
 
 def test_a_diverging_training_stops_with_one_line_naming_the_step(sim8, trained_store, tmp_path):
+    """``train.lr`` is bounded (≤ 1: the CLI refuses 1e6 before anything runs), so the divergence itself
+    is driven through the real Trainer with the loop's own unbounded configuration: the step, the last
+    finite loss, the lr and what was kept, in one line."""
+    import dataclasses
+
+    from sft3d.errors import Sft3dError
+    from sft3d.stages.training import real_sources, synthetic_sources, train_config
+    from sft3d.train.loop import Trainer
+
+    r = cli(*_args(sim8, tmp_path / "refused", "train.lr=1e6"), "train", expect=2)
+    assert "train.lr" in r.output.strip().splitlines()[-1]
     store = tmp_path / "store"
     shutil.copytree(trained_store, store)
-    shutil.rmtree(store / "train")
-    r = cli(*_args(sim8, store, "train.lr=1e6", "train.steps=12"), "train", expect=1)
-    line = r.output.strip().splitlines()[-1]
+    pipe = open_pipeline(Options(dataset="sim", root=str(sim8), store=str(store), sets=SETS + ("train.steps=12",)))
+    ctx = pipe.context("train")
+    cfg = dataclasses.replace(train_config(pipe.params["train"]), lr=1e6)
+    trainer = Trainer(cfg, real_sources(ctx), synthetic_sources(ctx), tmp_path / "work")
+    with pytest.raises(Sft3dError) as err:
+        trainer.run()
+    line = str(err.value)
+    assert "\n" not in line
     m = re.fullmatch(
-        r"error: (pre)?train: (the loss|the matching cost|the weights after the update) is not finite at step (\d+) "
+        r"(pre)?train: (the loss|the matching cost|the weights after the update) is not finite at step (\d+) "
         r"\((last finite loss \S+ at step \d+|no finite step before it), lr 1e\+06\); the training diverged — "
         r"lower train.lr; (the checkpoint of step \d+ in \S+ is kept|no checkpoint was written yet)",
         line,
