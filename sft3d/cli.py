@@ -215,18 +215,25 @@ def status(opts, as_json):
 @main.command()
 @click.argument("stage", required=False)
 @json_option
+@click.option(
+    "--inputs",
+    is_flag=True,
+    help="Also hash again every dataset file the units read (whatever its times) and name the stale units.",
+)
 @with_options
-def verify(opts, stage, as_json):
+def verify(opts, stage, as_json, inputs):
     """Re-check every file of the current artifacts (of STAGE, or all) against the digests written
-    with it; names each damaged unit and the command that recomputes it. Exit code 1 when any.
+    with it; names each damaged unit and the command that recomputes it. Exit code 1 when any (with
+    --inputs: also when a unit read a file that changed since).
 
     \b
     Example:
         sft3d verify link --root data/sim
+        sft3d verify --inputs --root data/sim
     """
     from .app import runs
 
-    checks = runs.verify(opts, stage)
+    checks = runs.verify(opts, stage, inputs)
     if as_json:
         click.echo(json.dumps([c.__dict__ | {"redo": c.redo_command()} for c in checks], indent=2, default=vars))
     else:
@@ -234,7 +241,7 @@ def verify(opts, stage, as_json):
 
         for line in verify_lines(checks):
             click.echo(line)
-    if any(c.damaged for c in checks):
+    if any(c.damaged or c.stale for c in checks):
         sys.exit(1)
 
 
@@ -383,10 +390,12 @@ def gc(opts, dry_run, drop_baselines):
     from .app import runs
 
     found = runs.gc(opts, dry_run, drop_baselines)
-    total = sum(size for _, size, _ in found)
-    for path, size, why in found:
-        click.echo(f"{'would remove' if dry_run else 'removed'} {path}  ({size / 1e6:.1f} MB, {why})")
-    click.echo(f"{len(found)} item(s), {total / 1e6:.1f} MB{' (dry run)' if dry_run else ' freed'}")
+    for item in found:
+        verb = "would remove" if dry_run else ("removed" if item.removed else "left (in use or not deletable)")
+        click.echo(f"{verb} {item.path}  ({item.size / 1e6:.1f} MB, {item.why})")
+    gone = found if dry_run else [i for i in found if i.removed]
+    total = sum(i.size for i in gone)
+    click.echo(f"{len(gone)} item(s), {total / 1e6:.1f} MB{' (dry run)' if dry_run else ' freed'}")
 
 
 @main.command()
@@ -606,7 +615,10 @@ def compare(opts, methods, spec, as_json):
     "panoptic labels every 10th), PandaSet (Pandar64 + a forward sensor, 10 Hz, cuboids).",
 )
 @click.option("-q", "--quiet", is_flag=True, help="No progress output.")
-def simulate(out_dir, split, n_sequences, n_scans, seed, trajectory, calib, start, fmt, quiet):
+@click.option(
+    "--force", is_flag=True, help="Write into a folder that already holds a dataset (its scans are replaced)."
+)
+def simulate(out_dir, split, n_sequences, n_scans, seed, trajectory, calib, start, fmt, quiet, force):
     """Write simulated LiDAR sequences with exact labels in a dataset's layout.
 
     Takes no pipeline options: it writes a dataset, not an artifact. --scans counts the
@@ -620,7 +632,7 @@ def simulate(out_dir, split, n_sequences, n_scans, seed, trajectory, calib, star
         sft3d simulate --out data/sim --n-sequences 2 --scans 120 --seed 0
         sft3d simulate --out data/sim_nuscenes --format nuscenes --scans 200
     """
-    from .app.simulate import sequences_present, split_settings
+    from .app.simulate import check_out, sequences_present, split_settings
     from .app.simulate import simulate as run_simulate
 
     first = 0
@@ -641,6 +653,10 @@ def simulate(out_dir, split, n_sequences, n_scans, seed, trajectory, calib, star
         out_dir, seed, n_sequences, n_scans = str(out), declared.seed, declared.n_sequences, declared.n_scans
     elif out_dir is None:
         raise click.UsageError("give --out DIR (or --split NAME)")
+    else:
+        note = check_out(Path(out_dir), force)
+        if note:
+            click.echo(note, err=True)
 
     def progress(done, total, seq_id):
         if not quiet and (done % 20 == 0 or done == total):

@@ -395,11 +395,6 @@ def test_the_grid_error_says_which_axis_how_far_it_reaches_and_the_farthest_valu
 # --- a full disk during a stage names where ------------------------------------------------------
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="needs the engine (pipeline/, not this change) to name the unit's folder on an OSError without "
-    "a file name: os.write / close on a full disk raise ENOSPC naming none (issue 42, item 5 'smaller')",
-)
 def test_a_full_disk_during_a_stage_names_the_store_path(small_tree, tmp_path):
     if os.geteuid() != 0:
         pytest.skip("a full disk needs a small tmpfs, mounted as root")

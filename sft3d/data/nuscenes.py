@@ -164,7 +164,7 @@ class _Tables:
         """``kind(rec[key])``, or the one-line error naming the table and the record."""
         try:
             return kind(rec[key])
-        except (KeyError, TypeError, ValueError):
+        except (KeyError, TypeError, ValueError, OverflowError):  # int(inf) overflows
             raise InputError(self.path(table), f"record {rec.get('token')!r}: no valid {key!r}") from None
 
     def ref(self, records: dict, token: str, table: str, referrer: str, what: str) -> dict:
@@ -268,8 +268,21 @@ def _index(version_dir: str, stamp: tuple) -> dict[str, list[Sweep]]:
                 )
             )
             tok = rec.get("next", "")
-        out[name] = chain
+        out[name] = _in_time_order(chain, t)
     return out
+
+
+def _in_time_order(chain: list[Sweep], t: _Tables) -> list[Sweep]:
+    """``chain``, checked to run forward in time: a sweep stamped before the one it follows (its
+    ``prev``) is an error naming both records."""
+    for prev, s in zip(chain, chain[1:]):
+        if s.timestamp < prev.timestamp:
+            raise InputError(
+                t.path("sample_data"),
+                f"record {s.token!r}: timestamp {s.timestamp} is before that of the sweep it follows "
+                f"({prev.token!r}, {prev.timestamp}): times must not decrease",
+            )
+    return chain
 
 
 def version_dirs(root: Path) -> list[str]:
@@ -285,9 +298,11 @@ def scene_index(version_dir: Path) -> dict[str, list[Sweep]]:
 
 
 class NuScenesSequence(Sequence):
-    def __init__(self, name: str, sweeps: list[Sweep], on_bad_scan: str = "fail"):
+    def __init__(self, name: str, sweeps: list[Sweep], on_bad_scan: str = "fail", tables: tuple[Path, ...] = ()):
+        """``tables``: the JSON tables the sweeps were read from (what an edit of makes it stale)."""
         super().__init__()
         self.id = name
+        self.tables = tables
         self.on_bad_scan = on_bad_scan
         self._sweeps = {f"{i:06d}": s for i, s in enumerate(sweeps)}
         origin = np.linalg.inv(sweeps[0].pose)
@@ -303,6 +318,9 @@ class NuScenesSequence(Sequence):
                 self.skip_or_raise(err)
                 continue
             self.scan_ids.append(scan)
+
+    def metadata_files(self) -> list[Path]:
+        return list(self.tables)
 
     def _check_sizes(self, scan: str) -> None:
         s = self._sweeps[scan]
@@ -407,7 +425,8 @@ class NuScenes(Dataset):
         sweeps = scene_index(self.version_dir).get(seq_id)
         if not sweeps:
             raise InputError(self.version_dir / "scene.json", f"scene {seq_id!r} has no {LIDAR} sweeps")
-        return NuScenesSequence(seq_id, sweeps, self.on_bad_scan)
+        tables = tuple(sorted(p for p in self.version_dir.glob("*.json") if p.is_file()))
+        return NuScenesSequence(seq_id, sweeps, self.on_bad_scan, tables)
 
 
 # From the reference configuration (DESIGN.md): Patchwork++ h = 1.84 m, th_seeds 0.5, th_dist 0.25,

@@ -31,6 +31,7 @@ no instance. A point inside several cuboids takes the smallest.
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 from typing import Literal
@@ -117,6 +118,31 @@ def read_json_list(path: Path, what: str) -> list:
     return doc
 
 
+def read_times(path: Path) -> np.ndarray:
+    """(S,) float64 seconds of ``timestamps.json``: numbers, finite, never decreasing."""
+    t = np.array([_seconds(v, path, i) for i, v in enumerate(read_json_list(path, "one time per frame"))])
+    back = np.flatnonzero(np.diff(t) < 0)
+    if len(back):
+        i = int(back[0]) + 1
+        raise InputError(
+            path,
+            f"entry {i}: time {t[i]:.6f} s is before the previous frame's {t[i - 1]:.6f} s (times must not decrease)",
+        )
+    return t
+
+
+def _seconds(v, path: Path, i: int) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise InputError(path, f"entry {i}: {json.dumps(v)[:40]} is not a time in seconds")
+    try:
+        t = float(v)
+    except OverflowError:  # an integer beyond float64
+        t = math.inf
+    if not math.isfinite(t):
+        raise InputError(path, f"entry {i}: the time is not finite ({json.dumps(v)[:40]})")
+    return t
+
+
 class PandaSetSequence(Sequence):
     def __init__(self, root: Path, seq_id: str, on_bad_scan: str = "fail", sensor: str = "64"):
         super().__init__()
@@ -131,7 +157,7 @@ class PandaSetSequence(Sequence):
         world = [
             pose_from_json(e, poses_file, i) for i, e in enumerate(read_json_list(poses_file, "one pose per frame"))
         ]
-        times = read_json_list(self.lidar / "timestamps.json", "one time per frame")
+        times = read_times(self.lidar / "timestamps.json")
         if len(times) != len(world):
             raise InputError(self.lidar / "timestamps.json", f"{len(times)} times for {len(world)} poses in poses.json")
         frames = self._frame_files(len(world), poses_file)
@@ -143,7 +169,7 @@ class PandaSetSequence(Sequence):
         self._world = dict(zip([f.name.split(".")[0] for f in frames], sensor_world))
         first = np.linalg.inv(sensor_world[0])
         self._poses = {s: first @ P for s, P in self._world.items()}
-        self._times = {s: float(t) - float(times[0]) for s, t in zip(self._world, times)}
+        self._times = {s: float(t - times[0]) for s, t in zip(self._world, times)}
         self._files = {f.name.split(".")[0]: f for f in frames}
         self._frame: tuple[str, dict] | None = None  # the last frame read (points, then labels, read it)
         self._tracks: dict[str, int] | None = None
@@ -156,6 +182,9 @@ class PandaSetSequence(Sequence):
                 self.skip_or_raise(err)
                 continue
             self.scan_ids.append(scan)
+
+    def metadata_files(self) -> list[Path]:
+        return [self.lidar / "poses.json", self.lidar / "timestamps.json"]
 
     def _frame_files(self, n: int, poses_file: Path) -> list[Path]:
         """lidar/00.pkl.gz … for the n poses; any other frame file is an error naming it."""

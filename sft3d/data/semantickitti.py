@@ -39,10 +39,23 @@ def read_calib_tr(path: Path) -> np.ndarray:
                 raise InputError(path, f"line {n}: Tr needs 12 numbers, got {len(vals)}")
             if not np.isfinite(vals).all():
                 raise InputError(path, f"line {n}: Tr holds a non-finite value (nan or inf)")
-            T = np.eye(4)
-            T[:3, :4] = np.asarray(vals).reshape(3, 4)
-            return T
+            return _rigid_tr(vals, path, n)
     raise InputError(path, "no Tr entry (velodyne → camera 3x4 transform)")
+
+
+def _rigid_tr(vals: list[float], path: Path, line: int) -> np.ndarray:
+    """(4, 4) of Tr's 12 numbers, checked to be a rotation and a translation: a scaled, sheared or
+    mirrored Tr (or all zeros) would silently distort every pose made from it."""
+    T = np.eye(4)
+    T[:3, :4] = np.asarray(vals).reshape(3, 4)
+    try:
+        check_rigid(T, path, line - 1)
+    except InputError:
+        raise InputError(
+            path,
+            f"line {line}: Tr is not a rigid transform (its rotation part must be orthonormal with determinant +1)",
+        ) from None
+    return T
 
 
 def read_poses(path: Path) -> np.ndarray:
@@ -71,16 +84,35 @@ def read_poses(path: Path) -> np.ndarray:
 
 
 def read_times(path: Path, n: int) -> np.ndarray:
-    """(S,) float64 seconds; 0.1 s steps (10 Hz) when ``times.txt`` is absent."""
+    """(S,) float64 seconds, finite and never decreasing; 0.1 s steps (10 Hz) when ``times.txt`` is absent."""
     if not path.is_file():
         return np.arange(n, dtype=np.float64) * 0.1
-    try:
-        t = np.array([float(v) for v in path.read_text().split()], dtype=np.float64)
-    except ValueError:
-        raise InputError(path, "not numeric") from None
-    if len(t) != n:
-        raise InputError(path, f"{len(t)} time rows for {n} scans")
+    lines, values = [], []
+    for k, line in enumerate(path.read_text().splitlines(), 1):
+        for v in line.split():
+            lines.append(k)
+            values.append(_time_value(v, path, k))
+    if len(values) != n:
+        raise InputError(path, f"{len(values)} time rows for {n} scans")
+    t = np.array(values, dtype=np.float64)
+    back = np.flatnonzero(np.diff(t) < 0)
+    if len(back):
+        i = int(back[0]) + 1
+        raise InputError(
+            path,
+            f"line {lines[i]}: time {t[i]:g} s is before the previous scan's {t[i - 1]:g} s (times must not decrease)",
+        )
     return t
+
+
+def _time_value(text: str, path: Path, line: int) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise InputError(path, f"line {line}: not numeric") from None
+    if not np.isfinite(v):
+        raise InputError(path, f"line {line}: the time is not finite ({text})")
+    return v
 
 
 def write_metadata(
@@ -187,6 +219,9 @@ class SemanticKittiSequence(Sequence):
                     InputError(p, "not a scan: scans in velodyne/ are named by their index, e.g. 000000.bin")
                 )
         return bins
+
+    def metadata_files(self) -> list[Path]:
+        return [self.dir / name for name in ("calib.txt", "poses.txt", "times.txt")]
 
     def pose(self, scan: str) -> np.ndarray:
         return self._poses[self._frame[scan]]

@@ -84,6 +84,12 @@ def execute_unit(task: UnitTask) -> dict:
         if art.is_unit_done(task.unit):
             return {"unit": task.unit, "record": art.unit_record(task.unit), "computed": False}
         return _compute_and_commit(task, art)
+    except OSError as e:
+        # a write that fails on a descriptor (a full disk on os.write / close) names no file: name
+        # where the unit was being written, so the one line says which disk filled up
+        if e.filename is None:
+            e.filename = str(art.path / TMP)
+        raise
     finally:
         lk.release()
 

@@ -14,9 +14,9 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from ..errors import InputError
+from ..errors import ConfigError, InputError, Sft3dError
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
-from ..ops.voxel import cells_from_keys, elliptic_ego_distance, pack_keys, point_cells
+from ..ops.voxel import GridRangeError, cells_from_keys, elliptic_ego_distance, grid_reach, pack_keys, point_cells
 from ..ops.windows import window_bounds
 from ..params import StageParams
 from ..pipeline.stage import Reader, Stage, StageContext
@@ -49,6 +49,27 @@ class AggregateParams(StageParams):
     grid: bool = True
     # "sequence": the sequence frame (the reference's); "last": the frame of the window's last scan (TARL)
     frame: Literal["sequence", "last"] = "sequence"
+
+
+def _grid_error(e: GridRangeError, pts: np.ndarray, p: AggregateParams, scan_file: Path) -> Sft3dError:
+    """Who is to blame for a point beyond the cell grid: the parameters when even the scan's own points
+    (sensor frame) or the window's frames do not fit, else the scan's pose (the points fit the grid
+    at the sensor, the pose carries them out of it: not in metres, or far from the sequence's start)."""
+    if e.axis == "time":
+        return ConfigError(
+            f"aggregate.window={p.window} with aggregate.frames_per_cell={p.frames_per_cell}: {e} "
+            f"(a window of at most {int(e.reach)} scans at this frames_per_cell, or a larger frames_per_cell)"
+        )
+    near = np.abs(pts[:, :3]).max(axis=0).astype(np.float64)  # per axis, in the sensor frame
+    axis = "xyz".index(e.axis)
+    if near[axis] > e.reach:
+        need = float((near / grid_reach(1.0, p.frames_per_cell)[:3]).max())  # the voxel every axis fits
+        return ConfigError(
+            f"aggregate.voxel={p.voxel:g}: the cell grid reaches only ±{e.reach:.3g} m in {e.axis}, and "
+            f"{scan_file} has points {near[axis]:.1f} m from the sensor: a larger aggregate.voxel (this scan "
+            f"alone needs about {need:.2g} m or more)"
+        )
+    return InputError(scan_file, f"{e} (is the pose in metres?)")
 
 
 POINTS = "points.zarr"
@@ -98,8 +119,8 @@ class AggregateStage(Stage):
             frame = np.full(len(pts), i - start, dtype=np.int16)
             try:
                 keys.append(pack_keys(xyz, frame, p.voxel, p.frames_per_cell))
-            except ValueError as e:
-                raise InputError(seq.scan_file(scans[i]), f"{e} (is the pose in metres?)") from None
+            except GridRangeError as e:
+                raise _grid_error(e, pts, p, seq.scan_file(scans[i])) from None
             # float32 relative to the window origin: 60 MB instead of 120 for 5 M points, µm precision
             rel.append((xyz - origin).astype(np.float32))
             frames.append(frame)

@@ -14,6 +14,7 @@ stats hold the per-scan counts (tried, accepted, objects, pasted points) and the
 
 from __future__ import annotations
 
+import tempfile
 import time
 from pathlib import Path
 from typing import Literal
@@ -29,6 +30,7 @@ from ..ops.bev import pack_cells, unpack_cells
 from ..ops.pcss import RecordedSnippet, place_recorded
 from ..ops.placement import SceneFrame, compose_scan, place
 from ..params import StageParams
+from ..pipeline.safefs import check_name, mkdirs
 from ..pipeline.stage import Reader, Stage, StageContext
 from .common import ground_group, refuse_unless_it_fits, sequence_scans, to_frame
 
@@ -351,6 +353,7 @@ class SynthStage(Stage):
         truth of the pasted objects, semantic 10, instance in the high bits; base points 0 = unlabeled),
         poses.txt (camera frame, relative to the first scan), calib.txt (the base sequence's Tr), times.txt."""
         from ..data.semantickitti import read_calib_tr, write_metadata
+        from ..io.export import move_files_in, write_file
         from ..sim.writer import SIM_TR
 
         synthetic = SynthReader(ctx.artifact).dataset(units)
@@ -361,11 +364,14 @@ class SynthStage(Stage):
             calib = getattr(base, "dir", None)
             tr = read_calib_tr(calib / "calib.txt") if calib is not None and (calib / "calib.txt").is_file() else SIM_TR
             d = out / "sequences" / unit
-            (d / "velodyne").mkdir(parents=True, exist_ok=True)
-            (d / "labels").mkdir(exist_ok=True)
+            mkdirs(out, d / "velodyne")
+            mkdirs(out, d / "labels")
             for scan in seq.scan_ids:
-                seq.points(scan).astype("<f4").tofile(d / "velodyne" / f"{scan}.bin")
-                seq.labels(scan).astype("<u4").tofile(d / "labels" / f"{scan}.label")
+                name = check_name(scan, "scan name", d)
+                write_file(out, d / "velodyne" / f"{name}.bin", seq.points(scan).astype("<f4").tobytes())
+                write_file(out, d / "labels" / f"{name}.label", seq.labels(scan).astype("<u4").tobytes())
                 n += 1
-            write_metadata(d, seq.poses(), np.array([base.time(s) for s in seq.group.attrs["base_scans"]]), tr)
+            meta = Path(tempfile.mkdtemp(prefix=".meta-", dir=d))
+            write_metadata(meta, seq.poses(), np.array([base.time(s) for s in seq.group.attrs["base_scans"]]), tr)
+            move_files_in(out, meta, d)
         return n
