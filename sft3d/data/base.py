@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import functools
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -180,3 +180,16 @@ def check_rigid(T: np.ndarray, path: Path, row: int) -> None:
     R = T[:3, :3]
     if not np.allclose(R.T @ R, np.eye(3), atol=1e-3) or abs(np.linalg.det(R) - 1.0) > 1e-3:
         raise InputError(path, f"row {row + 1}: not a rigid transform (rotation part is not orthonormal)")
+
+
+def check_non_decreasing(t: np.ndarray, path: Path, row: Callable[[int], str], what: str, fmt: str = "g") -> np.ndarray:
+    """``t`` (seconds) itself when it never decreases; else one line naming the row (``row(i)``) where it
+    first does and the ``what`` (scan, frame) before it. Equal times are allowed."""
+    back = np.flatnonzero(np.diff(t) < 0)
+    if len(back):
+        i = int(back[0]) + 1
+        raise InputError(
+            path,
+            f"{row(i)}: time {t[i]:{fmt}} s is before the previous {what}'s {t[i - 1]:{fmt}} s (times must not decrease)",
+        )
+    return t

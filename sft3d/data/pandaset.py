@@ -42,7 +42,7 @@ from ..errors import InputError
 from ..ops.boxes import cuboid_members
 from ..ops.frames import pose_matrix
 from ..params import StageParams
-from .base import Dataset, EvalRules, Sequence, check_points
+from .base import Dataset, EvalRules, Sequence, check_non_decreasing, check_points
 from .registry import Adapter
 
 # PandaSet's semantic classes (annotations/semseg/classes.json), id → name
@@ -121,14 +121,7 @@ def read_json_list(path: Path, what: str) -> list:
 def read_times(path: Path) -> np.ndarray:
     """(S,) float64 seconds of ``timestamps.json``: numbers, finite, never decreasing."""
     t = np.array([_seconds(v, path, i) for i, v in enumerate(read_json_list(path, "one time per frame"))])
-    back = np.flatnonzero(np.diff(t) < 0)
-    if len(back):
-        i = int(back[0]) + 1
-        raise InputError(
-            path,
-            f"entry {i}: time {t[i]:.6f} s is before the previous frame's {t[i - 1]:.6f} s (times must not decrease)",
-        )
-    return t
+    return check_non_decreasing(t, path, lambda i: f"entry {i}", "frame", fmt=".6f")
 
 
 def _seconds(v, path: Path, i: int) -> float:

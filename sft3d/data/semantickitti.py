@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .base import Dataset, EvalRules, Sequence, check_points, check_rigid
+from .base import Dataset, EvalRules, Sequence, check_non_decreasing, check_points, check_rigid
 from .registry import Adapter
 
 POINT_BYTES = 16  # 4 × float32
@@ -95,14 +95,7 @@ def read_times(path: Path, n: int) -> np.ndarray:
     if len(values) != n:
         raise InputError(path, f"{len(values)} time rows for {n} scans")
     t = np.array(values, dtype=np.float64)
-    back = np.flatnonzero(np.diff(t) < 0)
-    if len(back):
-        i = int(back[0]) + 1
-        raise InputError(
-            path,
-            f"line {lines[i]}: time {t[i]:g} s is before the previous scan's {t[i - 1]:g} s (times must not decrease)",
-        )
-    return t
+    return check_non_decreasing(t, path, lambda i: f"line {lines[i]}", "scan")
 
 
 def _time_value(text: str, path: Path, line: int) -> float:
