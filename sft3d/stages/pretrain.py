@@ -5,7 +5,7 @@ parameters (PCSS, FTS, DWL's motion and consistency terms, …) share it, as a b
 Its parameters are derived from ``train.*`` (``PretrainParams.derive``): exactly what stage 1 reads,
 so its fingerprint changes with those and with nothing else. One unit, ``model``: ``state.pt`` (the
 weights, the optimizer, the metric rows, the step and torch's RNG at the end of stage 1, in the
-checkpoint format: a digest header + the torch payload) and ``metrics.parquet``. Checkpoints go to
+checkpoint format: a digest header, JSON and safetensors; no pickle) and ``metrics.parquet``. Checkpoints go to
 ``model.work/`` as for ``train``; ``train`` continues from ``state.pt`` exactly as one uninterrupted
 run over both stages would.
 """
