@@ -233,4 +233,3 @@ def test_gc_reports_as_left_what_a_run_started_using_after_the_listing(cli, smal
         holder.wait()
     (result,) = pipe._remove([item])
     assert result.removed is True and not item.path.exists()
-
