@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from kitti_tree import write_kitti_tree
+from slurm_cluster import slurm, slurm_cluster  # noqa: F401  (fixtures: a real SLURM on this host)
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_KITTI = REPO.parent / "shared" / "data" / "semkitti-seq00-0to5"

@@ -11,6 +11,7 @@ Every job body is a plain bash script (its ``#SBATCH`` lines are comments to bas
 from __future__ import annotations
 
 import os
+import re
 import shlex
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +24,11 @@ from .project import Options, open_pipeline, store_path
 # makes sft3d itself) gives sft3d the time to finish its training step, save its checkpoint and exit
 # 143, so the next submission resumes instead of losing up to ``train.checkpoint_every`` steps.
 SIGNAL_LEAD_S = 120
+# slurmctld checks time limits every 30 s and sends that signal at the first check that finds the job
+# within lead + 30 s of its end (measured with SLURM 22.05). A lead of 120 s on a 1-minute job sent it
+# at the first check, 13 s after the start: any job under 2.5 minutes was stopped at once. So the lead
+# is at most this share of the time limit (1 minute: SIGTERM 15–45 s before the end).
+SIGNAL_LEAD_SHARE = 0.25
 
 # The delimiter of the job bodies inside the submit script (quoted, so nothing in a body is
 # expanded when the script is submitted, only when the job runs).
@@ -38,12 +44,40 @@ class Resources:
     cpus_per_task: int = 1  # also the -j of each array task
     mem: str | None = None  # e.g. 8G
 
+    def signal_lead_s(self) -> int:
+        """Seconds before the time limit that SLURM sends SIGTERM (``--signal=B:TERM@…``)."""
+        limit = time_limit_s(self.time)
+        return SIGNAL_LEAD_S if limit is None else min(SIGNAL_LEAD_S, int(limit * SIGNAL_LEAD_SHARE))
+
     def directives(self) -> list[str]:
         out = [f"--partition={self.partition}"] if self.partition else []
         out += [f"--time={self.time}"] if self.time else []
         out += [f"--cpus-per-task={self.cpus_per_task}"]
         out += [f"--mem={self.mem}"] if self.mem else []
         return out
+
+
+SLURM_TIME = re.compile(r"(?:(\d+)-)?(\d+)(?::(\d+))?(?::(\d+))?")
+
+
+def time_limit_s(text: str | None) -> int | None:
+    """A ``--time`` in seconds, rounded up to whole minutes as SLURM does; None when not given or
+    unlimited. SLURM's formats: M, M:S, H:M:S, D-H, D-H:M, D-H:M:S."""
+    if text is None or text.strip().lower() in ("", "infinite", "unlimited"):
+        return None
+    m = SLURM_TIME.fullmatch(text.strip())
+    if m is None:
+        raise ConfigError(f"--time {text!r} is not a SLURM time limit (M, M:S, H:M:S, D-H, D-H:M or D-H:M:S)")
+    days, a, b, c = (int(g) if g is not None else None for g in m.groups())
+    if days is not None:  # D-H[:M[:S]]
+        seconds = days * 86400 + (a or 0) * 3600 + (b or 0) * 60 + (c or 0)
+    elif c is not None:  # H:M:S
+        seconds = (a or 0) * 3600 + (b or 0) * 60 + c
+    elif b is not None:  # M:S
+        seconds = (a or 0) * 60 + b
+    else:  # M
+        seconds = (a or 0) * 60
+    return -(-seconds // 60) * 60
 
 
 @dataclass(frozen=True)
@@ -143,7 +177,7 @@ def render(
         f"mkdir -p {shlex.quote(str(logs))}",
         'after=""',
     ]
-    common = [f"--chdir={workdir}", f"--signal=B:TERM@{SIGNAL_LEAD_S}"] + resources.directives()
+    common = [f"--chdir={workdir}", f"--signal=B:TERM@{resources.signal_lead_s()}"] + resources.directives()
     for k, j in enumerate(jobs):
         run = shlex.join(["run", j.stage, *args, *run_extra, "-j", str(resources.cpus_per_task), "-q"])
         commit = shlex.join(["commit", j.stage, *args])
