@@ -200,3 +200,32 @@ def test_follows_a_given_kitti_trajectory(real_kitti, tmp_path):
     for scan in ("000001", "000002"):
         # same horizontal motion as the real drive (the simulated sensor stays upright on its own ground)
         np.testing.assert_allclose(sim.pose(scan)[:2, 3], real.pose(scan)[:2, 3], atol=0.02)
+
+
+def test_a_trajectory_that_stops_jitters_and_reverses_keeps_every_car_out_of_the_ego():
+    """KITTI 00's own poses stop, jitter and back up: the street is still built (414ea7b: 'high - low
+    < 0' from a negative slowest speed, and a centre line through every jittering point folded back
+    on itself, giving cars in the ego's lane 250 m/s), no car in the ego's lane comes within a car's
+    gap of the ego at any scan, and every car drives at a street's speeds."""
+    from sft3d.sim.scene import CAR_GAP, EGO_LATERAL
+
+    rng = np.random.default_rng(4)
+    forward = np.arange(300) * 0.5  # 5 m/s
+    stopped = forward[-1] + rng.normal(0, 0.01, 60)  # standing still, GPS jitter
+    backing = stopped[-1] - np.arange(1, 61) * 0.2  # reversing at 2 m/s
+    x = np.concatenate([forward, stopped, backing])
+    track = np.stack([x, np.zeros_like(x)], axis=1)
+    checked = 0
+    for seed in range(3):
+        scene = street_scene(np.random.default_rng(seed), len(x), 0.1, track, np.zeros(len(x)))
+        s_ego = scene.path.project(scene.ego.xy)[0]
+        # the ego follows the path at the lane centre: its lane is lateral EGO_LATERAL - EGO_LATERAL = 0
+        in_lane = [a for a in scene.agents if a.semantic == CAR and a.motion.path is not None and a.motion.lateral == 0]
+        for a in in_lane:
+            s_car = np.array([a.motion.s0 + a.motion._travel(t) for t in scene.ego.times])
+            assert np.min(np.abs(s_car - s_ego)) >= CAR_GAP - 1e-6, (seed, a.instance)
+        checked += len(in_lane)
+        assert all(abs(a.motion.speed) < 20 for a in scene.agents), seed
+        oncoming = [a for a in scene.agents if a.semantic == CAR and a.motion.speed < 0]
+        assert oncoming and all(a.motion.lateral == 2 * EGO_LATERAL for a in oncoming)
+    assert checked >= 3, "too few cars in the ego's lane: the test would prove little"

@@ -186,6 +186,38 @@ class Scene:
 
 # --- the default street scene ---------------------------------------------------------------------
 EGO_LATERAL = 1.6  # the ego drives in the right lane: the road centre is this far to its left
+CAR_GAP = 8.0  # m along the lane between the ego's sensor and a car in its lane (a car length + room)
+
+
+def street_line(track: np.ndarray, yaw0: float, step: float = 1.0) -> np.ndarray:
+    """The street's centre line under an ego track ((S, 2) metres): the track's points that advance at
+    least ``step`` along the way it is going. A real trajectory stands still with centimetres of
+    jitter and backs up at times; a line through every point would zig-zag and fold back on itself,
+    and the ego's arc length on it (``Path.project``) would jump, giving cars absurd speeds."""
+    kept = [track[0]]
+    heading = np.array([np.cos(yaw0), np.sin(yaw0)])
+    for p in track[1:]:
+        d = p - kept[-1]
+        dist = float(np.hypot(*d))
+        if dist >= step and float(d @ heading) > 0:
+            kept.append(p)
+            heading = d / dist
+    return np.array(kept)
+
+
+def _speed_to_stay_ahead(s_ego: np.ndarray, dt: float, s0: float) -> float:
+    """The least speed (m/s) at which a car starting at arc length ``s0`` ahead of the ego stays
+    ``CAR_GAP`` ahead of it at every scan: over a real trajectory (stops, jitter, reversing) a bound
+    from the ego's extreme speeds alone is not enough, nor always possible."""
+    t = dt * np.arange(1, len(s_ego))
+    return float(np.max((s_ego[1:] + CAR_GAP - s0) / t, initial=0.0))
+
+
+def _speed_to_stay_behind(s_ego: np.ndarray, dt: float, s0: float) -> float:
+    """The greatest speed at which a car starting at ``s0`` behind the ego stays ``CAR_GAP`` behind it
+    at every scan (negative: even a parked car there would be reached by the ego backing up)."""
+    t = dt * np.arange(1, len(s_ego))
+    return float(np.min((s_ego[1:] - CAR_GAP - s0) / t, initial=np.inf))
 
 
 def street_scene(  # noqa: C901
@@ -205,9 +237,11 @@ def street_scene(  # noqa: C901
         ego_yaw = path.heading_at(s_ego)
     else:
         track = np.asarray(ego_track, dtype=np.float64)
-        ahead = track[-1] + 30 * np.array([np.cos(ego_yaw[-1]), np.sin(ego_yaw[-1])])
-        behind = track[0] - 30 * np.array([np.cos(ego_yaw[0]), np.sin(ego_yaw[0])])
-        path = Path(np.vstack([behind, track, ahead]))
+        line = street_line(track, float(ego_yaw[0]))
+        out = line[-1] - line[-2] if len(line) > 1 else np.array([np.cos(ego_yaw[-1]), np.sin(ego_yaw[-1])])
+        ahead = line[-1] + 30 * out / np.linalg.norm(out)
+        behind = line[0] - 30 * np.array([np.cos(ego_yaw[0]), np.sin(ego_yaw[0])])
+        path = Path(np.vstack([behind, line, ahead]))
         ego_xy, s_ego = track, path.project(track)[0]
     profile = StreetProfile(
         sidewalk_left=rng.uniform(1.8, 3.2),
@@ -392,10 +426,14 @@ def street_scene(  # noqa: C901
             lat = center - EGO_LATERAL
             if rng.random() < 0.5:
                 s0 = s_ego[0] + rng.uniform(15, 80)
-                speed = rng.uniform(v_max, v_max + 5)
+                fast = max(v_max, _speed_to_stay_ahead(s_ego, dt, s0))
+                speed = rng.uniform(fast, fast + 5)
             else:
                 s0 = s_ego[0] - rng.uniform(15, 60)
-                speed = rng.uniform(max(0.0, v_min - 4), v_min)
+                slow = min(v_min, _speed_to_stay_behind(s_ego, dt, s0))
+                if slow < 0:  # the ego backs up into this gap (a real trajectory reversing): no car
+                    continue
+                speed = rng.uniform(max(0.0, slow - 4), slow)
         agents.append(Agent(next(ids), CAR, car_shapes(rng), Motion(path, s0, lat, speed)))
     for _ in range(int(3 + path.length / 60)):
         direction = rng.choice([-1, 1])
