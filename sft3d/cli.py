@@ -404,22 +404,25 @@ def gc(opts, dry_run, drop_baselines):
 @click.option(
     "--format",
     "fmt",
-    type=click.Choice(["seg", "label"]),
+    type=click.Choice(["seg", "label", "unit"]),
     default="seg",
     show_default=True,
-    help="seg: int32 per point; label: SemanticKITTI uint32, value in the high 16 bits.",
+    help="seg: int32 per point; label: SemanticKITTI uint32, value in the high 16 bits; unit (link only): "
+    "UNIT's OUT/<sequence>/<scan>_<window>.seg, int16 ids per window.",
 )
 @click.option(
     "--force",
     is_flag=True,
-    help="Write into OUT even when it holds another dataset's export (or, for train and retrain, a model).",
+    help="Write into OUT even when it holds another dataset's export (or, for train and retrain, a model; "
+    "for --format unit, replace sequence folders holding only .seg files).",
 )
 @with_options
 def export(opts, stage, out_dir, fmt, force):
     """Write STAGE's per-point values as one file per scan: OUT/<sequence>/<scan>.seg (or .label).
 
     `export train` (and `export retrain`, the second round's) writes the trained model instead
-    (weights.safetensors + config.json).
+    (weights.safetensors + config.json). `export link --format unit --out ROOT/assets/segments_gridsample`
+    writes the pseudo-labels as valeoai/UNIT's trainer reads them (SemanticKITTI trees).
 
     \b
     Example:
@@ -437,7 +440,10 @@ def export(opts, stage, out_dir, fmt, force):
     res = run_export(opts, stage, Path(out_dir), fmt, force)
     if res.note:
         click.echo(f"note: {res.note}", err=True)
-    click.echo(f"{stage}: wrote {res.files} .{fmt} files under {out_dir}")
+    ext = "seg" if fmt == "unit" else fmt
+    click.echo(
+        f"{stage}: wrote {res.files} .{ext} files under {out_dir}" + (" (UNIT's layout)" if fmt == "unit" else "")
+    )
     if res.trees:
         click.echo(f"{stage}: wrote {res.trees} scans as a SemanticKITTI tree under {Path(out_dir) / 'sequences'}")
 

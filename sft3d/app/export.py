@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..io.export import export_scans
+import numpy as np
+
+from ..errors import PipelineError
+from ..io.export import UNIT_MAX_ID, check_unit_out, export_scans, unit_file_name, write_unit_tree
+from ..ops.unit_layout import renumber_window, scan_windows
+from ..ops.windows import window_bounds
+from ..pipeline import Pipeline
 from ..stages.protocols import TreeExport
 from .common import point_values, require_complete
 from .export_dir import claim, export_source, writing_into
@@ -21,8 +28,10 @@ class ExportResult:
 
 
 def export(opts: Options, stage: str, out_dir: Path, fmt: str = "seg", force: bool = False) -> ExportResult:
-    """Export the artifact of the given options, or (given no --set / --config) of the last run, into
+    """``fmt`` "unit": see ``export_unit``. Export the artifact of the given options, or (given no --set / --config) of the last run, into
     ``out_dir`` (empty, or holding an export of the same stage and dataset, unless ``force``)."""
+    if fmt == "unit":
+        return export_unit(opts, stage, out_dir, force)
     chosen = with_last(opts, stage)
     pipe = open_pipeline(chosen.opts)
     require_complete(pipe, stage)
@@ -33,3 +42,79 @@ def export(opts: Options, stage: str, out_dir: Path, fmt: str = "seg", force: bo
         n = export_scans(point_values(pipe, stage), Path(out_dir), fmt)
         trees = st.export_tree(pipe.context(stage), pipe.units(stage), out) if isinstance(st, TreeExport) else 0
     return ExportResult(n, trees, chosen.note)
+
+
+# Datasets whose UNIT layout is written: SemanticKITTI trees (the simulator's ``sim`` preset included)
+UNIT_DATASETS = ("semantickitti",)
+
+
+def export_unit(opts: Options, stage: str, out_dir: Path, force: bool = False) -> ExportResult:
+    """The link stage's pseudo-labels in UNIT's layout (valeoai/UNIT, read by its ``LidarDataset``):
+    ``OUT/<seq>/<scan>_<w>.seg``, int16 per point in the scan's order, ``w`` the aggregate window
+    counted over the exported sequences in order (overlapping windows: the window whose centre is
+    nearest the scan, the one link took the scan's ids from), in each window the linked ids renumbered
+    1..K by size (0 ground, −1 noise). OUT is meant as ``ROOT/assets/segments_gridsample``. Refuses
+    (one line, nothing written) what UNIT's reader would misread; see ``io.export.check_unit_out``."""
+    if stage != "link":
+        raise PipelineError(f"--format unit exports the link stage's pseudo-labels, not {stage!r}: sft3d export link")
+    chosen = with_last(opts, stage)
+    pipe = open_pipeline(chosen.opts)
+    require_complete(pipe, stage)
+    adapter = pipe.dataset.identity.get("adapter")
+    if adapter not in UNIT_DATASETS:
+        raise PipelineError(
+            f"--format unit: the {adapter} layout is not written yet (datasets: {', '.join(UNIT_DATASETS)})"
+        )
+    sequences = pipe.units(stage)
+    check_unit_out(Path(out_dir), sequences, force)
+    _check_scans(pipe, sequences)
+    out = Path(out_dir).resolve()
+    with writing_into(out):
+        n = write_unit_tree(unit_items(pipe, sequences), out)
+    return ExportResult(n, 0, chosen.note)
+
+
+def _check_scans(pipe: Pipeline, sequences: list[str]) -> None:
+    """UNIT's reader pairs the sorted velodyne listing with the sorted .seg listing: refuse a sequence
+    with scans the ground stage skipped, or scan names whose files would sort differently."""
+    ground, agg = pipe.reader("ground"), pipe.params["aggregate"]
+    for seq in sequences:
+        g = ground.group(seq)
+        skipped = list(g.attrs.get("skipped", []))
+        if skipped:
+            raise PipelineError(
+                f"{skipped[0].get('file')}: skipped by the ground stage, and UNIT's reader pairs every file of "
+                f"velodyne/ with a .seg file ({len(skipped)} skipped in sequence {seq}): repair or remove the scan"
+            )
+        scans = list(g.attrs["scans"])
+        wins = scan_windows(len(scans), agg.window, agg.stride)
+        by_seg = sorted(zip(scans, wins), key=lambda sw: unit_file_name(*sw))
+        if [s for s, _ in by_seg] != sorted(scans, key=lambda s: f"{s}.bin"):
+            raise PipelineError(
+                f"sequence {seq}: scan names (e.g. {scans[0]!r}) whose .seg files sort unlike their .bin files; "
+                "UNIT's reader pairs them by sorted name (SemanticKITTI's six digits do)"
+            )
+
+
+def unit_items(pipe: Pipeline, sequences: list[str]) -> Iterator[tuple[str, str, int, np.ndarray]]:
+    """``(sequence, scan, w, (N,) int64 window ids)`` of every scan, one window at a time."""
+    labels, agg = pipe.reader("link"), pipe.params["aggregate"]
+    base = 0
+    for seq in sequences:
+        g = labels.labels(seq)
+        scans = list(g.attrs["scans"])
+        wins = np.asarray(scan_windows(len(scans), agg.window, agg.stride), dtype=np.int64)
+        for k in np.unique(wins).tolist():
+            idx = np.flatnonzero(wins == k).tolist()
+            parts = [g.scan("track", i) for i in idx]
+            ids, n_ids = renumber_window(np.concatenate(parts))
+            if n_ids > UNIT_MAX_ID:
+                raise PipelineError(
+                    f"link window {seq}/w{k:04d} (w = {base + k}): {n_ids:,} segments do not fit UNIT's int16 "
+                    f".seg files (at most {UNIT_MAX_ID:,}); use smaller aggregate windows or a larger "
+                    "cluster.min_cluster_size"
+                )
+            cuts = np.cumsum([len(p) for p in parts])[:-1]
+            for i, part in zip(idx, np.split(ids, cuts)):
+                yield seq, scans[i], base + k, part
+        base += len(window_bounds(len(scans), agg.window, agg.stride))

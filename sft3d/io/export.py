@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import uuid
 from collections.abc import Iterable
@@ -9,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..pipeline.safefs import check_inside, check_name, mkdirs, write_exclusive
+from ..errors import PipelineError
+from ..pipeline.safefs import check_inside, check_name, mkdirs, remove_tree, write_exclusive
 
 FORMATS = ("seg", "label")
 
@@ -64,3 +66,84 @@ def move_files_in(out: Path, src_dir: Path, dest_dir: Path) -> None:
 def read_seg(path: Path) -> np.ndarray:
     """(N,) int32 values of a ``.seg`` file."""
     return np.fromfile(path, dtype="<i4")
+
+
+# -- UNIT's layout (valeoai/UNIT: ROOT/assets/segments_gridsample/<seq>/<scan>_<w>.seg) ----------------
+UNIT_MAX_ID = int(np.iinfo(np.int16).max)  # its reader reads int16: 32,767 segments per window at most
+# Words UNIT's reader edits in the path as a string (``dataset/sequences`` → ``assets/…``, ``velodyne`` → "")
+UNIT_PATH_WORDS = ("sequences", "velodyne")
+
+
+def encode_unit(values: np.ndarray) -> bytes:
+    """Raw little-endian int16, one per point: −1 noise, 0 ground, 1..K segments (K ≤ 32,767)."""
+    values = np.asarray(values)
+    if len(values) and (values.min() < -1 or values.max() > UNIT_MAX_ID):
+        raise ValueError(f"values {int(values.min())}..{int(values.max())} do not fit UNIT's int16 (−1..{UNIT_MAX_ID})")
+    return values.astype("<i2").tobytes()
+
+
+def unit_file_name(scan: str, w: int) -> str:
+    return f"{scan}_{w}.seg"
+
+
+def check_unit_out(out: Path, sequences: Iterable[str], force: bool = False) -> None:
+    """Refuse (one line, nothing written) an export folder UNIT's reader would misread: a path holding
+    one of ``UNIT_PATH_WORDS``, or a sequence folder that already holds files (unless ``force`` and
+    they are all ``.seg`` files, which the export then replaces as a whole)."""
+    out = Path(out).resolve()
+    for word in UNIT_PATH_WORDS:
+        if word in str(out):
+            raise PipelineError(
+                f"{out}: holds the word {word!r}, which UNIT's reader replaces in its paths as a string; "
+                "choose an --out whose path has neither 'sequences' nor 'velodyne'"
+            )
+    for seq in sequences:
+        d = check_inside(out, out / check_name(seq, "sequence name", out), "write a file")
+        if not d.is_dir():
+            continue
+        held = sorted(p.name for p in d.iterdir())
+        if held and (not force or any(not n.endswith(".seg") for n in held)):
+            why = "pass --force to replace its .seg files" if not force else f"{held[0]!r} is not a .seg file"
+            raise PipelineError(
+                f"{d}: holds {len(held)} file(s) already and UNIT's reader needs exactly one file per scan in it; "
+                f"choose another --out or remove the folder ({why})"
+            )
+
+
+def write_unit_tree(items: Iterable[tuple[str, str, int, np.ndarray]], out: Path) -> int:
+    """Write every ``(sequence, scan, w, values)`` as ``out/<sequence>/<scan>_<w>.seg`` (``encode_unit``);
+    returns the number of files. Everything goes first into a fresh temporary folder of ``out``'s own
+    (exclusive files, no link followed), and each sequence folder is renamed into place only once all
+    were written: a failure leaves ``out`` as it was, and a sequence folder never holds a temporary.
+    A sequence folder already there (``check_unit_out`` admitted it) is replaced whole."""
+    out = Path(out).resolve()
+    made_out = not out.exists()
+    mkdirs(out, out)
+    tmp = mkdirs(out, out / f".sft3d-unit-{uuid.uuid4().hex[:12]}.tmp")
+    n, seqs = 0, []
+    try:
+        for seq, scan, w, values in items:
+            d = tmp / check_name(seq, "sequence name", out)
+            if seq not in seqs:
+                mkdirs(out, d)
+                seqs.append(seq)
+            write_exclusive(out, d / unit_file_name(check_name(scan, "scan name", d), w), encode_unit(values))
+            n += 1
+        for seq in seqs:
+            dest = check_inside(out, out / seq, "write a folder")
+            if dest.is_dir() and any(dest.iterdir()):
+                os.rename(dest, tmp / f"{seq}.old")
+            os.rename(tmp / seq, dest)  # onto nothing or an empty folder
+    except BaseException:
+        remove_tree(out, tmp)
+        if made_out:
+            with contextlib.suppress(OSError):
+                out.rmdir()
+        raise
+    remove_tree(out, tmp)
+    return n
+
+
+def read_unit(path: Path) -> np.ndarray:
+    """(N,) int16 values of a UNIT ``.seg`` file."""
+    return np.fromfile(path, dtype="<i2")
