@@ -5,6 +5,7 @@ reader written from UNIT's contract (its ``LidarDataset``): the sorted listing o
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -70,22 +71,29 @@ def unit_pairs(frames: list[tuple[Path, Path]]) -> list[tuple[int, int]]:
     return [(i, i + 1) for i in range(len(frames) - 1) if window_of(frames[i][1]) == window_of(frames[i + 1][1])]
 
 
-def check_export(pipe, frames_by_seq: dict[str, list[tuple[Path, Path]]], window: int, stride: int) -> int:
-    """Every contract point against the link, aggregate and ground stages; returns the file count."""
+def kitti_name(scan: str, scan_file: Path, w: int) -> str:
+    return f"{scan}_{w}.seg"
+
+
+def check_export(
+    pipe, frames_by_seq: dict[str, list[tuple[Path, Path]]], window: int, stride: int, name=kitti_name, floats=4
+) -> int:
+    """Every contract point against the link, aggregate and ground stages; returns the file count.
+    ``name``: the file name a scan's values must have; ``floats``: per point in the scan file."""
     link, agg, ground = pipe.reader("link"), pipe.reader("aggregate"), pipe.reader("ground")
     base, n_files = 0, 0
     for seq in sorted(frames_by_seq):
         frames = frames_by_seq[seq]
         g = link.labels(seq)
         scans = list(g.attrs["scans"])
-        assert [f.stem for f, _ in frames] == scans  # one file per scan, paired with its own scan
+        assert len(frames) == len(scans)  # one file per scan, paired with its own scan (the name below)
         wins = scan_windows(len(scans), window, stride)
         bounds = window_bounds(len(scans), window, stride)
         values, tracks, ground_cells, ground_mask = [], [], [], []
         for i, (scan_file, seg_file) in enumerate(frames):
-            assert seg_file.name == f"{scans[i]}_{base + wins[i]}.seg"
+            assert seg_file.name == name(scans[i], scan_file, base + wins[i])
             v = np.fromfile(seg_file, dtype=np.int16)
-            assert len(v) == len(np.fromfile(scan_file, dtype=np.float32)) // 4  # one value per point
+            assert len(v) == len(np.fromfile(scan_file, dtype=np.float32)) // floats  # one value per point
             assert seg_file.stat().st_size == 2 * len(v)
             values.append(v.astype(np.int64))
             tracks.append(g.scan("track", i).astype(np.int64))
@@ -198,6 +206,81 @@ def test_real_kitti_export(real_kitti, tmp_path):
     frames = unit_walk(sim_velodyne(real_kitti), _sim_segments(real_kitti, out))
     assert check_export(pipe, frames, 3, 3) == 6
     assert max(int(np.fromfile(lab, dtype=np.int16).max()) for _, lab in frames["00"]) > 1
+
+
+# -- nuScenes -------------------------------------------------------------------------------------
+
+
+def nuscenes_walk(root: Path, segments: Path) -> dict[str, list[tuple[Path, Path]]]:
+    """Per scene, (sweep file, segment file) as UNIT's nuScenes LidarDataset finds them: the LIDAR_TOP
+    chain from the scene's first key frame along ``next``; each file looked up in the sorted listings
+    of ``segments/{samples,sweeps}/LIDAR_TOP`` by its name less ``.bin``, the previous frame's ``w``
+    tried first, else the first listed name holding it (taken off the list)."""
+    tables = {n: json.loads((root / "v1.0-mini" / f"{n}.json").read_text()) for n in ("scene", "sample_data")}
+    by_token = {r["token"]: r for r in tables["sample_data"]}
+    lists = {k: sorted(os.listdir(segments / k / "LIDAR_TOP")) for k in ("samples", "sweeps")}
+    out, w = {}, 0
+    for scene in tables["scene"]:
+        first = [
+            r
+            for r in tables["sample_data"]
+            if r["sample_token"] == scene["first_sample_token"] and r["filename"].startswith("samples/LIDAR_TOP/")
+        ]
+        assert len(first) == 1
+        rec, frames = first[0], []
+        while True:
+            kind = rec["filename"].split("/")[0]
+            stem = rec["filename"][len(kind) + len("/LIDAR_TOP/") : -len(".bin")]
+            if f"{stem}_{w}.seg" not in lists[kind]:
+                hit = next(i for i, n in enumerate(lists[kind]) if stem in n)
+                w = int(lists[kind].pop(hit).rsplit("_", 1)[1].split(".")[0])
+            frames.append((root / rec["filename"], segments / f"{rec['filename'][: -len('.bin')]}_{w}.seg"))
+            if not rec["next"]:
+                break
+            rec = by_token[rec["next"]]
+        out[scene["name"]] = frames
+    return out
+
+
+@pytest.mark.parametrize("window,stride", [(12, 12), (12, 6)])
+def test_nuscenes_export(tmp_path, window, stride):
+    from sft3d.sim.nuscenes_writer import simulate_nuscenes
+
+    root = tmp_path / "nuscenes"
+    simulate_nuscenes(root, 2, 24, seed=5)
+    sets = (f"aggregate.window={window}", f"aggregate.stride={stride}")
+    r = CliRunner().invoke(
+        main,
+        [
+            "run",
+            "link",
+            "-q",
+            "--dataset",
+            "nuscenes",
+            "--root",
+            str(root),
+            "--store",
+            str(tmp_path / "store"),
+            *[a for s in sets for a in ("--set", s)],
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    pipe = open_pipeline(Options(store=str(tmp_path / "store"), dataset="nuscenes", root=str(root), sets=sets))
+    out = root / "assets" / "segments_gridsample"
+    args = ["--dataset", "nuscenes", "--root", str(root), "--store", str(tmp_path / "store")]
+    export_unit([*args, *[a for s in sets for a in ("--set", s)]], out)
+    assert sorted(p.relative_to(out).as_posix() for p in out.iterdir()) == ["samples", "sweeps"]
+    assert [p.name for p in (out / "samples").iterdir()] == ["LIDAR_TOP"]
+    frames = nuscenes_walk(root, out)
+    assert sorted(frames) == ["scene-0000", "scene-0001"]
+    n = check_export(pipe, frames, window, stride, lambda scan, f, w: f"{f.name[:-4]}_{w}.seg", floats=5)
+    assert n == 48 == sum(len(os.listdir(out / k / "LIDAR_TOP")) for k in ("samples", "sweeps"))
+    # w counts on over the scenes: scene-0001's first file takes the window after scene-0000's last
+    per_scene = 2 if stride == window else 3
+    assert window_of(frames["scene-0001"][0][1]) == per_scene
+    # the folders are shared by the scenes: a second export into them is refused whole
+    r = export_unit([*args, *[a for s in sets for a in ("--set", s)]], out, expect=1)
+    assert r.output.count("\n") == 1 and f"{out / 'samples' / 'LIDAR_TOP'}: holds " in r.output
 
 
 # -- refusals: one line each, nothing written -----------------------------------------------------

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import PipelineError
-from ..io.export import UNIT_MAX_ID, check_unit_out, export_scans, unit_file_name, write_unit_tree
+from ..io.export import UNIT_MAX_ID, UNIT_PATH_WORDS, check_unit_out, export_scans, unit_file_name, write_unit_tree
 from ..ops.unit_layout import renumber_window, scan_windows
 from ..ops.windows import window_bounds
 from ..pipeline import Pipeline
@@ -45,16 +45,20 @@ def export(opts: Options, stage: str, out_dir: Path, fmt: str = "seg", force: bo
 
 
 # Datasets whose UNIT layout is written: SemanticKITTI trees (the simulator's ``sim`` preset included)
-UNIT_DATASETS = ("semantickitti",)
+# and nuScenes (its LIDAR_TOP sweeps and key frames)
+UNIT_DATASETS = ("semantickitti", "nuscenes")
+# nuScenes: UNIT's reader finds a file under assets/<segments>/ by the sweep's own folder (these two)
+NUSCENES_FOLDERS = ("samples/LIDAR_TOP", "sweeps/LIDAR_TOP")
 
 
 def export_unit(opts: Options, stage: str, out_dir: Path, force: bool = False) -> ExportResult:
-    """The link stage's pseudo-labels in UNIT's layout (valeoai/UNIT, read by its ``LidarDataset``):
-    ``OUT/<seq>/<scan>_<w>.seg``, int16 per point in the scan's order, ``w`` the aggregate window
-    counted over the exported sequences in order (overlapping windows: the window whose centre is
-    nearest the scan, the one link took the scan's ids from), in each window the linked ids renumbered
-    1..K by size (0 ground, −1 noise). OUT is meant as ``ROOT/assets/segments_gridsample``. Refuses
-    (one line, nothing written) what UNIT's reader would misread; see ``io.export.check_unit_out``."""
+    """The link stage's pseudo-labels in UNIT's layout (valeoai/UNIT, read by its ``LidarDataset``),
+    OUT being ``ROOT/assets/segments_gridsample``: SemanticKITTI ``OUT/<seq>/<scan>_<w>.seg``, nuScenes
+    ``OUT/{samples|sweeps}/LIDAR_TOP/<sweep file without .bin>_<w>.seg``. int16 per point in the scan
+    file's order, ``w`` the aggregate window counted over the exported sequences in order (overlapping
+    windows: the window whose centre is nearest the scan, the one link took the scan's ids from), in
+    each window the linked ids renumbered 1..K by size (0 ground, −1 noise). Refuses (one line, nothing
+    written) what UNIT's reader would misread; see ``io.export.check_unit_out``."""
     if stage != "link":
         raise PipelineError(f"--format unit exports the link stage's pseudo-labels, not {stage!r}: sft3d export link")
     chosen = with_last(opts, stage)
@@ -66,38 +70,65 @@ def export_unit(opts: Options, stage: str, out_dir: Path, force: bool = False) -
             f"--format unit: the {adapter} layout is not written yet (datasets: {', '.join(UNIT_DATASETS)})"
         )
     sequences = pipe.units(stage)
-    check_unit_out(Path(out_dir), sequences, force)
-    _check_scans(pipe, sequences)
+    names = _unit_names(pipe, sequences, adapter)
+    folders = sorted({folder for per_seq in names.values() for folder, _ in per_seq})
+    check_unit_out(Path(out_dir), folders, force, UNIT_PATH_WORDS if adapter == "semantickitti" else ())
     out = Path(out_dir).resolve()
     with writing_into(out):
-        n = write_unit_tree(unit_items(pipe, sequences), out)
+        n = write_unit_tree(unit_items(pipe, sequences, names), out)
     return ExportResult(n, 0, chosen.note)
 
 
-def _check_scans(pipe: Pipeline, sequences: list[str]) -> None:
-    """UNIT's reader pairs the sorted velodyne listing with the sorted .seg listing: refuse a sequence
-    with scans the ground stage skipped, or scan names whose files would sort differently."""
+def _unit_names(pipe: Pipeline, sequences: list[str], adapter: str) -> dict[str, list[tuple[str, str]]]:
+    """Per sequence, (folder, file name) of each kept scan's file. Refuses a sequence with scans the
+    ground stage skipped (UNIT's reader expects a file for every scan of the sequence)."""
     ground, agg = pipe.reader("ground"), pipe.params["aggregate"]
+    dataset = pipe.context("link").dataset if adapter == "nuscenes" else None
+    base, out = 0, {}
     for seq in sequences:
         g = ground.group(seq)
         skipped = list(g.attrs.get("skipped", []))
         if skipped:
             raise PipelineError(
-                f"{skipped[0].get('file')}: skipped by the ground stage, and UNIT's reader pairs every file of "
-                f"velodyne/ with a .seg file ({len(skipped)} skipped in sequence {seq}): repair or remove the scan"
+                f"{skipped[0].get('file')}: skipped by the ground stage, and UNIT's reader expects a .seg file for "
+                f"every scan ({len(skipped)} skipped in sequence {seq}): repair or remove the scan"
             )
         scans = list(g.attrs["scans"])
-        wins = scan_windows(len(scans), agg.window, agg.stride)
-        by_seg = sorted(zip(scans, wins), key=lambda sw: unit_file_name(*sw))
-        if [s for s, _ in by_seg] != sorted(scans, key=lambda s: f"{s}.bin"):
-            raise PipelineError(
-                f"sequence {seq}: scan names (e.g. {scans[0]!r}) whose .seg files sort unlike their .bin files; "
-                "UNIT's reader pairs them by sorted name (SemanticKITTI's six digits do)"
-            )
+        ws = [base + k for k in scan_windows(len(scans), agg.window, agg.stride)]
+        if dataset is None:
+            out[seq] = [(seq, unit_file_name(s, w)) for s, w in zip(scans, ws)]
+            _check_sorting(seq, scans, ws)
+        else:
+            sequence = dataset.sequence(seq)
+            out[seq] = [_nuscenes_name(Path(sequence.scan_file(s)), w) for s, w in zip(scans, ws)]
+        base += len(window_bounds(len(scans), agg.window, agg.stride))
+    return out
 
 
-def unit_items(pipe: Pipeline, sequences: list[str]) -> Iterator[tuple[str, str, int, np.ndarray]]:
-    """``(sequence, scan, w, (N,) int64 window ids)`` of every scan, one window at a time."""
+def _check_sorting(seq: str, scans: list[str], ws: list[int]) -> None:
+    """SemanticKITTI: UNIT's reader pairs the sorted velodyne listing with the sorted .seg listing."""
+    by_seg = sorted(zip(scans, ws), key=lambda sw: unit_file_name(*sw))
+    if [s for s, _ in by_seg] != sorted(scans, key=lambda s: f"{s}.bin"):
+        raise PipelineError(
+            f"sequence {seq}: scan names (e.g. {scans[0]!r}) whose .seg files sort unlike their .bin files; "
+            "UNIT's reader pairs them by sorted name (SemanticKITTI's six digits do)"
+        )
+
+
+def _nuscenes_name(f: Path, w: int) -> tuple[str, str]:
+    """nuScenes: the sweep file's own folder under the root and its name less ``.bin``, then ``_<w>.seg``."""
+    folder = f"{f.parent.parent.name}/{f.parent.name}"
+    if folder not in NUSCENES_FOLDERS or not f.name.endswith(".bin"):
+        raise PipelineError(
+            f"{f}: UNIT's nuScenes reader expects sweep files named *.bin in {' or '.join(NUSCENES_FOLDERS)}"
+        )
+    return folder, f"{f.name[: -len('.bin')]}_{w}.seg"
+
+
+def unit_items(
+    pipe: Pipeline, sequences: list[str], names: dict[str, list[tuple[str, str]]]
+) -> Iterator[tuple[str, str, np.ndarray]]:
+    """``(folder, file name, (N,) int64 window ids)`` of every scan, one window at a time."""
     labels, agg = pipe.reader("link"), pipe.params["aggregate"]
     base = 0
     for seq in sequences:
@@ -116,5 +147,5 @@ def unit_items(pipe: Pipeline, sequences: list[str]) -> Iterator[tuple[str, str,
                 )
             cuts = np.cumsum([len(p) for p in parts])[:-1]
             for i, part in zip(idx, np.split(ids, cuts)):
-                yield seq, scans[i], base + k, part
+                yield (*names[seq][i], part)
         base += len(window_bounds(len(scans), agg.window, agg.stride))

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import PipelineError
-from ..pipeline.safefs import check_inside, check_name, mkdirs, remove_tree, write_exclusive
+from ..pipeline.safefs import check_inside, check_name, check_relpath, mkdirs, remove_tree, write_exclusive
 
 FORMATS = ("seg", "label")
 
@@ -86,19 +86,22 @@ def unit_file_name(scan: str, w: int) -> str:
     return f"{scan}_{w}.seg"
 
 
-def check_unit_out(out: Path, sequences: Iterable[str], force: bool = False) -> None:
+def check_unit_out(
+    out: Path, folders: Iterable[str], force: bool = False, words: Iterable[str] = UNIT_PATH_WORDS
+) -> None:
     """Refuse (one line, nothing written) an export folder UNIT's reader would misread: a path holding
-    one of ``UNIT_PATH_WORDS``, or a sequence folder that already holds files (unless ``force`` and
-    they are all ``.seg`` files, which the export then replaces as a whole)."""
+    one of ``words`` (SemanticKITTI's reader edits them), or a folder of the export (``"00"``,
+    ``"samples/LIDAR_TOP"``) that already holds files (unless ``force`` and they are all ``.seg`` files,
+    which the export then replaces as a whole)."""
     out = Path(out).resolve()
-    for word in UNIT_PATH_WORDS:
+    for word in words:
         if word in str(out):
             raise PipelineError(
                 f"{out}: holds the word {word!r}, which UNIT's reader replaces in its paths as a string; "
                 "choose an --out whose path has neither 'sequences' nor 'velodyne'"
             )
-    for seq in sequences:
-        d = check_inside(out, out / check_name(seq, "sequence name", out), "write a file")
+    for folder in folders:
+        d = check_inside(out, out / check_relpath(folder, "folder", out), "write a file")
         if not d.is_dir():
             continue
         held = sorted(p.name for p in d.iterdir())
@@ -110,30 +113,32 @@ def check_unit_out(out: Path, sequences: Iterable[str], force: bool = False) -> 
             )
 
 
-def write_unit_tree(items: Iterable[tuple[str, str, int, np.ndarray]], out: Path) -> int:
-    """Write every ``(sequence, scan, w, values)`` as ``out/<sequence>/<scan>_<w>.seg`` (``encode_unit``);
-    returns the number of files. Everything goes first into a fresh temporary folder of ``out``'s own
-    (exclusive files, no link followed), and each sequence folder is renamed into place only once all
-    were written: a failure leaves ``out`` as it was, and a sequence folder never holds a temporary.
-    A sequence folder already there (``check_unit_out`` admitted it) is replaced whole."""
+def write_unit_tree(items: Iterable[tuple[str, str, np.ndarray]], out: Path) -> int:
+    """Write every ``(folder, name, values)`` as ``out/<folder>/<name>`` (``encode_unit``; ``folder`` a
+    relative path of plain names, e.g. ``00`` or ``samples/LIDAR_TOP``); returns the number of files.
+    Everything goes first into a fresh temporary folder of ``out``'s own (exclusive files, no link
+    followed), and each folder is renamed into place only once all were written: a failure leaves
+    ``out`` as it was, and a folder of the export never holds a temporary. A folder already there
+    (``check_unit_out`` admitted it) is replaced whole."""
     out = Path(out).resolve()
     made_out = not out.exists()
     mkdirs(out, out)
     tmp = mkdirs(out, out / f".sft3d-unit-{uuid.uuid4().hex[:12]}.tmp")
-    n, seqs = 0, []
+    n, folders = 0, []
     try:
-        for seq, scan, w, values in items:
-            d = tmp / check_name(seq, "sequence name", out)
-            if seq not in seqs:
+        for folder, name, values in items:
+            d = tmp / check_relpath(folder, "folder", out)
+            if folder not in folders:
                 mkdirs(out, d)
-                seqs.append(seq)
-            write_exclusive(out, d / unit_file_name(check_name(scan, "scan name", d), w), encode_unit(values))
+                folders.append(folder)
+            write_exclusive(out, d / check_name(name, "file name", d), encode_unit(values))
             n += 1
-        for seq in seqs:
-            dest = check_inside(out, out / seq, "write a folder")
+        for i, folder in enumerate(folders):
+            dest = check_inside(out, out / folder, "write a folder")
+            mkdirs(out, dest.parent)
             if dest.is_dir() and any(dest.iterdir()):
-                os.rename(dest, tmp / f"{seq}.old")
-            os.rename(tmp / seq, dest)  # onto nothing or an empty folder
+                os.rename(dest, tmp / f".old-{i}")  # no folder of the export starts with "."
+            os.rename(tmp / folder, dest)  # onto nothing or an empty folder
     except BaseException:
         remove_tree(out, tmp)
         if made_out:
