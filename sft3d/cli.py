@@ -422,7 +422,7 @@ def export(opts, stage, out_dir, fmt, force):
 
     `export train` (and `export retrain`, the second round's) writes the trained model instead
     (weights.safetensors + config.json). `export link --format unit --out ROOT/assets/segments_gridsample`
-    writes the pseudo-labels as valeoai/UNIT's trainer reads them (SemanticKITTI, nuScenes).
+    writes the pseudo-labels as valeoai/UNIT's trainer reads them (SemanticKITTI, nuScenes, PandaSet).
 
     \b
     Example:

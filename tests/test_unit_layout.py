@@ -75,11 +75,22 @@ def kitti_name(scan: str, scan_file: Path, w: int) -> str:
     return f"{scan}_{w}.seg"
 
 
+def float_count(floats: int):
+    return lambda scan_file: len(np.fromfile(scan_file, dtype=np.float32)) // floats
+
+
 def check_export(
-    pipe, frames_by_seq: dict[str, list[tuple[Path, Path]]], window: int, stride: int, name=kitti_name, floats=4
+    pipe,
+    frames_by_seq: dict[str, list[tuple[Path, Path]]],
+    window: int,
+    stride: int,
+    name=kitti_name,
+    count=None,
 ) -> int:
     """Every contract point against the link, aggregate and ground stages; returns the file count.
-    ``name``: the file name a scan's values must have; ``floats``: per point in the scan file."""
+    ``name``: the file name a scan's values must have; ``count``: a scan file's points, as UNIT reads it
+    (default: SemanticKITTI's 4 floats per point)."""
+    count = count or float_count(4)
     link, agg, ground = pipe.reader("link"), pipe.reader("aggregate"), pipe.reader("ground")
     base, n_files = 0, 0
     for seq in sorted(frames_by_seq):
@@ -93,7 +104,7 @@ def check_export(
         for i, (scan_file, seg_file) in enumerate(frames):
             assert seg_file.name == name(scans[i], scan_file, base + wins[i])
             v = np.fromfile(seg_file, dtype=np.int16)
-            assert len(v) == len(np.fromfile(scan_file, dtype=np.float32)) // floats  # one value per point
+            assert len(v) == count(scan_file)  # one value per point
             assert seg_file.stat().st_size == 2 * len(v)
             values.append(v.astype(np.int64))
             tracks.append(g.scan("track", i).astype(np.int64))
@@ -273,7 +284,7 @@ def test_nuscenes_export(tmp_path, window, stride):
     assert [p.name for p in (out / "samples").iterdir()] == ["LIDAR_TOP"]
     frames = nuscenes_walk(root, out)
     assert sorted(frames) == ["scene-0000", "scene-0001"]
-    n = check_export(pipe, frames, window, stride, lambda scan, f, w: f"{f.name[:-4]}_{w}.seg", floats=5)
+    n = check_export(pipe, frames, window, stride, lambda scan, f, w: f"{f.name[:-4]}_{w}.seg", float_count(5))
     assert n == 48 == sum(len(os.listdir(out / k / "LIDAR_TOP")) for k in ("samples", "sweeps"))
     # w counts on over the scenes: scene-0001's first file takes the window after scene-0000's last
     per_scene = 2 if stride == window else 3
@@ -344,3 +355,54 @@ def test_a_scan_the_ground_stage_skipped_is_refused(tmp_path):
     r = export_unit(args, out, expect=1)
     assert r.output.count("\n") == 1 and f"{bad}: skipped by the ground stage" in r.output
     assert not out.exists()
+
+
+# -- PandaSet -------------------------------------------------------------------------------------
+
+
+def pandaset_walk(root: Path, segments: Path, n_frames: int) -> dict[str, list[tuple[Path, Path]]]:
+    """Per scene, (frame file, segment file) as UNIT's PandaSet LidarDataset pairs them: the scenes
+    with annotations/semseg, frames NN.pkl.gz in order (UNIT: always 80) zipped with the sorted listing
+    of ``segments/<scene>/lidar``."""
+    scenes = sorted(p.parent.parent.name for p in root.glob("*/annotations/semseg"))
+    out = {}
+    for scene in scenes:
+        files = [root / scene / "lidar" / f"{i:02d}.pkl.gz" for i in range(n_frames)]
+        seg_dir = segments / scene / "lidar"
+        labels = [seg_dir / f for f in sorted(os.listdir(seg_dir))]
+        assert len(labels) == len(files)
+        out[scene] = list(zip(files, labels))
+    return out
+
+
+def pandar_points(sensor: int):
+    """The points UNIT reads of a frame: the rows whose last column (the sensor) is ``sensor``."""
+    import pandas as pd
+
+    return lambda f: int((pd.read_pickle(f).values[:, -1] == sensor).sum())
+
+
+@pytest.mark.parametrize("window,stride", [(4, 4), (4, 2)])
+def test_pandaset_export(tmp_path, window, stride):
+    from sft3d.sim.pandaset_writer import simulate_pandaset
+
+    root = tmp_path / "pandaset"
+    simulate_pandaset(root, 1, 8, seed=4)
+    sets = (f"aggregate.window={window}", f"aggregate.stride={stride}")
+    args = ["--dataset", "pandaset", "--root", str(root), "--store", str(tmp_path / "store")]
+    args += [a for s in sets for a in ("--set", s)]
+    r = CliRunner().invoke(main, ["run", "link", "-q", *args])
+    assert r.exit_code == 0, r.output
+    pipe = open_pipeline(Options(store=str(tmp_path / "store"), dataset="pandaset", root=str(root), sets=sets))
+    # the Pandar64's points (the default sensor) go where UNIT's Pandar64 reader looks, not the PandarGT's
+    r = export_unit(args, root / "assets" / "pandar_gt" / "segments_gridsample", expect=1)
+    assert r.output.count("\n") == 1 and "pandar_64/segments_gridsample" in r.output
+    assert not (root / "assets").exists()
+    out = root / "assets" / "pandar_64" / "segments_gridsample"
+    export_unit(args, out)
+    frames = pandaset_walk(root, out, 8)
+    assert sorted(frames) == [p.name for p in out.iterdir()]
+    assert check_export(pipe, frames, window, stride, lambda scan, f, w: f"{scan}_{w}.seg", pandar_points(0)) == 8
+    # both sensors' points: UNIT's readers read one
+    r = export_unit([*args, "--set", "dataset.sensor=both"], tmp_path / "o", expect=1)
+    assert r.output.count("\n") == 1 and "dataset.sensor=both" in r.output

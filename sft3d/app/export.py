@@ -45,8 +45,10 @@ def export(opts: Options, stage: str, out_dir: Path, fmt: str = "seg", force: bo
 
 
 # Datasets whose UNIT layout is written: SemanticKITTI trees (the simulator's ``sim`` preset included)
-# and nuScenes (its LIDAR_TOP sweeps and key frames)
-UNIT_DATASETS = ("semantickitti", "nuscenes")
+# nuScenes (its LIDAR_TOP sweeps and key frames) and PandaSet (one sensor's points)
+UNIT_DATASETS = ("semantickitti", "nuscenes", "pandaset")
+# PandaSet: UNIT's two readers, one per sensor, read ROOT/assets/<this>/<segments>/<scene>/lidar/
+PANDASET_FOLDERS = {"64": "pandar_64", "gt": "pandar_gt"}
 # nuScenes: UNIT's reader finds a file under assets/<segments>/ by the sweep's own folder (these two)
 NUSCENES_FOLDERS = ("samples/LIDAR_TOP", "sweeps/LIDAR_TOP")
 
@@ -63,12 +65,14 @@ def export_unit(opts: Options, stage: str, out_dir: Path, force: bool = False) -
         raise PipelineError(f"--format unit exports the link stage's pseudo-labels, not {stage!r}: sft3d export link")
     chosen = with_last(opts, stage)
     pipe = open_pipeline(chosen.opts)
-    require_complete(pipe, stage)
     adapter = pipe.dataset.identity.get("adapter")
     if adapter not in UNIT_DATASETS:
         raise PipelineError(
             f"--format unit: the {adapter} layout is not written yet (datasets: {', '.join(UNIT_DATASETS)})"
         )
+    if adapter == "pandaset":
+        _check_pandaset_out(pipe, Path(out_dir))
+    require_complete(pipe, stage)
     sequences = pipe.units(stage)
     names = _unit_names(pipe, sequences, adapter)
     folders = sorted({folder for per_seq in names.values() for folder, _ in per_seq})
@@ -95,14 +99,38 @@ def _unit_names(pipe: Pipeline, sequences: list[str], adapter: str) -> dict[str,
             )
         scans = list(g.attrs["scans"])
         ws = [base + k for k in scan_windows(len(scans), agg.window, agg.stride)]
-        if dataset is None:
+        if adapter == "semantickitti":
             out[seq] = [(seq, unit_file_name(s, w)) for s, w in zip(scans, ws)]
             _check_sorting(seq, scans, ws)
+        elif adapter == "pandaset":
+            out[seq] = [(f"{seq}/lidar", unit_file_name(s, w)) for s, w in zip(scans, ws)]
+            if scans != [f"{i:02d}" for i in range(len(scans))]:
+                raise PipelineError(
+                    f"sequence {seq}: frames {scans[0]!r}…{scans[-1]!r}, and UNIT's PandaSet reader pairs the sorted "
+                    "segment files with frames 00, 01, … in order"
+                )
         else:
             sequence = dataset.sequence(seq)
             out[seq] = [_nuscenes_name(Path(sequence.scan_file(s)), w) for s, w in zip(scans, ws)]
         base += len(window_bounds(len(scans), agg.window, agg.stride))
     return out
+
+
+def _check_pandaset_out(pipe: Pipeline, out: Path) -> None:
+    """PandaSet: UNIT reads one sensor's points, from the folder of that sensor's reader."""
+    sensor = pipe.dataset.identity.get("options", {}).get("sensor", "64")
+    if sensor not in PANDASET_FOLDERS:
+        raise PipelineError(
+            f"--format unit: dataset.sensor={sensor} holds both sensors' points, and UNIT's PandaSet readers read "
+            "one: --set dataset.sensor=64 (or gt) for link and export"
+        )
+    held = Path(out).resolve().parent.name
+    other = {v for k, v in PANDASET_FOLDERS.items() if k != sensor}
+    if held in other:
+        raise PipelineError(
+            f"{out}: under {held}/, which UNIT's reader of the other sensor reads, but these are "
+            f"dataset.sensor={sensor}'s points: --out ROOT/assets/{PANDASET_FOLDERS[sensor]}/segments_gridsample"
+        )
 
 
 def _check_sorting(seq: str, scans: list[str], ws: list[int]) -> None:
