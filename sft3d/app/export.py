@@ -44,7 +44,7 @@ def export(opts: Options, stage: str, out_dir: Path, fmt: str = "seg", force: bo
     return ExportResult(n, trees, chosen.note)
 
 
-# Datasets whose UNIT layout is written: SemanticKITTI trees (the simulator's ``sim`` preset included)
+# Datasets whose UNIT layout is written: SemanticKITTI trees (the simulator's ``sim`` preset included),
 # nuScenes (its LIDAR_TOP sweeps and key frames) and PandaSet (one sensor's points)
 UNIT_DATASETS = ("semantickitti", "nuscenes", "pandaset")
 # PandaSet: UNIT's two readers, one per sensor, read ROOT/assets/<this>/<segments>/<scene>/lidar/
@@ -55,8 +55,10 @@ NUSCENES_FOLDERS = ("samples/LIDAR_TOP", "sweeps/LIDAR_TOP")
 
 def export_unit(opts: Options, stage: str, out_dir: Path, force: bool = False) -> ExportResult:
     """The link stage's pseudo-labels in UNIT's layout (valeoai/UNIT, read by its ``LidarDataset``),
-    OUT being ``ROOT/assets/segments_gridsample``: SemanticKITTI ``OUT/<seq>/<scan>_<w>.seg``, nuScenes
-    ``OUT/{samples|sweeps}/LIDAR_TOP/<sweep file without .bin>_<w>.seg``. int16 per point in the scan
+    OUT being ``ROOT/assets/segments_gridsample`` (PandaSet: ``ROOT/assets/pandar_64/segments_gridsample``
+    or ``pandar_gt``): SemanticKITTI ``OUT/<seq>/<scan>_<w>.seg``, nuScenes
+    ``OUT/{samples|sweeps}/LIDAR_TOP/<sweep file without .bin>_<w>.seg``, PandaSet
+    ``OUT/<scene>/lidar/<NN>_<w>.seg`` (one sensor's points). int16 per point in the scan
     file's order, ``w`` the aggregate window counted over the exported sequences in order (overlapping
     windows: the window whose centre is nearest the scan, the one link took the scan's ids from), in
     each window the linked ids renumbered 1..K by size (0 ground, −1 noise). Refuses (one line, nothing
