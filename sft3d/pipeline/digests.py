@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import stat
 from pathlib import Path
 
 ALGORITHM = "blake2b"
@@ -44,6 +45,17 @@ def digest_files(root: Path, skip: tuple[str, ...] = ()) -> dict[str, dict]:
     }
 
 
+def _in_linked_folder(root: Path, rel: str, linked: dict[str, bool]) -> bool:
+    """Whether a folder between ``root`` and the file ``rel`` is a symbolic link (each folder looked
+    at once per call: a unit's Zarr chunks share a few folders)."""
+    folder = rel.rpartition("/")[0]
+    if not folder:
+        return False
+    if folder not in linked:
+        linked[folder] = os.path.islink(root / folder) or _in_linked_folder(root, folder, linked)
+    return linked[folder]
+
+
 def _plain_relpath(rel: object) -> bool:
     """A recorded file must be a relative path below its unit: no ``..``, no absolute path."""
     if not isinstance(rel, str) or not rel or rel.startswith("/"):
@@ -56,19 +68,21 @@ def check_files(root: Path, files: dict[str, dict], full: bool) -> list[str]:
 
     ``full=False`` checks existence and sizes; ``full=True`` also every byte against the digests."""
     problems = []
+    linked: dict[str, bool] = {}  # folder (relative) → whether it or a folder above it is a link
     for rel, want in sorted(files.items()):
         if not _plain_relpath(rel) or not isinstance(want, dict):
             problems.append(f"{rel!r} is recorded, which is no file of the unit (not a plain relative path)")
             continue
         p = root / rel
-        if any(q.is_symlink() for q in (p, *p.parents) if q != root and root in q.parents):
-            problems.append(f"{rel} is a symbolic link, which the store never writes")
-            continue
         try:
-            size = p.stat().st_size
+            st = os.lstat(p)  # one call: the size, and whether the file itself is a link
         except OSError:
             problems.append(f"{rel} is missing")
             continue
+        if stat.S_ISLNK(st.st_mode) or _in_linked_folder(root, rel, linked):
+            problems.append(f"{rel} is a symbolic link or lies in one, which the store never writes")
+            continue
+        size = st.st_size
         if size != want["size"]:
             problems.append(f"{rel} has {size} bytes, {want['size']} were written")
         elif full and file_digest(p) != want[ALGORITHM]:

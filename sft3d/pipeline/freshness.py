@@ -13,10 +13,10 @@ Records written before these existed carry neither and are never stale for it.
 from __future__ import annotations
 
 import hashlib
+import json
 from dataclasses import dataclass, field
 
 from ..errors import DamagedFileError
-from .fingerprint import canonical_json
 from .inputs import SeenDigests, check_inputs
 from .store import UNIT_RECORD, Artifact
 
@@ -55,6 +55,7 @@ class UpstreamState:
     def __init__(self, upstream: dict[str, Artifact]):
         self.upstream = upstream
         self._records: dict[str, dict[str, dict]] = {}
+        self._digests: dict[tuple[str, str], str] = {}  # (stage, group): the windows of a sequence share one
 
     def records(self, stage: str) -> dict[str, dict]:
         if stage not in self._records:
@@ -64,11 +65,16 @@ class UpstreamState:
     def digest(self, stage: str, unit: str) -> str:
         """What ``unit`` stands on in ``stage``: the files of the upstream units of its group (all of
         them when the stage has none), as one sha256."""
-        records = self.records(stage)
-        same = sorted(u for u in records if _group(u) == _group(unit))
-        chosen = same or sorted(records)
-        doc = {u: records[u].get("files", {}) for u in chosen}
-        return hashlib.sha256(canonical_json(doc).encode()).hexdigest()[:32]
+        key = (stage, _group(unit))
+        if key not in self._digests:
+            records = self.records(stage)
+            same = sorted(u for u in records if _group(u) == key[1])
+            chosen = same or sorted(records)
+            # the records are JSON already: sorted keys make the text canonical
+            doc = {u: records[u].get("files", {}) for u in chosen}
+            text = json.dumps(doc, sort_keys=True, separators=(",", ":"))
+            self._digests[key] = hashlib.sha256(text.encode()).hexdigest()[:32]
+        return self._digests[key]
 
     def digests(self, unit: str) -> dict[str, str]:
         return {stage: self.digest(stage, unit) for stage in sorted(self.upstream)}
