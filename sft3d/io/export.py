@@ -11,7 +11,15 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import PipelineError
-from ..pipeline.safefs import check_inside, check_name, check_relpath, mkdirs, remove_tree, write_exclusive
+from ..pipeline.safefs import (
+    check_inside,
+    check_name,
+    check_relpath,
+    mkdirs,
+    remove_tree,
+    replace_atomically,
+    write_exclusive,
+)
 
 FORMATS = ("seg", "label")
 
@@ -49,9 +57,7 @@ def export_scans(items: Iterable[tuple[str, str, np.ndarray]], out: Path, fmt: s
 def write_file(out: Path, path: Path, data: bytes) -> None:
     """Write ``path`` (inside the export folder ``out``) through a fresh temporary created exclusively
     and renamed into place: a link at the final name is replaced, its target left untouched."""
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}.tmp")
-    write_exclusive(out, tmp, data)
-    os.replace(tmp, path)
+    replace_atomically(out, path, data)
 
 
 def move_files_in(out: Path, src_dir: Path, dest_dir: Path) -> None:

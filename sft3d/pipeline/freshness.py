@@ -18,7 +18,8 @@ from dataclasses import dataclass, field
 
 from ..errors import DamagedFileError
 from .inputs import SeenDigests, check_inputs
-from .store import UNIT_RECORD, Artifact
+from .store import Artifact
+from .verify import units_on_disk
 
 INPUTS = "inputs"
 UPSTREAM = "upstream_digests"
@@ -38,14 +39,11 @@ def unit_records(art: Artifact) -> dict[str, dict]:
     if manifest is not None and isinstance(manifest.get("units"), dict):
         return {u: r for u, r in manifest["units"].items() if isinstance(r, dict)}
     out = {}
-    if art.path.is_dir():
-        for rec in sorted(art.path.rglob(UNIT_RECORD)):
-            rel = rec.parent.relative_to(art.path)
-            if rel.parts and not rel.parts[0].startswith("."):
-                try:
-                    out["/".join(rel.parts)] = art.unit_record("/".join(rel.parts))
-                except (OSError, DamagedFileError):
-                    continue
+    for unit in units_on_disk(art) if art.path.is_dir() else ():
+        try:
+            out[unit] = art.unit_record(unit)
+        except (OSError, DamagedFileError):
+            continue
     return out
 
 

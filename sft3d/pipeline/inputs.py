@@ -26,6 +26,7 @@ from pathlib import Path
 
 from ..errors import PipelineError
 from .digests import ALGORITHM, file_digest
+from .store import write_json_atomic
 
 _reads: ContextVar[set[str] | None] = ContextVar("sft3d_unit_reads", default=None)
 SEEN = ".inputs-seen.json"
@@ -95,8 +96,6 @@ class SeenDigests:
         """Best effort (a read-only store keeps no record: files are hashed again next time)."""
         if self.path is None or not self.dirty:
             return
-        from .store import write_json_atomic  # the store imports this module's users
-
         try:
             write_json_atomic(self.path, self.entries)
             self.dirty = False

@@ -14,10 +14,12 @@ folders, manifests and Zarr attributes that anyone can edit: ``check_name`` admi
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
 import stat
+import uuid
 from pathlib import Path
 
 from ..errors import PipelineError
@@ -44,18 +46,10 @@ def check_name(name: object, what: str, where: str | Path = "") -> str:
 
 
 def check_relpath(rel: object, what: str, where: str | Path = "") -> str:
-    """A '/'-separated relative path of plain components (e.g. a unit ``00/w0003`` or a file
-    ``labels.zarr/zarr.json``); else one line."""
-    if not isinstance(rel, str) or not rel:
-        raise UnsafePathError(f"{where}: {what} {rel!r} is not a relative path")
-    for part in rel.split("/"):
-        if not is_name(part) and part not in _ZARR_PARTS:
-            raise UnsafePathError(f"{where}: {what} {rel!r} is not a relative path of plain names ({NAME_RULE})")
+    """A '/'-separated relative path of plain names (e.g. ``samples/LIDAR_TOP``); else one line."""
+    if not isinstance(rel, str) or not rel or not all(is_name(part) for part in rel.split("/")):
+        raise UnsafePathError(f"{where}: {what} {rel!r} is not a relative path of plain names ({NAME_RULE})")
     return rel
-
-
-# Components Zarr itself writes inside the arrays a unit records (e.g. ``.zattrs`` of v2 stores).
-_ZARR_PARTS = frozenset({".zattrs", ".zarray", ".zgroup", ".zmetadata"})
 
 
 def _first_link(root: Path, path: Path) -> Path | None:
@@ -125,14 +119,39 @@ def open_nofollow(root: Path, path: Path, flags: int, mode: int = 0o644) -> int:
 
 def write_exclusive(root: Path, path: Path, data: bytes) -> None:
     """Write a new file that must not exist yet (``O_CREAT | O_EXCL | O_NOFOLLOW``): a temporary that
-    someone made in advance, link or not, is refused rather than written through."""
+    someone made in advance, link or not, is refused rather than written through. A failed write (a
+    full disk) removes what it began."""
     fd = open_nofollow(root, path, os.O_WRONLY | os.O_CREAT | os.O_EXCL)
     try:
         view = memoryview(data)
         while view:
             view = view[os.write(fd, view) :]
-    finally:
+    except BaseException:
         os.close(fd)
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+        raise
+    os.close(fd)
+
+
+def replace_atomically(root: Path, path: Path, data: bytes, fsync: bool = False) -> None:
+    """Write ``path`` inside ``root`` as a whole: into a fresh sibling temporary (random name, created
+    exclusively), optionally fsynced, renamed over ``path`` — a link at ``path`` is replaced, its target
+    untouched, and a failed write leaves no temporary behind."""
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}.tmp")
+    write_exclusive(root, tmp, data)
+    try:
+        if fsync:
+            fd = os.open(tmp, os.O_RDONLY | os.O_NOFOLLOW)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
 
 
 def remove_tree(root: Path, path: Path) -> bool:

@@ -27,7 +27,7 @@ from ..errors import DamagedFileError, PipelineError
 from .digests import check_files, digest_files
 from .fingerprint import canonical_json
 from .locks import UnitLock, UseLock
-from .safefs import UnsafePathError, check_inside, is_name, mkdirs, remove_tree, write_exclusive
+from .safefs import UnsafePathError, check_inside, is_name, mkdirs, remove_tree, replace_atomically, write_exclusive
 
 MANIFEST = "manifest.json"
 FINGERPRINT = "fingerprint.json"
@@ -60,12 +60,8 @@ def check_unit_name(unit: object, where: str | Path = "") -> None:
 def write_json_atomic(path: Path, doc: Any) -> None:
     """Write JSON to a temporary sibling (created exclusively, never through a link), fsync, then
     rename over ``path`` (a link at ``path`` is replaced, never written through)."""
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     data = (json.dumps(doc, indent=2, sort_keys=True) + "\n").encode("utf-8")
-    write_exclusive(path.parent, tmp, data)
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    replace_atomically(path.parent, path, data, fsync=True)
 
 
 def read_json(path: Path) -> Any:
