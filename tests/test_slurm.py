@@ -213,6 +213,26 @@ def test_real_slurm_runs_the_recipe_to_the_outputs_of_a_serial_run(slurm, small_
     assert st["ground"]["state"] == st["aggregate"]["state"] == "FRESH"
 
 
+def test_real_slurm_runs_a_chunked_ground_to_the_outputs_of_a_serial_run(slurm, tmp_path, monkeypatch):
+    """Ground split inside its sequences (``ground.chunk_scans``): one array task per chunk, and
+    aggregate's tasks reading the masks composed from the chunks, as a serial run."""
+    monkeypatch.chdir(tmp_path)
+    root = write_kitti_tree(tmp_path / "data", n_sequences=2, n_scans=5, seed=4)
+    store, sets = tmp_path / "store", ("ground.chunk_scans=2", "aggregate.window=3", "aggregate.stride=3")
+    args = ["--root", str(root), "--store", str(store), *[a for s in sets for a in ("--set", s)]]
+    _render("aggregate", *args, "--partition", PARTITION, "--time", "0:30:00", out=tmp_path / "x.sh")
+    submitted = _submit(tmp_path / "x.sh")
+    # 3 chunks of each 5-scan sequence, 2 windows of each
+    assert {s: t for s, (_, t, _) in submitted.items()} == {"ground": 6, "aggregate": 4}
+    jobs = slurm.wait_settled(_ids(submitted), timeout=300)
+    assert {j.state for j in jobs.values()} == {"COMPLETED"}, jobs
+    _assert_as_serial(Options(store=str(store), root=str(root), sets=sets), "aggregate", tmp_path / "serial")
+    units = json.loads(CliRunner().invoke(main, ["inspect", "ground", "--json", *args]).output)["units"]
+    assert sorted(units) == [f"{s}/c000{k}" for s in ("00", "01") for k in range(3)]
+    st = _status(*args)
+    assert st["ground"]["state"] == st["aggregate"]["state"] == "FRESH"
+
+
 def _slow_tree(tmp_path: Path, n_sequences: int) -> Path:
     return write_kitti_tree(tmp_path / "data", n_sequences=n_sequences, n_scans=2, seed=7)
 

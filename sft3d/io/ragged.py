@@ -83,6 +83,10 @@ class RaggedWriter:
     expects at most (e.g. the points of every scan, some of which may be skipped): the arrays are
     made that long at once and cut to the rows written by ``close``, so that writing a chunk does not
     also rewrite the array's metadata (which growing chunk by chunk costs: 0.1 ms per 124k-point scan).
+    ``as_whole`` (growing only): the group's files are byte for byte those ``write_ragged`` writes for
+    the same rows (chunks of ``min(CHUNK_ROWS, rows)``): the arrays are made at the first flush, or
+    by ``close`` when every row fits one flush, so a stage that held a sequence's rows to write them
+    whole can stream them instead and keep its output.
     """
 
     def __init__(
@@ -92,8 +96,12 @@ class RaggedWriter:
         dtypes: dict[str, tuple[Any, tuple[int, ...]]],
         attrs: dict[str, Any],
         capacity: int = 0,
+        as_whole: bool = False,
     ):
+        if as_whole and (counts is not None or capacity):
+            raise ValueError("as_whole is for a growing writer without a capacity")
         self.growing = counts is None
+        self._dtypes = dtypes
         self.offsets = offsets_from_counts(counts) if counts is not None else None
         self._counts: list[int] = []
         n = int(self.offsets[-1]) if counts is not None else max(0, int(capacity))
@@ -101,14 +109,17 @@ class RaggedWriter:
         self.group.attrs.update(attrs)
         if not self.growing:
             _write_array(self.group, "offsets", self.offsets)
-        self.arrays = {}
-        for name, (dtype, tail) in dtypes.items():
-            chunks = (CHUNK_ROWS if self.growing else max(1, min(CHUNK_ROWS, n)),) + tuple(tail)
-            self.arrays[name] = _create(self.group, name, (n,) + tuple(tail), dtype, chunks)
+        self.arrays: dict[str, zarr.Array] = {}
+        if not as_whole:
+            self._make_arrays(n, CHUNK_ROWS if self.growing else max(1, min(CHUNK_ROWS, n)))
         self._buf: dict[str, list[np.ndarray]] = {k: [] for k in dtypes}
         self._buf_rows = 0
         self._written = 0
         self._scan = 0
+
+    def _make_arrays(self, n: int, chunk_rows: int) -> None:
+        for name, (dtype, tail) in self._dtypes.items():
+            self.arrays[name] = _create(self.group, name, (n,) + tuple(tail), dtype, (chunk_rows,) + tuple(tail))
 
     def add(self, **values: np.ndarray) -> None:
         """The next scan's rows, one array per name."""
@@ -132,6 +143,8 @@ class RaggedWriter:
         joined = {k: np.concatenate(v) for k, v in self._buf.items()}
         take = self._buf_rows if final else (self._buf_rows // CHUNK_ROWS) * CHUNK_ROWS
         end = self._written + take
+        if not self.arrays:  # as_whole: a first flush before close holds ≥ CHUNK_ROWS rows
+            self._make_arrays(end, max(1, min(CHUNK_ROWS, end)))
         for k, arr in joined.items():
             z = self.arrays[k]
             if take and end > z.shape[0]:  # growing past the capacity: longer by what comes
@@ -145,6 +158,8 @@ class RaggedWriter:
     def close(self) -> np.ndarray:
         """Write what is buffered; returns the offsets."""
         self._flush(final=True)
+        if not self.arrays:  # as_whole and no rows at all
+            self._make_arrays(0, 1)
         if self.growing:
             for z in self.arrays.values():
                 if z.shape[0] != self._written:  # fewer rows than the capacity (e.g. skipped scans)
@@ -227,3 +242,48 @@ class RaggedGroup:
         """The whole array, split into one view per scan."""
         whole = self[name]
         return [whole[self.offsets[i] : self.offsets[i + 1]] for i in range(self.n_scans)]
+
+
+class RaggedParts:
+    """Read side of one ragged sequence stored as consecutive groups (e.g. a sequence's chunks, each
+    written by its own unit): the same reads as ``RaggedGroup`` with scan indices counted over the
+    parts in order. Attributes are the first part's, with ``concat_attrs`` (lists) joined over every
+    part. A part's arrays are read only when one of its scans is."""
+
+    def __init__(self, paths: list[Path], concat_attrs: tuple[str, ...] = ()):
+        if not paths:
+            raise ValueError("RaggedParts needs at least one group")
+        self.paths = [Path(p) for p in paths]
+        self.path = self.paths[0].parent
+        self.parts = [RaggedGroup(p) for p in self.paths]
+        self.attrs: dict[str, Any] = dict(self.parts[0].attrs)
+        for key in concat_attrs:
+            self.attrs[key] = [v for part in self.parts for v in part.attrs.get(key, [])]
+        counts = [part.n_scans for part in self.parts]
+        self._first = offsets_from_counts(counts)  # first scan of each part, then the total
+        rows = offsets_from_counts([int(part.offsets[-1]) for part in self.parts])
+        shifted = [part.offsets[1:] + rows[k] for k, part in enumerate(self.parts)]
+        self.offsets = np.concatenate([np.zeros(1, np.int64), *shifted]).astype(np.int64)
+
+    @property
+    def n_scans(self) -> int:
+        return int(self._first[-1])
+
+    def names(self) -> list[str]:
+        return self.parts[0].names()
+
+    def _locate(self, i: int) -> tuple[RaggedGroup, int]:
+        if not 0 <= i < self.n_scans:
+            raise IndexError(f"scan {i} of {self.n_scans}")
+        k = int(np.searchsorted(self._first, i, side="right")) - 1
+        return self.parts[k], i - int(self._first[k])
+
+    def scan(self, name: str, i: int) -> np.ndarray:
+        part, j = self._locate(i)
+        return part.scan(name, j)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return np.concatenate([part[name] for part in self.parts])
+
+    def split(self, name: str) -> list[np.ndarray]:
+        return [view for part in self.parts for view in part.split(name)]

@@ -32,7 +32,7 @@ def _quiet_stdout() -> Iterator[None]:
 
 
 # GroundParams fields that are sft3d's own, not Patchwork++'s
-_NOT_PATCHWORK = {"method", "stateful", "ground_classes", "unscored_classes"}
+_NOT_PATCHWORK = {"method", "stateful", "chunk_scans", "warmup_scans", "ground_classes", "unscored_classes"}
 
 
 def patchwork_settings(params) -> dict:

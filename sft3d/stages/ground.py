@@ -1,23 +1,30 @@
 """Stage ``ground``: Patchwork++ on every scan in its own sensor frame → a per-point ground mask.
 
-One unit per sequence: Patchwork++ adapts its thresholds from call to call, so a sequence's scans run
-in order inside one unit (``stateful = true``, the reference's behaviour) and a resumed run redoes the
-whole sequence, giving the same masks.
+Patchwork++ adapts its thresholds from call to call, so a sequence's scans run in order inside one
+unit (``stateful = true``, the reference's behaviour) and a resumed run redoes the whole unit, giving
+the same masks. By default that unit is the whole sequence. With ``chunk_scans = N`` a sequence of
+more than N scans is split into units of at most N consecutive scans (``00/c0000``, ``00/c0001``, …),
+each of which first runs the ``warmup_scans`` scans before it through Patchwork++ without writing them,
+so that its thresholds start near where the whole-sequence run has them (docs/results/ground_chunks.md:
+how near).
 
-Writes per sequence ``<seq>/ground.zarr`` (``ground``: (N,) bool over the concatenated scans,
-``offsets``: (S+1,) int64; attrs list the scans and skipped files) and ``<seq>/scans.parquet``.
+Writes per unit ``<unit>/ground.zarr`` (``ground``: (N,) bool over the concatenated scans,
+``offsets``: (S+1,) int64; attrs list the scans and skipped files, a chunk's also ``chunk``) and
+``<unit>/scans.parquet``. Downstream stages read a sequence through ``GroundReader.group``, which
+composes a chunked sequence's units into one sequence.
 """
 
 from __future__ import annotations
 
+import re
 import time
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import Field, model_validator
 
-from ..io.ragged import RaggedGroup, RaggedWriter
+from ..io.ragged import RaggedGroup, RaggedParts, RaggedWriter
 from ..io.tables import SCANS_SCHEMA, read_table, write_table
 from ..ops.ground import UNSCORED_CLASSES, ground_confusion, make_segmenter, prf
 from ..ops.labels import GROUND_CLASSES
@@ -82,11 +89,21 @@ class GroundParams(StageParams):
     # True: one Patchwork++ object per sequence, scans in order, so its thresholds adapt from scan to
     # scan as in the reference. False: a fresh object per scan (every scan independent of the others).
     stateful: bool = True
+    # Scans per unit: 0 runs each sequence in one unit. N > 0 splits a sequence of more than N scans
+    # into ceil(S / N) units of consecutive scans (sizes within one of each other), which run in
+    # parallel; a sequence of at most N scans stays one unit.
+    chunk_scans: int = Field(0, ge=0, le=1_000_000)
+    # scans before a chunk that Patchwork++ sees first, unwritten, so that its adaptive thresholds
+    # approach the whole-sequence run's (stateful only; the first chunk has none before it)
+    warmup_scans: int = Field(100, ge=0, le=100_000)
     # Classes counted as ground when scoring against labels (the dataset's own class ids: the presets
     # of nuScenes and PandaSet name theirs), and classes left out of that score (no ground truth).
     # Class ids are 16-bit (the semantic half of a SemanticKITTI label).
     ground_classes: tuple[ClassId, ...] = GROUND_CLASSES
     unscored_classes: tuple[ClassId, ...] = UNSCORED_CLASSES
+
+    # added after artifacts were made: at these values every sequence is one unit, as before
+    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"chunk_scans": 0, "warmup_scans": 100}
 
     @model_validator(mode="after")
     def _ranges(self) -> GroundParams:
@@ -97,21 +114,79 @@ class GroundParams(StageParams):
 
 GROUP = "ground.zarr"
 SCANS_TABLE = "scans.parquet"
+_CHUNK = re.compile(r"c\d{4,}")
+
+
+def chunk_unit(seq_id: str, k: int) -> str:
+    """The unit name of chunk k of a sequence, e.g. 00/c0003."""
+    return f"{seq_id}/c{k:04d}"
+
+
+def chunk_bounds(n_scans: int, chunk_scans: int) -> list[tuple[int, int]]:
+    """[start, end) of each chunk of a sequence of ``n_scans`` scans: one for the whole sequence when
+    ``chunk_scans`` is 0 or not below it, else ceil(n / chunk_scans) of sizes within one of each other."""
+    if not chunk_scans or n_scans <= chunk_scans:
+        return [(0, n_scans)]
+    m = -(-n_scans // chunk_scans)
+    cuts = [k * n_scans // m for k in range(m + 1)]
+    return list(zip(cuts[:-1], cuts[1:]))
+
+
+def sequence_units(seq_id: str, n_scans: int, chunk_scans: int) -> list[str]:
+    """The ground units of one sequence: the sequence itself, or its chunks in order."""
+    n = len(chunk_bounds(n_scans, chunk_scans))
+    return [seq_id] if n == 1 else [chunk_unit(seq_id, k) for k in range(n)]
+
+
+def parse_unit(unit: str) -> tuple[str, int | None]:
+    """(sequence, chunk index or None for a whole-sequence unit)."""
+    seq_id, _, chunk = unit.partition("/")
+    if chunk and _CHUNK.fullmatch(chunk):
+        return seq_id, int(chunk[1:])
+    return unit, None
 
 
 class GroundReader(Reader):
-    """Per sequence: ``ground.zarr`` (``ground`` (N,) bool, ragged over the kept scans; attrs ``scans``,
-    ``skipped``) and ``scans.parquet`` (one row per scan: points, ground points, confusion counts)."""
+    """Per unit: ``ground.zarr`` (``ground`` (N,) bool, ragged over the kept scans; attrs ``scans``,
+    ``skipped``, a chunk's ``chunk``) and ``scans.parquet`` (one row per scan: points, ground points,
+    confusion counts). ``group``, ``scans`` and ``scans_table`` read a whole sequence, whether it is
+    one unit or several chunks."""
 
-    def group(self, seq_id: str) -> RaggedGroup:
-        return RaggedGroup(self.unit_dir(seq_id) / GROUP)
+    def units_of(self, seq_id: str) -> list[str]:
+        """The units that hold a sequence's masks, in scan order (read from disk: the first chunk
+        says how many there are)."""
+        first = self.unit_dir(chunk_unit(seq_id, 0)) / GROUP
+        if (self.unit_dir(seq_id) / GROUP).exists() or not first.exists():
+            return [seq_id]
+        return [chunk_unit(seq_id, k) for k in range(int(RaggedGroup(first).attrs["chunk"]["of"]))]
+
+    def has_unit(self, unit: str) -> bool:
+        """A unit is done; a sequence is done when its unit or every one of its chunks is."""
+        if parse_unit(unit)[1] is not None:
+            return super().has_unit(unit)
+        return all(self.artifact.is_unit_done(u) for u in self.units_of(unit))
+
+    def group(self, seq_id: str) -> RaggedGroup | RaggedParts:
+        """A sequence's masks over its kept scans (a chunked sequence's units composed in order)."""
+        units = self.units_of(seq_id)
+        if len(units) == 1:
+            return RaggedGroup(self.unit_dir(units[0]) / GROUP)
+        return RaggedParts([self.unit_dir(u) / GROUP for u in units], concat_attrs=("scans", "skipped"))
 
     def scans(self, seq_id: str) -> list[str]:
         """The scans the stage kept (bad ones skipped), in order."""
         return list(self.group(seq_id).attrs["scans"])
 
     def scans_table(self, seq_id: str):
-        return read_table(self.unit_dir(seq_id) / SCANS_TABLE)
+        """The per-scan table of a sequence (its chunks' rows in order)."""
+        import pyarrow as pa
+
+        tables = [self.unit_table(u) for u in self.units_of(seq_id)]
+        return tables[0] if len(tables) == 1 else pa.concat_tables(tables)
+
+    def unit_table(self, unit: str):
+        """The per-scan table of one unit (a sequence or a chunk)."""
+        return read_table(self.unit_dir(unit) / SCANS_TABLE)
 
 
 class GroundStage(Stage):
@@ -123,26 +198,47 @@ class GroundStage(Stage):
     description = "Patchwork++ ground segmentation per scan, in the sensor frame"
 
     def units(self, ctx: StageContext) -> list[str]:
-        return list(ctx.dataset.sequence_ids)
+        chunk = ctx.params.chunk_scans
+        if not chunk:
+            return list(ctx.dataset.sequence_ids)
+        units: list[str] = []
+        for seq_id in ctx.dataset.sequence_ids:
+            units += sequence_units(seq_id, len(ctx.dataset.sequence(seq_id).scan_ids), chunk)
+        return units
 
-    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
+    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:  # noqa: C901
         params: GroundParams = ctx.params
-        seq = ctx.dataset.sequence(unit)
+        seq_id, k = parse_unit(unit)
+        seq = ctx.dataset.sequence(seq_id)
+        opened_skipped = len(seq.skipped)  # bad scans found on opening: the first unit lists them
+        own, warmup, chunk_attrs = seq.scan_ids, [], {}
+        if k is not None:
+            bounds = chunk_bounds(len(seq.scan_ids), params.chunk_scans)
+            start, end = bounds[k]
+            own = seq.scan_ids[start:end]
+            if params.stateful:
+                warmup = seq.scan_ids[max(0, start - params.warmup_scans) : start]
+            chunk_attrs = {"chunk": {"index": k, "of": len(bounds), "start": start, "warmup_scans": len(warmup)}}
         segment = make_segmenter(params) if params.stateful else None
+        t0 = time.perf_counter()
+        for _scan, points, _labels in seq.iter_scans(warmup):  # thresholds adapt; nothing is written
+            segment(points)
+        warmup_s = time.perf_counter() - t0
+        warm_skipped = len(seq.skipped)  # bad warm-up scans belong to the unit before (listed there)
         # masks go to disk as they come: a 4,541-scan sequence is 560 M points
         writer = RaggedWriter(
             out_dir / GROUP,
             None,
             {"ground": (np.bool_, ())},
-            {"stage": self.name, "sequence": unit, "fingerprint": ctx.artifact.fp},
-            capacity=sum(seq.n_points(s) for s in seq.scan_ids),
+            {"stage": self.name, "sequence": seq_id, "fingerprint": ctx.artifact.fp, **chunk_attrs},
+            capacity=sum(seq.n_points(s) for s in own),
         )
         n_points = n_ground = 0
         rows: dict[str, list] = {f.name: [] for f in SCANS_SCHEMA}
         scans: list[str] = []
         tp_all = fp_all = fn_all = 0
         patchwork_s = 0.0
-        for scan, points, labels in seq.iter_scans(with_labels=True):
+        for scan, points, labels in seq.iter_scans(own, with_labels=True):
             if segment is None or not params.stateful:
                 segment = make_segmenter(params)
             t0 = time.perf_counter()
@@ -162,20 +258,24 @@ class GroundStage(Stage):
                 tp_all, fp_all, fn_all = tp_all + conf[0], fp_all + conf[1], fn_all + conf[2]
             for key, value in zip(
                 ("sequence", "scan", "n_points", "n_ground", "tp", "fp", "fn"),
-                (unit, scan, len(mask), scan_ground, *conf),
+                (seq_id, scan, len(mask), scan_ground, *conf),
             ):
                 rows[key].append(value)
-        writer.group.attrs.update({"scans": scans, "skipped": seq.skipped})  # known only now
+        skipped = (seq.skipped[:opened_skipped] if not k else []) + seq.skipped[warm_skipped:]
+        writer.group.attrs.update({"scans": scans, "skipped": skipped})  # known only now
         writer.close()
         write_table(out_dir / SCANS_TABLE, rows, SCANS_SCHEMA)
-        stats = {
+        stats: dict[str, Any] = {
             "n_scans": len(scans),
             "n_points": n_points,
             "n_ground": n_ground,
             "ground_share": round(n_ground / n_points if n_points else 0.0, 6),
-            "skipped": seq.skipped,
+            "skipped": skipped,
             "timing": {"patchwork_s": round(patchwork_s, 4)},
         }
+        if chunk_attrs:
+            stats.update(chunk_attrs)
+            stats["timing"]["warmup_s"] = round(warmup_s, 4)
         if seq.has_labels and scans:
             stats["confusion"] = {"tp": tp_all, "fp": fp_all, "fn": fn_all}
             stats.update(prf(tp_all, fp_all, fn_all))
@@ -201,7 +301,7 @@ class GroundStage(Stage):
         import pyarrow as pa
 
         reader = GroundReader(artifact)
-        tables = [reader.scans_table(u) for u in units]
+        tables = [reader.unit_table(u) for u in units]
         if not tables:
             return {}
         t = pa.concat_tables(tables).to_pydict()
@@ -220,6 +320,6 @@ class GroundStage(Stage):
     def scan_values(self, artifact, units):
         reader = GroundReader(artifact)
         for unit in units:
-            g = reader.group(unit)
+            g = RaggedGroup(reader.unit_dir(unit) / GROUP)
             for i, scan in enumerate(g.attrs["scans"]):
-                yield unit, scan, g.scan("ground", i).astype(np.int32)
+                yield parse_unit(unit)[0], scan, g.scan("ground", i).astype(np.int32)
