@@ -14,7 +14,7 @@ EXPORT ?= $(if $(filter sim,$(DATASET)),exports/link,exports/link-$(DATASET))
 STORE ?= artifacts
 JOBS ?= 2
 
-.PHONY: setup test check format docs pseudolabels baselines ground sim sim-dev sim-nuscenes sim-pandaset sim-test train test-scores paper-tables bench clean
+.PHONY: setup test check format docs pseudolabels baselines ground sim sim-dev sim-kitti00 sim-nuscenes sim-pandaset sim-test train test-scores paper-tables bench clean
 
 setup: $(VENV)/.installed $(VENV)/.kernels
 
@@ -94,6 +94,10 @@ sim-dev: setup
 
 sim-test: setup
 	$(BIN)/sft3d simulate --split test
+
+# SemanticKITTI 00's length along its trajectory (4,541 scans, ≈ 9 GB, ≈ 25 min): what benchmarks/scale.py measures
+sim-kitti00: setup
+	$(BIN)/sft3d simulate --split kitti00
 
 # The other two layouts (git-ignored), once: a nuScenes v1.0-mini of 2 scenes × 200 sweeps (20 Hz,
 # 10 s each, as nuScenes' scenes are 20 s), a PandaSet folder of 2 sequences × 80 frames (10 Hz, 8 s, as PandaSet's).

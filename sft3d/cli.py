@@ -588,10 +588,11 @@ def compare(opts, methods, spec, as_json):
 )
 @click.option(
     "--split",
-    type=click.Choice(["training", "development", "test"]),
+    type=click.Choice(["training", "development", "test", "kitti00"]),
     default=None,
-    help="A declared split (sft3d/sim/splits.py): its seed, sequences, scans and folder; nothing is "
-    "written when the folder already holds it.",
+    help="A declared split (sft3d/sim/splits.py): its seed, sequences, scans and folder (kitti00: one "
+    "4,541-scan sequence along SemanticKITTI 00's trajectory in ../shared/data); nothing is written when "
+    "the folder already holds it.",
 )
 @click.option(
     "--n-sequences", "n_sequences", type=int, default=1, show_default=True, help="Number of sequences (00, 01, …)."
@@ -630,11 +631,13 @@ def simulate(out_dir, split, n_sequences, n_scans, seed, trajectory, calib, star
     Takes no pipeline options: it writes a dataset, not an artifact. --scans counts the
     sweeps (nuScenes) or frames (PandaSet) of each sequence. --split writes one of the declared
     kinds: training (what pseudo-labels and training read), development (where every choice is
-    made) and test (which only scores finished recipes); see `sft3d/sim/splits.py`.
+    made) and test (which only scores finished recipes), and kitti00 (SemanticKITTI 00's length
+    and trajectory, for measuring); see `sft3d/sim/splits.py`.
 
     \b
     Example:
         sft3d simulate --split development
+        sft3d simulate --split kitti00
         sft3d simulate --out data/sim --n-sequences 2 --scans 120 --seed 0
         sft3d simulate --out data/sim_nuscenes --format nuscenes --scans 200
     """
@@ -643,11 +646,13 @@ def simulate(out_dir, split, n_sequences, n_scans, seed, trajectory, calib, star
 
     first = 0
     if split is not None:
-        if trajectory or fmt != "semantickitti":
+        if trajectory or calib or start or fmt != "semantickitti":
             raise click.UsageError(
-                "--split writes generated streets in the SemanticKITTI layout: no --trajectory or --format"
+                "--split writes its own sequences in the SemanticKITTI layout: no --trajectory, --calib, --start "
+                "or --format"
             )
         out, declared = split_settings(split, out_dir)
+        trajectory, calib = declared.trajectory, declared.calib
         first = sequences_present(out, declared)
         if first == declared.n_sequences:
             click.echo(f"{out}: already holds the {split} split (seed {declared.seed}); nothing to write")

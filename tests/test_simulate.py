@@ -229,3 +229,69 @@ def test_a_trajectory_that_stops_jitters_and_reverses_keeps_every_car_out_of_the
         oncoming = [a for a in scene.agents if a.semantic == CAR and a.motion.speed < 0]
         assert oncoming and all(a.motion.lateral == 2 * EGO_LATERAL for a in oncoming)
     assert checked >= 3, "too few cars in the ego's lane: the test would prove little"
+
+
+def _scan_bytes(scene, indices):
+    renderer, sensor = Renderer(SensorModel()), SensorModel()
+    from sft3d.sim.writer import sensor_poses
+
+    poses = sensor_poses(scene, sensor)
+    out = []
+    for i in indices:
+        scan = renderer.render(
+            scene, float(scene.ego.times[i]), poses[i, :3, 3], float(scene.ego.yaw[i]), np.random.default_rng([4, i])
+        )
+        out.append(scan.points.tobytes() + scan.labels.tobytes())
+    return out
+
+
+def test_the_street_ground_is_the_same_whatever_its_tiles_and_cache(monkeypatch):
+    """The ground is built tile by tile as the sensor reaches it: other tile sizes and a cache so small
+    that tiles are evicted and built again give the same scans, bit for bit."""
+    from sft3d.sim import ground
+
+    def scene():
+        return street_scene(np.random.default_rng([5, 0, 0]), 30, 0.1)
+
+    expected = _scan_bytes(scene(), [0, 29])
+    monkeypatch.setattr(ground, "TILE", 37)
+    monkeypatch.setattr(ground, "CACHED_TILES", 4)
+    small = scene()
+    assert _scan_bytes(small, [0, 29]) == expected
+    assert len(small.ground._tiles) <= 4 and small.ground.tiles_built > 4 * 10  # built, evicted, built again
+    block = small.ground.near(float(small.ego.xy[0, 0]), float(small.ego.xy[0, 1]), 30.0)
+    x = small.ego.xy[0, 0] + np.linspace(-29, 29, 500)
+    y = small.ego.xy[0, 1] + np.linspace(29, -29, 500)
+    np.testing.assert_array_equal(block.height_at(x, y), small.ground.height_at(x, y))
+    np.testing.assert_array_equal(block.class_at(x, y), small.ground.class_at(x, y))
+    with pytest.raises(ValueError, match="does not hold"):
+        block.height_at(x + 100, y)
+
+
+def test_a_long_street_keeps_only_the_tiles_near_the_sensor():
+    """SemanticKITTI 00's length on a generated street: a grid of ≈ 10⁸ cells of which a bounded cache
+    is ever in memory."""
+    from sft3d.sim import ground
+
+    scene = street_scene(np.random.default_rng([6, 0, 0]), 4541, 0.1)
+    nx, ny = scene.ground.shape
+    assert nx * ny > 5e7
+    _scan_bytes(scene, [4540])
+    assert len(scene.ground._tiles) <= ground.CACHED_TILES
+    assert len(scene.ground._tiles) * ground.TILE**2 < 0.3 * nx * ny
+
+
+def test_agents_near_finds_every_agent_the_sensor_can_see():
+    """The array pre-selection of agents never drops one that posing all of them would keep."""
+    scene = street_scene(np.random.default_rng([7, 0, 0]), 1000, 0.1)
+    assert len(scene.agents) > 150
+    for i in (0, 500, 999):
+        t, xy = float(scene.ego.times[i]), scene.ego.xy[i]
+        everyone = [
+            k for k, a in enumerate(scene.agents) if np.linalg.norm(a.posed(t, scene.ground)[0].center[:2] - xy) < 85
+        ]
+        near = scene.agents_near(t, xy, 85.0)
+        assert set(everyone) <= set(near) and len(near) < len(scene.agents) / 2
+        for k in near:  # the array positions are the ones Motion.pose gives
+            x, y, _ = scene.agents[k].motion.pose(t)
+            np.testing.assert_allclose(scene._motion.xy(t)[k], [x, y], atol=1e-9)

@@ -6,27 +6,39 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 from click.testing import CliRunner
 
 from sft3d.app.simulate import split_present
 from sft3d.cli import main
 from sft3d.sim import splits
-from sft3d.sim.splits import DEVELOPMENT, MANIFEST, SPLITS, TEST, TRAINING, Split, read_manifest, split_of
+from sft3d.sim.splits import (
+    DEVELOPMENT,
+    KITTI00,
+    MANIFEST,
+    SPLITS,
+    TEST,
+    TRAINING,
+    Split,
+    read_manifest,
+    split_of,
+)
 from sft3d.sim.writer import first_scan_bytes, simulate
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def test_no_training_sequence_is_a_development_or_test_sequence():
-    assert set(SPLITS) == {"training", "development", "test"}
-    assert not TRAINING.sequences() & TEST.sequences()
-    assert not TRAINING.sequences() & DEVELOPMENT.sequences()
-    assert not DEVELOPMENT.sequences() & TEST.sequences()
-    assert len({s.folder for s in SPLITS.values()}) == 3
+    assert set(SPLITS) == {"training", "development", "test", "kitti00"}
+    declared = list(SPLITS.values())
+    for k, a in enumerate(declared):
+        for b in declared[k + 1 :]:
+            assert not a.sequences() & b.sequences(), (a.name, b.name)
+    assert len({s.folder for s in SPLITS.values()}) == 4
     assert TEST.n_sequences >= 3  # a test set of several sequences, not one
     # what make uses is what the code declares
     makefile = (REPO / "Makefile").read_text()
-    for target, split in (("sim", TRAINING), ("sim-dev", DEVELOPMENT), ("sim-test", TEST)):
+    for target, split in (("sim", TRAINING), ("sim-dev", DEVELOPMENT), ("sim-test", TEST), ("sim-kitti00", KITTI00)):
         assert f"{target}: setup\n\t$(BIN)/sft3d simulate --split {split.name}\n" in makefile
     assert "--root data/sim_dev" in makefile and DEVELOPMENT.folder == "data/sim_dev"
     assert TEST.folder == "data/sim_test" and TRAINING.folder == "data/sim"
@@ -98,7 +110,8 @@ def test_a_folder_written_before_manifests_is_adopted_only_if_it_is_the_split(tm
 
 
 def test_split_of_reads_the_declared_splits():
-    assert splits.describe().count("\n") == 2 and "seed 200" in splits.describe()
+    assert splits.describe().count("\n") == 3 and "seed 200" in splits.describe()
+    assert "4541 scans along ../shared/data/" in splits.describe()
 
 
 def test_split_of_a_folder(tmp_path):
@@ -109,3 +122,41 @@ def test_split_of_a_folder(tmp_path):
     assert split_of(tmp_path) == "test"
     (tmp_path / MANIFEST).write_text("not json")
     assert split_of(tmp_path) is None
+
+
+KITTI_POSES = REPO.parent / "shared" / "data" / "semkitti-seq00-0to5" / "sequences" / "00"
+
+
+@pytest.mark.skipif(not KITTI_POSES.is_dir(), reason="needs ../shared/data (KITTI 00's poses_full.txt)")
+def test_a_split_along_a_trajectory_is_told_apart_by_its_poses(tmp_path, monkeypatch):
+    """kitti00 as a 3-scan stand-in: written along the poses file with the file's digest in the
+    manifest; the same seed and sizes on a generated street is another split's data, and so is the
+    same split along an edited poses file."""
+    out = tmp_path / "k"
+    small = Split(
+        "kitti00", KITTI00.seed, 1, 3, str(out), "stand-in",
+        trajectory=str(KITTI_POSES / "poses_full.txt"), calib=str(KITTI_POSES / "calib.txt"),
+    )  # fmt: skip
+    monkeypatch.setitem(SPLITS, "kitti00", small)
+    runner = CliRunner()
+    r = runner.invoke(main, ["simulate", "--split", "kitti00", "-q"])
+    assert r.exit_code == 0, r.output
+    record = read_manifest(out)
+    assert record["trajectory"]["name"] == "poses_full.txt" and record["trajectory"]["start"] == 0
+    assert len(record["trajectory"]["poses_blake2b"]) == 32 and split_of(out) == "kitti00"
+    assert len(list((out / "sequences" / "00" / "velodyne").glob("*.bin"))) == 3
+    generated = tmp_path / "g"
+    simulate(generated, 1, 3, seed=KITTI00.seed)
+    from sft3d.sim.splits import manifest, write_manifest
+
+    write_manifest(generated, manifest("semantickitti", KITTI00.seed, 1, 3, "kitti00"))
+    assert split_of(generated) is None
+    edited = tmp_path / "poses.txt"
+    edited.write_text((KITTI_POSES / "poses_full.txt").read_text().replace("1", "2", 1))
+    monkeypatch.setitem(SPLITS, "kitti00", Split("kitti00", KITTI00.seed, 1, 3, str(out), "x", trajectory=str(edited)))
+    assert split_of(out) is None
+    r = runner.invoke(main, ["simulate", "--split", "kitti00", "--trajectory", str(edited), "-q"])
+    assert r.exit_code != 0 and "no --trajectory" in r.output
+    monkeypatch.setitem(SPLITS, "kitti00", Split("kitti00", 1, 1, 3, str(out), "x", trajectory=str(tmp_path / "no")))
+    r = runner.invoke(main, ["simulate", "--split", "kitti00", "-q"])
+    assert r.exit_code != 0 and "which is not there" in r.output and len(r.output.strip().splitlines()) == 1

@@ -6,7 +6,16 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-from ..sim.splits import MANIFEST, SPLITS, Split, manifest, read_manifest, split_of, write_manifest
+from ..sim.splits import (
+    MANIFEST,
+    SPLITS,
+    Split,
+    manifest,
+    read_manifest,
+    split_of,
+    trajectory_record,
+    write_manifest,
+)
 
 FORMATS = ("semantickitti", "nuscenes", "pandaset")
 
@@ -56,8 +65,9 @@ def simulate(
         from ..sim.writer import simulate as write_sim
 
         ids = write_sim(Path(out_dir), n_sequences, n_scans, seed, traj, on_scan, first=0 if traj else first)
-    if traj is None:  # a generated street: the manifest says which sequences these are
-        write_manifest(Path(out_dir), manifest(fmt, seed, n_sequences, n_scans, split))
+    # the manifest says which sequences these are (for a trajectory: which poses file, by its digest)
+    along = trajectory_record(Path(trajectory), start) if trajectory else None
+    write_manifest(Path(out_dir), manifest(fmt, seed, n_sequences, n_scans, split, along))
     return ids
 
 
@@ -107,6 +117,12 @@ def split_settings(name: str, out_dir: str | None) -> tuple[Path, Split]:
     if name not in SPLITS:
         raise ConfigError(f"--split {name!r}: one of {', '.join(SPLITS)}")
     split = SPLITS[name]
+    for what in (split.trajectory, split.calib):
+        if what is not None and not Path(what).is_file():
+            raise ConfigError(
+                f"--split {name}: drives along {what}, which is not there (the shared data beside the repo, "
+                "../shared/data; run from the repo's root)"
+            )
     return Path(out_dir or split.folder), split
 
 
@@ -129,7 +145,7 @@ def sequences_present(out: Path, split: Split) -> int:
     record = read_manifest(out)
     if record is not None and _earlier_version(record, split, out):
         return int(record["n_sequences"])
-    if record is None and _holds_split(out, split):  # written before manifests existed: adopted
+    if record is None and split.trajectory is None and _holds_split(out, split):  # before manifests: adopted
         write_manifest(out, manifest("semantickitti", split.seed, split.n_sequences, split.n_scans, split.name))
         return split.n_sequences
     held = (

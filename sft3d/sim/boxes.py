@@ -41,7 +41,8 @@ def local_extent(agent: Agent) -> tuple[np.ndarray, np.ndarray]:
 def agent_boxes(scene: Scene, t: float, near: np.ndarray, max_range: float) -> list[AgentBox]:
     """The boxes of every agent within ``max_range`` (horizontally) of ``near`` (2,) at time t."""
     out = []
-    for a in scene.agents:
+    for k in scene.agents_near(t, near, max_range):
+        a = scene.agents[k]
         posed = a.posed(t, scene.ground)
         x, y, yaw = a.motion.pose(t)
         if np.hypot(x - near[0], y - near[1]) > max_range:

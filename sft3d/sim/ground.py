@@ -7,6 +7,7 @@ sidewalk. Along the street: a gentle grade with slow waves.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,98 +37,98 @@ class StreetProfile:
         return self.road_half_width + self.strip_width
 
 
-class GroundRaster:
-    """Height (metres) and class of the ground on a regular grid in the world frame."""
+def _bilinear(fx: np.ndarray, fy: np.ndarray, nx: int, ny: int, cells) -> np.ndarray:
+    """Bilinear height at fractional grid coordinates (fx, fy) of an (nx, ny) grid; NaN outside it.
+    ``cells(i, j)`` gives the heights of integer cells (arrays of global indices, all inside)."""
+    i = np.floor(fx).astype(np.int64)
+    j = np.floor(fy).astype(np.int64)
+    ok = (i >= 0) & (j >= 0) & (i < nx - 1) & (j < ny - 1)
+    i, j = i[ok], j[ok]  # only cells of the grid are looked up (a block need not hold cell (0, 0))
+    u = fx[ok] - i
+    v = fy[ok] - j
+    h = np.full(np.shape(fx), np.nan)
+    h[ok] = (
+        cells(i, j) * (1 - u) * (1 - v)
+        + cells(i + 1, j) * u * (1 - v)
+        + cells(i, j + 1) * (1 - u) * v
+        + cells(i + 1, j + 1) * u * v
+    )
+    return h
 
-    def __init__(self, x0: float, y0: float, res: float, height: np.ndarray, cls: np.ndarray):
+
+def _index_range(grid: GroundRaster | StreetGround, x: float, y: float, radius: float) -> tuple[int, int, int, int]:
+    """Global cell indices [i0, i1) × [j0, j1) of the square of half-size ``radius`` around (x, y)."""
+    i0 = max(0, int((x - radius - grid.x0) / grid.res))
+    i1 = min(grid.shape[0], int((x + radius - grid.x0) / grid.res) + 1)
+    j0 = max(0, int((y - radius - grid.y0) / grid.res))
+    j1 = min(grid.shape[1], int((y + radius - grid.y0) / grid.res) + 1)
+    return i0, i1, j0, j1
+
+
+class GroundRaster:
+    """Height (metres) and class of the ground on a regular grid in the world frame: a block of it.
+
+    The grid is ``shape`` cells of ``res`` metres from (x0, y0); the block holds the cells from index
+    (``i0``, ``j0``) on (all of them by default). Lookups index the grid globally, so a block answers
+    bit for bit as the whole grid would, for any point whose cells it holds (a street's ground is built
+    in blocks: :class:`StreetGround`)."""
+
+    def __init__(
+        self,
+        x0: float,
+        y0: float,
+        res: float,
+        height: np.ndarray,
+        cls: np.ndarray,
+        shape: tuple[int, int] | None = None,
+        i0: int = 0,
+        j0: int = 0,
+    ):
         self.x0, self.y0, self.res = x0, y0, res
         self.height = height.astype(np.float32)
         self.cls = cls.astype(np.uint8)
+        self.shape: tuple[int, int] = shape or (int(self.height.shape[0]), int(self.height.shape[1]))
+        self.i0, self.j0 = i0, j0
 
     @classmethod
     def flat(cls, x_range=(-120, 120), y_range=(-120, 120), z: float = 0.0, res: float = 0.5, klass: int = ROAD):
         nx, ny = int((x_range[1] - x_range[0]) / res) + 1, int((y_range[1] - y_range[0]) / res) + 1
         return cls(x_range[0], y_range[0], res, np.full((nx, ny), z), np.full((nx, ny), klass))
 
-    @classmethod
-    def street(
-        cls,
-        path: Path,
-        road_center_offset: float,
-        profile: StreetProfile,
-        parking: np.ndarray,
-        rng: np.random.Generator,
-        margin: float = 115.0,
-        res: float = 0.2,
-    ) -> GroundRaster:
-        """Raster the corridor around ``path``; ``parking`` is a (k, 2) list of [s0, s1) stretches."""
-        lo = path.xy.min(0) - margin
-        hi = path.xy.max(0) + margin
-        nx, ny = int(np.ceil((hi[0] - lo[0]) / res)) + 1, int(np.ceil((hi[1] - lo[1]) / res)) + 1
-        gx = lo[0] + res * np.arange(nx)
-        gy = lo[1] + res * np.arange(ny)
-        X, Y = np.meshgrid(gx, gy, indexing="ij")
-        s, lat = path.project(np.stack([X.ravel(), Y.ravel()], 1))
-        lat = lat - road_center_offset
-        a = np.abs(lat)
-        along = profile.grade * s + profile.wave_amplitude * np.sin(2 * np.pi * s / profile.wave_length)
-        h = along.copy()
-        in_road = a < profile.road_half_width
-        h += np.where(in_road, profile.crown * (1 - (a / profile.road_half_width) ** 2), 0.0)
-        side_walk_w = np.where(lat > 0, profile.sidewalk_left, profile.sidewalk_right)
-        beyond = a >= profile.curb
-        h += np.where(beyond, profile.curb_height, 0.0)
-        terrain = a >= profile.curb + side_walk_w
-        # smooth undulation from a few random plane waves, faded in away from the sidewalk
-        waves = np.zeros_like(h)
-        for _ in range(4):
-            k = rng.uniform(2 * np.pi / 30, 2 * np.pi / 8) * np.array([np.cos(th := rng.uniform(0, np.pi)), np.sin(th)])
-            waves += np.sin(k[0] * X.ravel() + k[1] * Y.ravel() + rng.uniform(0, 2 * np.pi)) / 4
-        fade = np.clip((a - profile.curb - side_walk_w) / 4.0, 0, 1)
-        h += np.where(terrain, profile.terrain_amplitude * waves * fade + 0.02 * fade, 0.0)
-        in_parking = np.zeros(len(s), dtype=bool)
-        for s0, s1 in np.asarray(parking).reshape(-1, 2):
-            in_parking |= (s >= s0) & (s < s1)
-        klass = np.full(len(s), TERRAIN, dtype=np.uint8)
-        klass[beyond & ~terrain] = SIDEWALK
-        klass[~beyond] = ROAD
-        klass[~beyond & ~in_road & in_parking] = PARKING
-        return cls(lo[0], lo[1], res, h.reshape(nx, ny), klass.reshape(nx, ny))
+    def _cells(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        return self.height[self._local(i, j)]
+
+    def _local(self, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Block indices of global cells; a cell outside the block is a bug (numpy would wrap it)."""
+        li, lj = i - self.i0, j - self.j0
+        if (
+            self.height.shape != self.shape
+            and len(li)
+            and (li.min() < 0 or lj.min() < 0 or li.max() >= self.height.shape[0] or lj.max() >= self.height.shape[1])
+        ):
+            raise ValueError("a ground block was asked for cells it does not hold")
+        return li, lj
+
+    def near(self, x: float, y: float, radius: float) -> GroundRaster:
+        """The ground within ``radius`` of (x, y): this raster itself (it is all in memory)."""
+        return self
 
     # --- lookups -------------------------------------------------------------------------------
     def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Bilinear height; NaN outside the raster."""
+        """Bilinear height; NaN outside the grid."""
         fx = (np.asarray(x) - self.x0) / self.res
         fy = (np.asarray(y) - self.y0) / self.res
-        i = np.floor(fx).astype(np.int64)
-        j = np.floor(fy).astype(np.int64)
-        nx, ny = self.height.shape
-        ok = (i >= 0) & (j >= 0) & (i < nx - 1) & (j < ny - 1)
-        i = np.where(ok, i, 0)
-        j = np.where(ok, j, 0)
-        u = fx - i
-        v = fy - j
-        H = self.height
-        h = (
-            H[i, j] * (1 - u) * (1 - v)
-            + H[i + 1, j] * u * (1 - v)
-            + H[i, j + 1] * (1 - u) * v
-            + H[i + 1, j + 1] * u * v
-        )
-        return np.where(ok, h, np.nan)
+        return _bilinear(fx, fy, self.shape[0], self.shape[1], self._cells)
 
     def class_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        i = np.clip(np.rint((np.asarray(x) - self.x0) / self.res).astype(np.int64), 0, self.cls.shape[0] - 1)
-        j = np.clip(np.rint((np.asarray(y) - self.y0) / self.res).astype(np.int64), 0, self.cls.shape[1] - 1)
-        return self.cls[i, j]
+        i = np.clip(np.rint((np.asarray(x) - self.x0) / self.res).astype(np.int64), 0, self.shape[0] - 1)
+        j = np.clip(np.rint((np.asarray(y) - self.y0) / self.res).astype(np.int64), 0, self.shape[1] - 1)
+        return self.cls[self._local(i, j)]
 
     def local_range(self, x: float, y: float, radius: float) -> tuple[float, float]:
         """Min and max height within a square of half-size ``radius`` around (x, y)."""
-        i0 = max(0, int((x - radius - self.x0) / self.res))
-        i1 = min(self.height.shape[0], int((x + radius - self.x0) / self.res) + 1)
-        j0 = max(0, int((y - radius - self.y0) / self.res))
-        j1 = min(self.height.shape[1], int((y + radius - self.y0) / self.res) + 1)
-        win = self.height[i0:i1, j0:j1]
+        i0, i1, j0, j1 = _index_range(self, x, y, radius)
+        win = self.height[i0 - self.i0 : i1 - self.i0, j0 - self.j0 : j1 - self.j0]
         return float(win.min()), float(win.max())
 
     def intersect(
@@ -175,3 +176,138 @@ class GroundRaster:
             a = np.where(under, a, m)
         t_out[idx] = 0.5 * (a + b)
         return t_out
+
+
+TILE = 128  # cells along a tile's side (25.6 m at the street's 0.2 m)
+CACHED_TILES = 1024  # tiles kept (≈ 80 KB each): the sensor's reach needs ≈ 50, a street's shapes ≈ 5 a tile
+
+
+class StreetGround:
+    """The ground of a street corridor: the grid over ``path``'s bounding box plus ``margin``, built in
+    tiles of TILE × TILE cells as lookups reach them and kept in a bounded cache, so that memory is set
+    by the sensor's reach, not by the street's length (a 4,541-scan street's whole grid is ≈ 100 M
+    cells). Each cell's height and class are computed from its own position alone, so any tiling gives
+    the bytes the whole grid gives.
+
+    ``parking`` is a (k, 2) list of [s0, s1) stretches along the path (metres of arc length)."""
+
+    def __init__(
+        self,
+        path: Path,
+        road_center_offset: float,
+        profile: StreetProfile,
+        parking: np.ndarray,
+        rng: np.random.Generator,
+        margin: float = 115.0,
+        res: float = 0.2,
+    ):
+        lo = path.xy.min(0) - margin
+        hi = path.xy.max(0) + margin
+        self.x0, self.y0, self.res = lo[0], lo[1], res
+        self.shape = (int(np.ceil((hi[0] - lo[0]) / res)) + 1, int(np.ceil((hi[1] - lo[1]) / res)) + 1)
+        self.path, self.offset, self.profile = path, road_center_offset, profile
+        self.parking = np.asarray(parking, dtype=np.float64).reshape(-1, 2)
+        # smooth undulation of the terrain: a few random plane waves (wave vector (2,) 1/m, phase)
+        self.waves = []
+        for _ in range(4):
+            k = rng.uniform(2 * np.pi / 30, 2 * np.pi / 8) * np.array([np.cos(th := rng.uniform(0, np.pi)), np.sin(th)])
+            self.waves.append((k, rng.uniform(0, 2 * np.pi)))
+        self._tiles: OrderedDict[tuple[int, int], GroundRaster] = OrderedDict()
+        self.tiles_built = 0  # how many tiles were computed (a tile evicted and needed again counts twice)
+
+    # --- tiles ---------------------------------------------------------------------------------
+    def _tile(self, ti: int, tj: int) -> GroundRaster:
+        tile = self._tiles.get((ti, tj))
+        if tile is not None:
+            self._tiles.move_to_end((ti, tj))
+            return tile
+        tile = self._build(ti, tj)
+        self._tiles[(ti, tj)] = tile
+        if len(self._tiles) > CACHED_TILES:
+            self._tiles.popitem(last=False)
+        return tile
+
+    def _build(self, ti: int, tj: int) -> GroundRaster:
+        """Heights and classes of one tile's cells (the profile across the street, module docstring)."""
+        profile, res = self.profile, self.res
+        i0, j0 = ti * TILE, tj * TILE
+        i1, j1 = min(self.shape[0], i0 + TILE), min(self.shape[1], j0 + TILE)
+        X, Y = np.meshgrid(self.x0 + res * np.arange(i0, i1), self.y0 + res * np.arange(j0, j1), indexing="ij")
+        x, y = X.ravel(), Y.ravel()
+        s, lat = self.path.project(np.stack([x, y], 1))
+        lat = lat - self.offset
+        a = np.abs(lat)
+        along = profile.grade * s + profile.wave_amplitude * np.sin(2 * np.pi * s / profile.wave_length)
+        h = along.copy()
+        in_road = a < profile.road_half_width
+        h += np.where(in_road, profile.crown * (1 - (a / profile.road_half_width) ** 2), 0.0)
+        side_walk_w = np.where(lat > 0, profile.sidewalk_left, profile.sidewalk_right)
+        beyond = a >= profile.curb
+        h += np.where(beyond, profile.curb_height, 0.0)
+        terrain = a >= profile.curb + side_walk_w
+        waves = np.zeros_like(h)
+        for k, phase in self.waves:
+            waves += np.sin(k[0] * x + k[1] * y + phase) / 4
+        fade = np.clip((a - profile.curb - side_walk_w) / 4.0, 0, 1)  # the waves fade in off the sidewalk
+        h += np.where(terrain, profile.terrain_amplitude * waves * fade + 0.02 * fade, 0.0)
+        in_parking = np.zeros(len(s), dtype=bool)
+        for s0, s1 in self.parking:
+            in_parking |= (s >= s0) & (s < s1)
+        klass = np.full(len(s), TERRAIN, dtype=np.uint8)
+        klass[beyond & ~terrain] = SIDEWALK
+        klass[~beyond] = ROAD
+        klass[~beyond & ~in_road & in_parking] = PARKING
+        shape = (i1 - i0, j1 - j0)
+        self.tiles_built += 1
+        return GroundRaster(self.x0, self.y0, res, h.reshape(shape), klass.reshape(shape), self.shape, i0, j0)
+
+    def _gather(self, i: np.ndarray, j: np.ndarray, field: str) -> np.ndarray:
+        """``field`` ("height" or "cls") of global cells (i, j) (same shapes, inside the grid)."""
+        ti, tj = i // TILE, j // TILE
+        key = ti * (self.shape[1] // TILE + 1) + tj
+        first = self._tile(int(ti.flat[0]), int(tj.flat[0])) if i.size else None
+        out = np.empty(i.shape, dtype=np.float32 if field == "height" else np.uint8)
+        if first is not None and (key == key.flat[0]).all():  # one tile: the common case
+            out[...] = getattr(first, field)[i - first.i0, j - first.j0]
+            return out
+        for k in np.unique(key):
+            m = key == k
+            tile = self._tile(int(ti[m].flat[0]), int(tj[m].flat[0]))
+            out[m] = getattr(tile, field)[i[m] - tile.i0, j[m] - tile.j0]
+        return out
+
+    def near(self, x: float, y: float, radius: float) -> GroundRaster:
+        """The block of the grid within ``radius`` of (x, y) (one cell more on each side), in memory:
+        what one scan's rays look up."""
+        i0, i1, j0, j1 = _index_range(self, x, y, radius + 2 * self.res)
+        i0, j0 = max(0, i0 - 1), max(0, j0 - 1)
+        i1, j1 = min(self.shape[0], i1 + 1), min(self.shape[1], j1 + 1)
+        height = np.empty((i1 - i0, j1 - j0), dtype=np.float32)
+        cls = np.empty((i1 - i0, j1 - j0), dtype=np.uint8)
+        for ti in range(i0 // TILE, (i1 - 1) // TILE + 1):
+            for tj in range(j0 // TILE, (j1 - 1) // TILE + 1):
+                tile = self._tile(ti, tj)
+                a0, a1 = max(i0, tile.i0), min(i1, tile.i0 + tile.height.shape[0])
+                b0, b1 = max(j0, tile.j0), min(j1, tile.j0 + tile.height.shape[1])
+                sel = (slice(a0 - tile.i0, a1 - tile.i0), slice(b0 - tile.j0, b1 - tile.j0))
+                height[a0 - i0 : a1 - i0, b0 - j0 : b1 - j0] = tile.height[sel]
+                cls[a0 - i0 : a1 - i0, b0 - j0 : b1 - j0] = tile.cls[sel]
+        return GroundRaster(self.x0, self.y0, self.res, height, cls, self.shape, i0, j0)
+
+    # --- lookups (as GroundRaster's, for points anywhere) --------------------------------------
+    def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Bilinear height; NaN outside the grid."""
+        fx = (np.asarray(x) - self.x0) / self.res
+        fy = (np.asarray(y) - self.y0) / self.res
+        return _bilinear(fx, fy, self.shape[0], self.shape[1], lambda i, j: self._gather(i, j, "height"))
+
+    def class_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        i = np.clip(np.rint((np.asarray(x) - self.x0) / self.res).astype(np.int64), 0, self.shape[0] - 1)
+        j = np.clip(np.rint((np.asarray(y) - self.y0) / self.res).astype(np.int64), 0, self.shape[1] - 1)
+        return self._gather(i, j, "cls")
+
+    def local_range(self, x: float, y: float, radius: float) -> tuple[float, float]:
+        return self.near(x, y, radius).local_range(x, y, radius)
+
+    def intersect(self, origin: np.ndarray, d: np.ndarray, max_range: float, **kw) -> np.ndarray:
+        return self.near(origin[0], origin[1], max_range).intersect(origin, d, max_range, **kw)

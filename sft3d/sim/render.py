@@ -78,7 +78,8 @@ class Renderer:
         # ground, in the world frame (the sensor is upright: only the heading rotates rays)
         c, s = np.cos(yaw), np.sin(yaw)
         world = np.stack([c * flat[:, 0] - s * flat[:, 1], s * flat[:, 0] + c * flat[:, 1], flat[:, 2]], axis=1)
-        rng_t[:] = scene.ground.intersect(origin, world, sensor.max_range)
+        ground = scene.ground.near(origin[0], origin[1], sensor.max_range)  # what this scan's rays can reach
+        rng_t[:] = ground.intersect(origin, world, sensor.max_range)
         cos_i[:] = np.abs(flat[:, 2])
 
         shapes = to_sensor_frame(scene.shapes_near(t, origin[:2], sensor.max_range), origin, yaw)
@@ -131,7 +132,7 @@ class Renderer:
         inst = np.zeros(len(idx), dtype=np.uint32)
         g = src == GROUND_ID
         p_world = origin[:2] + r_clean[g, None] * world[idx[g], :2]
-        gcls = scene.ground.class_at(p_world[:, 0], p_world[:, 1])
+        gcls = ground.class_at(p_world[:, 0], p_world[:, 1])
         sem[g] = GROUND_SEMANTIC[gcls]
         refl[g] = GROUND_REFLECTANCE[gcls]
         o = src == OUTLIER_ID

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .ground import GroundRaster, StreetProfile
+from .ground import GroundRaster, StreetGround, StreetProfile
 from .path import Path, generated_path
 
 BOX, CYLINDER, ELLIPSOID = 0, 1, 2
@@ -89,7 +89,7 @@ class Agent:
     shapes: list[Shape]
     motion: Motion
 
-    def posed(self, t: float, ground: GroundRaster) -> list[Shape]:
+    def posed(self, t: float, ground: GroundRaster | StreetGround) -> list[Shape]:
         x, y, yaw = self.motion.pose(t)
         z = float(np.nan_to_num(ground.height_at(np.array([x]), np.array([y]))[0]))
         c, s = np.cos(yaw), np.sin(yaw)
@@ -161,7 +161,7 @@ class Ego:
 
 @dataclass
 class Scene:
-    ground: GroundRaster
+    ground: GroundRaster | StreetGround
     static: list[Shape]
     agents: list[Agent] = field(default_factory=list)
     ego: Ego | None = None
@@ -170,17 +170,60 @@ class Scene:
     def __post_init__(self) -> None:
         self._static_centers = np.array([s.center for s in self.static]).reshape(-1, 3)
         self._static_radii = np.array([s.radius() for s in self.static])
+        # how far (m) an agent's first shape's centre lies from its own origin, horizontally
+        self._reach = max((float(np.hypot(*a.shapes[0].center[:2])) for a in self.agents), default=0.0)
+
+    def agents_near(self, t: float, xy: np.ndarray, radius: float) -> list[int]:
+        """Indices of the agents whose origin can be within ``radius`` (m, horizontally) of ``xy`` at
+        time t, in order: a superset (1 m to spare for rounding), found with one array computation
+        instead of posing every agent of a long street at every scan."""
+        if not self.agents:
+            return []
+        if not hasattr(self, "_motion"):
+            self._motion = _MotionTable(self.agents)
+        d = np.hypot(*(self._motion.xy(t) - xy).T)
+        return [int(k) for k in np.flatnonzero(d < radius + self._reach + 1.0)]
 
     def shapes_near(self, t: float, xy: np.ndarray, max_range: float) -> list[Shape]:
-        """Static shapes that can be within range of ``xy``, and every agent posed at time t."""
+        """Static shapes that can be within range of ``xy``, and the agents posed at time t whose
+        first shape is within ``max_range`` + 5 m."""
         out = []
         if len(self.static):
             d = np.linalg.norm(self._static_centers[:, :2] - xy, axis=1) - self._static_radii
             out = [self.static[i] for i in np.flatnonzero(d < max_range)]
-        for a in self.agents:
-            posed = a.posed(t, self.ground)
+        for k in self.agents_near(t, xy, max_range + 5):
+            posed = self.agents[k].posed(t, self.ground)
             if np.linalg.norm(posed[0].center[:2] - xy) < max_range + 5:
                 out.extend(posed)
+        return out
+
+
+class _MotionTable:
+    """Every agent's motion as arrays: their origins' (x, y) at a time t in one computation (the same
+    formulas as :meth:`Motion.pose`, to rounding)."""
+
+    def __init__(self, agents: list[Agent]):
+        m = [a.motion for a in agents]
+        self.speed = np.array([x.speed for x in m])
+        self.t_start = np.array([x.t_start for x in m])
+        self.t_stop = np.array([x.t_stop for x in m])
+        self.on_path = np.array([x.path is not None for x in m])
+        self.s0 = np.array([x.s0 for x in m])
+        self.lateral = np.array([x.lateral for x in m])
+        self.start = np.array([x.start for x in m], dtype=np.float64).reshape(-1, 2)
+        self.heading = np.array([x.heading for x in m])
+        paths = {id(x.path): x.path for x in m if x.path is not None}
+        if len(paths) > 1:
+            raise ValueError("agents on more than one path")
+        self.path = next(iter(paths.values()), None)
+
+    def xy(self, t: float) -> np.ndarray:
+        """(A, 2) metres, world frame."""
+        d = self.speed * (np.clip(t, self.t_start, self.t_stop) - self.t_start)
+        out = self.start + np.abs(d)[:, None] * np.stack([np.cos(self.heading), np.sin(self.heading)], 1)
+        if self.path is not None and self.on_path.any():
+            k = self.on_path
+            out[k] = self.path.offset(self.s0[k] + d[k], self.lateral[k])
         return out
 
 
@@ -258,7 +301,7 @@ def street_scene(  # noqa: C901
         if rng.random() < 0.6:
             parking.append((s, s + span))
         s += span + rng.uniform(10, 40)
-    ground = GroundRaster.street(path, center, profile, np.array(parking).reshape(-1, 2), rng)
+    ground = StreetGround(path, center, profile, np.array(parking).reshape(-1, 2), rng)
     ids = iter(range(1, 1 << 15))
     static: list[Shape] = []
     agents: list[Agent] = []

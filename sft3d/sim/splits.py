@@ -7,7 +7,9 @@ simulated sequence is identified by (seed, index): the generator seeds each one 
 SemanticKITTI scans in ``../shared/data`` are a second test set.
 
 ``sft3d simulate --split NAME`` writes a split to its folder with a manifest (:data:`MANIFEST`);
-``make sim``, ``make sim-dev`` and ``make sim-test`` call it.
+``make sim``, ``make sim-dev`` and ``make sim-test`` call it. A fourth split, ``kitti00``, is for
+measuring, not for choosing or scoring: one sequence of SemanticKITTI 00's length (4,541 scans) along
+its trajectory (``../shared/data``'s ``poses_full.txt``), what ``benchmarks/scale.py`` runs.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ class Split:
     n_scans: int
     folder: str
     use: str
+    trajectory: str | None = None  # a KITTI poses.txt to drive along (path from the repo), else a generated street
+    calib: str | None = None  # the calib.txt with its Tr
 
     def sequences(self) -> set[tuple[int, int]]:
         """The (seed, index) of each of its sequences."""
@@ -43,11 +47,45 @@ TRAINING = Split(
 )
 DEVELOPMENT = Split("development", 100, 1, 120, "data/sim_dev", "every choice: parameters, recipes, defaults")
 TEST = Split("test", 200, 3, 120, "data/sim_test", "scores finished recipes only; no choice is made on it")
-SPLITS = {s.name: s for s in (TRAINING, DEVELOPMENT, TEST)}
+KITTI00_POSES = "../shared/data/semkitti-seq00-0to5/sequences/00"
+KITTI00 = Split(
+    "kitti00",
+    300,
+    1,
+    4541,
+    "data/sim_kitti00",
+    "measuring at SemanticKITTI 00's length along its trajectory (benchmarks/scale.py); no choice, no score",
+    trajectory=f"{KITTI00_POSES}/poses_full.txt",
+    calib=f"{KITTI00_POSES}/calib.txt",
+)
+SPLITS = {s.name: s for s in (TRAINING, DEVELOPMENT, TEST, KITTI00)}
 
 
-def manifest(fmt: str, seed: int, n_sequences: int, n_scans: int, split: str | None) -> dict:
-    return {"format": fmt, "seed": seed, "n_sequences": n_sequences, "n_scans": n_scans, "split": split}
+def manifest(
+    fmt: str, seed: int, n_sequences: int, n_scans: int, split: str | None, trajectory: dict | None = None
+) -> dict:
+    """What a simulated folder holds; ``trajectory`` (driven along a poses file): its ``poses_blake2b``
+    (hex digest of the file's bytes), ``start`` row and file ``name``."""
+    record = {"format": fmt, "seed": seed, "n_sequences": n_sequences, "n_scans": n_scans, "split": split}
+    if trajectory is not None:
+        record["trajectory"] = trajectory
+    return record
+
+
+def trajectory_record(poses: Path, start: int) -> dict:
+    """The manifest's ``trajectory`` entry for driving along ``poses`` from row ``start``."""
+    import hashlib
+
+    digest = hashlib.blake2b(Path(poses).read_bytes(), digest_size=16).hexdigest()
+    return {"name": Path(poses).name, "start": start, "poses_blake2b": digest}
+
+
+def _same_trajectory(record: dict, split: Split) -> bool:
+    held = record.get("trajectory")
+    if split.trajectory is None or held is None:
+        return split.trajectory is None and held is None
+    poses = Path(split.trajectory)
+    return poses.is_file() and isinstance(held, dict) and held == trajectory_record(poses, 0)
 
 
 def write_manifest(out: Path, record: dict) -> None:
@@ -77,14 +115,18 @@ def split_of(root: Path) -> str | None:
     for split in SPLITS.values():
         if record.get("seed") == split.seed and record.get("n_sequences") == split.n_sequences:
             if record.get("n_scans") == split.n_scans and record.get("format") == "semantickitti":
-                return split.name
+                if _same_trajectory(record, split):
+                    return split.name
     return None
 
 
 def describe() -> str:
     """One line per split (for help texts and the docs)."""
     return "\n".join(
-        f"{s.name}: seed {s.seed}, {s.n_sequences} × {s.n_scans} scans in {s.folder} ({s.use})" for s in SPLITS.values()
+        f"{s.name}: seed {s.seed}, {s.n_sequences} × {s.n_scans} scans"
+        + (f" along {s.trajectory}" if s.trajectory else "")
+        + f" in {s.folder} ({s.use})"
+        for s in SPLITS.values()
     )
 
 
