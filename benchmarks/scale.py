@@ -95,14 +95,14 @@ def tree_bytes(path: Path) -> int:
     return sum(p.lstat().st_size for p in path.rglob("*") if p.is_file()) if path.exists() else 0
 
 
-def measure(n: int, work: Path, results: dict, redo: bool, save) -> None:
-    """Every step at length ``n`` not measured yet (all with ``redo``)."""
+def measure(n: int, work: Path, results: dict, redo: bool, save, only: set[str] | None = None) -> None:
+    """Every step at length ``n`` not measured yet (all with ``redo``), of ``only`` if given."""
     done = results.setdefault(str(n), {})
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout
     logs = work / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     for name, args in steps(n, work):
-        if name in done and not redo:
+        if (name in done and not redo) or (only is not None and name not in only):
             continue
         if name == "simulate" and redo:
             shutil.rmtree(work / f"data_{n}", ignore_errors=True)
@@ -234,7 +234,8 @@ def main() -> None:
     ap.add_argument("--sizes", default="120,1000,4541", help="sequence lengths; 4541 runs along KITTI 00")
     ap.add_argument("--work", type=Path, default=Path(os.environ.get("SFT3D_SCALE_WORK", "scale-work")))
     ap.add_argument("--plot", type=Path, default=REPO / "docs" / "results" / "scale.png")
-    ap.add_argument("--redo", action="store_true", help="measure every step again")
+    ap.add_argument("--redo", action="store_true", help="measure the steps again")
+    ap.add_argument("--steps", default=None, help="only these steps (comma-separated, e.g. objects,synth)")
     ap.add_argument("--report-only", action="store_true", help="print what scale.json holds, run nothing")
     args = ap.parse_args()
     work = args.work.resolve()
@@ -249,7 +250,7 @@ def main() -> None:
 
     if not args.report_only:
         for n in (int(s) for s in args.sizes.split(",")):
-            measure(n, work, results, args.redo, save)
+            measure(n, work, results, args.redo, save, set(args.steps.split(",")) if args.steps else None)
     print(table(results))
     print()
     print(targets(results))
