@@ -115,6 +115,8 @@ def measure(n: int, work: Path, results: dict, redo: bool, save, only: set[str] 
         if record is not None:
             units = [u.get("timing", {}) for u in record["units"].values()]
             row["units"] = len(units)
+            # a unit named by its sequence alone covers the whole sequence (else a window or a chunk of it)
+            row["per_sequence"] = all("/" not in name for name in record["units"])
             row["unit_wall_s"] = [float(t.get("wall_s", 0.0)) for t in units]
             row["unit_peak_rss_mb"] = max((float(t.get("worker_peak_rss_mb", 0.0)) for t in units), default=0.0)
             row["store_bytes"] = tree_bytes(store / name)
@@ -150,7 +152,7 @@ def table(results: dict) -> str:
 def projection(results: dict) -> str:
     """SemanticKITTI 00–10 from the longest run's unit times: units' seconds per scan × 23,201 scans
     over N workers, never below the longest unit (a per-sequence unit scaled to sequence 02's 4,661
-    scans; a bounded unit as measured). Overheads of starting commands and tasks are not in it."""
+    scans; a window or chunk as measured). Overheads of starting commands and tasks are not in it."""
     n = max(int(k) for k in results)
     run = results[str(n)]
     total_scans = sum(KITTI_00_10.values())
@@ -169,7 +171,7 @@ def projection(results: dict) -> str:
             continue
         walls = row["unit_wall_s"]
         per_scan = sum(walls) / n
-        longest = max(walls) * (longest_seq / n if len(walls) == 1 else 1.0)
+        longest = max(walls) * (longest_seq / n if row.get("per_sequence") else 1.0)
         per_stage[stage] = (per_scan * total_scans, longest, len(walls))
     for workers in (1, 2, 16, 64, 256, 1024):
         hours, bound = 0.0, []
