@@ -63,13 +63,16 @@ def steps(n: int, work: Path) -> list[tuple[str, list[str]]]:
     return out
 
 
-def timed(args: list[str], log: Path) -> dict:
-    """Run ``sft3d ARGS`` under GNU time; wall seconds and the peak RSS (MB) of its largest process."""
+def timed(args: list[str], log: Path, lock: Path | None = None) -> dict:
+    """Run ``sft3d ARGS`` under GNU time; wall seconds and the peak RSS (MB) of its largest process.
+    With ``lock``: inside ``flock LOCK`` (timed once it holds it), so that other heavy jobs sharing
+    that lock never run beside a measured step."""
     tfile = log.with_suffix(".time")
+    command = ["/usr/bin/time", "-v", "-o", str(tfile), *SFT3D, *args]
+    if lock is not None:
+        command = ["flock", str(lock), *command]
     with open(log, "w") as fh:
-        rc = subprocess.call(
-            ["/usr/bin/time", "-v", "-o", str(tfile), *SFT3D, *args], cwd=REPO, stdout=fh, stderr=subprocess.STDOUT
-        )
+        rc = subprocess.call(command, cwd=REPO, stdout=fh, stderr=subprocess.STDOUT)
     text = tfile.read_text()
     if rc != 0:
         raise SystemExit(f"scale: `sft3d {' '.join(args)}` failed (exit {rc}); see {log}")
@@ -95,7 +98,9 @@ def tree_bytes(path: Path) -> int:
     return sum(p.lstat().st_size for p in path.rglob("*") if p.is_file()) if path.exists() else 0
 
 
-def measure(n: int, work: Path, results: dict, redo: bool, save, only: set[str] | None = None) -> None:
+def measure(
+    n: int, work: Path, results: dict, redo: bool, save, only: set[str] | None = None, lock: Path | None = None
+) -> None:
     """Every step at length ``n`` not measured yet (all with ``redo``), of ``only`` if given."""
     done = results.setdefault(str(n), {})
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout
@@ -107,7 +112,7 @@ def measure(n: int, work: Path, results: dict, redo: bool, save, only: set[str] 
         if name == "simulate" and redo:
             shutil.rmtree(work / f"data_{n}", ignore_errors=True)
         print(f"scale: {n} scans: {name} …", file=sys.stderr, flush=True)
-        row = timed(args, logs / f"{n}_{name}.log")
+        row = timed(args, logs / f"{n}_{name}.log", lock)
         row["commit"] = commit.strip()
         row["date"] = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
         store = work / f"store_{n}"
@@ -239,6 +244,7 @@ def main() -> None:
     ap.add_argument("--redo", action="store_true", help="measure the steps again")
     ap.add_argument("--steps", default=None, help="only these steps (comma-separated, e.g. objects,synth)")
     ap.add_argument("--report-only", action="store_true", help="print what scale.json holds, run nothing")
+    ap.add_argument("--lock", type=Path, default=None, help="run each step under `flock LOCK` (a shared machine)")
     args = ap.parse_args()
     work = args.work.resolve()
     work.mkdir(parents=True, exist_ok=True)
@@ -252,7 +258,8 @@ def main() -> None:
 
     if not args.report_only:
         for n in (int(s) for s in args.sizes.split(",")):
-            measure(n, work, results, args.redo, save, set(args.steps.split(",")) if args.steps else None)
+            only = set(args.steps.split(",")) if args.steps else None
+            measure(n, work, results, args.redo, save, only, args.lock)
     print(table(results))
     print()
     print(targets(results))
