@@ -407,14 +407,15 @@ def gc(opts, dry_run, drop_baselines):
     type=click.Choice(["seg", "label", "unit"]),
     default="seg",
     show_default=True,
-    help="seg: int32 per point; label: SemanticKITTI uint32, value in the high 16 bits; unit (link only): "
-    "UNIT's OUT/<sequence>/<scan>_<window>.seg, int16 ids per window.",
+    help="seg: int32 per point; label: SemanticKITTI uint32, value in the high 16 bits; unit (link, synth): "
+    "UNIT's OUT/<sequence>/<scan>_<window>.seg, int16 ids per window (synth: OUT is a root, "
+    "OUT/sequences/NN and OUT/assets/segments_gridsample/NN).",
 )
 @click.option(
     "--force",
     is_flag=True,
     help="Write into OUT even when it holds another dataset's export (or, for train and retrain, a model; "
-    "for --format unit, replace sequence folders holding only .seg files).",
+    "for --format unit, replace sequence folders holding only an earlier export's files).",
 )
 @with_options
 def export(opts, stage, out_dir, fmt, force):
@@ -422,11 +423,14 @@ def export(opts, stage, out_dir, fmt, force):
 
     `export train` (and `export retrain`, the second round's) writes the trained model instead
     (weights.safetensors + config.json). `export link --format unit --out ROOT/assets/segments_gridsample`
-    writes the pseudo-labels as valeoai/UNIT's trainer reads them (SemanticKITTI, nuScenes, PandaSet).
+    writes the pseudo-labels as valeoai/UNIT's trainer reads them (SemanticKITTI, nuScenes, PandaSet);
+    `export synth --format unit --out ROOT2` writes the synthetic sequences as a SemanticKITTI root
+    with their training targets in that layout (docs/guide/unit.md).
 
     \b
     Example:
         sft3d export ground --root ../shared/data/semkitti-seq00-0to5 --out exports/ground
+        sft3d export synth --dataset sim --root data/sim --format unit --out data/sim_synthetic
     """
     from .app.export import export as run_export
     from .app.training import MODEL_STAGES, export_trained
@@ -446,6 +450,8 @@ def export(opts, stage, out_dir, fmt, force):
     )
     if res.trees:
         click.echo(f"{stage}: wrote {res.trees} scans as a SemanticKITTI tree under {Path(out_dir) / 'sequences'}")
+        if fmt == "unit":
+            click.echo(f"  for UNIT's trainer: data.train_dataset.data_dir={Path(out_dir).resolve()}")
 
 
 @main.command()
@@ -807,10 +813,20 @@ def infer(opts, model_dir, device, spec, as_json):
 @click.option("--pred-stage", default=None, help="Score a pipeline stage's per-point output (current configuration).")
 @click.option(
     "--pred",
+    "--pred-dir",
     "pred_dir",
     type=click.Path(file_okay=False),
     default=None,
-    help="Score a folder of exports: PRED/<sequence>/<scan>.seg or .label.",
+    help="Score a folder of predictions: sft3d's exports (DIR/<sequence>/<scan>.seg or .label), UNIT's "
+    "predictions (ROOT/assets/<experiment>) or UNIT's int16 segments (ROOT/assets/segments_gridsample).",
+)
+@click.option(
+    "--pred-format",
+    type=click.Choice(["auto", "sft3d", "unit-pred", "unit-segments"]),
+    default="auto",
+    show_default=True,
+    help="The folder's layout; auto tells it from the file names (and refuses a folder where two fit): "
+    "unit-pred: int32 ids per sequence; unit-segments: <scan>_<w>.seg, int16 ids per window (offset per w).",
 )
 @click.option(
     "--against",
@@ -830,15 +846,19 @@ def infer(opts, model_dir, device, spec, as_json):
 )
 @json_option
 @with_options
-def eval_(opts, pred_stage, pred_dir, against_stage, against_dir, oracle_ids, as_json):
+def eval_(opts, pred_stage, pred_dir, pred_format, against_stage, against_dir, oracle_ids, as_json):
     """Score instance labels against ground truth: S_assoc^temp, IoU*, S_assoc, unfiltered and filtered.
 
     With --against, a second labeling of the same scans is scored by the same rules and each score
     is printed beside it with the ratio: the online model against the pseudo-labels it learned from.
+    --pred-dir also reads valeoai/UNIT's layouts: its predictions and its int16 segments, whose
+    window-local ids count as distinct per window (docs/guide/unit.md).
 
     \b
     Example:
         sft3d eval --root ../shared/data/semkitti-seq00-0to5 --pred exports/link
+        sft3d eval --root ROOT --sequences 08 --pred-dir ROOT/assets/sk_temporal
+        sft3d eval --dataset nuscenes --root ROOT --pred-dir ROOT/assets/segments_gridsample
         sft3d eval --dataset sim --root data/sim_dev --pred-stage infer --against link
         sft3d eval --dataset sim --root data/sim_dev --pred-stage infer --oracle-ids
     """
@@ -847,7 +867,7 @@ def eval_(opts, pred_stage, pred_dir, against_stage, against_dir, oracle_ids, as
     if oracle_ids and (against_stage is not None or against_dir is not None):
         raise click.UsageError("--oracle-ids compares a prediction with itself: no --against")
     if oracle_ids:
-        comparison = oracle_cmd(opts, pred_stage, pred_dir)
+        comparison = oracle_cmd(opts, pred_stage, pred_dir, pred_format)
         if as_json:
             click.echo(json.dumps(comparison.summary(), indent=2))
             return
@@ -856,7 +876,7 @@ def eval_(opts, pred_stage, pred_dir, against_stage, against_dir, oracle_ids, as
         print_comparison(_console(), comparison)
         return
     if against_stage is not None or against_dir is not None:
-        comparison = compare_cmd(opts, pred_stage, pred_dir, against_stage, against_dir)
+        comparison = compare_cmd(opts, pred_stage, pred_dir, against_stage, against_dir, pred_format)
         for res in (comparison.pred, comparison.ref):
             if res.note:
                 click.echo(f"note: {res.note}", err=True)
@@ -867,7 +887,7 @@ def eval_(opts, pred_stage, pred_dir, against_stage, against_dir, oracle_ids, as
 
         print_comparison(_console(), comparison)
         return
-    result = evaluate_cmd(opts, pred_stage, pred_dir)
+    result = evaluate_cmd(opts, pred_stage, pred_dir, pred_format=pred_format)
     if result.note:
         click.echo(f"note: {result.note}", err=True)
     if as_json:

@@ -51,7 +51,7 @@ def test_encode_unit_is_little_endian_int16_and_never_wraps():
 def unit_walk(velodyne_dirs: list[Path], to_segments) -> dict[str, list[tuple[Path, Path]]]:
     """Per sequence, (scan file, segment file) of every frame, as LidarDataset lists them: the sorted
     velodyne listing zipped with the sorted listing of the segment folder that ``to_segments`` makes
-    of the velodyne path's string (UNIT: replace ``dataset/sequences`` and ``velodyne``)."""
+    of the velodyne path's string (UNIT: ``sequences`` → ``assets/<segments_dir>``, ``velodyne`` → "")."""
     out = {}
     for vel in velodyne_dirs:
         files = [vel / f for f in sorted(os.listdir(vel))]
@@ -152,20 +152,19 @@ def export_unit(args: list[str], out: Path, *extra: str, expect: int = 0):
 
 
 def test_kitti_root_read_exactly_as_unit_reads_it(tmp_path):
-    """A tree at ROOT/dataset/sequences, the export at ROOT/assets/segments_gridsample, walked with
-    UNIT's own path edits."""
+    """A tree at ROOT/sequences (UNIT's data_dir is ROOT), the export at ROOT/assets/segments_gridsample,
+    walked with UNIT's own path edits (``sequences`` → ``assets/segments_gridsample``, ``velodyne`` → "")."""
     root = tmp_path / "kitti"
-    write_kitti_tree(root / "dataset", n_sequences=3, n_scans=4, seed=1)
+    write_kitti_tree(root, n_sequences=3, n_scans=4, seed=1)
     sets = ("aggregate.window=3", "aggregate.stride=3")
-    args, pipe = run_link(root / "dataset", tmp_path / "store", sets)
+    args, pipe = run_link(root, tmp_path / "store", sets)
     out = root / "assets" / "segments_gridsample"
     r = export_unit(args, out)
     assert r.output.strip().endswith("link: wrote 12 .seg files under " + str(out) + " (UNIT's layout)")
     assert sorted(p.name for p in out.iterdir()) == ["00", "01", "02"]  # no marker, no temporary
-    vel = [root / "dataset" / "sequences" / s / "velodyne" for s in ("00", "01", "02")]
-    frames = unit_walk(
-        vel, lambda p: p.replace("dataset/sequences", "assets/segments_gridsample").replace("velodyne", "")
-    )
+    assert sorted(p.name for p in root.iterdir()) == ["assets", "sequences"]
+    vel = [root / "sequences" / s / "velodyne" for s in ("00", "01", "02")]
+    frames = unit_walk(vel, lambda p: p.replace("sequences", "assets/segments_gridsample").replace("velodyne", ""))
     assert check_export(pipe, frames, 3, 3) == 12
     # w counts windows over the sequences in order: 2 per sequence
     assert sorted({window_of(lab) for fr in frames.values() for _, lab in fr}) == [0, 1, 2, 3, 4, 5]

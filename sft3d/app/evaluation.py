@@ -9,7 +9,8 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError, InputError
-from ..eval.rules import METRIC_KEYS, evaluate, predictions_from_dir, result_rows, rules_for
+from ..eval.rules import METRIC_KEYS, evaluate, result_rows, rules_for
+from ..eval.unit import predictions
 from ..io.tables import METRICS_SCHEMA, write_table
 from ..ops.association import AssociationEval
 from ..pipeline import Pipeline
@@ -90,28 +91,40 @@ class _SkippingAsRun:
         return seq
 
 
-def evaluate_dir(pipe: Pipeline, pred_dir: str | Path, oracle_ids: bool = False) -> EvalResult:
-    """Score a folder of exports (``<sequence>/<scan>.seg`` or ``.label``)."""
+def evaluate_dir(
+    pipe: Pipeline, pred_dir: str | Path, oracle_ids: bool = False, pred_format: str = "auto"
+) -> EvalResult:
+    """Score a folder of predictions: sft3d's exports (``<sequence>/<scan>.seg`` or ``.label``) or
+    UNIT's layouts (its predictions, its int16 segments: ``eval.unit``), ``pred_format`` "auto" telling
+    them apart by their file names."""
     rules = rules_for(pipe.dataset.options.get("preset"))
     dataset = pipe.dataset.open()
     path = Path(pred_dir).resolve()
-    acc = evaluate(dataset, predictions_from_dir(path, dataset), rules, oracle_ids=oracle_ids)
+    fmt, preds = predictions(path, dataset, str(pipe.dataset.identity.get("adapter")), pred_format)
+    acc = evaluate(dataset, preds, rules, oracle_ids=oracle_ids)
     words, slug = ORACLE if oracle_ids else ("", "")
-    return _save(pipe, acc, f"dir {path}{words}", "dir-" + hashlib.sha256(str(path).encode()).hexdigest()[:12] + slug)
+    kind = "" if fmt == "sft3d" else f" ({fmt})"
+    digest = hashlib.sha256(str(path).encode()).hexdigest()[:12]
+    return _save(pipe, acc, f"dir {path}{kind}{words}", f"dir-{digest}{'' if fmt == 'sft3d' else '-' + fmt}{slug}")
 
 
-def run_eval(pipe: Pipeline, pred_stage: str | None, pred_dir: str | None, oracle_ids: bool = False) -> EvalResult:
+def run_eval(
+    pipe: Pipeline, pred_stage: str | None, pred_dir: str | None, oracle_ids: bool = False, pred_format: str = "auto"
+) -> EvalResult:
     if (pred_stage is None) == (pred_dir is None):
         raise ConfigError("give exactly one of --pred-stage STAGE or --pred DIR")
     if pred_stage is not None:
         return evaluate_stage(pipe, pred_stage, oracle_ids)
-    return evaluate_dir(pipe, pred_dir, oracle_ids)
+    return evaluate_dir(pipe, pred_dir, oracle_ids, pred_format)
 
 
-def evaluate_cmd(opts: Options, pred_stage: str | None, pred_dir: str | None, oracle_ids: bool = False) -> EvalResult:
-    """``sft3d eval``: a stage is scored as the last run built it unless --set / --config say otherwise."""
+def evaluate_cmd(
+    opts: Options, pred_stage: str | None, pred_dir: str | None, oracle_ids: bool = False, pred_format: str = "auto"
+) -> EvalResult:
+    """``sft3d eval``: a stage is scored as the last run built it unless --set / --config say otherwise;
+    a folder (``--pred-dir``) in ``pred_format`` (see ``evaluate_dir``)."""
     chosen = with_last(opts, pred_stage) if pred_stage else None
-    res = run_eval(open_pipeline(chosen.opts if chosen else opts), pred_stage, pred_dir, oracle_ids)
+    res = run_eval(open_pipeline(chosen.opts if chosen else opts), pred_stage, pred_dir, oracle_ids, pred_format)
     res.note = chosen.note if chosen else ""
     return res
 
@@ -138,12 +151,18 @@ class Comparison:
 
 
 def compare_cmd(
-    opts: Options, pred_stage: str | None, pred_dir: str | None, against_stage: str | None, against_dir: str | None
+    opts: Options,
+    pred_stage: str | None,
+    pred_dir: str | None,
+    against_stage: str | None,
+    against_dir: str | None,
+    pred_format: str = "auto",
 ) -> Comparison:
-    """``sft3d eval … --against STAGE`` (or ``--against-dir DIR``): both scored on the same dataset."""
+    """``sft3d eval … --against STAGE`` (or ``--against-dir DIR``, its format told by its file names):
+    both scored on the same dataset."""
     if (against_stage is None) == (against_dir is None):
         raise ConfigError("give exactly one of --against STAGE or --against-dir DIR")
-    pred = evaluate_cmd(opts, pred_stage, pred_dir)
+    pred = evaluate_cmd(opts, pred_stage, pred_dir, pred_format=pred_format)
     ref = evaluate_cmd(opts, against_stage, against_dir)
     n_pred, n_ref = pred.acc.scores()["n_scans"], ref.acc.scores()["n_scans"]
     if n_pred != n_ref:
@@ -151,9 +170,10 @@ def compare_cmd(
     return Comparison(pred, ref)
 
 
-def oracle_cmd(opts: Options, pred_stage: str | None, pred_dir: str | None) -> Comparison:
+def oracle_cmd(opts: Options, pred_stage: str | None, pred_dir: str | None, pred_format: str = "auto") -> Comparison:
     """``sft3d eval … --oracle-ids``: the prediction's segments with perfect association, against the
     prediction as it is (ratio ≥ 1 where the association loses what the segments hold)."""
     return Comparison(
-        evaluate_cmd(opts, pred_stage, pred_dir, oracle_ids=True), evaluate_cmd(opts, pred_stage, pred_dir)
+        evaluate_cmd(opts, pred_stage, pred_dir, oracle_ids=True, pred_format=pred_format),
+        evaluate_cmd(opts, pred_stage, pred_dir, pred_format=pred_format),
     )

@@ -9,11 +9,24 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import PipelineError
-from ..io.export import UNIT_MAX_ID, UNIT_PATH_WORDS, check_unit_out, export_scans, unit_file_name, write_unit_tree
+from ..io.export import (
+    UNIT_MAX_ID,
+    UNIT_PATH_WORDS,
+    check_no_other_folders,
+    check_unit_out,
+    encode_unit,
+    export_scans,
+    unit_file_name,
+    unit_place,
+    write_folders_aside,
+    write_unit_tree,
+)
 from ..ops.unit_layout import renumber_window, scan_windows
 from ..ops.windows import window_bounds
 from ..pipeline import Pipeline
 from ..stages.protocols import TreeExport
+from ..stages.synth import TREE_ENTRIES, tree_files
+from ..stages.training import SequenceSource, synthetic_sources
 from .common import point_values, require_complete
 from .export_dir import claim, export_source, writing_into
 from .last import with_last
@@ -49,8 +62,6 @@ def export(opts: Options, stage: str, out_dir: Path, fmt: str = "seg", force: bo
 UNIT_DATASETS = ("semantickitti", "nuscenes", "pandaset")
 # PandaSet: UNIT's two readers, one per sensor, read ROOT/assets/<this>/<segments>/<scene>/lidar/
 PANDASET_FOLDERS = {"64": "pandar_64", "gt": "pandar_gt"}
-# nuScenes: UNIT's reader finds a file under assets/<segments>/ by the sweep's own folder (these two)
-NUSCENES_FOLDERS = ("samples/LIDAR_TOP", "sweeps/LIDAR_TOP")
 
 
 def export_unit(opts: Options, stage: str, out_dir: Path, force: bool = False) -> ExportResult:
@@ -63,8 +74,13 @@ def export_unit(opts: Options, stage: str, out_dir: Path, force: bool = False) -
     windows: the window whose centre is nearest the scan, the one link took the scan's ids from), in
     each window the linked ids renumbered 1..K by size (0 ground, −1 noise). Refuses (one line, nothing
     written) what UNIT's reader would misread; see ``io.export.check_unit_out``."""
+    if stage == "synth":
+        return export_synth_unit(opts, out_dir, force)
     if stage != "link":
-        raise PipelineError(f"--format unit exports the link stage's pseudo-labels, not {stage!r}: sft3d export link")
+        raise PipelineError(
+            f"--format unit exports the link stage's pseudo-labels (sft3d export link) or the synthetic sequences "
+            f"(sft3d export synth), not {stage!r}"
+        )
     chosen = with_last(opts, stage)
     pipe = open_pipeline(chosen.opts)
     adapter = pipe.dataset.identity.get("adapter")
@@ -101,19 +117,17 @@ def _unit_names(pipe: Pipeline, sequences: list[str], adapter: str) -> dict[str,
             )
         scans = list(g.attrs["scans"])
         ws = [base + k for k in scan_windows(len(scans), agg.window, agg.stride)]
+        sequence = dataset.sequence(seq) if dataset is not None else None
+        files = [sequence.scan_file(s) if sequence is not None else None for s in scans]
+        places = [unit_place(adapter, seq, s, f) for s, f in zip(scans, files)]
+        out[seq] = [(folder, unit_file_name(stem, w)) for (folder, stem), w in zip(places, ws)]
         if adapter == "semantickitti":
-            out[seq] = [(seq, unit_file_name(s, w)) for s, w in zip(scans, ws)]
             _check_sorting(seq, scans, ws)
-        elif adapter == "pandaset":
-            out[seq] = [(f"{seq}/lidar", unit_file_name(s, w)) for s, w in zip(scans, ws)]
-            if scans != [f"{i:02d}" for i in range(len(scans))]:
-                raise PipelineError(
-                    f"sequence {seq}: frames {scans[0]!r}…{scans[-1]!r}, and UNIT's PandaSet reader pairs the sorted "
-                    "segment files with frames 00, 01, … in order"
-                )
-        else:
-            sequence = dataset.sequence(seq)
-            out[seq] = [_nuscenes_name(Path(sequence.scan_file(s)), w) for s, w in zip(scans, ws)]
+        elif adapter == "pandaset" and scans != [f"{i:02d}" for i in range(len(scans))]:
+            raise PipelineError(
+                f"sequence {seq}: frames {scans[0]!r}…{scans[-1]!r}, and UNIT's PandaSet reader pairs the sorted "
+                "segment files with frames 00, 01, … in order"
+            )
         base += len(window_bounds(len(scans), agg.window, agg.stride))
     return out
 
@@ -145,16 +159,6 @@ def _check_sorting(seq: str, scans: list[str], ws: list[int]) -> None:
         )
 
 
-def _nuscenes_name(f: Path, w: int) -> tuple[str, str]:
-    """nuScenes: the sweep file's own folder under the root and its name less ``.bin``, then ``_<w>.seg``."""
-    folder = f"{f.parent.parent.name}/{f.parent.name}"
-    if folder not in NUSCENES_FOLDERS or not f.name.endswith(".bin"):
-        raise PipelineError(
-            f"{f}: UNIT's nuScenes reader expects sweep files named *.bin in {' or '.join(NUSCENES_FOLDERS)}"
-        )
-    return folder, f"{f.name[: -len('.bin')]}_{w}.seg"
-
-
 def unit_items(
     pipe: Pipeline, sequences: list[str], names: dict[str, list[tuple[str, str]]]
 ) -> Iterator[tuple[str, str, np.ndarray]]:
@@ -179,3 +183,83 @@ def unit_items(
             for i, part in zip(idx, np.split(ids, cuts)):
                 yield (*names[seq][i], part)
         base += len(window_bounds(len(scans), agg.window, agg.stride))
+
+
+# UNIT's SemanticKITTI reader lists these sequences of ROOT/sequences (data.train_mode: train, trainval)
+UNIT_TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10")
+UNIT_TRAINVAL_SEQUENCES = (*UNIT_TRAIN_SEQUENCES, "08")
+UNIT_SEGMENTS = "assets/segments_gridsample"  # under the root: the folder its default config reads
+
+
+def export_synth_unit(opts: Options, out_dir: Path, force: bool = False) -> ExportResult:
+    """The synth stage's synthetic sequences as a root UNIT's SemanticKITTI ``LidarDataset`` trains on
+    unchanged (``data.train_dataset.data_dir=ROOT2``): synthetic sequence k (``s000``, …, in order) as
+    ``ROOT2/sequences/<NN>/`` (NN = k, two digits: velodyne/, labels/, poses.txt, calib.txt, times.txt,
+    as ``sft3d export synth`` writes them) and ``ROOT2/assets/segments_gridsample/<NN>/<scan>_<k>.seg``:
+    int16 per point, the targets ``train`` reads for that scan (the base window's pseudo-labels and the
+    pasted objects' ids, ``stages.training.synthetic_sources``) renumbered 1..K by size over the
+    sequence (one window, w = k; 0 ground, −1 noise). Refuses (one line, nothing written): a ROOT2
+    path holding 'sequences' or 'velodyne', more than 32,767 ids in a sequence, a folder of the export
+    already holding files (``--force``: replaced when they are an earlier export's), anything else in
+    ROOT2/sequences or ROOT2/assets/segments_gridsample. Everything is written aside, then renamed."""
+    chosen = with_last(opts, "synth")
+    pipe = open_pipeline(chosen.opts)
+    require_complete(pipe, "synth")
+    units = pipe.units("synth")
+    names = {u: f"{k:02d}" for k, u in enumerate(units)}
+    root = Path(out_dir)
+    check_unit_out(root, [], force)  # the words UNIT's reader edits
+    seq_names = list(names.values())
+    for parent in ("sequences", UNIT_SEGMENTS):
+        check_no_other_folders(root, parent, seq_names)
+    check_unit_out(
+        root, [f"sequences/{n}" for n in seq_names], force, (), TREE_ENTRIES.__contains__, "earlier export's files"
+    )
+    check_unit_out(root, [f"{UNIT_SEGMENTS}/{n}" for n in seq_names], force, ())
+    sources = synthetic_sources(pipe.context("train"))  # what train reads, one source per synthetic sequence
+    by_unit = {src.name.removeprefix("synth/"): src for src in sources}
+
+    def items() -> Iterator[tuple[str, str, bytes]]:
+        for k, unit in enumerate(units):
+            yield from _synth_segments(by_unit[unit], unit, names[unit], k)
+        yield from tree_files(pipe.context("synth"), units, names)
+
+    out = root.resolve()
+    with writing_into(out):
+        write_folders_aside(out, items(), _synth_unit_folder)
+    n_scans = sum(by_unit[u].n_scans for u in units)
+    note = "; ".join(x for x in (chosen.note, _unit_list_note(seq_names)) if x)
+    return ExportResult(n_scans, n_scans, note)
+
+
+def _synth_segments(source: SequenceSource, unit: str, name: str, w: int) -> Iterator[tuple[str, str, bytes]]:
+    """The ``.seg`` files of one synthetic sequence (one window, ``w``): its training targets renumbered."""
+    parts = [source.targets(i) for i in range(source.n_scans)]
+    ids, n_ids = renumber_window(np.concatenate(parts))
+    if n_ids > UNIT_MAX_ID:
+        raise PipelineError(
+            f"synth sequence {unit} (w = {w}, sequences/{name}): {n_ids:,} segments do not fit UNIT's int16 .seg "
+            f"files (at most {UNIT_MAX_ID:,}); lower synth.n_objects or synth.length"
+        )
+    cuts = np.cumsum([len(p) for p in parts])[:-1]
+    for scan, part in zip(source.scans, np.split(ids, cuts)):
+        yield f"{UNIT_SEGMENTS}/{name}", unit_file_name(scan, w), encode_unit(part)
+
+
+def _synth_unit_folder(folder: str) -> str:
+    """The folder renamed into place: ``sequences/NN`` or ``assets/segments_gridsample/NN``."""
+    parts = folder.split("/")
+    return "/".join(parts[:2] if parts[0] == "sequences" else parts[:3])
+
+
+def _unit_list_note(names: list[str]) -> str:
+    """What UNIT's hard-coded sequence lists leave out of a root holding these sequence folders."""
+    unread = [n for n in names if n not in UNIT_TRAINVAL_SEQUENCES]
+    notes = []
+    if "08" in names:
+        notes.append("UNIT's reader trains on sequence 08 only with data.train_mode=trainval")
+    if unread:
+        notes.append(
+            f"it reads no sequence beyond 10: {len(unread)} of the {len(names)} exported ({unread[0]}…) are not read"
+        )
+    return "; ".join(notes)

@@ -13,6 +13,7 @@ before any work; the check for non-finite values happens when a scan is read.
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
@@ -108,18 +109,31 @@ def _time_value(text: str, path: Path, line: int) -> float:
     return v
 
 
+def metadata_files(
+    sensor_poses: np.ndarray, times: np.ndarray, tr: np.ndarray, calib_lines: tuple[str, ...] = ()
+) -> dict[str, bytes]:
+    """The bytes of a sequence's poses.txt (camera frame, relative to the first scan), times.txt
+    (seconds from the first scan) and calib.txt, by file name.
+
+    sensor_poses: (S, 4, 4) sensor → any common frame; times: (S,) seconds; tr: (4, 4) velodyne → camera 0."""
+    rel = np.linalg.inv(sensor_poses[0]) @ sensor_poses
+    cam = tr @ rel @ np.linalg.inv(tr)
+    poses = io.BytesIO()
+    np.savetxt(poses, cam[:, :3, :].reshape(len(cam), 12), fmt="%.12e")
+    tr_line = "Tr: " + " ".join(f"{v:.12e}" for v in tr[:3].reshape(-1))
+    return {
+        "poses.txt": poses.getvalue(),
+        "times.txt": "".join(f"{t - times[0]:.6e}\n" for t in times).encode(),
+        "calib.txt": "".join(f"{line}\n" for line in (*calib_lines, tr_line)).encode(),
+    }
+
+
 def write_metadata(
     seq_dir: Path, sensor_poses: np.ndarray, times: np.ndarray, tr: np.ndarray, calib_lines: tuple[str, ...] = ()
 ) -> None:
-    """poses.txt (camera frame, relative to the first scan), times.txt and calib.txt of a sequence.
-
-    sensor_poses: (S, 4, 4) sensor → any common frame; tr: (4, 4) velodyne → camera 0."""
-    rel = np.linalg.inv(sensor_poses[0]) @ sensor_poses
-    cam = tr @ rel @ np.linalg.inv(tr)
-    np.savetxt(seq_dir / "poses.txt", cam[:, :3, :].reshape(len(cam), 12), fmt="%.12e")
-    (seq_dir / "times.txt").write_text("".join(f"{t - times[0]:.6e}\n" for t in times))
-    tr_line = "Tr: " + " ".join(f"{v:.12e}" for v in tr[:3].reshape(-1))
-    (seq_dir / "calib.txt").write_text("".join(f"{line}\n" for line in (*calib_lines, tr_line)))
+    """poses.txt, times.txt and calib.txt of a sequence into ``seq_dir`` (see ``metadata_files``)."""
+    for name, data in metadata_files(sensor_poses, times, tr, calib_lines).items():
+        (seq_dir / name).write_bytes(data)
 
 
 class SemanticKittiSequence(Sequence):

@@ -14,8 +14,8 @@ stats hold the per-scan counts (tried, accepted, objects, pasted points) and the
 
 from __future__ import annotations
 
-import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Literal
 
@@ -349,29 +349,41 @@ class SynthStage(Stage):
                 yield unit, f"{i:06d}", g.scan("label", i)
 
     def export_tree(self, ctx: StageContext, units: list[str], out: Path) -> int:
-        """Each synthetic sequence as a SemanticKITTI tree: velodyne/*.bin, labels/*.label (exact ground
-        truth of the pasted objects, semantic 10, instance in the high bits; base points 0 = unlabeled),
-        poses.txt (camera frame, relative to the first scan), calib.txt (the base sequence's Tr), times.txt."""
-        from ..data.semantickitti import read_calib_tr, write_metadata
-        from ..io.export import move_files_in, write_file
-        from ..sim.writer import SIM_TR
+        """Each synthetic sequence as a SemanticKITTI tree ``out/sequences/<unit>/`` (see ``tree_files``)."""
+        from ..io.export import write_file
 
-        synthetic = SynthReader(ctx.artifact).dataset(units)
         n = 0
-        for unit in units:
-            seq = synthetic.sequence(unit)
-            base = ctx.dataset.sequence(seq.group.attrs["base_sequence"])
-            calib = getattr(base, "dir", None)
-            tr = read_calib_tr(calib / "calib.txt") if calib is not None and (calib / "calib.txt").is_file() else SIM_TR
-            d = out / "sequences" / unit
-            mkdirs(out, d / "velodyne")
-            mkdirs(out, d / "labels")
-            for scan in seq.scan_ids:
-                name = check_name(scan, "scan name", d)
-                write_file(out, d / "velodyne" / f"{name}.bin", seq.points(scan).astype("<f4").tobytes())
-                write_file(out, d / "labels" / f"{name}.label", seq.labels(scan).astype("<u4").tobytes())
-                n += 1
-            meta = Path(tempfile.mkdtemp(prefix=".meta-", dir=d))
-            write_metadata(meta, seq.poses(), np.array([base.time(s) for s in seq.group.attrs["base_scans"]]), tr)
-            move_files_in(out, meta, d)
+        for folder, name, data in tree_files(ctx, units, {u: u for u in units}):
+            d = out / folder
+            mkdirs(out, d)
+            write_file(out, d / name, data)
+            n += name.endswith(".bin")
         return n
+
+
+TREE_ENTRIES = ("velodyne", "labels", "poses.txt", "calib.txt", "times.txt")  # what tree_files puts in a sequence
+
+
+def tree_files(ctx: StageContext, units: list[str], names: dict[str, str]) -> Iterator[tuple[str, str, bytes]]:
+    """``(folder, file name, bytes)`` of each synthetic sequence ``unit`` as a SemanticKITTI tree under
+    ``sequences/<names[unit]>/``: velodyne/*.bin ((N, 4) little-endian float32, the scan as ``train``
+    reads it), labels/*.label (exact ground truth of the pasted objects, semantic 10, instance in the
+    high bits; base points 0 = unlabeled), poses.txt (camera frame, relative to the first scan),
+    calib.txt (the base sequence's Tr), times.txt (the base scans' times), a sequence at a time."""
+    from ..data.semantickitti import metadata_files, read_calib_tr
+    from ..sim.writer import SIM_TR
+
+    synthetic = SynthReader(ctx.artifact).dataset(units)
+    for unit in units:
+        seq = synthetic.sequence(unit)
+        base = ctx.dataset.sequence(seq.group.attrs["base_sequence"])
+        calib = getattr(base, "dir", None)
+        tr = read_calib_tr(calib / "calib.txt") if calib is not None and (calib / "calib.txt").is_file() else SIM_TR
+        d = f"sequences/{check_name(names[unit], 'sequence name')}"
+        for scan in seq.scan_ids:
+            name = check_name(scan, "scan name", d)
+            yield f"{d}/velodyne", f"{name}.bin", seq.points(scan).astype("<f4").tobytes()
+            yield f"{d}/labels", f"{name}.label", seq.labels(scan).astype("<u4").tobytes()
+        times = np.array([base.time(s) for s in seq.group.attrs["base_scans"]])
+        for name, data in metadata_files(seq.poses(), times, tr).items():
+            yield d, name, data
