@@ -37,23 +37,20 @@ class StreetProfile:
         return self.road_half_width + self.strip_width
 
 
-def _bilinear(fx: np.ndarray, fy: np.ndarray, nx: int, ny: int, cells) -> np.ndarray:
+def _bilinear(fx: np.ndarray, fy: np.ndarray, nx: int, ny: int, corners, safe: tuple[int, int] = (0, 0)) -> np.ndarray:
     """Bilinear height at fractional grid coordinates (fx, fy) of an (nx, ny) grid; NaN outside it.
-    ``cells(i, j)`` gives the heights of integer cells (arrays of global indices, all inside)."""
+    ``corners(i, j)`` gives the heights of cells (i, j), (i+1, j), (i, j+1), (i+1, j+1) (arrays of
+    global indices); points outside the grid look up the cell ``safe`` instead (one a block holds)."""
     i = np.floor(fx).astype(np.int64)
     j = np.floor(fy).astype(np.int64)
     ok = (i >= 0) & (j >= 0) & (i < nx - 1) & (j < ny - 1)
-    i, j = i[ok], j[ok]  # only cells of the grid are looked up (a block need not hold cell (0, 0))
-    u = fx[ok] - i
-    v = fy[ok] - j
-    h = np.full(np.shape(fx), np.nan)
-    h[ok] = (
-        cells(i, j) * (1 - u) * (1 - v)
-        + cells(i + 1, j) * u * (1 - v)
-        + cells(i, j + 1) * (1 - u) * v
-        + cells(i + 1, j + 1) * u * v
-    )
-    return h
+    i = np.where(ok, i, safe[0])
+    j = np.where(ok, j, safe[1])
+    u = fx - i
+    v = fy - j
+    h00, h10, h01, h11 = corners(i, j)
+    h = h00 * (1 - u) * (1 - v) + h10 * u * (1 - v) + h01 * (1 - u) * v + h11 * u * v
+    return np.where(ok, h, np.nan)
 
 
 def _index_range(grid: GroundRaster | StreetGround, x: float, y: float, radius: float) -> tuple[int, int, int, int]:
@@ -95,19 +92,24 @@ class GroundRaster:
         nx, ny = int((x_range[1] - x_range[0]) / res) + 1, int((y_range[1] - y_range[0]) / res) + 1
         return cls(x_range[0], y_range[0], res, np.full((nx, ny), z), np.full((nx, ny), klass))
 
-    def _cells(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
-        return self.height[self._local(i, j)]
+    def _corners(self, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Heights of the cells (i, j), (i+1, j), (i, j+1), (i+1, j+1): flat takes, 3–4× faster than
+        indexing with two arrays (the bulk of a scan's ground cost)."""
+        self._check(i, j)
+        m = self.height.shape[1]
+        flat = (i - self.i0) * m + (j - self.j0)
+        h = self.height.ravel()
+        return h.take(flat), h.take(flat + m), h.take(flat + 1), h.take(flat + (m + 1))
 
-    def _local(self, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Block indices of global cells; a cell outside the block is a bug (numpy would wrap it)."""
+    def _check(self, i: np.ndarray, j: np.ndarray, corner: int = 1) -> None:
+        """Global cells (i, j) and up to ``corner`` cells beyond them must lie in the block: a cell
+        outside it is a bug, which numpy would silently wrap around."""
+        if self.height.shape == self.shape or not i.size:
+            return
         li, lj = i - self.i0, j - self.j0
-        if (
-            self.height.shape != self.shape
-            and len(li)
-            and (li.min() < 0 or lj.min() < 0 or li.max() >= self.height.shape[0] or lj.max() >= self.height.shape[1])
-        ):
+        n, m = self.height.shape
+        if li.min() < 0 or lj.min() < 0 or li.max() + corner >= n or lj.max() + corner >= m:
             raise ValueError("a ground block was asked for cells it does not hold")
-        return li, lj
 
     def near(self, x: float, y: float, radius: float) -> GroundRaster:
         """The ground within ``radius`` of (x, y): this raster itself (it is all in memory)."""
@@ -118,12 +120,13 @@ class GroundRaster:
         """Bilinear height; NaN outside the grid."""
         fx = (np.asarray(x) - self.x0) / self.res
         fy = (np.asarray(y) - self.y0) / self.res
-        return _bilinear(fx, fy, self.shape[0], self.shape[1], self._cells)
+        return _bilinear(fx, fy, self.shape[0], self.shape[1], self._corners, (self.i0, self.j0))
 
     def class_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         i = np.clip(np.rint((np.asarray(x) - self.x0) / self.res).astype(np.int64), 0, self.shape[0] - 1)
         j = np.clip(np.rint((np.asarray(y) - self.y0) / self.res).astype(np.int64), 0, self.shape[1] - 1)
-        return self.cls[self._local(i, j)]
+        self._check(i, j, corner=0)
+        return self.cls[i - self.i0, j - self.j0]
 
     def local_range(self, x: float, y: float, radius: float) -> tuple[float, float]:
         """Min and max height within a square of half-size ``radius`` around (x, y)."""
@@ -276,6 +279,9 @@ class StreetGround:
             out[m] = getattr(tile, field)[i[m] - tile.i0, j[m] - tile.j0]
         return out
 
+    def _corners(self, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, ...]:
+        return tuple(self._gather(i + a, j + b, "height") for a, b in ((0, 0), (1, 0), (0, 1), (1, 1)))
+
     def near(self, x: float, y: float, radius: float) -> GroundRaster:
         """The block of the grid within ``radius`` of (x, y) (one cell more on each side), in memory:
         what one scan's rays look up."""
@@ -299,7 +305,11 @@ class StreetGround:
         """Bilinear height; NaN outside the grid."""
         fx = (np.asarray(x) - self.x0) / self.res
         fy = (np.asarray(y) - self.y0) / self.res
-        return _bilinear(fx, fy, self.shape[0], self.shape[1], lambda i, j: self._gather(i, j, "height"))
+        # only points on the grid are looked up: a safe cell for the others would build a tile for nothing
+        inside = (fx >= 0) & (fy >= 0) & (fx < self.shape[0] - 1) & (fy < self.shape[1] - 1)
+        out = np.full(np.shape(fx), np.nan)
+        out[inside] = _bilinear(fx[inside], fy[inside], self.shape[0], self.shape[1], self._corners)
+        return out
 
     def class_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         i = np.clip(np.rint((np.asarray(x) - self.x0) / self.res).astype(np.int64), 0, self.shape[0] - 1)
