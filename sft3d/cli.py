@@ -172,14 +172,13 @@ def main(ctx, store, dataset, root, sequences, config_file, sets):
 def run(opts, stage, spec, shard, redo, quiet):
     """Run STAGE and whatever it needs upstream; finished units are kept, so a rerun resumes.
 
-    STAGE is one of: ground, aggregate, cluster, link, validmap, objects, synth, pretrain, train, infer, relabel, retrain.
-    relabel and retrain are a second round of self-training, on the model's own labels.
+    STAGE is one of: ground, aggregate, cluster, link, validmap, objects, synth, pretrain, train, infer.
 
     \b
     Example:
         sft3d run ground --root ../shared/data/semkitti-seq00-0to5 -j 2
         sft3d run link --root data/sim --redo-unit 00
-        sft3d run retrain --root data/sim
+        sft3d run train --root data/sim
     """
     from .app import runs
     from .pipeline.progress import progress_for
@@ -414,14 +413,14 @@ def gc(opts, dry_run, drop_baselines):
 @click.option(
     "--force",
     is_flag=True,
-    help="Write into OUT even when it holds another dataset's export (or, for train and retrain, a model; "
+    help="Write into OUT even when it holds another dataset's export (or, for train, a model; "
     "for --format unit, replace sequence folders holding only an earlier export's files).",
 )
 @with_options
 def export(opts, stage, out_dir, fmt, force):
     """Write STAGE's per-point values as one file per scan: OUT/<sequence>/<scan>.seg (or .label).
 
-    `export train` (and `export retrain`, the second round's) writes the trained model instead
+    `export train` writes the trained model instead
     (weights.safetensors + config.json). `export link --format unit --out ROOT/assets/segments_gridsample`
     writes the pseudo-labels as valeoai/UNIT's trainer reads them (SemanticKITTI, nuScenes, PandaSet);
     `export synth --format unit --out ROOT2` writes the synthetic sequences as a SemanticKITTI root

@@ -67,8 +67,6 @@ def test_run_status_inspect_export(cli, tmp_path):
             "pretrain",
             "train",
             "infer",
-            "relabel",
-            "retrain",
         )
     ]
     cli("run", "ground", "-q")

@@ -145,13 +145,12 @@ def test_fused_loss_terms_equal_the_reference_loss_and_gradients(lib, monkeypatc
 
     base, tgt = _loss_case(dtype)
     sw = L.LossSwitches()
-    kept = np.array([2, -1, -1, 7, -1])  # two instances keep their query (track matching), the rest Hungarian
     disp_sq = torch.linspace(0.0, 4.0, 5, dtype=dtype)
     results = {}
     for backend in ("torch", "cpp"):
         monkeypatch.setenv("SFT3D_CPU_KERNELS", backend)
         logits = [x.clone().requires_grad_(True) for x in base]
-        loss, terms, matched = L.scan_loss(logits, tgt, disp_sq, sw, kept=kept)
+        loss, terms, matched = L.scan_loss(logits, tgt, disp_sq, sw)
         loss.backward()
         results[backend] = (loss.detach(), [x.grad for x in logits], terms, matched)
     (la, ga, ta, ma), (lb, gb, tb, mb) = results["torch"], results["cpp"]

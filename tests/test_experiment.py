@@ -201,69 +201,6 @@ def _error(args):
     return lines[0]
 
 
-SELF_TRAINING = """
-[experiment]
-title = "Self-training"
-seeds = 1
-
-[[variant]]
-name = "round 1"
-
-[[variant]]
-name = "round 2"
-model_stage = "retrain"
-
-[[claim]]
-text = "a second round helps"
-better = "round 2"
-than = ["round 1"]
-"""
-
-
-def test_a_variant_scores_the_model_of_the_second_round(data, ran, tmp_path):
-    (tmp_path / "self.toml").write_text(SELF_TRAINING)
-    args = _args(data, "--steps", str(STEPS))
-    args[1] = str(tmp_path / "self.toml")
-    args[args.index("--out") + 1] = str(tmp_path / "out")
-    res = CliRunner().invoke(main, args)
-    assert res.exit_code == 0, res.output
-    # round 1 is the two-variant experiment's PCSS run of seed 0 (the same configuration): reused
-    assert "self / round 1" not in res.output
-    assert "self / round 2 / seed 0: retrain (2 steps); training run 1 of 1" in res.output  # round 1 stored
-    runs = pq.read_table(tmp_path / "out" / "self.runs.parquet").to_pylist()
-    two = pq.read_table(data / "out" / "two.runs.parquet").to_pylist()
-    by = {r["variant"]: r for r in runs if r["ids"] == "link"}
-    reused = next(r for r in two if (r["variant"], r["seed"], r["ids"]) == ("PCSS", 0, "link"))
-    assert by["round 1"]["train_fp"] == reused["train_fp"] and by["round 1"]["pred_fp"] == reused["pred_fp"]
-    opts = exp.Options(
-        dataset="sim",
-        root=str(data / "train"),
-        store=str(data / "store"),
-        sets=SETS + ("train.seed=0", "synth.seed=0", f"train.steps={STEPS}"),
-    )
-    pipe = exp.open_pipeline(opts)
-    assert by["round 2"]["train_fp"] == pipe.artifact("retrain").short != by["round 1"]["train_fp"]
-    assert pipe.artifact("train").short == by["round 1"]["train_fp"]  # round 2's teacher is round 1
-    # round 2's numbers are sft3d eval's of an inference with retrain's model
-    cmd = shlex.split(by["round 2"]["eval_command"])
-    (model,) = [Path(c.removeprefix("infer.model=")) for c in cmd if c.startswith("infer.model=")]
-    assert model.resolve() == pipe.reader("retrain").model_dir().resolve()
-    ev = json.loads(CliRunner().invoke(main, cmd[1:]).stdout)
-    assert all(by["round 2"][k] == ev[k] for k in METRIC_KEYS)
-    claims = pq.read_table(tmp_path / "out" / "self.claims.parquet").to_pylist()
-    assert {c["claim"] for c in claims} == {"a second round helps"}
-    # a budget counts round 1 and round 2 as two runs of one stage 1
-    plan = CliRunner().invoke(
-        main, [*args[: args.index("--steps")], *args[args.index("--steps") + 2 :], "--budget", "9", "--dry-run"]
-    )
-    assert plan.exit_code == 0 and "for each of 2 distinct training runs, which share 1 stage 1s" in plan.output, (
-        plan.output
-    )
-    # a second run computes nothing
-    again = CliRunner().invoke(main, args)
-    assert again.exit_code == 0 and ": train" not in again.output and "infer on" not in again.output
-
-
 def test_bad_names_and_bad_toml_are_one_line_errors(data, tmp_path):
     line = _error(["experiment", "tabel4"])
     assert "unknown experiment 'tabel4'" in line and "components" in line
@@ -288,8 +225,8 @@ def test_bad_names_and_bad_toml_are_one_line_errors(data, tmp_path):
     assert "id_rules = ['link', 'hungarian'] (a list of link, query, each once)" in _error(["experiment", str(bad)])
     bad.write_text('[experiment]\nid_rules = ["link"]\n' + one + '[variant.infer]\nids = "query"\n')
     assert "no variant or [base] sets infer.ids (b does)" in _error(["experiment", str(bad)])
-    bad.write_text('[[variant]]\nname = "x"\nmodel_stage = "infer"\n')
-    assert "variant 'x': model_stage = 'infer' (choose from train, retrain)" in _error(["experiment", str(bad)])
+    bad.write_text('[[variant]]\nname = "x"\nmodel_stage = "retrain"\n')  # the second round is gone
+    assert "variant 'x': unknown key(s) model_stage" in _error(["experiment", str(bad)])
     bad.write_text('[experiment]\ntitle = "no variants"\n')
     assert "no [[variant]] tables" in _error(["experiment", str(bad)])
     assert "not found" in _error(["experiment", str(tmp_path / "missing.toml")])

@@ -27,45 +27,96 @@ def test_pretrain_derives_exactly_stage_1s_parameters_and_cannot_be_set(sim8, tm
     base = pipeline(sim8, tmp_path)
     p = base.params["pretrain"]
     assert p.steps == 3 and p.seed == 0 and p.preset == "tiny"
-    stage2_only = ("train.consistency=false", "train.fts_max_gap=2", "train.pcss=false", "train.track_match=true")
+    stage2_only = ("train.consistency=false", "train.fts_max_gap=2", "train.pcss=false", "train.unmatched=1")
     for s in stage2_only:
         other = pipeline(sim8, tmp_path, s)
         assert other.fingerprint("pretrain") == base.fingerprint("pretrain"), s
         assert other.fingerprint("train") != base.fingerprint("train"), s
     stage1 = ("train.lr=2e-3", "train.seed=1", "train.stage1_fraction=0.4", "train.cls=false", "train.min_voxels=5")
-    for s in (*stage1, "train.backbone=tiny-deep"):
+    for s in (*stage1, "train.backbone=paper"):
         assert pipeline(sim8, tmp_path, s).fingerprint("pretrain") != base.fingerprint("pretrain"), s
     r = CliRunner().invoke(main, ["status", "--dataset", "sim", "--root", str(sim8), "--set", "pretrain.lr=1"])
     assert r.exit_code == 2 and "pretrain's parameters are train's (e.g. --set train.lr=…, or [train])" in r.output
 
 
-def test_a_deeper_backbone_trains_saves_and_segments_and_the_preset_keeps_old_fingerprints(sim8, tmp_path):
-    """``train.backbone``: at "preset" (and "tiny", the tiny preset's own U-Net, the same model) the
-    runs made before it existed keep their fingerprints; "tiny-deep" trains both stages, and its model
-    file loads back as the five-level U-Net and segments a sequence online."""
+def test_the_backbone_at_the_presets_keeps_old_fingerprints():
+    """``train.backbone`` at "preset" (and "tiny", the tiny preset's own U-Net: the same model) is not
+    fingerprinted: the runs made before it existed keep their fingerprints."""
     from sft3d.pipeline.runner import fingerprinted_params
     from sft3d.stages.pretrain import PretrainParams
     from sft3d.stages.training import TrainParams, train_config
-    from sft3d.train.modelfile import load_model
-    from sft3d.train.online import segment_sequence
-    from sft3d.train.unet import TINY, TINY_DEEP
+    from sft3d.train.unet import TINY
 
     for params in (TrainParams(), PretrainParams.derive(TrainParams())):
         assert "backbone" not in fingerprinted_params(params)
     assert train_config(TrainParams(backbone="tiny")).model == train_config(TrainParams()).model
     assert train_config(TrainParams()).model.unet == TINY
-    deep = pipeline(sim8, tmp_path, "train.backbone=tiny-deep")
-    assert fingerprinted_params(deep.params["pretrain"])["backbone"] == "tiny-deep"
-    outcome = deep.run("train")
-    assert outcome["pretrain"] == "ran" and outcome["train"] == "ran"
-    assert deep.reader("train").metrics()["stage"] == [1, 1, 1, 2, 2, 2]
-    model = load_model(deep.reader("train").model_dir())
-    assert model.cfg.unet == TINY_DEEP and model.backbone.out_channels[16] == 96
-    seq = deep.dataset.open().sequence("00")
-    scans = [(seq.points(s), seq.pose(s)) for s in seq.scan_ids[:3]]
-    labels = list(segment_sequence(model, scans, 10.0))
-    assert [len(x) for x in labels] == [len(p) for p, _ in scans]
-    assert all(len(np.unique(x)) > 1 for x in labels)
+
+
+def _another_value(name, info):
+    """A valid value of ``TrainParams.name`` other than its default."""
+    import typing
+
+    from sft3d.stages.training import TrainParams
+
+    default = info.default
+    if typing.get_origin(info.annotation) is typing.Literal:
+        candidates = [c for c in typing.get_args(info.annotation) if c != default]
+    elif isinstance(default, bool):
+        candidates = [not default]
+    elif isinstance(default, int):
+        candidates = [default * 2, default + 1, default - 1]
+    elif isinstance(default, float):
+        candidates = [default / 2, 0.5, default + 0.1]
+    else:
+        candidates = [f"{default}-other"]
+    for value in candidates:
+        try:
+            TrainParams(**{name: value})
+        except ValueError:
+            continue
+        if value != default:
+            return value
+    raise AssertionError(f"no other valid value for train.{name}")
+
+
+def test_every_train_field_is_sorted_into_the_stage_that_reads_it():
+    """Each ``TrainParams`` field is stage 1's, stage 2's only or both stages' (a new one must be sorted
+    in); pretrain's parameters are the stage-1 fields (both included) and its share of the steps, so a
+    change to any of those — and to nothing else — is a new stage 1."""
+    from sft3d.stages.pretrain import STAGE1_FIELDS, PretrainParams
+    from sft3d.stages.training import BOTH_STAGES, STAGE1_ONLY, STAGE2_ONLY, STEP_SPLIT, TrainParams
+
+    sorted_in = [*STAGE1_ONLY, *STAGE2_ONLY, *BOTH_STAGES]
+    assert len(sorted_in) == len(set(sorted_in)), "a field sorted into two lists"
+    assert set(sorted_in) == set(TrainParams.model_fields), (
+        f"sort each train.* field into STAGE1_ONLY, STAGE2_ONLY or BOTH_STAGES (sft3d/stages/training.py): "
+        f"unsorted {sorted(set(TrainParams.model_fields) - set(sorted_in))}, "
+        f"unknown {sorted(set(sorted_in) - set(TrainParams.model_fields))}"
+    )
+    assert set(STEP_SPLIT) <= set(BOTH_STAGES)
+    assert set(PretrainParams.model_fields) == {*STAGE1_FIELDS, "steps"}
+    assert set(STAGE1_FIELDS) == (set(STAGE1_ONLY) | set(BOTH_STAGES)) - set(STEP_SPLIT)
+    default = PretrainParams.derive(TrainParams())
+    for name, info in TrainParams.model_fields.items():
+        p = PretrainParams.derive(TrainParams(**{name: _another_value(name, info)}))
+        if name in STAGE2_ONLY:
+            assert p == default, name
+        elif name in STEP_SPLIT:
+            assert p.steps != default.steps and p.model_copy(update={"steps": default.steps}) == default, name
+        else:
+            assert getattr(p, name) != getattr(default, name), name
+            # the same type, default and bounds as train's
+            theirs, ours = TrainParams.model_fields[name], PretrainParams.model_fields[name]
+            assert (ours.annotation, ours.default, ours.metadata) == (
+                theirs.annotation,
+                theirs.default,
+                theirs.metadata,
+            )
+    # and back: stage 1 alone, every stage-2 field at its default
+    again = default.as_train_params()
+    assert all(getattr(again, k) == TrainParams.model_fields[k].default for k in STAGE2_ONLY)
+    assert (again.steps, again.stage1_fraction) == (300, 1.0)
 
 
 def test_variants_share_stage_1_and_split_training_equals_one_uninterrupted_run(sim8, tmp_path):

@@ -241,33 +241,6 @@ def test_a_stage2_step_over_a_chain_sees_every_scan_once(tmp_path):
     assert sum(float(p.grad.abs().sum()) for p in trainer.model.parameters() if p.grad is not None) > 0
 
 
-def test_burn_in_leads_up_to_the_sample_in_its_direction():
-    from sft3d.train.sampler import draw_lead
-
-    rng = np.random.default_rng(2)
-    fts = FtsConfig(burn_in=4)
-    assert draw_lead(rng, (10, 12), 50, FtsConfig()) == ()  # no burn-in: nothing drawn
-    leads = [draw_lead(rng, (10, 12), 50, fts) for _ in range(2000)]
-    lengths = np.bincount([len(x) for x in leads], minlength=5)
-    assert set(np.flatnonzero(lengths)) == {0, 1, 2, 3, 4}
-    assert lengths / len(leads) == pytest.approx([0.2] * 5, abs=0.03)
-    assert all(x == tuple(range(10 - len(x), 10)) for x in leads)  # forward: the scans just before
-    back = {draw_lead(rng, (20, 17), 50, fts) for _ in range(200)}
-    assert back == {(), (21,), (22, 21), (23, 22, 21), (24, 23, 22, 21)}  # backward: counting down
-    # at a sequence's ends the burn-in is cut short
-    assert {len(draw_lead(rng, (1, 3), 50, fts)) for _ in range(200)} == {0, 1}
-    assert {draw_lead(rng, (49, 47), 50, fts) for _ in range(50)} == {()}
-    # a step's samples carry their burn-in, drawn after the pair (the first pair is the one drawn
-    # without burn-in); without burn-in nothing changes
-    with_lead = [s for step in range(40) for s in draw_step(0, step, True, 2, [50], [], 0.0, fts)]
-    plain = [s for step in range(40) for s in draw_step(0, step, True, 2, [50], [], 0.0, FtsConfig())]
-    assert [s.scans for s in with_lead[::2]] == [s.scans for s in plain[::2]]
-    assert all(s.lead == () for s in plain) and any(s.lead for s in with_lead)
-    for s in with_lead:
-        step = 1 if s.scans[-1] > s.scans[0] else -1
-        assert s.lead == tuple(range(s.scans[0] - step * len(s.lead), s.scans[0], step))
-
-
 def _toy_scans(n: int, seed: int = 0):
     """(points, labels) of ``n`` scans: flat ground and two boxes moving 0.5 m per scan."""
     rng = np.random.default_rng(seed)
@@ -289,43 +262,6 @@ def _toy_scans(n: int, seed: int = 0):
         lab = np.concatenate([np.zeros(3000), np.full(400, 1), np.full(400, 2)]).astype(np.int32)
         scans.append((pts, lab))
     return scans
-
-
-def test_burn_in_hands_the_pair_what_a_chain_would_and_stays_out_of_the_loss(tmp_path):
-    """A pair (1, 2) after the burn-in scan 0 starts from exactly the queries that scan 1 gets in the
-    chain (0, 1, 2) — carried, refreshed, re-seeded as inference does — and only the pair's scans are
-    in the loss."""
-    from sft3d.train.data import CallableSource
-    from sft3d.train.loop import TrainConfig, Trainer
-    from sft3d.train.model import MODEL_PRESETS, with_decoder_style
-    from sft3d.train.sampler import Sample
-
-    scans = _toy_scans(3)
-    src = CallableSource("toy", 3, lambda i: scans[i][0], lambda i: scans[i][1], lambda i: np.eye(4))
-    cfg = TrainConfig(
-        model=with_decoder_style(MODEL_PRESETS["tiny"], "local"),
-        steps=2,
-        stage1_fraction=0.0,
-        min_voxels=0,
-        fts=FtsConfig(chain=3, burn_in=1),
-        reseed=True,
-    )
-    trainer = Trainer(cfg, [src], [], tmp_path)
-    with torch.no_grad():
-        hand = trainer._burned_in(Sample(source=0, scans=(1, 2), lead=(0,)))
-        led, _ = trainer._forward(*trainer._inputs([(0, 1)], None), [hand])
-        hand_chain = trainer._burned_in(Sample(source=0, scans=(0, 1, 2)))
-        trainer._forward(*trainer._inputs([(0, 0)], None), [hand_chain])
-        chained, _ = trainer._forward(*trainer._inputs([(0, 1)], None), [hand_chain])
-        fresh, _ = trainer._forward(*trainer._inputs([(0, 1)], None))
-    assert len(hand.dead) > 0  # slots that scan 0 left empty were re-seeded on it
-    assert torch.equal(led[0].layers[-1], chained[0].layers[-1])
-    assert not torch.equal(led[0].layers[-1], fresh[0].layers[-1])
-    assert not trainer._burned_in(Sample(source=0, scans=(1, 2), lead=(0,))).queries.requires_grad
-    loss, terms = trainer._step_loss([Sample(source=0, scans=(1, 2), lead=(0,))], stage=2)
-    assert terms["instances"] == 6  # ground + 2 boxes in each of the pair's 2 scans, none of scan 0's
-    loss.backward()
-    assert sum(float(p.grad.abs().sum()) for p in trainer.model.parameters() if p.grad is not None) > 0
 
 
 def test_hand_over_reseeds_empty_slots_but_never_ground():
@@ -364,127 +300,6 @@ def test_hand_over_reseeds_empty_slots_but_never_ground():
     plain = HandOver(model, reseed=False)
     plain.update(logits, queries, np.eye(4), torch.arange(10), reseed)
     assert plain.dead == [] and torch.equal(plain.queries, queries)
-
-
-def test_match_radius_keeps_instances_off_far_queries():
-    """An instance at x ≈ 0.5 m: query 1's mask fits it best, but its centre is 50 m away. With a 5 m
-    radius it goes to query 0 (centre at 0), with every centre far it stays unmatched (no loss), and a
-    query without a centre (the scan-wide slot) is at any distance."""
-    xyz = torch.tensor([[0.0, 0, 0], [1.0, 0, 0], [20.0, 0, 0], [21.0, 0, 0]])
-    tgt = L.ScanTargets(
-        masks=torch.tensor([[1.0, 1.0, 0.0, 0.0]]),
-        ids=torch.tensor([3]),
-        valid=torch.ones(4, dtype=bool),
-        centroids=torch.zeros(1, 3),
-        xyz=xyz,
-    )
-    logits = [torch.tensor([[0.0, 4.0], [0.0, 4.0], [0.0, -4.0], [0.0, -4.0]])]
-    disp = torch.zeros(1)
-    near_far = [torch.tensor([[0.0, 0, 0], [50.0, 0, 0]])]
-    sw = L.LossSwitches(match_radius=5.0)
-    assert L.scan_loss(logits, tgt, disp, L.LossSwitches(), near_far)[2].tolist() == [1]  # no radius
-    assert L.scan_loss(logits, tgt, disp, sw)[2].tolist() == [1]  # no centres given: no radius
-    assert L.scan_loss(logits, tgt, disp, sw, near_far)[2].tolist() == [0]
-    both_far = [torch.tensor([[30.0, 0, 0], [50.0, 0, 0]])]
-    loss, terms, matched = L.scan_loss(logits, tgt, disp, sw, both_far)
-    assert matched.tolist() == [-1] and float(loss) == 0.0 and terms["dice"] == 0.0
-    no_centre = [torch.tensor([[30.0, 0, 0], [float("nan")] * 3])]
-    assert L.scan_loss(logits, tgt, disp, sw, no_centre)[2].tolist() == [1]
-
-
-def test_assign_keeps_carried_queries_and_matches_the_rest():
-    # the hand-made case of test_hungarian_hand_made_case (free optimum q2→k0, q0→k1); instance 1
-    # keeps query 2, so instance 0 gets the cheapest of the queries nobody keeps: q0 (4) over q1 (5)
-    cost = torch.tensor([[4.0, 2.0], [5.0, 6.0], [1.0, 3.0]])
-    q, k = L.assign(cost, np.array([-1, 2]))
-    assert list(k) == [0, 1] and list(q) == [0, 2]
-    q, k = L.assign(cost, np.array([-1, -1]))  # nothing kept: Hungarian
-    assert list(q) == [2, 0]
-    q, k = L.assign(cost, np.array([1, 0]))  # everything kept, even against the cost
-    assert list(q) == [1, 0]
-
-
-def test_kept_queries_follow_ids_across_scans():
-    def targets(ids):
-        n = len(ids)
-        return L.ScanTargets(
-            masks=torch.eye(n), ids=torch.tensor(ids), valid=torch.ones(n, dtype=bool), centroids=torch.zeros(n, 3)
-        )
-
-    prev, cur = targets([0, 4, 7, 9]), targets([9, 0, 5, 7])
-    # previous scan: ground → q3, id 4 → q1, id 7 unmatched, id 9 → q0; id 5 is new
-    kept = L.kept_queries(prev, np.array([3, 1, -1, 0]), cur)
-    assert kept.tolist() == [0, 3, -1, -1]
-
-
-def test_scan_loss_keeps_the_kept_query_at_every_layer():
-    """One instance, two queries, two layers whose masks fit the instance with query 1: Hungarian
-    picks query 1 at both layers; kept on query 0, the loss is query 0's mask loss at both layers."""
-    tgt = L.ScanTargets(
-        masks=torch.tensor([[1.0, 1.0, 0.0]], dtype=torch.float64),
-        ids=torch.tensor([5]),
-        valid=torch.ones(3, dtype=bool),
-        centroids=torch.zeros(1, 3, dtype=torch.float64),
-    )
-    layers = [
-        torch.tensor([[-1.0, 6.0], [0.5, 6.0], [1.0, -6.0]], dtype=torch.float64),
-        torch.tensor([[2.0, 3.0], [-2.0, 3.0], [0.0, -3.0]], dtype=torch.float64),
-    ]
-    sw = L.LossSwitches(cls=False, mwdo=False)
-    disp = torch.zeros(1, dtype=torch.float64)
-    assert L.scan_loss(layers, tgt, disp, sw)[2].tolist() == [1]
-    loss, terms, q = L.scan_loss(layers, tgt, disp, sw, kept=np.array([0]))
-    assert q.tolist() == [0]
-    expected = sum(float(sum(L.matched_mask_losses(lg[:, [0]].T, tgt.masks, sw))) for lg in layers)
-    assert loss.item() == pytest.approx(expected, rel=1e-12)
-    # with a match radius and query 0's centre 50 m away: kept, it stays matched (the radius is for Hungarian)
-    far = L.ScanTargets(tgt.masks, tgt.ids, tgt.valid, tgt.centroids, xyz=torch.zeros(3, 3, dtype=torch.float64))
-    centres = [torch.tensor([[50.0, 0, 0], [0.0, 0, 0]], dtype=torch.float64)] * 2
-    radius = L.LossSwitches(cls=False, mwdo=False, match_radius=5.0)
-    assert L.scan_loss(layers, far, disp, radius, centres)[2].tolist() == [1]
-    loss_r, _, q_r = L.scan_loss(layers, far, disp, radius, centres, kept=np.array([0]))
-    assert q_r.tolist() == [0] and loss_r.item() == pytest.approx(expected, rel=1e-12)
-
-
-def test_track_match_keeps_the_first_scans_queries_in_a_real_step(tmp_path):
-    """A real stage-2 step on a pair with ``track_match``: the second scan's instances (all in the first
-    too) are matched to the queries the first scan's final layer matched them to; all are in the loss."""
-    from sft3d.train.data import CallableSource
-    from sft3d.train.loop import TrainConfig, Trainer
-    from sft3d.train.model import MODEL_PRESETS, with_decoder_style
-    from sft3d.train.sampler import Sample
-
-    scans = _toy_scans(2)
-    src = CallableSource("toy", 2, lambda i: scans[i][0], lambda i: scans[i][1], lambda i: np.eye(4))
-    seen = []
-    real = L.scan_loss
-
-    def recording(layers, tgt, disp, sw, centres=None, kept=None):  # the real loss, its matches kept
-        out = real(layers, tgt, disp, sw, centres, kept)
-        seen.append((tgt.ids.tolist(), kept, out[2]))
-        return out
-
-    cfg = TrainConfig(
-        model=with_decoder_style(MODEL_PRESETS["tiny"], "local"),
-        steps=2,
-        stage1_fraction=0.0,
-        min_voxels=0,
-        losses=L.LossSwitches(track_match=True),
-    )
-    trainer = Trainer(cfg, [src], [], tmp_path)
-    import sft3d.train.loop as loop
-
-    loop.scan_loss = recording
-    try:
-        loss, terms = trainer._step_loss([Sample(source=0, scans=(0, 1))], stage=2)
-    finally:
-        loop.scan_loss = real
-    (ids0, kept0, q0), (ids1, kept1, q1) = seen
-    assert kept0 is None and ids0 == ids1 == [0, 1, 2]  # ground + 2 boxes in both scans
-    assert (q0 >= 0).all() and kept1.tolist() == q0.tolist() and q1.tolist() == q0.tolist()
-    assert terms["instances"] == 6
-    loss.backward()
-    assert sum(float(p.grad.abs().sum()) for p in trainer.model.parameters() if p.grad is not None) > 0
 
 
 def _reference_scan_loss(layers, tgt, disp, sw):
@@ -609,15 +424,3 @@ def test_an_added_parameter_at_its_neutral_value_keeps_old_fingerprints():
 
     assert "unmatched" not in fingerprinted_params(TrainParams())  # the runs made before it stay current
     assert fingerprinted_params(TrainParams(unmatched=1.0))["unmatched"] == 1.0
-
-
-def test_split_grow_at_its_neutral_value_keeps_infer_and_relabel_fingerprints():
-    from sft3d.pipeline.runner import fingerprinted_params
-    from sft3d.stages.infer import InferParams
-    from sft3d.stages.relabel import RelabelParams
-
-    for params in (InferParams, RelabelParams):
-        assert not {"split_grow", "split_grow_max"} & set(
-            fingerprinted_params(params())
-        )  # earlier artifacts stay current
-        assert fingerprinted_params(params(split_grow=25.0, split_grow_max=5.5))["split_grow_max"] == 5.5

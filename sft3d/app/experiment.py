@@ -5,9 +5,7 @@ a ``train`` on the training data (with its pseudo-labels and synthetic sequences
 --model`` on each held-out test set, then ``eval`` against that set's ground truth. Every step is a
 stage of the store, so a killed experiment resumes (training from its checkpoint) and a finished
 variant is never computed again: the same configuration anywhere (in another experiment, too) has
-the same fingerprint. A variant with ``model_stage = "retrain"`` scores the second round of
-self-training instead (``train`` → ``relabel`` → ``retrain``, round 1 shared with the variants that
-score it). ``train`` and ``infer`` run in a process of their own (``sft3d run STAGE``),
+the same fingerprint. ``train`` and ``infer`` run in a process of their own (``sft3d run STAGE``),
 so the peak memory their units record is theirs; pseudo-labels and synthetic sequences run here
 first, with the ``-j`` workers.
 
@@ -22,8 +20,7 @@ the step and inference costs measured on this machine (``STEP_SECONDS``, ``INFER
                   / (stage 1s · stage1_fraction · single-scan step + runs · (1 − stage1_fraction) · pair step))
 
 over the distinct training runs of all experiments asked for (a configuration shared by two
-experiments counts once; a second round is a run of its own, its relabel's training scans among its
-inferred scans, and its round 1 another), of which variants that differ only in stage-2 parameters share one stage
+experiments counts once), of which variants that differ only in stage-2 parameters share one stage
 1 (the ``pretrain`` stage's artifact, trained once). Runs whose variant fixes ``train.steps`` (the paper-sized model of
 ``efficiency``) and the baselines are not in the sum; neither are the pseudo-labels and synthetic
 sequences, computed once for all variants.
@@ -258,23 +255,19 @@ def _apply_budget(p: Plan, settings: Settings) -> None:
     if settings.budget is None:
         return
     scans = {name: sum(p.data[name]["sequences"].values()) for name in p.test_sets}
-    training_scans = sum(p.data["train"]["sequences"].values())  # what relabel runs over
     runs: dict[tuple[str, int], int] = {}  # distinct (training run, seed) → scans inferred for it
     stage1: set[str] = set()  # distinct stage 1s (pretrain artifacts): shared between their runs
     for exp in p.experiments:
         used = _used_test_sets(exp, p)
         n_rules = max(len(exp.id_rules), 1)  # one inference per id rule
         for v in exp.variants:
-            fixed = any(s.startswith(("train.steps=", "retrain.steps=")) for s in v.sets)
+            fixed = any(s.startswith("train.steps=") for s in v.sets)
             if not (v.trained and v.runnable) or fixed:
                 continue
             for seed in p.seeds_of(exp, settings):
-                model_fp, train_fp, pretrain_fp = _train_key(p, exp, v, seed)
-                key = (model_fp, seed)
+                train_fp, pretrain_fp = _train_key(p, exp, v, seed)
+                key = (train_fp, seed)
                 tested = n_rules * sum(scans[t.name] for t in used)
-                if v.model_stage != "train":  # round 1 is a run too, and relabel infers its training scans
-                    runs.setdefault((train_fp, seed), 0)
-                    tested += training_scans
                 runs[key] = max(runs.get(key, 0), tested)
                 stage1.add(pretrain_fp)
     p.n_runs = len(runs)
@@ -282,13 +275,12 @@ def _apply_budget(p: Plan, settings: Settings) -> None:
     p.steps = steps_for_budget(settings.budget, list(runs.values()), n_stage1=p.n_stage1)
 
 
-def _train_key(p: Plan, exp: defs.Experiment, v: defs.Variant, seed: int) -> tuple[str, str, str]:
-    """The fingerprints of the variant's model (its ``model_stage``), of round 1's training and of
-    its stage 1, with the steps fixed (they are what is decided; any one value tells the same
-    configurations apart)."""
+def _train_key(p: Plan, exp: defs.Experiment, v: defs.Variant, seed: int) -> tuple[str, str]:
+    """The fingerprints of the variant's model and of its stage 1, with the steps fixed (they are
+    what is decided; any one value tells the same configurations apart)."""
     sets = _train_sets(p.train_opts.sets, exp, v, seed, None) + ("train.steps=1000",)
     pipe = open_pipeline(dataclasses.replace(p.train_opts, sets=sets))
-    return pipe.fingerprint(v.model_stage), pipe.fingerprint("train"), pipe.fingerprint("pretrain")
+    return pipe.fingerprint("train"), pipe.fingerprint("pretrain")
 
 
 def _used_test_sets(exp: defs.Experiment, p: Plan) -> list[TestSet]:
@@ -384,27 +376,22 @@ class Runner:
 
     def train(self, exp: defs.Experiment, v: defs.Variant, seed: int) -> tuple[Options, Pipeline]:
         opts, pipe = self.pipeline(exp, v, seed)
-        if pipe.artifact(v.model_stage).is_complete():
+        if pipe.artifact("train").is_complete():
             self.note_synth(pipe)  # a run found finished in the store: its notes are the table's too
             return opts, pipe
         pipe.run("synth", self.spec, None, self.progress)  # pseudo-labels, synthetic sequences: here
         self.note_synth(pipe)  # before the training starts
         params = pipe.params["train"]
         stored = pipe.params["pretrain"].steps if pipe.artifact("pretrain").is_complete() else 0
-        what = v.model_stage
-        if v.model_stage != "train" and not pipe.artifact("train").is_complete():
-            what = f"train, then {v.model_stage}"  # round 1 first
         self.say(
-            f"{exp.name} / {v.name} / seed {seed}: {what} ({params.steps} steps); {self.eta.line(params.steps, stored)}"
+            f"{exp.name} / {v.name} / seed {seed}: train ({params.steps} steps); {self.eta.line(params.steps, stored)}"
         )
         self.eta.started()
-        run_in_child(v.model_stage, opts)  # its upstream stages first (train, for retrain)
+        run_in_child("train", opts)  # its upstream stages first
         return opts, pipe
 
-    def infer(
-        self, train_pipe: Pipeline, ts: TestSet, sets: tuple[str, ...], model_stage: str = "train"
-    ) -> tuple[Options, Pipeline]:
-        model = _relative(train_pipe.reader(model_stage).model_dir())
+    def infer(self, train_pipe: Pipeline, ts: TestSet, sets: tuple[str, ...]) -> tuple[Options, Pipeline]:
+        model = _relative(train_pipe.reader("train").model_dir())
         opts = _test_opts(self.plan.train_opts, ts, sets + (f"infer.model={model}",))
         pipe = open_pipeline(opts)
         if not pipe.artifact("infer").is_complete():
@@ -539,10 +526,10 @@ def _reused_rows(
 ) -> list[dict] | None:
     """The run's rows from a record given with ``--reuse-runs``, when the store does not hold its model:
     on this command's columns (a record's older or newer columns left out), named as this variant."""
-    if not p.reuse.records or exp.kind == "efficiency" or pipe.artifact(v.model_stage).is_complete():
+    if not p.reuse.records or exp.kind == "efficiency" or pipe.artifact("train").is_complete():
         return None
     steps = int(pipe.params["train"].steps)
-    rows = p.reuse.rows_for(exp.name, pipe.artifact(v.model_stage).short, _wanted_rows(p, exp, opts), steps)
+    rows = p.reuse.rows_for(exp.name, pipe.artifact("train").short, _wanted_rows(p, exp, opts), steps)
     if rows is None:
         return None
     out = []
@@ -565,13 +552,13 @@ def _trained_rows(runner: Runner, exp: defs.Experiment, v: defs.Variant, seed: i
     out = []
     for ts in _used_test_sets(exp, runner.plan):
         for rule in exp.id_rules or (None,):
-            test_opts, pipe = runner.infer(train_pipe, ts, _infer_sets(train_opts, rule), v.model_stage)
+            test_opts, pipe = runner.infer(train_pipe, ts, _infer_sets(train_opts, rule))
             scores = evaluate_stage(pipe, "infer").summary()
             row = _row(exp, v, seed, ts, scores)
             row.update(
                 ids=pipe.params["infer"].ids,
                 steps=int(train_pipe.params["train"].steps),
-                train_fp=train_pipe.artifact(v.model_stage).short,
+                train_fp=train_pipe.artifact("train").short,
                 pred_stage="infer",
                 pred_fp=pipe.artifact("infer").short,
                 infer_params=infer_digest(pipe.params["infer"]),
@@ -709,7 +696,7 @@ def _training_runs(p: Plan, settings: Settings) -> dict[str, dict[str, bool]]:
                 sets = _train_sets(p.train_opts.sets, exp, v, seed, p.steps)
                 opts = dataclasses.replace(p.train_opts, sets=sets)
                 pipe = open_pipeline(opts)
-                art = pipe.artifact(v.model_stage)
+                art = pipe.artifact("train")
                 steps = int(pipe.params["train"].steps)
                 reusable = bool(p.reuse.records) and exp.kind != "efficiency"
                 reused = reusable and p.reuse.has(art.short, _wanted_rows(p, exp, opts), steps)
@@ -731,7 +718,7 @@ def _plan_line(p: Plan, settings: Settings) -> str:
     return (
         f"experiments {names}: budget {settings.budget:g} min → {p.steps} steps for each of {p.n_runs} "
         f"distinct training runs, which share {p.n_stage1} stage 1s (≈{mean_step_seconds():.2f} s per step "
-        "here, with the test inferences and relabel's; baselines, pseudo-labels and synthetic sequences "
+        "here, with the test inferences; baselines, pseudo-labels and synthetic sequences "
         "not counted)"
     )
 

@@ -21,8 +21,6 @@ Schema (every key but ``[[variant]]`` ``name`` is optional)::
     label = "…"                          # shown instead of the name
     baseline = "4D-Seg"                  # a `sft3d compare` baseline instead of a trained model
     requires = ["train.copy_paste"]      # parameters it needs; missing → listed as not run
-    model_stage = "retrain"              # the stage whose model is scored (default train; retrain:
-                                         # the second round of self-training)
     paper = { s_assoc_temp = 0.482 }     # the paper's numbers for this row
     [variant.train]                      # overrides of stage `train` (any stage: synth, infer, …)
     pcss = true
@@ -47,11 +45,10 @@ from ..eval.baselines import BASELINES
 from ..eval.rules import METRIC_KEYS
 from ..experiments import definition_paths
 from ..params import build
-from .training import MODEL_STAGES  # the stages that write a model a variant may score
 
 EXPERIMENT_KEYS = {"title", "paper_table", "about", "kind", "seeds", "test_sets", "paper", "split", "id_rules"}
 SPLITS = ("test", "development")  # which declared simulated split an experiment scores on
-VARIANT_KEYS = {"name", "label", "baseline", "requires", "paper", "model_stage"}
+VARIANT_KEYS = {"name", "label", "baseline", "requires", "paper"}
 KINDS = ("accuracy", "efficiency")
 TEST_SETS = ("sim", "real")
 CLAIM_KEYS = {"text", "better", "than", "metric"}
@@ -71,7 +68,6 @@ class Variant:
     requires: tuple[str, ...] = ()
     missing: tuple[str, ...] = ()  # of ``requires``, the parameters this version does not have
     paper: dict[str, float] = field(default_factory=dict)
-    model_stage: str = "train"  # the stage whose model the variant scores
 
     @property
     def trained(self) -> bool:
@@ -209,8 +205,6 @@ def _experiment(
         )
     if kind == "efficiency" and any(not v.trained for v in variants):
         raise ConfigError(f"{path}: an efficiency experiment measures trained models only (no baseline variants)")
-    if kind == "efficiency" and any(v.model_stage != "train" for v in variants):
-        raise ConfigError(f"{path}: an efficiency experiment times the train stage's models (no model_stage)")
     id_rules = _id_rules(head.get("id_rules", []), path, kind, variants, base_sets)
     if claims and kind == "efficiency":
         raise ConfigError(f"{path}: an efficiency experiment has no claims (it measures cost, not scores)")
@@ -275,11 +269,6 @@ def _variant(v: Any, path: Path, i: int) -> Variant:
         raise ConfigError(f"{path}: {where}: baseline {baseline!r} is {BASELINES[baseline].note}")
     if baseline is not None and overrides:
         raise ConfigError(f"{path}: {where}: a baseline variant takes no stage overrides (they are the baseline's)")
-    model_stage = v.get("model_stage", "train")
-    if model_stage not in MODEL_STAGES:
-        raise ConfigError(f"{path}: {where}: model_stage = {model_stage!r} (choose from {', '.join(MODEL_STAGES)})")
-    if baseline is not None and "model_stage" in v:
-        raise ConfigError(f"{path}: {where}: a baseline variant has no model (model_stage)")
     # a variant that cannot run is not validated against parameters that do not exist
     sets = _stage_sets(overrides, path, where, validate=not missing)
     return Variant(
@@ -290,7 +279,6 @@ def _variant(v: Any, path: Path, i: int) -> Variant:
         requires=tuple(requires),
         missing=missing,
         paper=_numbers(v.get("paper", {}), path, f"{where} paper"),
-        model_stage=model_stage,
     )
 
 

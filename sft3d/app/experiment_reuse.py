@@ -1,7 +1,7 @@
 """Rows of an earlier experiment record standing in for trained runs that this store does not hold.
 
 A record (``NAME.runs.parquet``, written by ``sft3d experiment``) holds one row per trained run × test
-set × id rule, with the fingerprint of the run's model (``train_fp``: its ``train`` or ``retrain``
+set × id rule, with the fingerprint of the run's model (``train_fp``: its ``train``
 artifact). The same fingerprint is the same training — the same code version, parameters, seeds and
 steps (the store's contract; training is deterministic: a killed run resumes bit for bit) — but not
 the same data: a dataset enters fingerprints by its root and sequence names, not its content. So on a

@@ -1,4 +1,4 @@
-"""``sft3d train``, ``sft3d infer`` and ``sft3d export train`` (or ``retrain``): run the stage, say what
+"""``sft3d train``, ``sft3d infer`` and ``sft3d export train``: run the stage, say what
 came out."""
 
 from __future__ import annotations
@@ -59,11 +59,11 @@ def check_device(device: str, option: str) -> None:
         raise ConfigError(f"{option}={device}: {problem}")
 
 
-MODEL_STAGES = ("train", "retrain")  # the stages whose artifact is a model (`export` copies it)
+MODEL_STAGES = ("train",)  # the stages whose artifact is a model (`export` copies it)
 
 
 def export_trained(opts: Options, out: Path, force: bool = False, stage: str = "train") -> tuple[int, str]:
-    """``sft3d export train`` (or ``retrain``): the model of the last run of the stage (given no --set
+    """``sft3d export train``: the model of the last run of the stage (given no --set
     / --config), else of the given configuration; files written and the note saying which it was."""
     chosen = with_last(opts, stage)
     return export_model(open_pipeline(chosen.opts), out, force, stage), chosen.note

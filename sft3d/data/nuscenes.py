@@ -456,7 +456,6 @@ ADAPTER = Adapter(
                 "ego_x_scale": 1.0,
             },
             "infer": {"jump": 5.0},  # a query's id is kept while its centroid moves ≤ 5 m (10 m elsewhere)
-            "relabel": {"jump": 5.0},  # the same online rules when the model labels its training sequences
         }
     },
     rules={"*": EvalRules(ignore_classes=(NOISE,), no_instance=(-1,))},  # only −1 is "no instance"

@@ -174,8 +174,9 @@ def diff_causes(old: dict, new: dict) -> list[str]:
 def fingerprinted_params(params: Any) -> Any:
     """The parameters that decide a stage's output. A Params class may name fields that only say where
     to find an input whose content is fingerprinted otherwise (``UNFINGERPRINTED``, e.g. a model's
-    folder beside its digest): moving the input must not make the artifact stale; and fields added
-    after artifacts were made, at the value that changes nothing (``NEUTRAL_DEFAULTS``)."""
+    folder beside its digest): moving the input must not make the artifact stale; fields added
+    after artifacts were made, at the value that changes nothing (``NEUTRAL_DEFAULTS``); and fields
+    deleted since artifacts were made (``RETIRED``)."""
     doc = to_jsonable(params)
     for name in getattr(type(params), "UNFINGERPRINTED", ()):
         if isinstance(doc, dict):
@@ -185,6 +186,11 @@ def fingerprinted_params(params: Any) -> Any:
     for name, value in getattr(type(params), "NEUTRAL_DEFAULTS", {}).items():
         if isinstance(doc, dict) and doc.get(name) == value:
             doc.pop(name)
+    # parameters deleted later (``RETIRED``: name → the value the code still computes, the deleted
+    # field's default): put back at that value, so the artifacts made while they existed stay current
+    retired = getattr(type(params), "RETIRED", {})
+    if isinstance(doc, dict) and retired:
+        doc = {**to_jsonable(retired), **doc}
     return doc
 
 

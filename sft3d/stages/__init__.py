@@ -10,8 +10,6 @@ from .infer import InferStage
 from .link import LinkStage
 from .objects import ObjectsStage
 from .pretrain import PretrainStage
-from .relabel import RelabelStage
-from .retrain import RetrainStage
 from .synth import SynthStage
 from .train import TrainStage
 from .validmap import ValidMapStage
@@ -29,8 +27,6 @@ def all_stages() -> dict[str, Stage]:
         PretrainStage(),
         TrainStage(),
         InferStage(),
-        RelabelStage(),
-        RetrainStage(),
     ]
     return {s.name: s for s in stages}
 

@@ -1,8 +1,6 @@
-"""What the two stages that run a trained model online share (``infer`` on any dataset, ``relabel``
-on the training sequences): the online parameters, the writing of one sequence's labels in the
-schema of ``link`` (``labels.zarr``: ragged ``track`` (N,) int32, ground 0, instances ≥ 1, over the
-scans in attrs ``scans``) and the reader of those labels. Not a stage: both import it, and never
-each other."""
+"""A trained model run online for ``infer``: the online parameters, the writing of one sequence's
+labels in the schema of ``link`` (``labels.zarr``: ragged ``track`` (N,) int32, ground 0, instances
+≥ 1, over the scans in attrs ``scans``) and the reader of those labels."""
 
 from __future__ import annotations
 
@@ -27,13 +25,7 @@ class OnlineParams(StageParams):
     memories within a sequence's scans (≤ 100,000)."""
 
     # added after artifacts were made, at the value that changes nothing: earlier artifacts stay current
-    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {
-        "merge": 0.0,
-        "link_join": 0.0,
-        "link_join_cell": 0.5,
-        "split_grow": 0.0,
-        "split_grow_max": 0.0,
-    }
+    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"merge": 0.0, "link_join": 0.0, "link_join_cell": 0.5}
 
     jump: float = Field(10.0, gt=0, le=1000)  # metres: a query whose centroid moves further between scans gets a new id
     # "chain": scan t's output queries feed scan t+1 over the whole sequence (the paper's rule);
@@ -53,12 +45,6 @@ class OnlineParams(StageParams):
     # metres, > 0: a query's voxels split into the parts connected within this distance; the heaviest
     # keeps the query, each other is a segment of its own (0: one segment per query)
     split: float = Field(1.0, ge=0, le=100)
-    # metres, > 0: beyond this range from the sensor the split's distance grows with the range (split ×
-    # range / split_grow: a far object's points lie sparser); 0: the same distance everywhere
-    split_grow: float = Field(0.0, ge=0, le=1000)
-    # metres, > 0: the grown distance joins two parts only while the joined part's BEV box diagonal stays
-    # within this (a far object's pieces, not its neighbours); 0: no bound
-    split_grow_max: float = Field(0.0, ge=0, le=1000)
     # > 0, ids "link" only (like split): two queries whose masks each claim (logit > 0) at least this share
     # of the other's segment are one segment, the lower-numbered query's (0: off; labels only, the queries
     # carried are unchanged). The default's record: docs/results/merge.md
@@ -115,8 +101,6 @@ def label_sequence(ctx: StageContext, p: OnlineParams, model: Any, seq_id: str, 
         p.merge,
         p.link_join,
         p.link_join_cell,
-        p.split_grow,
-        p.split_grow_max,
     ):
         ids.update(np.unique(labels[labels > 0]).tolist())
         writer.add(track=labels)

@@ -21,8 +21,10 @@ from .training import (
     TrainParams,
     inspect_model,
     real_sources,
+    run_training,
+    synthetic_sources,
     train_config,
-    train_stage2,
+    write_model_unit,
 )
 
 TrainReader = ModelReader
@@ -48,8 +50,19 @@ class TrainStage(TrainingStage):
     description = "the online segmenter, trained on pseudo-labels and synthetic sequences"
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
+        """Stage 2 from the ``pretrain`` stage's end state, on the pseudo-labels and the synth stage's
+        sequences. The model file records the parameters and the retired ones at the value this code
+        trains with (``TrainParams.RETIRED``), so that a run writes the same file as before their
+        deletion."""
+        from ..train.loop import read_checkpoint
+
         p: TrainParams = ctx.params
-        return train_stage2(ctx, unit, out_dir, p, train_config(p), real_sources(ctx))
+        cfg = train_config(p)
+        real = real_sources(ctx)
+        synth = synthetic_sources(ctx) if p.pcss and p.synthetic_ratio > 0 else []
+        start = read_checkpoint(ctx.input("pretrain").state_path(), cfg.device)  # stage 1's end state
+        trainer, rows, timing = run_training(ctx, unit, cfg, real, synth, cfg.steps, start)
+        return write_model_unit(out_dir, trainer, rows, timing, {**p.RETIRED, **p.model_dump()}, real, synth)
 
     def inspect_extra(self, artifact, units):
         return inspect_model(artifact, units)

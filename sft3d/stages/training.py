@@ -1,7 +1,7 @@
-"""What the training stages share: ``train.*``'s parameters (``TrainParams``; ``pretrain`` derives
-its own from them, ``retrain`` reads them), the library configuration they map to, the training
-sources, the progress line, the loss plot and the reader of a trained model. Not a stage:
-``pretrain``, ``train`` and ``retrain`` import it, and never each other."""
+"""What the training stages share: ``train.*``'s parameters (``TrainParams``, each field sorted
+into the training stage that reads it; ``pretrain`` derives its own from stage 1's), the library
+configuration they map to, the training sources, the progress line, the loss plot and the reader of
+a trained model. Not a stage: ``pretrain`` and ``train`` import it, and never each other."""
 
 from __future__ import annotations
 
@@ -64,19 +64,21 @@ class TrainParams(StageParams):
     Bounds: a batch of 256 scans (or pairs) is 64× the paper's and holds ≈ 35 GB on the tiny preset
     (≈ 7 kB per voxel, 0.14 GB per 19k-voxel scan: checked against the memory free before training);
     AdamW's learning rate and weight decay at most 1 (the presets' rates are 1e-3 and 1e-4; at 1e300
-    the first update overflows); gaps, chains and burn-in within a sequence's scans; distances within
-    1 km; seeds 32-bit."""
+    the first update overflows); gaps and chains within a sequence's scans; seeds 32-bit."""
 
     # added after models were trained: at these values the earlier runs' fingerprints stay theirs
     NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"unmatched": 0.0, "backbone": "preset"}
+    # deleted after models were trained (measured worse, kept off; their records in
+    # docs/results/archive/): the value the code still computes, so the earlier runs' fingerprints stay
+    # theirs
+    RETIRED: ClassVar[dict[str, Any]] = {"burn_in": 0, "reseed": False, "match_radius": 0.0, "track_match": False}
 
     preset: Literal["tiny", "paper"] = "tiny"
     # how queries find their masks: "unit" (UNIT's learned queries), "local" (sft3d's FPS-seeded queries
     # with a centre and a locality term, see sft3d/train/model.py); "preset": tiny local, paper unit
     decoder: Literal["preset", "unit", "local"] = "preset"
-    # the U-Net: "tiny" (16-32-48-64, strides 1..8), "tiny-deep" (tiny and a stride-16 level of 96
-    # channels: twice the reach of the stride-8 features), "paper" (Res16UNet34C-sized); "preset": the preset's
-    backbone: Literal["preset", "tiny", "tiny-deep", "paper"] = "preset"
+    # the U-Net: "tiny" (16-32-48-64, strides 1..8), "paper" (Res16UNet34C-sized); "preset": the preset's
+    backbone: Literal["preset", "tiny", "paper"] = "preset"
     steps: int = Field(1000, ge=1, le=10_000_000)  # optimisation steps over both stages
     stage1_fraction: float = Field(0.3, ge=0, le=1)  # share of the steps on single augmented scans; the rest on pairs
     batch_single: int = Field(0, ge=0, le=256)  # scans per stage-1 step; 0: the preset's (tiny 1, paper 3)
@@ -93,22 +95,6 @@ class TrainParams(StageParams):
     # scans per stage-2 sample, each scan's queries carried into the next (2: the paper's pairs; more:
     # sft3d's extension, chains whose every gap is drawn as FTS draws k, so training sees several hops)
     fts_chain: int = Field(2, ge=2, le=100)
-    # stage 2: before each pair (or chain), up to this many scans (uniform 0..burn_in) that precede it in
-    # its direction of travel run without gradient as inference runs a sequence (carry, re-seeding), so
-    # the pair starts from the queries inference would hand it (sft3d's extension; 0: fresh queries)
-    burn_in: int = Field(0, ge=0, le=1000)
-    # stage 2: slots that owned no voxel of a scan start over for the next, as `infer.reseed` does
-    # (sft3d's; false: carried queries as they are, the paper's pairs). Every run with it on collapsed
-    # (docs/results/train_tiny.md, "Stage 2 closer to inference")
-    reseed: bool = False
-    # stage 2, metres: an instance is matched only to a query whose centre is within this distance of
-    # its centroid (the scan-wide slot: any); 0: Hungarian over all queries (the paper's). Handed-over
-    # queries can all be far from an object, and matching one anyway teaches every query to reach far
-    match_radius: float = Field(0.0, ge=0, le=1000)
-    # stage 2: an instance the previous scan of its pair (or chain) also has keeps the query it was
-    # matched to there, at every decoder layer; Hungarian matches the rest (sft3d's, as MOTR's track
-    # queries). false: each scan matched on its own (the paper's)
-    track_match: bool = False
     # stage 2: weight of a "no object" term for the queries no instance was matched to: their mask
     # pushed toward empty, BCE(logit, 0) over the scan's voxels, each counted as one instance (sft3d's;
     # Mask2Former's no-object class in a class-agnostic model). 0: unmatched queries get no loss (the
@@ -128,6 +114,45 @@ class TrainParams(StageParams):
     seed: int = Field(0, ge=0, le=2**32 - 1)
     checkpoint_every: int = Field(100, ge=1, le=10_000_000)  # steps between checkpoints in the working folder
     device: str = "cpu"  # "cuda" where a GPU exists (part of the fingerprint: it changes the weights)
+
+
+# Which training stage reads each ``train.*`` field: stage 1 (single augmented scans: the ``pretrain``
+# stage, whose parameters are derived from this list), stage 2 (pairs or chains: ``train``), or both.
+# A new field is sorted in here (tests/test_pretrain.py checks that every field is, once): a stage-1
+# field left out would train stage 1 at its default without changing pretrain's fingerprint.
+STAGE1_ONLY: tuple[str, ...] = ("batch_single",)
+STAGE2_ONLY: tuple[str, ...] = (
+    "batch_pair",
+    "pcss",
+    "synthetic_ratio",
+    "fts_max_gap",
+    "fts_reverse",
+    "fts_fixed_gap",
+    "fts_chain",
+    "unmatched",
+    "consistency",
+)
+# ``steps`` and ``stage1_fraction`` split the steps between the stages: stage 1 reads them as its
+# share, ``round(steps × stage1_fraction)`` (pretrain's ``steps``)
+BOTH_STAGES: tuple[str, ...] = (
+    "preset",
+    "decoder",
+    "backbone",
+    "steps",
+    "stage1_fraction",
+    "lr",
+    "weight_decay",
+    "cls",
+    "mwdo",  # with beta, the instance weights of single scans too (uniform, but 1 against 1/K)
+    "alpha",
+    "eps",
+    "beta",
+    "min_voxels",
+    "seed",
+    "checkpoint_every",
+    "device",
+)
+STEP_SPLIT: tuple[str, ...] = ("steps", "stage1_fraction")
 
 
 PRESET_BATCHES = {"tiny": (1, 1), "paper": (3, 4)}
@@ -158,7 +183,6 @@ def train_config(p: TrainParams):
             reverse_p=0.5 if p.fts_reverse else 0.0,
             fixed_gap=p.fts_fixed_gap,
             chain=p.fts_chain,
-            burn_in=p.burn_in,
         ),
         losses=LossSwitches(
             cls=p.cls,
@@ -167,12 +191,9 @@ def train_config(p: TrainParams):
             alpha=p.alpha,
             eps=p.eps,
             beta=p.beta,
-            match_radius=p.match_radius,
-            track_match=p.track_match,
             unmatched=p.unmatched,
         ),
         min_voxels=p.min_voxels,
-        reseed=p.reseed,
         seed=p.seed,
         checkpoint_every=p.checkpoint_every,
         device=p.device,
@@ -199,18 +220,14 @@ class SequenceSource:
         return self.seq.pose(self.scans[i])
 
 
-def real_sources(
-    ctx: StageContext, labels_stage: str = "link", targets_of: Callable[[str, Any], Callable] | None = None
-) -> list[SequenceSource]:
-    """One source per sequence: the dataset's scans, sequence-long ids as targets — the pseudo-labels
-    (``link``), or another stage's labels in their schema (``relabel``: a model's own). ``targets_of``
-    (sequence id, its labels group) → a scan index's targets replaces the labels' own ``track`` ids
-    (``mixed_targets``: two teachers')."""
-    labels = ctx.input(labels_stage)
+def real_sources(ctx: StageContext) -> list[SequenceSource]:
+    """One source per sequence: the dataset's scans, the pseudo-labels' (``link``) sequence-long ids
+    as targets."""
+    labels = ctx.input("link")
     out = []
     for seq_id in ctx.dataset.sequence_ids:
         g = labels.labels(seq_id)
-        targets = functools.partial(g.scan, "track") if targets_of is None else targets_of(seq_id, g)
+        targets = functools.partial(g.scan, "track")
         out.append(SequenceSource(seq_id, ctx.dataset.sequence(seq_id), list(g.attrs["scans"]), targets))
     return out
 
@@ -345,40 +362,6 @@ def run_training(
         "cpu_kernels": backend,
     }
     return trainer, rows, timing
-
-
-def train_stage2(
-    ctx: StageContext,
-    unit: str,
-    out_dir: Path,
-    p: TrainParams,
-    cfg: Any,
-    real: list[SequenceSource],
-    weights_from: Path | None = None,
-    params: dict | None = None,
-) -> dict:
-    """Stage 2 of ``train.*``'s recipe (``cfg``: its ``TrainConfig``) from the ``pretrain`` stage's end
-    state — with the weights of the model in ``weights_from`` when given — on the ``real`` sequences'
-    targets (``real_sources``) and the synth stage's sequences; the unit written, its stats returned."""
-    from ..train.loop import read_checkpoint
-
-    synth = synthetic_sources(ctx) if p.pcss and p.synthetic_ratio > 0 else []
-    start = read_checkpoint(ctx.input("pretrain").state_path(), cfg.device)  # stage 1's end state
-    if weights_from is not None:
-        start = with_weights_of(start, weights_from, cfg.device)
-    trainer, rows, timing = run_training(ctx, unit, cfg, real, synth, cfg.steps, start)
-    return write_model_unit(out_dir, trainer, rows, timing, p.model_dump() if params is None else params, real, synth)
-
-
-def with_weights_of(state: dict, model_dir: Path, device: str) -> dict:
-    """A training state (``Trainer.state()``) with its model's weights replaced by those of the model
-    in ``model_dir`` (of the same configuration)."""
-    from ..train.modelfile import load_model
-
-    weights = load_model(model_dir, device).state_dict()
-    if set(weights) != set(state["model"]):
-        raise ValueError(f"{model_dir}: not the architecture of the training state")
-    return {**state, "model": weights}
 
 
 def write_model_unit(

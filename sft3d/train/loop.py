@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import functools
 import hashlib
 import json
 import math
@@ -29,7 +28,7 @@ from ..errors import InputError, PipelineError, Terminated
 from ..ops.frames import to_frame
 from ..pipeline.store import redo_hint
 from .data import ScanInput, ScanSource, VoxelTargets, make_input, voxel_targets
-from .losses import LossSwitches, NonFiniteLoss, ScanTargets, displacements, kept_queries, pair_consistency, scan_loss
+from .losses import LossSwitches, NonFiniteLoss, ScanTargets, displacements, pair_consistency, scan_loss
 from .model import ModelConfig, OnlineSegmenter, VoxelBatch, build_model
 from .online import HandOver
 from .sampler import FtsConfig, Sample, draw_step, step_rng
@@ -61,9 +60,6 @@ class TrainConfig:
     fts: FtsConfig = field(default_factory=FtsConfig)
     losses: LossSwitches = field(default_factory=LossSwitches)
     min_voxels: int = 0  # instances (not ground) with fewer voxels are left out of the loss, voxels ignored
-    # stage 2: re-seed, from one scan to the next, the slots that owned no voxel (inference's rule); False:
-    # carried queries as they are (the paper's pairs)
-    reseed: bool = False
     seed: int = 0
     checkpoint_every: int = 100
     device: str = "cpu"
@@ -73,9 +69,14 @@ class TrainConfig:
         return int(round(self.steps * self.stage1_fraction))
 
     def digest(self) -> str:
-        """What a checkpoint must have been written for (device excluded: a CPU checkpoint resumes on CUDA)."""
+        """What a checkpoint must have been written for (device excluded: a CPU checkpoint resumes on CUDA).
+        The options deleted since (``TrainParams.RETIRED``) count at the value this code trains with,
+        so a checkpoint written while they existed still resumes, and states hold the same digest."""
         d = dataclasses.asdict(self)
         d.pop("device")
+        d["reseed"] = False
+        d["fts"]["burn_in"] = 0
+        d["losses"].update(match_radius=0.0, track_match=False)
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -102,9 +103,8 @@ def compact_targets(
     return vt
 
 
-def target_tensors(vt: VoxelTargets, device, voxel_xyz: torch.Tensor | None = None) -> ScanTargets:
-    """:class:`ScanTargets` (dense (K, M) masks) of compact targets; ``voxel_xyz`` (M, 3) the voxels'
-    positions as the model sees them."""
+def target_tensors(vt: VoxelTargets, device) -> ScanTargets:
+    """:class:`ScanTargets` (dense (K, M) masks) of compact targets."""
     valid = vt.voxel_instance >= 0
     masks = np.zeros((len(vt.ids), len(vt.voxel_instance)), dtype=np.float32)
     masks[vt.voxel_instance[valid], np.flatnonzero(valid)] = 1.0
@@ -113,7 +113,6 @@ def target_tensors(vt: VoxelTargets, device, voxel_xyz: torch.Tensor | None = No
         ids=torch.as_tensor(vt.ids, device=device),
         valid=torch.as_tensor(valid, device=device),
         centroids=torch.as_tensor(vt.centroids, dtype=torch.float32, device=device),
-        xyz=voxel_xyz,
     )
 
 
@@ -267,12 +266,8 @@ class Trainer:
         feats = self.model.encode(vb)
         preds = self.model.decode(vb, feats, [h.inputs(pose) for h, pose in zip(hand, poses)] if hand else None)
         for b, h in enumerate(hand or ()):
-            reseed = functools.partial(self.model.reseed, vb, feats, b=b)
-            h.update(preds[b].layers[-1], preds[b].queries, poses[b], vb.point_to_voxel[b], reseed)
-        targets = [
-            target_tensors(vt, self.device, vb.xyz[vb.bounds[1][b] : vb.bounds[1][b + 1]])
-            for b, vt in enumerate(prep.targets)
-        ]
+            h.update(preds[b].layers[-1], preds[b].queries, poses[b], vb.point_to_voxel[b])
+        targets = [target_tensors(vt, self.device) for vt in prep.targets]
         return preds, targets
 
     def _step_loss(self, samples: list[Sample], stage: int) -> tuple[torch.Tensor, dict]:
@@ -290,66 +285,39 @@ class Trainer:
                 terms["instances"] += len(t.ids)
             return total / len(samples), terms
         # stage 2: a pair (or chain) per sample, each scan's output queries carried into the next scan as
-        # inference hands them over (HandOver), after the sample's burn-in scans (no gradient)
-        hand = [self._burned_in(s) for s in samples]
+        # inference hands them over (HandOver; carried as they are, none re-seeded: the paper's pairs)
+        hand = [HandOver(self.model, reseed=False) for _ in samples]
         n_hops = min(len(s.scans) for s in samples)
-        steps = []
+        preds, tgts = [], []  # per hop: each sample's prediction and targets
         for j in range(n_hops):
             scans = [(s.source, s.scans[j]) for s in samples]
             if len(scans) == 1:  # one scan per hop (tiny): prepared once, reused by later draws
                 prep = self._prepared_scan(*scans[0])
             else:
                 prep = self._prepare(*self._inputs(scans, None))
-            preds, tg = self._run(prep, hand)  # auto-regressive from the second scan on
-            # the slots each hand-over re-seeded after this scan: they carry no object into the next
-            dead: list[list[int]] = [list(h.dead) for h in hand]
-            steps.append((prep, preds, tg, dead))
-        total = steps[0][1][0].layers[-1].sum() * 0.0
+            hop_preds, hop_tgts = self._run(prep, hand)  # auto-regressive from the second scan on
+            preds.append(hop_preds)
+            tgts.append(hop_tgts)
+        total = preds[0][0].layers[-1].sum() * 0.0
         for b in range(len(samples)):
-            matched: np.ndarray | None = None  # the previous scan's final-layer query of each of its instances
             for j in range(n_hops):
-                pred, tgt = steps[j][1][b], steps[j][2][b]
+                pred, tgt = preds[j][b], tgts[j][b]
                 # the motion weights of a scan look at its neighbour in the chain (the next one for
                 # the first scan, the previous one otherwise), as the pair's two scans look at each other
-                other = steps[j + 1 if j == 0 else j - 1][2][b]
-                kept = None
-                if sw.track_match and matched is not None:
-                    kept = kept_queries(steps[j - 1][2][b], matched, tgt)
-                    kept[np.isin(kept, steps[j - 1][3][b])] = -1
-                loss, tm, matched = scan_loss(pred.layers, tgt, displacements(tgt, other), sw, pred.centres, kept)
+                other = tgts[j + 1 if j == 0 else j - 1][b]
+                loss, tm, _ = scan_loss(pred.layers, tgt, displacements(tgt, other), sw)
                 total = total + loss
                 terms["dice"] += tm["dice"]
                 terms["bce"] += tm["bce"]
                 terms["instances"] += len(tgt.ids)
                 if j > 0:
-                    prev_pred, prev_tgt = steps[j - 1][1][b], steps[j - 1][2][b]
+                    prev_pred, prev_tgt = preds[j - 1][b], tgts[j - 1][b]
                     cons = pair_consistency(
                         prev_pred.layers[-1], prev_tgt, pred.layers[-1], tgt, displacements(tgt, prev_tgt), sw
                     )
                     total = total + cons
                     terms["consistency"] += float(cons.detach())
         return total / len(samples), terms
-
-    def _burned_in(self, sample: Sample) -> HandOver:
-        """A hand-over that has run the sample's burn-in scans (one at a time, no gradient), as
-        inference would have run them before the sample's first scan (re-seeding as ``cfg.reseed``
-        says). The model stays in training mode, so batch norm normalises each burn-in scan by its
-        own statistics, as it does the pair's scans (and its running statistics see these scans too)."""
-        hand = HandOver(self.model, self.cfg.reseed)
-        if not sample.lead:
-            return hand
-        source = self.sources[sample.source]
-        with torch.no_grad():
-            for i in sample.lead:
-                inp = make_input(source.points(i), source.pose(i))
-                vb = self.model.batch([inp], self.device)
-                feats = self.model.encode(vb)
-                pred = self.model.decode(vb, feats, [hand.inputs(inp.pose)])[0]
-                reseed = functools.partial(self.model.reseed, vb, feats)
-                hand.update(pred.layers[-1], pred.queries, inp.pose, vb.point_to_voxel[0], reseed)
-        # weights cast to bf16 under no_grad must not be reused, without their graph, by the pair's pass
-        torch.clear_autocast_cache()
-        return hand
 
     def _set_lr(self) -> float:
         s1 = self.cfg.stage1_steps

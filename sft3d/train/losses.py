@@ -43,23 +43,9 @@ class LossSwitches:
     alpha: float = 0.6
     eps: float = 0.1
     beta: float = 0.2  # m², added to every instance's squared displacement
-    # metres; > 0: an instance is matched only to a query whose centre is within this distance of the
-    # instance's centroid (queries without a centre: at any distance); instances no query is near stay
-    # unmatched (an instance kept on its query by track_match stays matched at any distance). The trainer
-    # applies it in stage 2, where carried queries may all be far from an object
-    match_radius: float = 0.0
-    # stage 2 (sft3d's, after MOTR / TrackFormer's track queries): an instance that the previous scan of
-    # the pair or chain also has keeps, at every decoder layer, the query its final layer was matched
-    # to there (unless that slot was re-seeded); Hungarian matches the other instances (new ones, and
-    # those the previous scan left unmatched) to the other queries. False: every scan matched on its
-    # own (the paper's), so the carried query of an object can be trained toward another
-    track_match: bool = False
     # weight of the "no object" term: each query matched to no instance has its mask pushed toward
     # empty, BCE(logit, 0) averaged over the valid voxels, counted as one instance (0: no loss on them)
     unmatched: float = 0.0
-
-
-FAR_COST = 1e4  # added to the cost of pairs beyond the match radius (finite: the assignment stays defined)
 
 
 def pairwise_cost(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
@@ -92,31 +78,6 @@ def hungarian(cost: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
     q, k = linear_sum_assignment(c)
     order = np.argsort(k, kind="stable")
     return q[order], k[order]
-
-
-def assign(cost: torch.Tensor, kept: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(query indices, instance indices) sorted by instance: instance k keeps query ``kept[k]`` where
-    that is ≥ 0 (``kept`` (K,) int64), the rest by :func:`hungarian` over the queries nobody keeps."""
-    if kept is None or not (kept >= 0).any():
-        return hungarian(cost)
-    fixed_k = np.flatnonzero(kept >= 0)
-    free_k = np.flatnonzero(kept < 0)
-    free_q = np.setdiff1d(np.arange(cost.shape[0]), kept[fixed_k])
-    q_idx, k_idx = kept[fixed_k], fixed_k
-    if len(free_k) and len(free_q):
-        fq, fk = hungarian(
-            cost[torch.as_tensor(free_q, device=cost.device)][:, torch.as_tensor(free_k, device=cost.device)]
-        )
-        q_idx, k_idx = np.concatenate([q_idx, free_q[fq]]), np.concatenate([k_idx, free_k[fk]])
-    order = np.argsort(k_idx, kind="stable")
-    return q_idx[order], k_idx[order]
-
-
-def kept_queries(prev: ScanTargets, prev_query: np.ndarray, cur: ScanTargets) -> np.ndarray:
-    """(K_cur,) int64: for each instance of ``cur``, the query ``prev_query`` (K_prev,) gave the same id
-    in ``prev`` (−1 where ``prev`` has no such instance or matched it to none)."""
-    lut = {int(i): int(q) for i, q in zip(prev.ids.tolist(), prev_query.tolist()) if q >= 0}
-    return np.array([lut.get(int(i), -1) for i in cur.ids.tolist()], dtype=np.int64)
 
 
 def confidence_weights(prob: torch.Tensor, targets: torch.Tensor, sw: LossSwitches) -> torch.Tensor:
@@ -177,14 +138,12 @@ class ScanTargets:
     """One scan's targets at voxel level.
 
     ``masks`` (K, M) float; ``ids`` (K,) int64 instance ids (shared between the scans of a pair);
-    ``valid`` (M,) bool; ``centroids`` (K, 3) float metres in a frame common to the pair; ``xyz``
-    (M, 3) the voxels' positions in the scan's sensor frame (metres), where the query centres are."""
+    ``valid`` (M,) bool; ``centroids`` (K, 3) float metres in a frame common to the pair."""
 
     masks: torch.Tensor
     ids: torch.Tensor
     valid: torch.Tensor
     centroids: torch.Tensor
-    xyz: torch.Tensor | None = None
 
 
 def displacements(a: ScanTargets, b: ScanTargets | None) -> torch.Tensor:
@@ -202,16 +161,6 @@ def displacements(a: ScanTargets, b: ScanTargets | None) -> torch.Tensor:
     j = match.float().argmax(1)
     d = ((a.centroids - b.centroids[j]) ** 2).sum(1)
     return torch.where(has, d, out)
-
-
-def far_pairs(centres: torch.Tensor, targets: torch.Tensor, xyz: torch.Tensor, radius: float) -> torch.Tensor:
-    """(Q, K) bool: query centre (``centres`` (Q, 3) metres, NaN: none, never far) more than ``radius``
-    metres from the centroid of instance k (``targets`` (K, M) over voxels at ``xyz`` (M, 3))."""
-    size = targets.sum(1, keepdim=True).clamp(min=1.0)
-    centroid = (targets @ xyz.to(targets.dtype)) / size
-    known = ~torch.isnan(centres[:, 0])
-    dist = torch.cdist(torch.nan_to_num(centres).to(centroid.dtype), centroid)
-    return (dist > radius) & known[:, None]
 
 
 @dataclass
@@ -344,21 +293,14 @@ def _full_precision(x: torch.Tensor) -> torch.Tensor:
 
 
 def scan_loss(
-    layer_logits: list[torch.Tensor],
-    tgt: ScanTargets,
-    disp_sq: torch.Tensor,
-    sw: LossSwitches,
-    centres: list[torch.Tensor] | None = None,
-    kept: np.ndarray | None = None,
+    layer_logits: list[torch.Tensor], tgt: ScanTargets, disp_sq: torch.Tensor, sw: LossSwitches
 ) -> tuple[torch.Tensor, dict[str, float], np.ndarray]:
-    """Mask loss of one scan summed over decoder layers, each layer matched on its own.
+    """Mask loss of one scan summed over decoder layers, each layer matched on its own (Hungarian).
 
-    ``layer_logits``: (M, Q) per layer (the last is the final prediction). With ``centres`` (Q, 3) per
-    layer, ``tgt.xyz`` and ``sw.match_radius`` > 0, pairs farther apart stay unmatched. ``kept`` (K,):
-    a query an instance keeps at every layer (−1: matched by Hungarian; see :func:`assign`). Returns the
-    loss, its terms (floats, summed over layers), and the final layer's matched query of each instance
-    (K,) (−1 if none). Computed through :class:`_LayerTerms` (the reference definitions,
-    :func:`pairwise_cost` and :func:`matched_mask_losses`, where masks overlap)."""
+    ``layer_logits``: (M, Q) per layer (the last is the final prediction). Returns the loss, its terms
+    (floats, summed over layers), and the final layer's matched query of each instance (K,) (−1 if
+    none). Computed through :class:`_LayerTerms` (the reference definitions, :func:`pairwise_cost` and
+    :func:`matched_mask_losses`, where masks overlap)."""
     k_inst = tgt.masks.shape[0]
     q_final = np.full(k_inst, -1, dtype=np.int64)
     zero = layer_logits[-1].sum() * 0.0
@@ -367,10 +309,8 @@ def scan_loss(
     view = _scan_view(tgt)
     valid = tgt.valid
     a_norm = motion_weights(disp_sq, sw)
-    gate = sw.match_radius > 0 and centres is not None and tgt.xyz is not None
-    # the valid voxels' masks, once per scan: the match radius and the reference path read them
-    masks_valid = tgt.masks[:, valid] if gate or view is None else None
-    xyz_valid = tgt.xyz[valid] if gate and tgt.xyz is not None else None
+    # the valid voxels' masks, once per scan: the reference path reads them
+    masks_valid = tgt.masks[:, valid] if view is None else None
     total = zero
     dice_sum = bce_sum = 0.0
     # sums over every voxel: float32 even under bf16 autocast (CUDA)
@@ -383,20 +323,8 @@ def scan_loss(
             else:
                 assert logits_valid is not None and masks_valid is not None
                 cost = pairwise_cost(logits_valid.detach(), masks_valid)
-            far = None
-            if gate:
-                assert centres is not None and masks_valid is not None and xyz_valid is not None
-                far = far_pairs(centres[li], masks_valid, xyz_valid, sw.match_radius)
-                cost = cost + FAR_COST * far.to(cost.dtype)
-            q_idx, k_idx = assign(cost, kept)
+            q_idx, k_idx = hungarian(cost)
             n = min(logits.shape[1], k_inst)
-            if far is not None:  # pairs the radius rules out are no match (a kept query stays matched)
-                near = ~far[q_idx, k_idx].cpu().numpy()
-                if kept is not None:
-                    near |= kept[k_idx] >= 0
-                q_idx, k_idx = q_idx[near], k_idx[near]
-                if len(k_idx) == 0:
-                    continue
             qi = torch.as_tensor(q_idx, device=logits.device)
             ki = torch.as_tensor(k_idx, device=logits.device)
             if terms is not None:

@@ -16,7 +16,7 @@ from torch import nn
 from .data import ScanInput
 from .decoder import DecoderConfig, MaskDecoder
 from .sparse import Geometry, voxel_mean, voxelize
-from .unet import PAPER, TINY, TINY_DEEP, SparseUNet, UNetConfig, UNetOutput
+from .unet import PAPER, TINY, SparseUNet, UNetConfig, UNetOutput
 
 
 @dataclass(frozen=True)
@@ -211,7 +211,7 @@ def with_decoder_style(cfg: ModelConfig, style: str) -> ModelConfig:
 
 
 # The U-Nets ``train.backbone`` names ("preset": the preset's own)
-BACKBONES: dict[str, UNetConfig] = {"tiny": TINY, "tiny-deep": TINY_DEEP, "paper": PAPER}
+BACKBONES: dict[str, UNetConfig] = {"tiny": TINY, "paper": PAPER}
 
 
 def with_backbone(cfg: ModelConfig, name: str) -> ModelConfig:

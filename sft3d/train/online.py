@@ -17,7 +17,7 @@ frame with the two poses.
 Re-seeding (FPS-seeded models, ``reseed``): a slot that owns no voxel of scan t — neither a global slot
 nor the ground slot — starts over on scan t itself, on its coarse voxel farthest from the other
 queries' centres, and is carried into scan t+1 like the others, with a new id from then on.
-:class:`HandOver` holds this rule; stage 2 of training runs it too with ``train.reseed``.
+:class:`HandOver` holds this rule (stage 2 of training hands queries over with it, re-seeding none).
 
 Ids (``ids``): "query" — a query's id, as above (the paper's rule); "link" (sft3d's) — with ``merge``,
 the segments of queries whose masks claim each other are first one (:func:`merge_queries`); with ``split``,
@@ -281,28 +281,14 @@ def join_segments(
     return out
 
 
-def query_parts(
-    voxel_query: np.ndarray,
-    xyz: np.ndarray,
-    weight: np.ndarray,
-    radius: float,
-    ground: int,
-    grow_from: float = 0.0,
-    grow_max: float = 0.0,
-) -> np.ndarray:
+def query_parts(voxel_query: np.ndarray, xyz: np.ndarray, weight: np.ndarray, radius: float, ground: int) -> np.ndarray:
     """(M,) int64 each voxel's part of its query's mask: 0 in the heaviest part (``weight`` (M,), points
     per voxel) of the voxels that query owns, connected through voxels of the same query closer than
     ``radius`` metres (``xyz`` (M, 3), sensor frame); k ≥ 1 numbers the scan's other parts. Ground
-    voxels: 0. With ``grow_from`` > 0 (metres), two voxels beyond that range from the sensor (BEV)
-    connect closer than ``radius`` × the nearer one's range / ``grow_from``; with ``grow_max`` > 0 too
-    (metres), those farther connections join two parts only while the joined part's BEV box (axis-aligned,
-    sensor frame) stays within that diagonal, the nearest pairs first — a far object's pieces, not its
-    neighbours.
+    voxels: 0.
 
     A mask logit is a feature match minus a distance term, so one query can win the argmax on patches
-    far apart; split, each patch is a segment of its own. A far object's points lie sparser (the beams
-    fan out), so a fixed radius cuts it into pieces that ``grow_from`` keeps together — and, measured,
-    its neighbours too (docs/results/split_grow.md, split_grow_box.md: off by default)."""
+    far apart; split, each patch is a segment of its own."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
@@ -313,15 +299,9 @@ def query_parts(
         return out
     q = voxel_query[rows]
     pairs = cKDTree(xyz[rows]).query_pairs(radius, output_type="ndarray")
-    far = _far_pairs(xyz[rows], radius, grow_from) if grow_from > 0 else None
-    if far is not None and grow_max <= 0:
-        pairs = np.concatenate([pairs, far])
     pairs = pairs[q[pairs[:, 0]] == q[pairs[:, 1]]]
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(rows), len(rows)))
     n_parts, part = connected_components(graph, directed=False)
-    if far is not None and grow_max > 0 and len(far):
-        far = far[q[far[:, 0]] == q[far[:, 1]]]
-        n_parts, part = _join_within_box(part, far, xyz[rows], grow_max)
     size = np.bincount(part, weights=weight[rows], minlength=n_parts)
     part_query = np.zeros(n_parts, dtype=np.int64)
     part_query[part] = q
@@ -332,61 +312,6 @@ def query_parts(
     number[~main] = np.arange(1, int((~main).sum()) + 1)
     out[rows] = number[part]
     return out
-
-
-def _far_pairs(xyz: np.ndarray, radius: float, grow_from: float) -> np.ndarray:
-    """(P, 2) int64 index pairs of ``xyz`` (M, 3) both beyond ``grow_from`` metres (BEV range) and
-    closer than ``radius`` × the nearer one's range / ``grow_from``."""
-    from scipy.spatial import cKDTree
-
-    rng = np.hypot(xyz[:, 0], xyz[:, 1])
-    far = np.flatnonzero(rng > grow_from)
-    if len(far) < 2:
-        return np.zeros((0, 2), dtype=np.int64)
-    pairs = cKDTree(xyz[far]).query_pairs(radius * float(rng[far].max()) / grow_from, output_type="ndarray")
-    a, b = far[pairs[:, 0]], far[pairs[:, 1]]
-    reach = radius * np.minimum(rng[a], rng[b]) / grow_from
-    close = np.linalg.norm(xyz[a] - xyz[b], axis=1) < reach
-    return np.column_stack([a[close], b[close]]).astype(np.int64)
-
-
-def _join_within_box(
-    part: np.ndarray, pairs: np.ndarray, xyz: np.ndarray, max_diagonal: float
-) -> tuple[int, np.ndarray]:
-    """``(n, (M,) int64)`` the parts ``part`` (M,) joined along ``pairs`` (P, 2) of voxel indices, the
-    closest pair of two parts first, each join kept only if the joined BEV box's diagonal stays within
-    ``max_diagonal`` metres (``xyz`` (M, 3)); parts renumbered 0..n-1."""
-    a, b = part[pairs[:, 0]], part[pairs[:, 1]]
-    apart = a != b
-    dist = np.linalg.norm(xyz[pairs[apart, 0]] - xyz[pairs[apart, 1]], axis=1)
-    key = np.sort(np.column_stack([a[apart], b[apart]]), axis=1)
-    order = np.argsort(dist, kind="stable")
-    _, first = np.unique(key[order], axis=0, return_index=True)  # each two parts' closest pair
-    n = int(part.max()) + 1
-    lo = np.full((n, 2), np.inf)
-    hi = np.full((n, 2), -np.inf)
-    np.minimum.at(lo, part, xyz[:, :2])
-    np.maximum.at(hi, part, xyz[:, :2])
-    root = np.arange(n)
-
-    def find(i: int) -> int:
-        while root[i] != i:
-            root[i] = root[root[i]]
-            i = int(root[i])
-        return i
-
-    for i, j in key[order][np.sort(first)]:
-        ri, rj = find(int(i)), find(int(j))
-        if ri == rj:
-            continue
-        box_lo, box_hi = np.minimum(lo[ri], lo[rj]), np.maximum(hi[ri], hi[rj])
-        if float(np.hypot(*(box_hi - box_lo))) > max_diagonal:
-            continue
-        root[rj] = ri
-        lo[ri], hi[ri] = box_lo, box_hi
-    roots = np.array([find(i) for i in range(n)])
-    _, joined = np.unique(roots[part], return_inverse=True)
-    return int(joined.max()) + 1, joined.astype(np.int64)
 
 
 def merge_queries(logits: np.ndarray, voxel_query: np.ndarray, ground: int, share: float) -> np.ndarray:
@@ -429,7 +354,7 @@ ID_RULES = ("query", "link")
 
 class HandOver:
     """A sequence's queries from one scan to the next as the online model runs — what inference does
-    over a whole sequence, and what stage 2 of training does over its burn-in scans and its pairs.
+    over a whole sequence, and what stage 2 of training does over its pairs (or chains).
 
     After each scan (:meth:`update`): its output queries are kept, and, with ``reseed``, the
     FPS-seeded slots that own no voxel of it (not the global slots, not the ground slot: the query
@@ -495,8 +420,6 @@ def segment_sequence(
     merge: float = 0.7,
     join: float = 0.3,
     join_cell: float = 0.5,
-    split_grow: float = 0.0,
-    split_grow_max: float = 0.0,
 ) -> Iterator[np.ndarray]:
     """Yield (N,) int32 labels per scan of ``scans`` = ((N, 4) points in the sensor frame, (4, 4) pose)."""
     if carry not in CARRY_MODES:
@@ -539,7 +462,7 @@ def segment_sequence(
         if split > 0:
             weight = np.bincount(p2v, minlength=len(vq)).astype(np.float64)
             xyz = vb.xyz.detach().cpu().double().numpy()
-            parts = query_parts(vq, xyz, weight, split, int(hand.ground), split_grow, split_grow_max)
+            parts = query_parts(vq, xyz, weight, split, int(hand.ground))
             assert linking is not None  # split only with ids "link"
             labels = linking.assign(point_query, to_frame(points[:, :3], pose), parts[p2v])
         else:

@@ -5,10 +5,7 @@ exactly what the uninterrupted run would have drawn, with no sampler state to sa
 Flexible temporal sampling (FTS): a pair (P_t, P_{t+k}) with k uniform in 1..max_gap (or a fixed k),
 fed in reversed order with probability ``reverse_p``. ``chain > 2`` (sft3d's extension) draws chains
 P_t, P_{t+k1}, P_{t+k1+k2}, … with every gap drawn the same way, so training sees queries carried over
-several hops, as inference does. ``burn_in > 0`` (sft3d's extension) puts before each stage-2 sample
-the m scans that precede its first scan in its direction of travel, m uniform in 0..burn_in: the
-trainer runs them without gradient as inference runs a sequence, so the sample's first scan gets the
-queries inference would hand it instead of fresh ones.
+several hops, as inference does.
 """
 
 from __future__ import annotations
@@ -24,18 +21,15 @@ class FtsConfig:
     reverse_p: float = 0.5  # 0: always forward in time
     fixed_gap: int = 0  # > 0: always this gap (the paper's "fixed k" ablation)
     chain: int = 2  # scans per stage-2 sample, queries carried from each to the next (2: the paper's pairs)
-    burn_in: int = 0  # at most this many scans run before a stage-2 sample without gradient (0: none)
 
 
 @dataclass(frozen=True)
 class Sample:
     """One item of a step: the source (index into the step's source list) and its scan indices, in the
-    order the model sees them (one scan in stage 1, ``FtsConfig.chain`` in stage 2, two by default),
-    after the burn-in scans ``lead`` (stage 2 with ``FtsConfig.burn_in``)."""
+    order the model sees them (one scan in stage 1, ``FtsConfig.chain`` in stage 2, two by default)."""
 
     source: int
     scans: tuple[int, ...]
-    lead: tuple[int, ...] = ()  # burn-in scans before ``scans``, in the order the model sees them
 
 
 def step_rng(seed: int, step: int, stream: int = 0) -> np.random.Generator:
@@ -75,19 +69,6 @@ def draw_chain(rng: np.random.Generator, n_scans: int, fts: FtsConfig) -> tuple[
     return chain[::-1] if rng.random() < fts.reverse_p else chain
 
 
-def draw_lead(rng: np.random.Generator, scans: tuple[int, ...], n_scans: int, fts: FtsConfig) -> tuple[int, ...]:
-    """The burn-in of a stage-2 sample: the m ≤ ``fts.burn_in`` scans (m uniform in 0..burn_in, fewer at
-    a sequence's end) that come just before ``scans[0]`` when the sequence runs in the sample's
-    direction (forward when ``scans`` ascend), in that order; () without burn-in (nothing drawn)."""
-    if fts.burn_in <= 0:
-        return ()
-    m = int(rng.integers(0, fts.burn_in + 1))
-    first = scans[0]
-    if scans[-1] >= first:  # forward: first − m … first − 1
-        return tuple(range(max(first - m, 0), first))
-    return tuple(range(min(first + m, n_scans - 1), first, -1))  # backward: first + m … first + 1
-
-
 def draw_step(
     seed: int,
     step: int,
@@ -111,11 +92,9 @@ def draw_step(
             raise ValueError("no sequence long enough for scan pairs")
         src = int(rng.choice(len(lengths), p=usable / usable.sum()))
         scans: tuple[int, ...]
-        lead: tuple[int, ...] = ()
         if pairs:
             scans = draw_chain(rng, lengths[src], fts)
-            lead = draw_lead(rng, scans, lengths[src], fts)
         else:
             scans = (int(rng.integers(0, lengths[src])),)
-        out.append(Sample(source=src + (len(real_lengths) if synthetic else 0), scans=scans, lead=lead))
+        out.append(Sample(source=src + (len(real_lengths) if synthetic else 0), scans=scans))
     return out

@@ -14,7 +14,7 @@ classifier: the decoder-path features of every stride are returned for a Mask3D-
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
@@ -22,7 +22,7 @@ from torch.nn import functional as F
 
 from .sparse import DownConv, Geometry, SubMConv3d, UpConv
 
-__all__ = ["UNetConfig", "TINY", "TINY_DEEP", "PAPER", "BasicBlock", "UNetOutput", "SparseUNet"]
+__all__ = ["UNetConfig", "TINY", "PAPER", "BasicBlock", "UNetOutput", "SparseUNet"]
 
 
 @dataclass(frozen=True)
@@ -89,17 +89,6 @@ TINY = UNetConfig(
     dec_blocks=(1, 1, 1),
 )
 """Strides 1, 2, 4, 8; 0.71 M parameters."""
-
-TINY_DEEP = replace(
-    TINY,
-    enc_channels=(*TINY.enc_channels, 96),
-    dec_channels=(64, *TINY.dec_channels),
-    enc_blocks=(1,) * 4,
-    dec_blocks=(1,) * 4,
-)
-"""TINY with a fifth level (stride 16, 4.8 m voxels at 0.3 m): the stride-8 features the decoder reads
-see about twice as far, for objects larger than TINY's receptive field; the added convolutions run
-on the few coarse voxels, so a step costs little more."""
 
 PAPER = UNetConfig(
     in_channels=2,
