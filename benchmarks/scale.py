@@ -114,6 +114,7 @@ def measure(
         print(f"scale: {n} scans: {name} …", file=sys.stderr, flush=True)
         row = timed(args, logs / f"{n}_{name}.log", lock)
         row["commit"] = commit.strip()
+        row["load_1min_after"] = os.getloadavg()[0]  # > 2 on this 2-core machine: other work ran beside it
         row["date"] = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
         store = work / f"store_{n}"
         record = stage_record(store, name) if name in (*PIPELINE_STAGES, "synth") else None
