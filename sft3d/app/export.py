@@ -218,16 +218,18 @@ def export_synth_unit(opts: Options, out_dir: Path, force: bool = False) -> Expo
     check_unit_out(root, [f"{UNIT_SEGMENTS}/{n}" for n in seq_names], force, ())
     sources = synthetic_sources(pipe.context("train"))  # what train reads, one source per synthetic sequence
     by_unit = {src.name.removeprefix("synth/"): src for src in sources}
+    n_scans = sum(src.n_scans for src in sources)
+    ctx = pipe.context("synth")
+    del sources
 
     def items() -> Iterator[tuple[str, str, bytes]]:
-        for k, unit in enumerate(units):
-            yield from _synth_segments(by_unit[unit], unit, names[unit], k)
-        yield from tree_files(pipe.context("synth"), units, names)
+        for k, unit in enumerate(units):  # a sequence at a time: what a source read is let go after it
+            yield from _synth_segments(by_unit.pop(unit), unit, names[unit], k)
+            yield from tree_files(ctx, [unit], names)
 
     out = root.resolve()
     with writing_into(out):
         write_folders_aside(out, items(), _synth_unit_folder)
-    n_scans = sum(by_unit[u].n_scans for u in units)
     note = "; ".join(x for x in (chosen.note, _unit_list_note(seq_names)) if x)
     return ExportResult(n_scans, n_scans, note)
 
