@@ -66,3 +66,38 @@ def test_growing_writer_needs_no_counts_up_front(tmp_path, small_chunks):
     g = ragged.RaggedGroup(tmp_path / "g.zarr")
     for i in range(len(counts)):
         np.testing.assert_array_equal(g.scan("v", i), vals[i])
+
+
+def _files(root):
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("n_scans", [0, 3, 40, 80])  # no rows; one chunk; a flush before close; several
+def test_as_whole_writer_writes_write_ragged_bytes(tmp_path, small_chunks, n_scans):
+    # a stage that streams its rows through this writer keeps the files it wrote whole
+    counts, vals, pts = _data(seed=2, n=n_scans)
+    cells = [np.stack([v, -v], 1) for v in vals]
+    w = ragged.RaggedWriter(
+        tmp_path / "s.zarr", None, {"cell": (np.int32, (2,)), "p": (np.float32, (4,))}, {"k": 1}, as_whole=True
+    )
+    for c, p in zip(cells, pts):
+        w.add(cell=c, p=p)
+    np.testing.assert_array_equal(w.close(), ragged.offsets_from_counts(counts))
+    ragged.write_ragged(
+        tmp_path / "w.zarr",
+        {
+            "cell": np.concatenate(cells) if cells else np.zeros((0, 2), np.int32),
+            "p": np.concatenate(pts) if pts else np.zeros((0, 4), np.float32),
+        },
+        ragged.offsets_from_counts(counts),
+        {"k": 1},
+    )
+    streamed, whole = _files(tmp_path / "s.zarr"), _files(tmp_path / "w.zarr")
+    assert sorted(streamed) == sorted(whole) and streamed == whole
+    if n_scans >= 40:  # these rows flush before close (1 and 3 times)
+        assert sum(counts) > ragged.FLUSH_CHUNKS * ragged.CHUNK_ROWS
+
+
+def test_as_whole_writer_is_growing_only(tmp_path):
+    with pytest.raises(ValueError, match="as_whole"):
+        ragged.RaggedWriter(tmp_path / "x.zarr", [1], {"v": (np.int32, ())}, {}, as_whole=True)

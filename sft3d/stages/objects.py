@@ -7,12 +7,15 @@ x, y relative to the object's first-frame BEV box centre, z above the local grou
 
 from __future__ import annotations
 
+import tempfile
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from pydantic import Field
 
-from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
+from ..io.ragged import RaggedGroup, RaggedWriter
 from ..io.tables import OBJECT_FRAMES_SCHEMA, OBJECTS_SCHEMA, read_table, write_table
 from ..ops.snippets import build_snippet, choose_spans, group_labels, track_extents
 from ..params import StageParams
@@ -72,6 +75,7 @@ class Database:
         self.ground_z: list[np.ndarray] = []  # (F,) the local ground height of each frame, metres
         self.origins: list[np.ndarray] = []  # (2,) the object frame's origin in the source sequence frame
         self.pools: dict[str, RaggedGroup] = {}
+        self._prefetched: dict[tuple[int, int], np.ndarray] = {}
         for seq_id in sequences:
             objects = reader.objects(seq_id).select(["object", "origin_x", "origin_y"]).to_pydict()
             if len(objects["object"]) == 0:
@@ -106,8 +110,19 @@ class Database:
 
     def points(self, k: int, frame: int) -> np.ndarray:
         """(n, 4) float32 object-frame points (x, y from the origin, z above the local ground, intensity)."""
+        got = self._prefetched.get((k, frame))
+        if got is not None:
+            return got
         seq_id, _ = self.keys[k]
         return self.pools[seq_id].scan("xyzi", int(self.pool_rows[k][frame]))
+
+    def prefetch(self, wanted: Iterable[tuple[int, int]]) -> None:
+        """Read the points of these ``(object, frame)`` pairs now, in pool order, and keep them for
+        ``points``: a pool too big to be read whole is read a chunk at a time, and objects taken in
+        random order would decode a chunk for nearly every frame (≈ 40 ms each at 4,541 scans)."""
+        rows = sorted({(self.keys[k][0], int(self.pool_rows[k][f]), k, f) for k, f in wanted})
+        for seq_id, row, k, f in rows:
+            self._prefetched[(k, f)] = self.pools[seq_id].scan("xyzi", row).copy()  # not a view of a chunk
 
     def recorded_points(self, k: int, frame: int) -> np.ndarray:
         """(n, 4) float64: the frame's points where they were recorded (source sequence frame, metres)
@@ -149,75 +164,56 @@ class ObjectsStage(Stage):
 
         # pass 1: per (track, scan) point counts and a lower bound of the BEV box length, to choose
         # snippets (and drop walls) before gathering any points
-        counts: dict[int, dict[int, tuple[int, float]]] = {}
-        for i in range(len(scans)):
-            tr = labels.scan("track", i)
-            m = tr > 0
-            if m.any():
-                xy = to_frame(seq.points(scans[i]), seq.pose(scans[i]))[m, :2]
-                for t, c, lb in track_extents(xy, tr[m], p.min_points):
-                    counts.setdefault(t, {})[i] = (c, lb)
+        counts = _track_counts(seq, scans, labels, p.min_points)
         spans, n_extent = choose_spans(counts, p.min_frames, p.max_extent)
+        n_tracks = len(counts)
+        del counts
         rejected = {"extent": n_extent, "height": 0, "flat": 0}
 
-        # pass 2: gather each candidate's points scan by scan, then cut them into snippets
-        frames_of = _gather(seq, scans, labels, ctx.input("validmap").maps(unit), spans)
-        obj_rows: dict[str, list] = {f.name: [] for f in OBJECTS_SCHEMA}
-        frame_rows: dict[str, list] = {f.name: [] for f in OBJECT_FRAMES_SCHEMA}
-        pool: list[np.ndarray] = []
-        object_id = 0
-        for t in sorted(frames_of):
-            frs = frames_of[t]
-            why, snip = build_snippet(frs, p.max_extent, p.max_height, p.min_height)
-            if why is not None:
-                rejected[why] += 1
-                continue
-            object_id += 1
-            for k, (fr, rel, values) in enumerate(zip(frs, snip.points, snip.frames)):
-                row = {
-                    "sequence": unit,
-                    "object": object_id,
-                    "frame": k,
-                    "scan": scans[fr[0]],
-                    **values,
-                    "pool_index": len(pool),
-                }
-                for key, v in row.items():
-                    frame_rows[key].append(v)
-                pool.append(rel)
-            duration = max(seq.time(scans[frs[-1][0]]) - seq.time(scans[frs[0][0]]), 1e-9)
-            row = {
-                "sequence": unit,
-                "object": object_id,
-                "track": t,
-                "first_scan": scans[frs[0][0]],
-                "last_scan": scans[frs[-1][0]],
-                "n_frames": len(frs),
-                "n_points": int(sum(len(f[1]) for f in frs)),
-                "max_extent": snip.max_extent,
-                "max_height": snip.max_height,
-                "motion_x": snip.motion[0],
-                "motion_y": snip.motion[1],
-                "speed": float(np.hypot(*(snip.last[:2] - snip.first[:2])) / duration),
-                "windows": sorted(windows_of.get(t, set())),
-                "origin_x": snip.origin[0],
-                "origin_y": snip.origin[1],
-            }
-            for key, v in row.items():
-                obj_rows[key].append(v)
-        pool_counts = [len(r) for r in pool]
-        write_table(out_dir / OBJECTS_TABLE, obj_rows, OBJECTS_SCHEMA)
-        write_table(out_dir / FRAMES_TABLE, frame_rows, OBJECT_FRAMES_SCHEMA)
-        write_ragged(
-            out_dir / POOL,
-            {"xyzi": np.concatenate(pool) if pool else np.zeros((0, 4), np.float32)},
-            offsets_from_counts(pool_counts),
-            {"stage": self.name, "sequence": unit, "fingerprint": ctx.artifact.fp},
-        )
+        # pass 2: gather each candidate's points scan by scan and cut its snippet as soon as its span
+        # ends; a kept snippet's points wait in a spill file (object ids follow the track order, known
+        # only when every candidate is cut), so memory holds the tracks in view, not the sequence
+        kept: dict[int, _Kept] = {}
+        with tempfile.TemporaryFile(dir=out_dir) as spill:
+            spilled = 0
+            for t, frs in _gather(seq, scans, labels, ctx.input("validmap").maps(unit), spans):
+                why, snip = build_snippet(frs, p.max_extent, p.max_height, p.min_height)
+                if why is not None:
+                    rejected[why] += 1
+                    continue
+                duration = max(seq.time(scans[frs[-1][0]]) - seq.time(scans[frs[0][0]]), 1e-9)
+                kept[t] = _Kept(
+                    offset=spilled,
+                    counts=[len(rel) for rel in snip.points],
+                    scans=[fr[0] for fr in frs],
+                    frames=snip.frames,
+                    row={
+                        "track": t,
+                        "first_scan": scans[frs[0][0]],
+                        "last_scan": scans[frs[-1][0]],
+                        "n_frames": len(frs),
+                        "n_points": int(sum(len(f[1]) for f in frs)),
+                        "max_extent": snip.max_extent,
+                        "max_height": snip.max_height,
+                        "motion_x": snip.motion[0],
+                        "motion_y": snip.motion[1],
+                        "speed": float(np.hypot(*(snip.last[:2] - snip.first[:2])) / duration),
+                        "windows": sorted(windows_of.get(t, set())),
+                        "origin_x": snip.origin[0],
+                        "origin_y": snip.origin[1],
+                    },
+                )
+                for rel in snip.points:
+                    spill.write(rel.tobytes())
+                    spilled += rel.nbytes
+            n_objects = len(kept)
+
+            attrs = {"stage": self.name, "sequence": unit, "fingerprint": ctx.artifact.fp}
+            pool_counts = _write_database(out_dir, unit, scans, kept, spill, attrs)
         return {
-            "n_tracks": len(counts),
+            "n_tracks": n_tracks,
             "n_candidates": len(spans),
-            "n_objects": object_id,
+            "n_objects": n_objects,
             "rejected": rejected,
             "n_frames": len(pool_counts),
             "n_points": int(sum(pool_counts)),
@@ -254,25 +250,97 @@ class ObjectsStage(Stage):
         }
 
 
-def _gather(seq, scans: list[str], labels, valid_maps, spans: dict[int, tuple[int, int]]) -> dict[int, list]:
-    """Each candidate track's frames ``(scan index, points, intensity, centroid, ground z)``, reading
-    every scan once (points in the sequence frame; ground z from the ValidMap, else the lowest point)."""
-    active: dict[int, list[int]] = {}
+def _track_counts(seq, scans: list[str], labels, min_points: int) -> dict[int, dict[int, tuple[int, float]]]:
+    """Per track, per scan index where it has ``min_points``: its points and a lower bound of its BEV
+    box length (sequence frame)."""
+    counts: dict[int, dict[int, tuple[int, float]]] = {}
+    for i in range(len(scans)):
+        tr = labels.scan("track", i)
+        m = tr > 0
+        if m.any():
+            xy = to_frame(seq.points(scans[i]), seq.pose(scans[i]))[m, :2]
+            for t, c, lb in track_extents(xy, tr[m], min_points):
+                counts.setdefault(t, {})[i] = (c, lb)
+    return counts
+
+
+def _write_database(
+    out_dir: Path, unit: str, scans: list[str], kept: dict[int, _Kept], spill, attrs: dict
+) -> list[int]:
+    """The objects (ids 1.. in track order), their frames and the point pool, the points read back from
+    the spill file object by object; returns the pool's per-frame point counts."""
+    obj_rows: dict[str, list] = {f.name: [] for f in OBJECTS_SCHEMA}
+    frame_rows: dict[str, list] = {f.name: [] for f in OBJECT_FRAMES_SCHEMA}
+    order = sorted(kept)
+    pool_counts = [c for t in order for c in kept[t].counts]
+    pool = RaggedWriter(out_dir / POOL, pool_counts, {"xyzi": (np.float32, (4,))}, attrs)
+    pool_index = 0
+    for object_id, t in enumerate(order, 1):
+        k = kept.pop(t)
+        points = _read_spill(spill, k.offset, 16 * sum(k.counts)).reshape(-1, 4)
+        for rel in np.split(points, np.cumsum(k.counts)[:-1]):
+            pool.add(xyzi=rel)
+        for f, (i, values) in enumerate(zip(k.scans, k.frames)):
+            row = {"sequence": unit, "object": object_id, "frame": f, "scan": scans[i], **values}
+            row["pool_index"] = pool_index
+            pool_index += 1
+            for key, v in row.items():
+                frame_rows[key].append(v)
+        for key, v in {"sequence": unit, "object": object_id, **k.row}.items():
+            obj_rows[key].append(v)
+    pool.close()
+    write_table(out_dir / OBJECTS_TABLE, obj_rows, OBJECTS_SCHEMA)
+    write_table(out_dir / FRAMES_TABLE, frame_rows, OBJECT_FRAMES_SCHEMA)
+    return pool_counts
+
+
+@dataclass
+class _Kept:
+    """A kept snippet waiting for its object id: where its points lie in the spill file, its frames'
+    point counts, scan indices and table values, and its objects-table row (less sequence and id)."""
+
+    offset: int
+    counts: list[int]
+    scans: list[int]
+    frames: list[dict]
+    row: dict
+
+
+def _read_spill(spill, offset: int, nbytes: int) -> np.ndarray:
+    """``nbytes`` of the spill file from ``offset``, as float32."""
+    spill.seek(offset)
+    buf = bytearray(nbytes)
+    if spill.readinto(buf) != nbytes:
+        raise OSError(f"the objects stage's spill file {spill.name} ended early")
+    return np.frombuffer(buf, np.float32)
+
+
+def _gather(seq, scans: list[str], labels, valid_maps, spans: dict[int, tuple[int, int]]) -> Iterator[tuple[int, list]]:
+    """Each candidate track with its frames ``(scan index, points, intensity, centroid, ground z)``,
+    yielded at the last scan of its span, reading every scan once (points in the sequence frame; ground
+    z from the ValidMap, else the lowest point). Only the tracks in view at a scan are held."""
+    starts: dict[int, list[int]] = {}
+    ends: dict[int, list[int]] = {}
     for t, (s0, s1) in spans.items():
-        for i in range(s0, s1):
-            active.setdefault(i, []).append(t)
-    frames_of: dict[int, list] = {t: [] for t in spans}
-    for i in sorted(active):
+        starts.setdefault(s0, []).append(t)
+        ends.setdefault(s1 - 1, []).append(t)
+    open_tracks: dict[int, list] = {}
+    for i in range(min(starts), max(ends) + 1) if spans else ():
+        for t in starts.get(i, ()):
+            open_tracks[t] = []
+        if not open_tracks:
+            continue
         pts = seq.points(scans[i])
         xyz = to_frame(pts, seq.pose(scans[i]))
         ids, groups = group_labels(labels.scan("track", i))
         where = dict(zip(ids.tolist(), range(len(ids))))
         vmap = valid_maps.lookup(i)
-        for t in active[i]:
+        for t, frames in open_tracks.items():
             rows = groups.rows(where[t])
             obj = xyz[rows]
             c = obj.mean(0)
             valid, h = vmap.query(c[None, :2])
             ground_z = float(h[0]) if valid[0] else float(obj[:, 2].min())
-            frames_of[t].append((i, obj, pts[rows, 3], c, ground_z))
-    return frames_of
+            frames.append((i, obj, pts[rows, 3], c, ground_z))
+        for t in ends.get(i, ()):
+            yield t, open_tracks.pop(t)

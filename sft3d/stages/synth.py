@@ -205,6 +205,10 @@ class SynthStage(Stage):
                 boxes, order, frames, rng, (p.scale_min, p.scale_max), p.ego_clearance, first_id
             )
         _check_sequence_memory(unit, p, db, placements, [len(b[0]) for b in base])
+        # every frame pasted into the window, read in pool order (scan t pastes frame t − t0)
+        db.prefetch(
+            (pl.source, f) for pl in placements for f in range(max(0, -pl.t0), min(len(pl.boxes), length - pl.t0))
+        )
         object_points = db.recorded_points if p.mode == "paper" else db.points
 
         rows = {f.name: [] for f in PLACEMENTS_SCHEMA}

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field
 
-from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
+from ..io.ragged import RaggedGroup, RaggedWriter
 from ..ops.validmap import ValidMapLookup, ground_cells
 from ..params import StageParams
 from ..pipeline.stage import Reader, Stage, StageContext
@@ -72,19 +72,22 @@ class ValidMapStage(Stage):
         g = ground_group(ctx, unit)
         scans = list(g.attrs["scans"])
         seq = ctx.dataset.sequence(unit)
-        cells, heights, counts = [], [], []
+        # streamed scan by scan (a sequence's cells grow with its length: 11 M cells at 4,541 scans),
+        # the same files as writing them whole
+        writer = RaggedWriter(
+            out_dir / GROUP,
+            None,
+            {"cell": (np.int32, (2,)), "height": (np.float32, ())},
+            {"stage": self.name, "sequence": unit, "scans": scans, "cell": p.cell, "fingerprint": ctx.artifact.fp},
+            as_whole=True,
+        )
+        counts = []
         for i, scan in enumerate(scans):
             xyz = to_frame(seq.points(scan)[g.scan("ground", i)], seq.pose(scan))  # ground points only
             c, h = ground_cells(xyz, p.cell, p.min_points)
-            cells.append(c)
-            heights.append(h)
+            writer.add(cell=c, height=h)
             counts.append(len(c))
-        write_ragged(
-            out_dir / GROUP,
-            {"cell": np.concatenate(cells), "height": np.concatenate(heights)},
-            offsets_from_counts(counts),
-            {"stage": self.name, "sequence": unit, "scans": scans, "cell": p.cell, "fingerprint": ctx.artifact.fp},
-        )
+        writer.close()
         empty = [scans[i] for i, n in enumerate(counts) if n == 0]
         return {
             "n_scans": len(scans),
