@@ -11,10 +11,12 @@ from conftest import output_files
 from kitti_tree import write_kitti_tree
 
 from sft3d.app.project import Options, open_pipeline
+from sft3d.data import registry
 from sft3d.io.ragged import RaggedGroup
 from sft3d.ops.ground import _NOT_PATCHWORK as _OURS
 from sft3d.ops.ground import ground_confusion, ground_mask, make_patchwork, prf
 from sft3d.pipeline import Shard
+from sft3d.pipeline.runner import fingerprinted_params
 from sft3d.stages.ground import GroundParams, chunk_bounds, parse_unit, sequence_units
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "golden"))
@@ -131,6 +133,29 @@ def test_chunk_bounds_cover_a_sequence_in_units_of_bounded_size():
     assert sum(len(sequence_units("s", n, 250)) for n in KITTI_00_10) == 100
 
 
+def test_whole_sequences_keep_their_fingerprints_and_semantickitti_runs_in_chunks(real_kitti, tmp_path):
+    """chunk_scans = 0 and the default warm-up are fingerprint-neutral (artifacts made before the
+    parameters existed stay current); the SemanticKITTI preset chunks, the others do not; the six real
+    scans stay the one unit 00 under it, the same masks as a whole-sequence run."""
+    assert "chunk_scans" not in fingerprinted_params(GroundParams())
+    assert "warmup_scans" not in fingerprinted_params(GroundParams(chunk_scans=250))
+    assert fingerprinted_params(GroundParams(chunk_scans=250, warmup_scans=7))["warmup_scans"] == 7
+    chunks = {
+        d: open_pipeline(Options(store=str(tmp_path / "s"), root=str(real_kitti), dataset=d)).params["ground"]
+        for d in ("semantickitti", "sim")
+    }
+    assert chunks["semantickitti"].chunk_scans == 250 and chunks["sim"].chunk_scans == 0
+    for name in ("nuscenes", "pandaset", "synthetic"):
+        assert registry.preset(name).params.get("ground", {}).get("chunk_scans", 0) == 0, name
+    preset = _pipe(real_kitti, tmp_path / "s")
+    whole = _pipe(real_kitti, tmp_path / "s", "ground.chunk_scans=0")
+    assert preset.units("ground") == whole.units("ground") == ["00"]
+    preset.run("ground")
+    whole.run("ground")
+    # the same values (the group's attrs name its fingerprint)
+    assert artifact_digests(preset.artifact("ground").path) == artifact_digests(whole.artifact("ground").path)
+
+
 @pytest.fixture(scope="module")
 def tree7(tmp_path_factory):
     """2 sequences × 7 scans: 3 chunks each at ground.chunk_scans=3."""
@@ -142,9 +167,8 @@ def tree7(tmp_path_factory):
 def test_chunks_warmed_up_on_every_scan_before_them_equal_the_whole_sequence(tree7, tmp_path):
     """A chunk whose warm-up reaches the sequence's first scan sees what the whole-sequence run saw:
     the same masks and scores, and downstream the same values, through the reader that composes it."""
-    whole = _pipe(tree7, tmp_path / "s")
+    whole = _pipe(tree7, tmp_path / "s", "ground.chunk_scans=0")
     chunked = _pipe(tree7, tmp_path / "s", "ground.chunk_scans=3")
-    assert whole.fingerprint("ground") == _pipe(tree7, tmp_path / "s", "ground.chunk_scans=0").fingerprint("ground")
     assert chunked.fingerprint("ground") != whole.fingerprint("ground")
     assert chunked.units("ground") == [f"{s}/c000{k}" for s in ("00", "01") for k in range(3)]
     whole.run("aggregate")
@@ -172,7 +196,7 @@ def test_chunks_warmed_up_on_every_scan_before_them_equal_the_whole_sequence(tre
 
 
 def test_without_warm_up_a_chunk_starts_from_fresh_thresholds(tree7, tmp_path):
-    whole = _pipe(tree7, tmp_path / "s")
+    whole = _pipe(tree7, tmp_path / "s", "ground.chunk_scans=0")
     cold = _pipe(tree7, tmp_path / "s", "ground.chunk_scans=3", "ground.warmup_scans=0")
     short = _pipe(tree7, tmp_path / "s", "ground.chunk_scans=3", "ground.warmup_scans=1")
     for p in (whole, cold, short):

@@ -210,7 +210,8 @@ def test_pseudolabels_command_runs_exports_and_summarises(sim6, tmp_path):
     # the scores are those of `sft3d eval` on the same link artifact, and the exports are its values
     from sft3d.app.evaluation import run_eval
 
-    pipe = _pipe(sim6, tmp_path / "s", *SMALL_WINDOWS)
+    # the preset the command ran with (sim keeps whole sequences; semantickitti's ground runs in chunks)
+    pipe = open_pipeline(Options(store=str(tmp_path / "s"), root=str(sim6), dataset="sim", sets=SMALL_WINDOWS))
     expected = run_eval(pipe, "link", None).summary()
     assert summary["scores"] == {k: expected[k] for k in ("s_assoc_temp", "iou_star", "s_assoc", "n_gt")}
     assert summary["scores"]["s_assoc_temp"] > 0.2

@@ -102,7 +102,8 @@ class GroundParams(StageParams):
     ground_classes: tuple[ClassId, ...] = GROUND_CLASSES
     unscored_classes: tuple[ClassId, ...] = UNSCORED_CLASSES
 
-    # added after artifacts were made: at these values every sequence is one unit, as before
+    # added after artifacts were made: at these values every sequence is one unit, as before. Never
+    # change them (a chunked artifact made at warmup_scans = 100 has no warmup_scans in its fingerprint)
     NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"chunk_scans": 0, "warmup_scans": 100}
 
     @model_validator(mode="after")
