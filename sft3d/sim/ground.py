@@ -182,7 +182,7 @@ class GroundRaster:
 
 
 TILE = 128  # cells along a tile's side (25.6 m at the street's 0.2 m)
-CACHED_TILES = 1024  # tiles kept (≈ 80 KB each): the sensor's reach needs ≈ 50, a street's shapes ≈ 5 a tile
+CACHED_TILES = 1024  # tiles kept (≈ 80 KB each, ≈ 80 MB in all): one scan's block (± 100 m) spans ≈ 81
 
 
 class StreetGround:
