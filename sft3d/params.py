@@ -71,6 +71,11 @@ def build(
     and what is allowed."""
     fields = cls.model_fields
     for key in changes:
+        if key in getattr(cls, "RETIRED", {}):  # a deleted option: say so, not only that it is unknown
+            raise ConfigError(
+                f"{source}: unknown parameter {stage}.{key}: deleted after 9a7dcdc (measured worse and kept "
+                "off; its record is in docs/results/archive/): remove it"
+            )
         if key not in fields:
             raise ConfigError(f"{source}: unknown parameter {stage}.{key} (known: {', '.join(fields)})")
     values = dict(base) if base is not None else {}

@@ -83,8 +83,8 @@ def test_retired_fields_are_fingerprinted_at_their_old_default_and_settable_no_m
 @pytest.mark.parametrize(
     "option,said",
     [
-        ("train.reseed=true", "unknown parameter train.reseed"),
-        ("train.track_match=false", "unknown parameter train.track_match"),
+        ("train.reseed=true", "unknown parameter train.reseed: deleted after 9a7dcdc"),
+        ("train.track_match=false", "unknown parameter train.track_match: deleted after 9a7dcdc"),
         ("infer.split_grow=20", "unknown parameter infer.split_grow"),
         ("train.backbone=tiny-deep", "train.backbone=tiny-deep: expected one of 'preset', 'tiny' or 'paper'"),
         ("retrain.keep_pseudo_points=50", "unknown stage 'retrain'"),
