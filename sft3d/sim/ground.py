@@ -62,6 +62,13 @@ def _index_range(grid: GroundRaster | StreetGround, x: float, y: float, radius: 
     return i0, i1, j0, j1
 
 
+def _nearest_cell(grid: GroundRaster | StreetGround, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Global indices of the cells nearest to (x, y), clipped to the grid."""
+    i = np.clip(np.rint((np.asarray(x) - grid.x0) / grid.res).astype(np.int64), 0, grid.shape[0] - 1)
+    j = np.clip(np.rint((np.asarray(y) - grid.y0) / grid.res).astype(np.int64), 0, grid.shape[1] - 1)
+    return i, j
+
+
 class GroundRaster:
     """Height (metres) and class of the ground on a regular grid in the world frame: a block of it.
 
@@ -123,8 +130,7 @@ class GroundRaster:
         return _bilinear(fx, fy, self.shape[0], self.shape[1], self._corners, (self.i0, self.j0))
 
     def class_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        i = np.clip(np.rint((np.asarray(x) - self.x0) / self.res).astype(np.int64), 0, self.shape[0] - 1)
-        j = np.clip(np.rint((np.asarray(y) - self.y0) / self.res).astype(np.int64), 0, self.shape[1] - 1)
+        i, j = _nearest_cell(self, x, y)
         self._check(i, j, corner=0)
         return self.cls[i - self.i0, j - self.j0]
 
@@ -268,11 +274,7 @@ class StreetGround:
         """``field`` ("height" or "cls") of global cells (i, j) (same shapes, inside the grid)."""
         ti, tj = i // TILE, j // TILE
         key = ti * (self.shape[1] // TILE + 1) + tj
-        first = self._tile(int(ti.flat[0]), int(tj.flat[0])) if i.size else None
         out = np.empty(i.shape, dtype=np.float32 if field == "height" else np.uint8)
-        if first is not None and (key == key.flat[0]).all():  # one tile: the common case
-            out[...] = getattr(first, field)[i - first.i0, j - first.j0]
-            return out
         for k in np.unique(key):
             m = key == k
             tile = self._tile(int(ti[m].flat[0]), int(tj[m].flat[0]))
@@ -312,8 +314,7 @@ class StreetGround:
         return out
 
     def class_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        i = np.clip(np.rint((np.asarray(x) - self.x0) / self.res).astype(np.int64), 0, self.shape[0] - 1)
-        j = np.clip(np.rint((np.asarray(y) - self.y0) / self.res).astype(np.int64), 0, self.shape[1] - 1)
+        i, j = _nearest_cell(self, x, y)
         return self._gather(i, j, "cls")
 
     def local_range(self, x: float, y: float, radius: float) -> tuple[float, float]:

@@ -172,15 +172,14 @@ class Scene:
         self._static_radii = np.array([s.radius() for s in self.static])
         # how far (m) an agent's first shape's centre lies from its own origin, horizontally
         self._reach = max((float(np.hypot(*a.shapes[0].center[:2])) for a in self.agents), default=0.0)
+        self._motion = _MotionTable(self.agents) if self.agents else None
 
     def agents_near(self, t: float, xy: np.ndarray, radius: float) -> list[int]:
         """Indices of the agents whose origin can be within ``radius`` (m, horizontally) of ``xy`` at
         time t, in order: a superset (1 m to spare for rounding), found with one array computation
         instead of posing every agent of a long street at every scan."""
-        if not self.agents:
+        if self._motion is None:
             return []
-        if not hasattr(self, "_motion"):
-            self._motion = _MotionTable(self.agents)
         d = np.hypot(*(self._motion.xy(t) - xy).T)
         return [int(k) for k in np.flatnonzero(d < radius + self._reach + 1.0)]
 
