@@ -15,6 +15,7 @@ the targets against 120 scans (issue 43: ≤ 1.15× per scan, ≤ 2 GB a process
 projection for SemanticKITTI 00–10 from the measured unit times, and writes the plot.
 
 python benchmarks/scale.py [--sizes 120,1000,4541] [--work /work/dev/scale] [--plot docs/results/scale.png]
+                           [--like-preset semantickitti] [--lock /tmp/heavy.lock] [--steps a,b] [--redo]
 """
 
 from __future__ import annotations
@@ -42,15 +43,31 @@ JOBS = "2"
 PIPELINE_STAGES = ("ground", "aggregate", "cluster", "link", "validmap", "objects")
 
 
-def steps(n: int, work: Path) -> list[tuple[str, list[str]]]:
-    """The commands measured at length ``n``, in order: (step name, sft3d arguments)."""
+def preset_sets(name: str | None) -> list[str]:
+    """``--set stage.key=value`` for every parameter the dataset preset ``name`` sets (none for None):
+    simulated data read with, say, the ``semantickitti`` preset's units (its chunked stages) while the
+    data itself stays the simulator's."""
+    if not name:
+        return []
+    from sft3d.data.registry import preset
+
+    out = []
+    for stage, values in sorted(preset(name).params.items()):
+        for key, value in sorted(values.items()):
+            out += ["--set", f"{stage}.{key}={json.dumps(value)}"]
+    return out
+
+
+def steps(n: int, work: Path, like: str | None = None) -> list[tuple[str, list[str]]]:
+    """The commands measured at length ``n``, in order: (step name, sft3d arguments); the pipeline's
+    with the parameters of preset ``like`` (see :func:`preset_sets`)."""
     data, store = work / f"data_{n}", work / f"store_{n}"
     if n == KITTI00.n_scans:
         simulate = ["simulate", "--split", "kitti00", "--out", str(data), "-q"]
     else:
         along = ["--trajectory", str(KITTI00.trajectory), "--calib", str(KITTI00.calib)]
         simulate = ["simulate", "--out", str(data), "--scans", str(n), "--seed", str(KITTI00.seed), *along, "-q"]
-    opts = ["--root", str(data), "--dataset", "sim", "--store", str(store)]
+    opts = ["--root", str(data), "--dataset", "sim", "--store", str(store), *preset_sets(like)]
     out = [("simulate", simulate)]
     out += [(stage, ["run", stage, *opts, "-j", JOBS, "-q"]) for stage in PIPELINE_STAGES]
     out += [
@@ -99,14 +116,21 @@ def tree_bytes(path: Path) -> int:
 
 
 def measure(
-    n: int, work: Path, results: dict, redo: bool, save, only: set[str] | None = None, lock: Path | None = None
+    n: int,
+    work: Path,
+    results: dict,
+    redo: bool,
+    save,
+    only: set[str] | None = None,
+    lock: Path | None = None,
+    like: str | None = None,
 ) -> None:
     """Every step at length ``n`` not measured yet (all with ``redo``), of ``only`` if given."""
     done = results.setdefault(str(n), {})
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout
     logs = work / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    for name, args in steps(n, work):
+    for name, args in steps(n, work, like):
         if (name in done and not redo) or (only is not None and name not in only):
             continue
         if name == "simulate" and redo:
@@ -114,6 +138,7 @@ def measure(
         print(f"scale: {n} scans: {name} …", file=sys.stderr, flush=True)
         row = timed(args, logs / f"{n}_{name}.log", lock)
         row["commit"] = commit.strip()
+        row["like_preset"] = like or ""
         row["load_1min_after"] = os.getloadavg()[0]  # > 2 on this 2-core machine: other work ran beside it
         row["date"] = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
         store = work / f"store_{n}"
@@ -246,6 +271,11 @@ def main() -> None:
     ap.add_argument("--steps", default=None, help="only these steps (comma-separated, e.g. objects,synth)")
     ap.add_argument("--report-only", action="store_true", help="print what scale.json holds, run nothing")
     ap.add_argument("--lock", type=Path, default=None, help="run each step under `flock LOCK` (a shared machine)")
+    ap.add_argument(
+        "--like-preset",
+        default=None,
+        help="run the pipeline with this dataset preset's parameters, e.g. semantickitti (its chunked units)",
+    )
     args = ap.parse_args()
     work = args.work.resolve()
     work.mkdir(parents=True, exist_ok=True)
@@ -260,7 +290,7 @@ def main() -> None:
     if not args.report_only:
         for n in (int(s) for s in args.sizes.split(",")):
             only = set(args.steps.split(",")) if args.steps else None
-            measure(n, work, results, args.redo, save, only, args.lock)
+            measure(n, work, results, args.redo, save, only, args.lock, args.like_preset)
     print(table(results))
     print()
     print(targets(results))
