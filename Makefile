@@ -109,9 +109,9 @@ sim-pandaset: setup
 
 # The online model on the training split: pseudo-labels → synth → pretrain → train (tiny) → export,
 # then on the development sequence its pseudo-labels and the model's online labels, scored side by side
-# (the ratio model / pseudo-labels). Times: docs/results/train_tiny.md.
+# (the ratio model / pseudo-labels). Times: docs/results/notes/train_tiny.md.
 # Plain `sft3d train --preset tiny`: the default recipe (scene-mode synthetic sequences, chosen on the
-# development sequence with 3 seeds: docs/results/synth_mode.md).
+# development sequence with 3 seeds: docs/results/dev/synth_mode/synth_mode.md).
 train: setup sim sim-dev
 	$(BIN)/sft3d train --dataset sim --root data/sim --store $(STORE) -j $(JOBS) --preset tiny
 	$(BIN)/sft3d export train --dataset sim --root data/sim --store $(STORE) --out models/tiny --force
@@ -141,7 +141,7 @@ test-scores: setup sim-test
 # scale: every variant × seed trained on data/sim, scored on data/sim_test (and the real scans), in the
 # store (a rerun resumes). Every run trains make train's steps (train.steps, 300 + 700); BUDGET=MINUTES
 # instead sets the steps from a time budget (see `sft3d experiment --help`). SEEDS: Tables I, IV and the
-# recipe (V–VIII fix 2). `make paper-tables DRY=1` only shows the plan. Tables: docs/results/<experiment>.{md,parquet}.
+# recipe (V–VIII fix 2). `make paper-tables DRY=1` only shows the plan. Tables: docs/results/paper/<experiment>/<experiment>.{md,parquet,…}.
 BUDGET ?=
 SEEDS ?= 3
 paper-tables: setup sim sim-test

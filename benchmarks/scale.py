@@ -14,7 +14,7 @@ again, so a killed run goes on where it stopped (``--redo`` measures again). The
 the targets against 120 scans (issue 43: ≤ 1.15× per scan, ≤ 2 GB a process, status ≤ 2 s) and a
 projection for SemanticKITTI 00–10 from the measured unit times, and writes the plot.
 
-python benchmarks/scale.py [--sizes 120,1000,4541] [--work /work/dev/scale] [--plot docs/results/scale.png]
+python benchmarks/scale.py [--sizes 120,1000,4541] [--work /work/dev/scale] [--plot docs/results/notes/scale.png]
                            [--like-preset semantickitti] [--lock /tmp/heavy.lock] [--steps a,b] [--redo]
 """
 

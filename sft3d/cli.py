@@ -923,7 +923,8 @@ def eval_(opts, pred_stage, pred_dir, pred_format, against_stage, against_dir, o
     "--out",
     "out_dir",
     default=None,
-    help="Where the tables go [default: STORE/experiments; make paper-tables: docs/results].",
+    help="Where the tables go, in OUT/paper/NAME/ (shipped) or OUT/dev/NAME/ [default: STORE/experiments; "
+    "make paper-tables: docs/results].",
 )
 @click.option("--note", default="", help="A line about the data for the tables (e.g. the simulation seeds).")
 @click.option(
@@ -966,7 +967,7 @@ def experiment(
     Example:
         sft3d experiment --list
         sft3d experiment components --budget 30 --seeds 3 --train-root data/sim --test-root data/sim_test
-        sft3d experiment components --seeds 3 --reuse-runs docs/results/components.runs.parquet
+        sft3d experiment components --seeds 3 --reuse-runs docs/results/paper/components/components.runs.parquet
     """
     from .app import experiment as exp
 

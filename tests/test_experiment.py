@@ -110,7 +110,7 @@ def test_two_variant_experiment_tables_equal_sft3d_eval(data, ran):
     assert "two / plain / seed 0: train (2 steps); training run 1 of 4, ETA " in ran.output
     assert "two / PCSS / seed 1: train (2 steps); training run 4 of 4, ETA " in ran.output
     assert "the mean of the runs finished" in ran.output  # after the first run, the ETA is measured
-    runs = pq.read_table(data / "out" / "two.runs.parquet").to_pylist()
+    runs = pq.read_table(data / "out" / "dev" / "two" / "two.runs.parquet").to_pylist()
     # stage 1 (the pretrain artifact each training run continues from): one per seed, shared by both variants
     stage1 = {
         (r["variant"], r["seed"]): json.loads((data / "store" / "train" / r["train_fp"] / "manifest.json").read_text())[
@@ -120,7 +120,7 @@ def test_two_variant_experiment_tables_equal_sft3d_eval(data, ran):
     }
     assert all(stage1[("plain", seed)] == stage1[("PCSS", seed)] for seed in range(SEEDS))
     assert len(set(stage1.values())) == SEEDS
-    summary = pq.read_table(data / "out" / "two.parquet").to_pylist()
+    summary = pq.read_table(data / "out" / "dev" / "two" / "two.parquet").to_pylist()
     # shape: one row per variant × seed × test set × id rule; one summary row per variant × test set × rule
     assert [(r["variant"], r["seed"], r["test_set"], r["ids"]) for r in runs] == [
         (v, seed, "sim", ids) for v in ("plain", "PCSS") for seed in range(SEEDS) for ids in RULES
@@ -142,7 +142,7 @@ def test_two_variant_experiment_tables_equal_sft3d_eval(data, ran):
         assert r["n_gt"] == scores["n_gt"]
     # the summary is mean ± sample std over the seeds, and the Markdown shows exactly that, one table
     # per id rule
-    md = (data / "out" / "two.md").read_text()
+    md = (data / "out" / "dev" / "two" / "two.md").read_text()
     scores_md, claims_md = md.split("## The paper's claims, on paired seeds")
     assert "### Ids linked scan to scan (infer.ids = link, the default)" in scores_md
     assert "### The paper's id rule: a query keeps its id (infer.ids = query)" in scores_md
@@ -160,7 +160,7 @@ def test_two_variant_experiment_tables_equal_sft3d_eval(data, ran):
     assert "- command: `sft3d experiment " in md and "--budget" in md
     assert "- commit " in md and str((data / "test").resolve()) in md and "(6 scans)" in md
     # one verdict per declared claim, test set and id rule: the paired per-seed differences of the runs
-    claims = pq.read_table(data / "out" / "two.claims.parquet").to_pylist()
+    claims = pq.read_table(data / "out" / "dev" / "two" / "two.claims.parquet").to_pylist()
     assert [(c["claim"], c["test_set"], c["ids"], c["seeds"]) for c in claims] == [
         ("PCSS helps", "sim", ids, "0,1") for ids in RULES
     ]
@@ -179,18 +179,18 @@ def _synth_notes(md: Path) -> list[str]:
 
 
 def test_rerun_reuses_every_finished_run(data, ran):
-    before = pq.read_table(data / "out" / "two.runs.parquet").to_pylist()
+    before = pq.read_table(data / "out" / "dev" / "two" / "two.runs.parquet").to_pylist()
     # the tiny database holds fewer objects than synth.n_objects = 100: the header says so
-    notes = _synth_notes(data / "out" / "two.md")
+    notes = _synth_notes(data / "out" / "dev" / "two" / "two.md")
     assert any("objects asked for, the database holds" in n for n in notes), notes
     # --steps 2 is the configuration --budget chose: the same fingerprints, nothing to compute
     res = CliRunner().invoke(main, _args(data, "--steps", str(STEPS)))
     assert res.exit_code == 0, res.output
     assert ": train (" not in res.output and "infer on" not in res.output  # nothing trained or inferred again
-    after = pq.read_table(data / "out" / "two.runs.parquet").to_pylist()
+    after = pq.read_table(data / "out" / "dev" / "two" / "two.runs.parquet").to_pylist()
     keys = ("train_fp", "pred_fp", *METRIC_KEYS)
     assert [[r[k] for k in keys] for r in after] == [[r[k] for k in keys] for r in before]
-    assert _synth_notes(data / "out" / "two.md") == notes  # runs found in the store keep their notes
+    assert _synth_notes(data / "out" / "dev" / "two" / "two.md") == notes  # runs found in the store keep their notes
 
 
 def _error(args):
@@ -310,9 +310,10 @@ def test_efficiency_table_from_the_runs_records(data, ran):
     assert res.exit_code == 0, res.output
     # the same configuration as variant PCSS, seed 0: its training and inference are reused
     assert ": train (" not in res.output and "infer on" not in res.output
-    (row,) = pq.read_table(data / "out" / "cost.parquet").to_pylist()
+    (row,) = pq.read_table(data / "out" / "dev" / "cost" / "cost.parquet").to_pylist()
     runs = {
-        (r["variant"], r["seed"], r["ids"]): r for r in pq.read_table(data / "out" / "two.runs.parquet").to_pylist()
+        (r["variant"], r["seed"], r["ids"]): r
+        for r in pq.read_table(data / "out" / "dev" / "two" / "two.runs.parquet").to_pylist()
     }
     pcss = runs[("PCSS", 0, "link")]  # the configuration's id rule (infer.ids = link) is the efficiency run's
     assert row["train_fp"] == pcss["train_fp"] and row["infer_fp"] == pcss["pred_fp"]
@@ -321,7 +322,7 @@ def test_efficiency_table_from_the_runs_records(data, ran):
     assert row["s_per_scan"] > 0 and row["fps"] == pytest.approx(1 / row["s_per_scan"])
     assert 0 < row["train_peak_gb"] < 64 and 0 < row["infer_peak_gb"] < 64
     assert row["cpu_count"] == os.cpu_count() and row["train_load"] >= 0 and row["infer_load"] >= 0
-    md = (data / "out" / "cost.md").read_text()
+    md = (data / "out" / "dev" / "cost" / "cost.md").read_text()
     assert "| sft3d tiny | cpu |" in md and "| UNIT / SFT3D (paper, GPU) | GPU |" in md and "0.49 | 2.01 | 4.16 |" in md
 
 
@@ -356,7 +357,7 @@ def test_a_record_stands_in_for_the_runs_a_fresh_store_lacks(data, ran, tmp_path
     """A store without the trained models (another machine): --reuse-runs takes seeds 0 and 1 from the
     record by their models' fingerprints, trains only seed 2, and the tables say where rows came from."""
     record = tmp_path / "record.runs.parquet"
-    shutil.copy(data / "out" / "two.runs.parquet", record)
+    shutil.copy(data / "out" / "dev" / "two" / "two.runs.parquet", record)
     before = pq.read_table(record).to_pylist()
     store = tmp_path / "store"
     shutil.copytree(data / "store", store)
@@ -374,17 +375,17 @@ def test_a_record_stands_in_for_the_runs_a_fresh_store_lacks(data, ran, tmp_path
     assert "seed 0: train (" not in res.output and "seed 1: train (" not in res.output
     assert "two / plain / seed 2: train (" in res.output and "two / PCSS / seed 2: train (" in res.output
     assert not [p for r in before for p in (store / "train").glob(f"{r['train_fp']}*")]  # none trained again
-    runs = pq.read_table(tmp_path / "out" / "two.runs.parquet").to_pylist()
+    runs = pq.read_table(tmp_path / "out" / "dev" / "two" / "two.runs.parquet").to_pylist()
     keys = ("variant", "seed", "ids", "train_fp", "pred_fp", *METRIC_KEYS)
     taken = [r for r in runs if r["seed"] < 2]
     assert [[r[k] for k in keys] for r in taken] == [[r[k] for k in keys] for r in before]
     commit = pq.read_table(record).schema.metadata[b"commit"].decode()
     assert {r["reused_from"] for r in taken} == {f"{record} @ {commit}"}
     assert {r["reused_from"] for r in runs if r["seed"] == 2} == {""} and len(runs) == 3 * 4
-    md = (tmp_path / "out" / "two.md").read_text()
+    md = (tmp_path / "out" / "dev" / "two" / "two.md").read_text()
     assert f"- note: the rows of 4 trained run(s) come from {record} (commit {commit}, " in md
     assert "--reuse-runs" in md  # the command that remakes the tables says so
-    claims = pq.read_table(tmp_path / "out" / "two.claims.parquet").to_pylist()
+    claims = pq.read_table(tmp_path / "out" / "dev" / "two" / "two.claims.parquet").to_pylist()
     assert {c["seeds"] for c in claims} == {"0,1,2"}
     # a record that scored other test data, or with another inference code, cannot stand in
     other = _with_meta(
@@ -406,19 +407,19 @@ def test_a_record_stands_in_for_the_runs_a_fresh_store_lacks(data, ran, tmp_path
     pq.write_table(t.drop_columns(["infer_params"]).replace_schema_metadata(meta), old)
     line = _error([*args[:-2], "--reuse-runs", str(old), "--dry-run"])
     assert f"{old}: does not say which data it scored (no metadata, no two.md beside it)" in line
-    shutil.copy(data / "out" / "two.md", old.parent / "two.md")
+    shutil.copy(data / "out" / "dev" / "two" / "two.md", old.parent / "two.md")
     res = CliRunner().invoke(main, [*args[:-2], "--reuse-runs", str(old), "--dry-run"])
     assert "two: 6 training runs complete (in the store or a record given), 0 to run" in res.output, res.output
     # its rows' inference parameters: the infer.* settings of their eval commands
     res = CliRunner().invoke(main, [*args[:-2], "--reuse-runs", str(old), "--set", "infer.link_iou=0.45", "--dry-run"])
     assert "two: 2 training runs complete (in the store or a record given), 4 to run" in res.output, res.output
     (old.parent / "two.md").write_text(
-        (data / "out" / "two.md").read_text().replace("first-scan digest ", "first-scan digest 0")
+        (data / "out" / "dev" / "two" / "two.md").read_text().replace("first-scan digest ", "first-scan digest 0")
     )
     assert "other data, its rows cannot stand in" in _error([*args[:-2], "--reuse-runs", str(old), "--dry-run"])
     line = _error([*args[:-2], "--reuse-runs", str(tmp_path / "none.runs.parquet"), "--dry-run"])
     assert "no such record" in line
-    line = _error([*args[:-2], "--reuse-runs", str(data / "out" / "two.parquet"), "--dry-run"])
+    line = _error([*args[:-2], "--reuse-runs", str(data / "out" / "dev" / "two" / "two.parquet"), "--dry-run"])
     assert "not an experiment's runs table" in line
 
 
@@ -446,8 +447,8 @@ def test_killed_experiment_resumes_where_it_stopped(data, ran, tmp_path):
     assert "two / plain / seed 0: train (" not in res.output  # finished before the kill: reused
     assert "two / plain / seed 1: train (" in res.output and "two / PCSS / seed 1: train (" in res.output
     keys = ("variant", "seed", "ids", "train_fp", "pred_fp", *METRIC_KEYS)
-    resumed = pq.read_table(tmp_path / "out" / "two.runs.parquet").to_pylist()
-    uninterrupted = pq.read_table(data / "out" / "two.runs.parquet").to_pylist()
+    resumed = pq.read_table(tmp_path / "out" / "dev" / "two" / "two.runs.parquet").to_pylist()
+    uninterrupted = pq.read_table(data / "out" / "dev" / "two" / "two.runs.parquet").to_pylist()
     assert [[r[k] for k in keys] for r in resumed] == [[r[k] for k in keys] for r in uninterrupted]
 
 

@@ -330,7 +330,7 @@ def test_copy_paste_pastes_each_object_into_one_scan_only(synth_pipe, sim6, tmp_
 
 
 def test_the_default_synthetic_mode_is_the_one_measured_better():
-    # docs/results/synth_mode.md: scene mode trained the better model on the development sequence
+    # docs/results/dev/synth_mode/synth_mode.md: scene mode trained the better model on the development sequence
     from sft3d.stages.synth import SynthParams
 
     assert SynthParams().mode == "scene"

@@ -63,8 +63,8 @@ DEFAULT_SEEDS = 3
 
 # Measured on this machine (2 cores, CPU, float32, the C++ kernels) in the default recipe's training runs
 # on the 3 × 120-scan training split (the mean `seconds` of their metrics.parquet, 3 runs, dc86f96: stage 1
-# 0.46–0.48 s, stage 2 0.72–0.80 s; docs/results/recipe.md): one tiny training step on a single scan / on
-# a scan pair; online inference per scan (paper: benchmarks/train.py; docs/results/benchmarks.md).
+# 0.46–0.48 s, stage 2 0.72–0.80 s; docs/results/paper/recipe/recipe.md): one tiny training step on a single scan / on
+# a scan pair; online inference per scan (paper: benchmarks/train.py; docs/results/notes/benchmarks.md).
 STEP_SECONDS = {"tiny": (0.47, 0.76)}
 INFER_SECONDS_PER_SCAN = {"tiny": 0.34, "paper": 4.12}
 RUN_OVERHEAD_S = 10.0  # two processes started per run (train, infer), each importing torch

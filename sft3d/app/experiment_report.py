@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..eval.rules import METRIC_KEYS
+from ..experiments import definition_paths
 from ..pipeline import Pipeline
 from .experiment_claims import claim_lines, judge, mean_std
 from .experiment_defs import ID_RULE_WORDS, Experiment
@@ -264,10 +265,20 @@ def efficiency_markdown(exp: Experiment, rows: list[dict], header: dict, notes: 
     return "\n".join(lines) + "\n"
 
 
+def results_folder(exp: Experiment) -> str:
+    """Where an experiment's four files go under ``--out`` (docs/results/README.md's tree): a shipped
+    experiment (``sft3d/experiments/NAME.toml``, the paper's tables and the recipe) in ``paper/NAME/``,
+    any other definition (``sft3d/experiments/dev/``, a user's file) in ``dev/NAME/``."""
+    shipped = exp.path.resolve() in {p.resolve() for p in definition_paths().values()}
+    return f"{'paper' if shipped else 'dev'}/{exp.name}"
+
+
 def write_tables(exp: Experiment, rows: list[dict], out: Path, header: dict, notes: list[str]) -> ExperimentTables:
+    """The four files of one experiment in ``out / results_folder(exp)``."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    out = out / results_folder(exp)
     out.mkdir(parents=True, exist_ok=True)
     md = out / f"{exp.name}.md"
     runs_path = out / f"{exp.name}.runs.parquet"

@@ -268,7 +268,7 @@ RULES = EvalRules(ignore_classes=(0, 1, 52, 99), no_instance=(0, -1))
 
 # "sim": the simulator writes this layout with exact labels; the parameters are SemanticKITTI's, but
 # for ground's units: SemanticKITTI's sequences (271–4,661 scans) run in chunks of ≤ 250 scans (00–10:
-# 100 units; F1 and S_assoc^temp within 0.0003 of whole sequences, docs/results/ground_chunks.md),
+# 100 units; F1 and S_assoc^temp within 0.0003 of whole sequences, docs/results/notes/ground_chunks.md),
 # while simulated sequences stay one unit each (a chunk_scans in their fingerprints would change every
 # recorded model's fingerprint for sequences ≤ 250 scans that no chunk would split).
 ADAPTER = Adapter(

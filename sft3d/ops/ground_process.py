@@ -10,7 +10,7 @@ thread that started it (``PR_SET_PDEATHSIG``, Linux), so a parent killed with ``
 Scans go through shared memory (a ``memfd``: points in, ground indices out; through the pipe where
 its size is refused, e.g. under ``ulimit -f``) and a few bytes through the pipes: the stage is
 ≈ 0.3–0.5 ms per 124k-point scan slower than with Patchwork++ in its own process, ≈ 3 %
-(docs/results/benchmarks.md). The child runs the same ``ops.ground`` code on the same points: the
+(docs/results/notes/benchmarks.md). The child runs the same ``ops.ground`` code on the same points: the
 masks are the same bits. It is started with ``python -m sft3d.ops.ground_process`` and imports only
 numpy, pypatchworkpp and ``sft3d.ops.ground`` (``sft3d.ops`` imports nothing): ≈ 0.1 s, once per
 process that runs ground units.

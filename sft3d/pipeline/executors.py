@@ -131,7 +131,7 @@ def keep_scan_arrays_on_the_heap() -> None:
     of the trim threshold too, which then stays at 128 KB: the heap's free top was handed back after
     every scan and faulted in again on the next (325 minor page faults per scan inside the stage, 0 in
     the plain loop: benchmarks/ground.py's faults column), so it is raised as glibc would (twice the
-    mmap threshold (docs/results/benchmarks.md, "The ground stage against bare Patchwork++"). Freed
+    mmap threshold (docs/results/notes/benchmarks.md, "The ground stage against bare Patchwork++"). Freed
     heap still goes back to the system after each unit (``release_memory``)."""
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
@@ -253,7 +253,7 @@ def _dask_map(spec: ExecutorSpec) -> Iterator[Callable[[Callable[[Any], Any], It
 
         # Dask starts its workers with MALLOC_TRIM_THRESHOLD_=65536, which also switches off glibc's
         # adaptive mmap threshold: every array over 128 kB is then mmapped and faulted in afresh
-        # (a cluster window ran 50 % slower than in a plain process: docs/results/benchmarks.md). Workers hand memory
+        # (a cluster window ran 50 % slower than in a plain process: docs/results/notes/benchmarks.md). Workers hand memory
         # back after each unit instead (release_memory).
         spawn_env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}))
         spawn_env.pop("MALLOC_TRIM_THRESHOLD_", None)

@@ -41,7 +41,7 @@ class Split:
 
 # 3 × 120: trained on three sequences, the default recipe's model scored +3.5 ± 2.6 S_assoc^temp (×100)
 # higher on the development sequence than on one, the other scores within their spread
-# (docs/results/training_data.md); sequence 00 is the one the earlier 1 × 120 declaration held
+# (docs/results/dev/training_data/training_data.md); sequence 00 is the one the earlier 1 × 120 declaration held
 TRAINING = Split(
     "training", 0, 3, 120, "data/sim", "pseudo-labels, the object database, synthetic sequences and training"
 )

@@ -28,7 +28,7 @@ class ClusterParams(StageParams):
     """HDBSCAN on a window's non-ground cells.
 
     method: "sft3d" (exact minimum spanning tree + the library's condensed-tree rules, in numba: the
-    same clustering as exact hdbscan, >10× faster: docs/results/pseudolabels.md), "hdbscan" (the library, exact tree),
+    same clustering as exact hdbscan, >10× faster: docs/results/notes/pseudolabels.md), "hdbscan" (the library, exact tree),
     "hdbscan-approx" (the library's default approximate tree, which the original scripts ran) or
     "fast_hdbscan".
 

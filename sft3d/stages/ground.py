@@ -5,7 +5,7 @@ unit (``stateful = true``, the reference's behaviour) and a resumed run redoes t
 the same masks. By default that unit is the whole sequence. With ``chunk_scans = N`` a sequence of
 more than N scans is split into units of at most N consecutive scans (``00/c0000``, ``00/c0001``, …),
 each of which first runs the ``warmup_scans`` scans before it through Patchwork++ without writing them,
-so that its thresholds start near where the whole-sequence run has them (docs/results/ground_chunks.md:
+so that its thresholds start near where the whole-sequence run has them (docs/results/notes/ground_chunks.md:
 how near).
 
 Writes per unit ``<unit>/ground.zarr`` (``ground``: (N,) bool over the concatenated scans,

@@ -32,7 +32,7 @@ class InferStage(Stage):
     name = "infer"
     upstream = ()
     # 2: a slot that owned no voxel was re-seeded on the next scan (no better, within float rounding:
-    # docs/results/train_tiny.md); 3: version 1's rule again (its scores to the bit), the ground slot
+    # docs/results/notes/train_tiny.md); 3: version 1's rule again (its scores to the bit), the ground slot
     # never re-seeded; 4: ids by linking, masks split into their connected parts (infer.ids)
     code_version = 4
     Params = InferParams

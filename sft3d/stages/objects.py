@@ -27,7 +27,7 @@ class ObjectsParams(StageParams):
     """Which linked tracks become object snippets.
 
     The defaults were chosen on simulated scans against their ground truth
-    (docs/results/synthetic.md, "The object filters").
+    (docs/results/notes/synthetic.md, "The object filters").
 
     Bounds: counts within a scan's points (≤ 10 M) and a sequence's scans (≤ 100,000), sizes within
     what stands on a road (1 km long, 100 m high)."""

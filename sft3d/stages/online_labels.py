@@ -37,7 +37,7 @@ class OnlineParams(StageParams):
     # "link" (sft3d's): each scan's segments linked to earlier ones, first by BEV hull IoU with the previous
     # scan's (as "++" links windows), then by centroid distance, the query's own id as fallback; "query": a
     # query keeps its id while its centroid does not jump (the paper's rule; split and link_* then unused).
-    # (the two rules' scores: docs/results/train_tiny.md)
+    # (the two rules' scores: docs/results/notes/train_tiny.md)
     ids: Literal["query", "link"] = "link"
     link_iou: float = Field(0.3, gt=0, lt=1)  # the least BEV hull IoU that links two segments
     link_radius: float = Field(1.0, ge=0, le=1000)  # metres: then centroids closer than this link (0: hulls only)
@@ -47,11 +47,11 @@ class OnlineParams(StageParams):
     split: float = Field(1.0, ge=0, le=100)
     # > 0, ids "link" only (like split): two queries whose masks each claim (logit > 0) at least this share
     # of the other's segment are one segment, the lower-numbered query's (0: off; labels only, the queries
-    # carried are unchanged). The default's record: docs/results/merge.md
+    # carried are unchanged). The default's record: docs/results/dev/merge/merge.md
     merge: float = Field(0.7, ge=0, le=1)
     # > 0, ids "link" only: segments with at least this share of their points on the BEV cells
     # (link_join_cell) of one id of the previous scan are one segment (a large object's parts, won by several queries,
-    # lie on the one id it had); 0: off. The default's record: docs/results/link_join.md
+    # lie on the one id it had); 0: off. The default's record: docs/results/dev/link_join/link_join.md
     link_join: float = Field(0.3, ge=0, le=1)
     link_join_cell: float = Field(0.5, ge=0.01, le=100)  # metres: the BEV cells of link_join
     device: str = "cpu"

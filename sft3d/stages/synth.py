@@ -2,7 +2,7 @@
 
 Paper mode: each scan is its base scan's ground points (label 0) plus objects at their recorded place
 relative to the sensor (``ops.pcss``); scene mode (the default since it trains the better model,
-docs/results/synth_mode.md): the whole base scene with its pseudo-labels plus objects on random valid
+docs/results/dev/synth_mode/synth_mode.md): the whole base scene with its pseudo-labels plus objects on random valid
 cells (``ops.placement``).
 
 Per synthetic sequence ``s<k>``: ``scans.zarr`` (ragged over its scans: ``points`` (N, 4) float32
@@ -50,7 +50,7 @@ class SynthParams(StageParams):
     (1,000); scales, margins and cells within what a road scene holds (10×, 100 m, from 1 cm)."""
 
     # the default recipe's (sft3d's extension): on the development sequence, 3 seeds, models trained on
-    # scene-mode sequences scored S_assoc^temp 35.2 ± 2.4 against 29.7 ± 3.4 (docs/results/synth_mode.md)
+    # scene-mode sequences scored S_assoc^temp 35.2 ± 2.4 against 29.7 ± 3.4 (docs/results/dev/synth_mode/synth_mode.md)
     mode: Literal["paper", "scene"] = "scene"
     # paper: at most this many objects in each scan (N_s); scene: objects tried per synthetic sequence
     # (with replacement beyond the database size)

@@ -33,7 +33,7 @@ TrainReader = ModelReader
 class TrainStage(TrainingStage):
     name = "train"
     # synth is an input even when PCSS is off (then unused): the graph is static, and synth is cheap
-    # (benchmarks/synth.py: docs/results/synthetic.md)
+    # (benchmarks/synth.py: docs/results/notes/synthetic.md)
     upstream = ("link", "synth", "pretrain")
     # 2: the "local" decoder style (FPS-seeded queries with centres, locality, carry refresh)
     # 3: stage 2 hands queries over as inference does (re-seeding, ground slot kept); ground static in MWDO

@@ -84,7 +84,7 @@ class TrainParams(StageParams):
     batch_single: int = Field(0, ge=0, le=256)  # scans per stage-1 step; 0: the preset's (tiny 1, paper 3)
     batch_pair: int = Field(0, ge=0, le=256)  # pairs per stage-2 step; 0: the preset's (tiny 1, paper 4)
     # 0: the preset's. paper 1e-4 (the paper's); tiny 1e-3, because a CPU run has ~1,000 steps, not
-    # epochs (docs/results/train_tiny.md)
+    # epochs (docs/results/notes/train_tiny.md)
     lr: float = Field(0.0, ge=0, le=1)
     weight_decay: float = Field(1e-2, ge=0, le=1)
     pcss: bool = True  # mix the synth stage's synthetic sequences into stage 2

@@ -152,7 +152,7 @@ def displacements(a: ScanTargets, b: ScanTargets | None) -> torch.Tensor:
     Ground (id 0) counts like any instance: its centroid moves with the sensor's field of view (4–8 m
     per second in the simulator), so MWDO gives it 20–45 % of A_norm. Treating ground as static was
     tried and dropped: with its weight at β/Σ the ground mask lost what kept it off the objects and
-    took most of the points (docs/results/train_tiny.md, "Stage 2 closer to inference")."""
+    took most of the points (docs/results/notes/train_tiny.md, "Stage 2 closer to inference")."""
     out = torch.zeros(len(a.ids), dtype=a.centroids.dtype, device=a.centroids.device)
     if b is None or len(b.ids) == 0 or len(a.ids) == 0:
         return out

@@ -56,7 +56,7 @@ DECODER_STYLES: dict[str, dict[str, Any]] = {
 MODEL_PRESETS = {
     # CPU: 0.3 m voxels, 16-32-48-64, one block per level, 100 queries, 3 layers at strides 8 and 4;
     # the "local" decoder: after 300 single-scan steps on the default simulated data the matched Dice
-    # summed over the 4 outputs is 1.9 against 3.2 with "unit" (docs/results/train_tiny.md)
+    # summed over the 4 outputs is 1.9 against 3.2 with "unit" (docs/results/notes/train_tiny.md)
     "tiny": ModelConfig(
         voxel=0.3,
         unet=TINY,
