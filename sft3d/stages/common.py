@@ -1,17 +1,18 @@
-"""Helpers the LiDAR stages share: reading the ground artifact, window units, transforms, and the
-memory check before a big allocation."""
+"""Helpers the LiDAR stages share: reading the ground artifact, window units, chunk units (a long
+sequence split into units of bounded size), transforms, and the memory check before a big allocation."""
 
 from __future__ import annotations
 
 import contextlib
 import re
 import resource
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import ConfigError
-from ..io.ragged import RaggedGroup
+from ..io.ragged import RaggedGroup, RaggedParts
 from ..ops.frames import to_frame  # noqa: F401  (re-exported for the stages)
 from ..ops.windows import window_bounds
 from ..pipeline.stage import StageContext
@@ -45,6 +46,78 @@ def window_units(ctx: StageContext, window: int, stride: int) -> list[str]:
 def parse_window_unit(unit: str) -> tuple[str, int]:
     seq_id, w = unit.split("/")
     return seq_id, int(w[1:])
+
+
+# -- chunks: a sequence split into units of consecutive scans --------------------------------------
+# A stage whose work is per scan (or per track that starts in a scan range) declares ``chunk_scans``:
+# 0 keeps each sequence one unit named by the sequence ("00"), N > 0 splits a sequence of more than
+# N scans into ceil(S / N) units ``00/c0000``, ``00/c0001``, … of consecutive scans. Its reader finds
+# a sequence's units on disk (``units_on_disk``) and composes them into the whole sequence.
+_CHUNK = re.compile(r"c\d{4,}")
+
+
+def chunk_unit(seq_id: str, k: int) -> str:
+    """The unit name of chunk k of a sequence, e.g. 00/c0003."""
+    return f"{seq_id}/c{k:04d}"
+
+
+def chunk_bounds(n_scans: int, chunk_scans: int) -> list[tuple[int, int]]:
+    """[start, end) of each chunk of a sequence of ``n_scans`` scans: one for the whole sequence when
+    ``chunk_scans`` is 0 or not below it, else ceil(n / chunk_scans) of sizes within one of each other."""
+    if not chunk_scans or n_scans <= chunk_scans:
+        return [(0, n_scans)]
+    m = -(-n_scans // chunk_scans)
+    cuts = [k * n_scans // m for k in range(m + 1)]
+    return list(zip(cuts[:-1], cuts[1:]))
+
+
+def sequence_units(seq_id: str, n_scans: int, chunk_scans: int) -> list[str]:
+    """The units of one sequence: the sequence itself, or its chunks in order."""
+    n = len(chunk_bounds(n_scans, chunk_scans))
+    return [seq_id] if n == 1 else [chunk_unit(seq_id, k) for k in range(n)]
+
+
+def parse_unit(unit: str) -> tuple[str, int | None]:
+    """(sequence, chunk index or None for a whole-sequence unit)."""
+    seq_id, _, chunk = unit.partition("/")
+    if chunk and _CHUNK.fullmatch(chunk):
+        return seq_id, int(chunk[1:])
+    return unit, None
+
+
+def chunk_units(ctx: StageContext, chunk_scans: int) -> list[str]:
+    """Every sequence's units over the scans the ground stage kept (the dataset's before it ran)."""
+    units: list[str] = []
+    for seq_id in ctx.dataset.sequence_ids:
+        units += sequence_units(seq_id, len(sequence_scans(ctx, seq_id)), chunk_scans)
+    return units
+
+
+def chunk_range(unit: str, n_scans: int, chunk_scans: int) -> tuple[int, int, dict]:
+    """[start, end) of a unit in its sequence's ``n_scans`` kept scans, and the attrs that say which
+    chunk it is (``{"chunk": {"index", "of", "start"}}``; empty for a whole-sequence unit)."""
+    _, k = parse_unit(unit)
+    if k is None:
+        return 0, n_scans, {}
+    bounds = chunk_bounds(n_scans, chunk_scans)
+    if k >= len(bounds):
+        raise ValueError(f"unit {unit}: a sequence of {n_scans} scans has {len(bounds)} chunks")
+    start, end = bounds[k]
+    return start, end, {"chunk": {"index": k, "of": len(bounds), "start": start}}
+
+
+def units_on_disk(unit_dir: Callable[[str], Path], seq_id: str, group: str) -> list[str]:
+    """The units that hold a sequence, in scan order, read from disk: the sequence's own unit, or its
+    chunks (the first chunk's zarr ``group`` says in its ``chunk`` attrs how many there are)."""
+    first = unit_dir(chunk_unit(seq_id, 0)) / group
+    if (unit_dir(seq_id) / group).exists() or not first.exists():
+        return [seq_id]
+    return [chunk_unit(seq_id, k) for k in range(int(RaggedGroup(first).attrs["chunk"]["of"]))]
+
+
+def ragged_sequence(paths: list[Path], concat_attrs: tuple[str, ...] = ("scans",)) -> RaggedGroup | RaggedParts:
+    """One sequence's ragged group from its units' groups in order (one group: itself)."""
+    return RaggedGroup(paths[0]) if len(paths) == 1 else RaggedParts(paths, concat_attrs=concat_attrs)
 
 
 def size_histogram(values: np.ndarray, edges: tuple) -> dict[str, list]:

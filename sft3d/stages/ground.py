@@ -16,7 +16,6 @@ composes a chunked sequence's units into one sequence.
 
 from __future__ import annotations
 
-import re
 import time
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal
@@ -30,6 +29,7 @@ from ..ops.ground import UNSCORED_CLASSES, ground_confusion, make_segmenter, prf
 from ..ops.labels import GROUND_CLASSES
 from ..params import StageParams
 from ..pipeline.stage import Reader, Stage, StageContext
+from .common import chunk_bounds, chunk_unit, parse_unit, sequence_units  # shared with validmap, objects
 
 Sectors = Annotated[int, Field(ge=1, le=1000)]
 Rings = Annotated[int, Field(ge=1, le=100)]
@@ -115,36 +115,6 @@ class GroundParams(StageParams):
 
 GROUP = "ground.zarr"
 SCANS_TABLE = "scans.parquet"
-_CHUNK = re.compile(r"c\d{4,}")
-
-
-def chunk_unit(seq_id: str, k: int) -> str:
-    """The unit name of chunk k of a sequence, e.g. 00/c0003."""
-    return f"{seq_id}/c{k:04d}"
-
-
-def chunk_bounds(n_scans: int, chunk_scans: int) -> list[tuple[int, int]]:
-    """[start, end) of each chunk of a sequence of ``n_scans`` scans: one for the whole sequence when
-    ``chunk_scans`` is 0 or not below it, else ceil(n / chunk_scans) of sizes within one of each other."""
-    if not chunk_scans or n_scans <= chunk_scans:
-        return [(0, n_scans)]
-    m = -(-n_scans // chunk_scans)
-    cuts = [k * n_scans // m for k in range(m + 1)]
-    return list(zip(cuts[:-1], cuts[1:]))
-
-
-def sequence_units(seq_id: str, n_scans: int, chunk_scans: int) -> list[str]:
-    """The ground units of one sequence: the sequence itself, or its chunks in order."""
-    n = len(chunk_bounds(n_scans, chunk_scans))
-    return [seq_id] if n == 1 else [chunk_unit(seq_id, k) for k in range(n)]
-
-
-def parse_unit(unit: str) -> tuple[str, int | None]:
-    """(sequence, chunk index or None for a whole-sequence unit)."""
-    seq_id, _, chunk = unit.partition("/")
-    if chunk and _CHUNK.fullmatch(chunk):
-        return seq_id, int(chunk[1:])
-    return unit, None
 
 
 class GroundReader(Reader):
