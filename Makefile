@@ -56,10 +56,12 @@ format: setup
 	$(BIN)/ruff check --fix sft3d tests benchmarks
 	$(BIN)/ruff format sft3d tests benchmarks
 
-# The parameter reference, docs/guide/parameters.md, generated from the code (tests/test_docs.py checks
-# that the committed file is what the code generates now).
+# The parameter reference, docs/guide/parameters.md, generated from the code, and the measurement
+# record's index, docs/results/README.md, generated from the records' Parquet metadata and headers
+# (tests/test_docs.py checks that the committed files are what the code generates now).
 docs: setup
 	$(BIN)/sft3d config --markdown > docs/guide/parameters.md.tmp && mv docs/guide/parameters.md.tmp docs/guide/parameters.md
+	$(BIN)/python -m sft3d.report.results_index docs/results > docs/results/README.md.tmp && mv docs/results/README.md.tmp docs/results/README.md
 
 # The main job: pseudo-labels for the simulated training split (3 × 120 scans, written first if missing), or
 # `make pseudolabels DATASET=semantickitti ROOT=/path/to/dataset` (nuscenes, pandaset: the same;

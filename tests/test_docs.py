@@ -1,22 +1,28 @@
 """The docs stay true: relative links resolve, every `sft3d …` command in a code block parses with
 the real CLI (options and arguments, nothing run), every `make` target named exists, and the parameter
-reference (docs/guide/parameters.md) is what the code generates."""
+reference (docs/guide/parameters.md) and the measurement record's index (docs/results/README.md) are what the
+code generates."""
 
 from __future__ import annotations
 
+import json
 import re
 import shlex
 from pathlib import Path
 from typing import Literal
 
 import click
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 from pydantic import Field
 
 from sft3d.cli import main
 from sft3d.config.reference import field_comments, parameter_table, parameters_markdown
+from sft3d.errors import ConfigError
 from sft3d.params import StageParams
+from sft3d.report.results_index import Made, entries, head_infer_digest, index_markdown
 
 REPO = Path(__file__).resolve().parents[1]
 DOCS = [REPO / "README.md", REPO / "CONTRIBUTING.md", *sorted((REPO / "docs").rglob("*.md"))]
@@ -188,3 +194,98 @@ def test_the_comment_reader_takes_the_block_above_and_the_line_and_nothing_else(
     assert rows["`both`"][1:] == ["float", "`0.5`", "> 0, ≤ 1", "above, continued on a second line and on the line"]
     assert rows["`described`"][4] == "the description wins"
     assert rows["`choice`"][3:] == ['one of `"a\\|b"`, `"c"`', "pipes \\| escaped"]
+
+
+# --- the measurement record's index (docs/results/README.md) ------------------------------------
+
+RESULTS = REPO / "docs" / "results"
+
+
+def test_the_results_index_is_what_the_records_give():
+    assert (RESULTS / "README.md").read_text() == index_markdown(RESULTS), (
+        "docs/results/README.md differs from what the records give: run `make docs` and commit it"
+    )
+
+
+def test_every_page_of_the_record_is_in_the_index_once():
+    index = (RESULTS / "README.md").read_text()
+    pages = sorted(p.relative_to(RESULTS).as_posix() for p in RESULTS.rglob("*.md") if p.name != "README.md")
+    assert len(pages) > 30
+    for page in pages:
+        assert index.count(f"]({page})") == 1, page
+
+
+def _record(path: Path, code_versions: dict | None, rows: list[dict]) -> None:
+    meta = {b"command": b"sft3d experiment x", b"commit": b"abc1234", b"date": b"2026-12-24 00:54 UTC"}
+    if code_versions is not None:
+        meta[b"code_versions"] = json.dumps(code_versions).encode()
+    table = pa.Table.from_pylist(rows) if rows else pa.table({"kind": pa.array([], pa.string())})
+    pq.write_table(table.replace_schema_metadata(meta), path)
+
+
+def _trained_row(sets: list[str], digest: str) -> dict:
+    command = shlex.join(["sft3d", "eval", "--dataset", "sim", *[w for s in sets for w in ("--set", s)]])
+    return {"kind": "trained", "infer_params": digest, "eval_command": command}
+
+
+def test_current_at_head_compares_code_versions_and_inference_digests(tmp_path):
+    head = {"train": 8, "infer": 4}
+    at_head = head_infer_digest("sft3d eval --dataset sim --set infer.merge=0.5")
+    default = head_infer_digest("sft3d eval --dataset sim")
+    assert at_head != default  # the digest sees a parameter
+    assert head_infer_digest("sft3d eval --dataset sim --set infer.model=elsewhere --set train.seed=3") == default
+    (tmp_path / "paper" / "t").mkdir(parents=True)
+    (tmp_path / "dev" / "d").mkdir(parents=True)
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "archive").mkdir()
+    for folder, name in (("paper/t", "t"), ("dev/d", "d"), ("archive", "old")):
+        (tmp_path / folder / f"{name}.md").write_text(f"# Table {name}\n\ntext\n")
+    # current: the same versions (a stage HEAD no longer has is not compared) and the same digest
+    _record(tmp_path / "paper/t/t.runs.parquet", {**head, "relabel": 1}, [_trained_row(["infer.merge=0.5"], at_head)])
+    # one run's inference parameters differ from what HEAD resolves for its --sets
+    _record(
+        tmp_path / "dev/d/d.runs.parquet",
+        head,
+        [_trained_row([], default), _trained_row(["infer.merge=0.5"], default)],
+    )
+    _record(tmp_path / "archive/old.parquet", {"train": 7, "infer": 4}, [])
+    (tmp_path / "notes" / "bench.md").write_text(
+        "<!-- record: date 2026-12-15 – 2026-12-22; commit bbf9ce8, 2a343c6; code infer 4 -->\n# Bench\n"
+    )
+    (tmp_path / "notes" / "old.md").write_text("<!-- record: date 2026-12-15; commit bbf9ce8 -->\n# Old\n")
+    got = {e.page.as_posix(): e for e in entries(tmp_path, head)}
+    assert got["paper/t/t.md"].current == "yes (code versions; inference parameters of 1 runs)"
+    assert got["paper/t/t.md"].made == Made(("2026-12-24",), ("abc1234",), {**head, "relabel": 1})
+    assert got["dev/d/d.md"].current == "no: the inference parameters of 1 of 2 runs differ from HEAD's"
+    assert got["archive/old.md"].current == "no: train 7 → 8"
+    assert got["notes/bench.md"].made == Made(("2026-12-15 – 2026-12-22",), ("bbf9ce8", "2a343c6"), {"infer": 4})
+    assert got["notes/bench.md"].current == "yes (code versions; no fingerprints recorded)"
+    assert got["notes/old.md"].current == "unknown: no code versions recorded"
+    assert list(got) == ["paper/t/t.md", "dev/d/d.md", "notes/bench.md", "notes/old.md", "archive/old.md"]
+    text = index_markdown(tmp_path, head)
+    assert "| [Table t](paper/t/t.md) | 2026-12-24 | abc1234 | HEAD's (and relabel 1) | yes (" in text
+    assert "| [Old](notes/old.md) | 2026-12-15 | bbf9ce8 | – | unknown: no code versions recorded |" in text
+    # a run naming a parameter HEAD no longer has
+    _record(tmp_path / "dev/d/d.runs.parquet", head, [_trained_row(["infer.split_grow=15"], default)])
+    assert entries(tmp_path, head)[1].current == "no: --set: unknown parameter infer.split_grow"
+
+
+@pytest.mark.parametrize(
+    "first_line, message",
+    [
+        ("# no header", "no Parquet record beside it and no '<!-- record: … -->' first line"),
+        ("<!-- record: date 2026-12-15 -->", "record header needs a date and a commit"),
+        ("<!-- record: date 2026-12-15; commit abc; code train eight -->", "code 'train eight' is not 'STAGE N'"),
+        ("<!-- record: date 2026-12-15; when abc -->", "record header 'when abc'"),
+    ],
+)
+def test_a_bad_page_is_one_line_naming_it(tmp_path, first_line, message):
+    (tmp_path / "notes").mkdir()
+    page = tmp_path / "notes" / "x.md"
+    page.write_text(first_line + "\n# X\n")
+    with pytest.raises(ConfigError, match=re.escape(message)) as e:
+        entries(tmp_path, {})
+    assert str(e.value).startswith(str(page))
+    (tmp_path / "loose.md").write_text("# Loose\n")
+    with pytest.raises(ConfigError, match=r"loose\.md outside the tree"):
+        entries(tmp_path, {})
