@@ -67,7 +67,13 @@ class TrainParams(StageParams):
     the first update overflows); gaps and chains within a sequence's scans; seeds 32-bit."""
 
     # added after models were trained: at these values the earlier runs' fingerprints stay theirs
-    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"unmatched": 0.0, "backbone": "preset"}
+    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {
+        "unmatched": 0.0,
+        "backbone": "preset",
+        "mask_points": 0,
+        "mask_oversample": 3.0,
+        "mask_importance": 0.75,
+    }
     # deleted after models were trained (measured worse, kept off; their records in
     # docs/results/archive/): the value the code still computes, so the earlier runs' fingerprints stay
     # theirs
@@ -101,6 +107,13 @@ class TrainParams(StageParams):
     # paper's), and at inference, where every voxel goes to its arg-max query, they can claim parts of
     # large objects
     unmatched: float = Field(0.0, ge=0, le=100)
+    # point-sampled mask losses (Mask2Former's; sft3d/train/loss_sampling.py): every decoder layer's
+    # matching cost on mask_points voxels drawn uniformly, each matched pair's Dice and BCE on
+    # mask_points voxels, mask_importance of them the least certain of mask_oversample × as many drawn
+    # uniformly, the rest uniform. 0: every voxel (the full loss, the default)
+    mask_points: int = Field(0, ge=0, le=10_000_000)
+    mask_oversample: float = Field(3.0, ge=1, le=100)
+    mask_importance: float = Field(0.75, ge=0, le=1)
     cls: bool = True  # DWL confidence weights
     mwdo: bool = True  # DWL motion weights
     consistency: bool = True  # time-consistency KL
@@ -147,6 +160,9 @@ BOTH_STAGES: tuple[str, ...] = (
     "alpha",
     "eps",
     "beta",
+    "mask_points",
+    "mask_oversample",
+    "mask_importance",
     "min_voxels",
     "seed",
     "checkpoint_every",
@@ -163,6 +179,7 @@ PRESET_DECODER = {"tiny": "local", "paper": "unit"}
 def train_config(p: TrainParams):
     """The library's TrainConfig from the stage's parameters."""
     from ..train.loop import TrainConfig
+    from ..train.loss_sampling import PointSampling
     from ..train.losses import LossSwitches
     from ..train.model import MODEL_PRESETS, with_backbone, with_decoder_style
     from ..train.sampler import FtsConfig
@@ -192,6 +209,7 @@ def train_config(p: TrainParams):
             eps=p.eps,
             beta=p.beta,
             unmatched=p.unmatched,
+            sampling=PointSampling(points=p.mask_points, oversample=p.mask_oversample, importance=p.mask_importance),
         ),
         min_voxels=p.min_voxels,
         seed=p.seed,

@@ -77,6 +77,8 @@ class TrainConfig:
         d["reseed"] = False
         d["fts"]["burn_in"] = 0
         d["losses"].update(match_radius=0.0, track_match=False)
+        if self.losses.sampling.full:  # added later: the full loss keeps the digest it had before
+            d["losses"].pop("sampling")
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -272,13 +274,14 @@ class Trainer:
 
     def _step_loss(self, samples: list[Sample], stage: int) -> tuple[torch.Tensor, dict]:
         sw = self.cfg.losses
+        loss_rng = step_rng(self.cfg.seed, self.step, 2)  # the sampled losses' points (sampling.points > 0)
         terms = {"dice": 0.0, "bce": 0.0, "consistency": 0.0, "instances": 0}
         if stage == 1:
             inputs, raw = self._inputs([(s.source, s.scans[0]) for s in samples], step_rng(self.cfg.seed, self.step, 1))
             preds, targets = self._forward(inputs, raw)
             total = preds[0].layers[-1].sum() * 0.0
             for p, t in zip(preds, targets):
-                loss, tm, _ = scan_loss(p.layers, t, torch.zeros(len(t.ids), device=self.device), sw)
+                loss, tm, _ = scan_loss(p.layers, t, torch.zeros(len(t.ids), device=self.device), sw, loss_rng)
                 total = total + loss
                 terms["dice"] += tm["dice"]
                 terms["bce"] += tm["bce"]
@@ -305,7 +308,7 @@ class Trainer:
                 # the motion weights of a scan look at its neighbour in the chain (the next one for
                 # the first scan, the previous one otherwise), as the pair's two scans look at each other
                 other = tgts[j + 1 if j == 0 else j - 1][b]
-                loss, tm, _ = scan_loss(pred.layers, tgt, displacements(tgt, other), sw)
+                loss, tm, _ = scan_loss(pred.layers, tgt, displacements(tgt, other), sw, loss_rng)
                 total = total + loss
                 terms["dice"] += tm["dice"]
                 terms["bce"] += tm["bce"]

@@ -15,11 +15,13 @@ Formulas (../shared/DESIGN.md, "Training"):
 - loss = (1/N) Σ_o A_norm · (dice + bce + cons), N = min(Q, K). Without MWDO every A_norm is 1.
 - sft3d's option (``unmatched`` = w > 0, stage 2): + (w/N) Σ_{q unmatched} mean_v softplus(logit_qv),
   the queries no instance was matched to pushed toward the empty mask.
+- sft3d's option (``sampling.points`` = K > 0): each layer's matching cost and mask losses on sampled
+  voxels, as Mask2Former (:mod:`.loss_sampling`); 0, the default, every voxel.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -28,9 +30,15 @@ from scipy.optimize import linear_sum_assignment
 from torch.autograd.function import once_differentiable
 
 from . import cpu_kernels
-
-BCE_COST = 5.0
-DICE_COST = 2.0
+from .loss_sampling import (
+    BCE_COST,
+    DICE_COST,
+    PointSampling,
+    importance_points,
+    sampled_cost,
+    sampled_mask_losses,
+    uniform_points,
+)
 
 
 @dataclass(frozen=True)
@@ -46,6 +54,8 @@ class LossSwitches:
     # weight of the "no object" term: each query matched to no instance has its mask pushed toward
     # empty, BCE(logit, 0) averaged over the valid voxels, counted as one instance (0: no loss on them)
     unmatched: float = 0.0
+    # the matching and the mask losses of every layer on K sampled voxels (K = 0: every voxel)
+    sampling: PointSampling = field(default_factory=PointSampling)
 
 
 def pairwise_cost(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
@@ -293,19 +303,28 @@ def _full_precision(x: torch.Tensor) -> torch.Tensor:
 
 
 def scan_loss(
-    layer_logits: list[torch.Tensor], tgt: ScanTargets, disp_sq: torch.Tensor, sw: LossSwitches
+    layer_logits: list[torch.Tensor],
+    tgt: ScanTargets,
+    disp_sq: torch.Tensor,
+    sw: LossSwitches,
+    rng: np.random.Generator | None = None,
 ) -> tuple[torch.Tensor, dict[str, float], np.ndarray]:
     """Mask loss of one scan summed over decoder layers, each layer matched on its own (Hungarian).
 
     ``layer_logits``: (M, Q) per layer (the last is the final prediction). Returns the loss, its terms
     (floats, summed over layers), and the final layer's matched query of each instance (K,) (−1 if
     none). Computed through :class:`_LayerTerms` (the reference definitions, :func:`pairwise_cost` and
-    :func:`matched_mask_losses`, where masks overlap)."""
+    :func:`matched_mask_losses`, where masks overlap); with ``sw.sampling.points`` > 0 on sampled
+    voxels (:func:`sampled_scan_loss`), drawn from ``rng``."""
     k_inst = tgt.masks.shape[0]
     q_final = np.full(k_inst, -1, dtype=np.int64)
     zero = layer_logits[-1].sum() * 0.0
     if k_inst == 0:
         return zero, {"dice": 0.0, "bce": 0.0}, q_final
+    if not sw.sampling.full and bool(tgt.valid.any()):
+        if rng is None:
+            raise ValueError("point-sampled mask losses (sampling.points > 0) need a generator (rng)")
+        return sampled_scan_loss(layer_logits, tgt, disp_sq, sw, rng)
     view = _scan_view(tgt)
     valid = tgt.valid
     a_norm = motion_weights(disp_sq, sw)
@@ -334,6 +353,42 @@ def scan_loss(
                 dice, bce = matched_mask_losses(logits_valid[:, qi].T, masks_valid[ki], sw)
             total = total + (a_norm[ki] * (dice + bce)).sum() / n
             total = total + unmatched_bce(logits, valid, q_idx, sw.unmatched) / n
+            dice_sum += float(dice.detach().mean())
+            bce_sum += float(bce.detach().mean())
+            if li == len(layer_logits) - 1:
+                q_final[k_idx] = q_idx
+    return total, {"dice": dice_sum, "bce": bce_sum}, q_final
+
+
+def sampled_scan_loss(
+    layer_logits: list[torch.Tensor],
+    tgt: ScanTargets,
+    disp_sq: torch.Tensor,
+    sw: LossSwitches,
+    rng: np.random.Generator,
+) -> tuple[torch.Tensor, dict[str, float], np.ndarray]:
+    """:func:`scan_loss` with every layer's matching on ``sw.sampling.points`` = K voxels drawn
+    uniformly and its matched pairs' Dice and BCE on K voxels each drawn by importance
+    (:mod:`.loss_sampling`); the same as the full loss when K ≥ the valid voxels. Draws from ``rng``
+    in a fixed order (per layer: the matching's points, then the pairs')."""
+    ps = sw.sampling
+    k_inst = tgt.masks.shape[0]
+    q_final = np.full(k_inst, -1, dtype=np.int64)
+    valid_voxels = torch.nonzero(tgt.valid).squeeze(1)
+    m = len(valid_voxels)
+    a_norm = motion_weights(disp_sq, sw)
+    total = layer_logits[-1].sum() * 0.0
+    dice_sum = bce_sum = 0.0
+    with torch.autocast(total.device.type, enabled=False):
+        for li, logits in enumerate(map(_full_precision, layer_logits)):
+            q_idx, k_idx = hungarian(sampled_cost(logits, tgt.masks, uniform_points(rng, valid_voxels, ps.points), m))
+            n = min(logits.shape[1], k_inst)
+            qi = torch.as_tensor(q_idx, device=logits.device)
+            ki = torch.as_tensor(k_idx, device=logits.device)
+            points = importance_points(rng, logits, qi, valid_voxels, ps)
+            dice, bce = sampled_mask_losses(logits, tgt.masks, qi, ki, points, m, sw.cls, sw.alpha, sw.eps)
+            total = total + (a_norm[ki] * (dice + bce)).sum() / n
+            total = total + unmatched_bce(logits, tgt.valid, q_idx, sw.unmatched) / n
             dice_sum += float(dice.detach().mean())
             bce_sum += float(bce.detach().mean())
             if li == len(layer_logits) - 1:
