@@ -1,8 +1,15 @@
 """Stage ``objects``: the object database — linked tracks that look like objects, as temporal snippets.
 
-Per sequence: ``objects.parquet`` (one row per object), ``object_frames.parquet`` (one row per
+Per unit: ``objects.parquet`` (one row per object), ``object_frames.parquet`` (one row per
 object frame) and ``points.zarr`` (the point pool, ragged over object frames: ``xyzi`` (P, 4) float32 —
 x, y relative to the object's first-frame BEV box centre, z above the local ground, intensity).
+
+A unit is a whole sequence, or with ``chunk_scans = N`` one of the chunks of ≤ N consecutive scans of a
+longer sequence (``00/c0003``, as ground's chunks). A chunk owns the tracks that the link stage started
+in a window beginning in its scans (link numbers tracks in the order of those windows, so a chunk's
+tracks all come before the next chunk's) and reads the scans they span, past its own end where a track
+goes on. ``ObjectsReader`` composes a chunked sequence: its chunks' rows in order, object ids and pool
+rows counted on from the chunks before — the whole-sequence run's tables and pool, row for row.
 """
 
 from __future__ import annotations
@@ -11,16 +18,28 @@ import tempfile
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, ClassVar
 
 import numpy as np
+import pyarrow as pa
 from pydantic import Field
 
-from ..io.ragged import RaggedGroup, RaggedWriter
+from ..io.ragged import RaggedGroup, RaggedParts, RaggedWriter, offsets_from_counts
 from ..io.tables import OBJECT_FRAMES_SCHEMA, OBJECTS_SCHEMA, read_table, write_table
 from ..ops.snippets import build_snippet, choose_spans, group_labels, track_extents
+from ..ops.windows import window_bounds
 from ..params import StageParams
 from ..pipeline.stage import Reader, Stage, StageContext
-from .common import sequence_scans, size_histogram, to_frame
+from .common import (
+    chunk_range,
+    chunk_units,
+    parse_unit,
+    ragged_sequence,
+    sequence_scans,
+    size_histogram,
+    to_frame,
+    units_on_disk,
+)
 
 
 class ObjectsParams(StageParams):
@@ -37,6 +56,13 @@ class ObjectsParams(StageParams):
     max_extent: float = Field(6.0, gt=0, le=1000)  # metres, longest side of the BEV box in any frame (walls, buildings)
     max_height: float = Field(2.5, gt=0, le=100)  # metres above the local ground (trees, facades)
     min_height: float = Field(0.5, ge=0, le=100)  # metres: flatter segments are ground remnants, curbs, road markings
+    # Scans per unit: 0 runs each sequence in one unit; N > 0 splits a sequence of more than N kept
+    # scans into ceil(S / N) units (as ground.chunk_scans does), each owning the tracks that start in
+    # it: the same database, composed by the reader
+    chunk_scans: int = Field(0, ge=0, le=1_000_000)
+
+    # added after artifacts were made: at this value every sequence is one unit, as before
+    NEUTRAL_DEFAULTS: ClassVar[dict[str, Any]] = {"chunk_scans": 0}
 
 
 POOL = "points.zarr"
@@ -45,18 +71,46 @@ FRAMES_TABLE = "object_frames.parquet"
 
 
 class ObjectsReader(Reader):
-    """Per sequence: ``objects.parquet`` (one row per object snippet), ``object_frames.parquet`` (one row
+    """Per unit: ``objects.parquet`` (one row per object snippet), ``object_frames.parquet`` (one row
     per frame of a snippet: boxes, counts, ``pool_index``) and ``points.zarr`` (``xyzi`` (N, 4) float32
-    points in the object frame, one ragged row per snippet frame)."""
+    points in the object frame, one ragged row per snippet frame; a chunk's attrs ``chunk``).
+    ``objects``, ``frames`` and ``pool`` read a whole sequence, whether it is one unit or several
+    chunks (ids 1..n and pool rows over the sequence, as its whole-sequence unit numbers them)."""
 
-    def objects(self, seq_id: str):
-        return read_table(self.unit_dir(seq_id) / OBJECTS_TABLE)
+    def units_of(self, seq_id: str) -> list[str]:
+        """The units that hold a sequence's objects, in scan order (read from disk)."""
+        return units_on_disk(self.unit_dir, seq_id, POOL)
 
-    def frames(self, seq_id: str):
-        return read_table(self.unit_dir(seq_id) / FRAMES_TABLE)
+    def has_unit(self, unit: str) -> bool:
+        """A unit is done; a sequence is done when its unit or every one of its chunks is."""
+        if parse_unit(unit)[1] is not None:
+            return super().has_unit(unit)
+        return all(self.artifact.is_unit_done(u) for u in self.units_of(unit))
 
-    def pool(self, seq_id: str) -> RaggedGroup:
-        return RaggedGroup(self.unit_dir(seq_id) / POOL)
+    def unit_objects(self, unit: str) -> pa.Table:
+        """One unit's objects table as written (a chunk's ids count from 1)."""
+        return read_table(self.unit_dir(unit) / OBJECTS_TABLE)
+
+    def objects(self, seq_id: str) -> pa.Table:
+        tables = [self.unit_objects(u) for u in self.units_of(seq_id)]
+        if len(tables) == 1:
+            return tables[0]
+        first_ids = offsets_from_counts([t.num_rows for t in tables])
+        return pa.concat_tables([_shifted(t, object=first_ids[k]) for k, t in enumerate(tables)])
+
+    def frames(self, seq_id: str) -> pa.Table:
+        units = self.units_of(seq_id)
+        if len(units) == 1:
+            return read_table(self.unit_dir(units[0]) / FRAMES_TABLE)
+        first_ids = offsets_from_counts([self.unit_objects(u).num_rows for u in units])
+        tables = [read_table(self.unit_dir(u) / FRAMES_TABLE) for u in units]
+        first_rows = offsets_from_counts([t.num_rows for t in tables])  # one pool row per frame
+        return pa.concat_tables(
+            [_shifted(t, object=first_ids[k], pool_index=first_rows[k]) for k, t in enumerate(tables)]
+        )
+
+    def pool(self, seq_id: str) -> RaggedGroup | RaggedParts:
+        return ragged_sequence([self.unit_dir(u) / POOL for u in self.units_of(seq_id)], concat_attrs=())
 
     def database(self, sequences: list[str]) -> Database:
         """Every snippet of these sequences, with its frames' boxes and point rows."""
@@ -74,7 +128,7 @@ class Database:
         self.scans: list[list[str]] = []  # the source scan of each frame
         self.ground_z: list[np.ndarray] = []  # (F,) the local ground height of each frame, metres
         self.origins: list[np.ndarray] = []  # (2,) the object frame's origin in the source sequence frame
-        self.pools: dict[str, RaggedGroup] = {}
+        self.pools: dict[str, RaggedGroup | RaggedParts] = {}
         self._prefetched: dict[tuple[int, int], np.ndarray] = {}
         for seq_id in sequences:
             objects = reader.objects(seq_id).select(["object", "origin_x", "origin_y"]).to_pydict()
@@ -149,22 +203,30 @@ class ObjectsStage(Stage):
     description = "object snippets from linked pseudo-label tracks"
 
     def units(self, ctx: StageContext) -> list[str]:
-        return list(ctx.dataset.sequence_ids)
+        return chunk_units(ctx, ctx.params.chunk_scans)
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
         p: ObjectsParams = ctx.params
-        seq = ctx.dataset.sequence(unit)
-        scans = sequence_scans(ctx, unit)
+        seq_id = parse_unit(unit)[0]
+        seq = ctx.dataset.sequence(seq_id)
+        scans = sequence_scans(ctx, seq_id)
         link = ctx.input("link")
-        labels = link.labels(unit)
+        labels = link.labels(seq_id)
         windows_of: dict[int, set] = {}
-        links = link.links(unit)
+        links = link.links(seq_id)
         for w, t in zip(links["window"], links["track"]):
             windows_of.setdefault(t, set()).add(w)
+        del links
+        start, end, chunk_attrs = chunk_range(unit, len(scans), p.chunk_scans)
+        owned, reach = None, (0, len(scans))
+        if chunk_attrs:
+            agg = ctx.upstream_params["aggregate"]
+            bounds = window_bounds(len(scans), agg.window, agg.stride)
+            owned, reach = _owned_tracks(windows_of, bounds, start, end)
 
         # pass 1: per (track, scan) point counts and a lower bound of the BEV box length, to choose
         # snippets (and drop walls) before gathering any points
-        counts = _track_counts(seq, scans, labels, p.min_points)
+        counts = _track_counts(seq, scans, labels, p.min_points, reach, owned)
         spans, n_extent = choose_spans(counts, p.min_frames, p.max_extent)
         n_tracks = len(counts)
         del counts
@@ -176,7 +238,7 @@ class ObjectsStage(Stage):
         kept: dict[int, _Kept] = {}
         with tempfile.TemporaryFile(dir=out_dir) as spill:
             spilled = 0
-            for t, frs in _gather(seq, scans, labels, ctx.input("validmap").maps(unit), spans):
+            for t, frs in _gather(seq, scans, labels, ctx.input("validmap").maps(seq_id), spans):
                 why, snip = build_snippet(frs, p.max_extent, p.max_height, p.min_height)
                 if why is not None:
                     rejected[why] += 1
@@ -208,9 +270,9 @@ class ObjectsStage(Stage):
                     spilled += rel.nbytes
             n_objects = len(kept)
 
-            attrs = {"stage": self.name, "sequence": unit, "fingerprint": ctx.artifact.fp}
-            pool_counts = _write_database(out_dir, unit, scans, kept, spill, attrs)
-        return {
+            attrs = {"stage": self.name, "sequence": seq_id, "fingerprint": ctx.artifact.fp, **chunk_attrs}
+            pool_counts = _write_database(out_dir, seq_id, scans, kept, spill, attrs)
+        stats: dict[str, Any] = {
             "n_tracks": n_tracks,
             "n_candidates": len(spans),
             "n_objects": n_objects,
@@ -218,11 +280,14 @@ class ObjectsStage(Stage):
             "n_frames": len(pool_counts),
             "n_points": int(sum(pool_counts)),
         }
+        if chunk_attrs:  # and the scans it read: its own [start, end), then on to where its tracks end
+            stats["chunk"] = {**chunk_attrs["chunk"], "end": end, "read_to": reach[1], "tracks": len(owned)}
+        return stats
 
     def inspect_extra(self, artifact, units):
         """Objects by size (longest BEV side) and by motion (mean speed)."""
         reader = ObjectsReader(artifact)
-        tables = [reader.objects(u) for u in units]
+        tables = [reader.unit_objects(u) for u in units]
         ext = np.concatenate([t.column("max_extent").to_numpy() for t in tables]) if tables else np.zeros(0)
         speed = np.concatenate([t.column("speed").to_numpy() for t in tables]) if tables else np.zeros(0)
         frames = np.concatenate([t.column("n_frames").to_numpy() for t in tables]) if tables else np.zeros(0)
@@ -250,13 +315,34 @@ class ObjectsStage(Stage):
         }
 
 
-def _track_counts(seq, scans: list[str], labels, min_points: int) -> dict[int, dict[int, tuple[int, float]]]:
+def _owned_tracks(
+    windows_of: dict[int, set], bounds: list[tuple[int, int]], start: int, end: int
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """The tracks a chunk of scans [start, end) owns — those whose first window (where link started
+    them) begins in it — sorted, and the scans [start, stop) that hold them (up to their last window's
+    end, past the chunk's where a track goes on)."""
+    owned = sorted(t for t, ws in windows_of.items() if start <= bounds[min(ws)][0] < end)
+    stop = max([end] + [bounds[max(windows_of[t])][1] for t in owned])
+    return np.array(owned, np.int64), (start, stop)
+
+
+def _track_counts(
+    seq,
+    scans: list[str],
+    labels,
+    min_points: int,
+    scan_range: tuple[int, int] | None = None,
+    owned: np.ndarray | None = None,
+) -> dict[int, dict[int, tuple[int, float]]]:
     """Per track, per scan index where it has ``min_points``: its points and a lower bound of its BEV
-    box length (sequence frame)."""
+    box length (sequence frame). Over the scans of ``scan_range`` [start, stop) (default: every scan),
+    of the tracks in ``owned`` (default: every track)."""
     counts: dict[int, dict[int, tuple[int, float]]] = {}
-    for i in range(len(scans)):
+    for i in range(*(scan_range or (0, len(scans)))):
         tr = labels.scan("track", i)
         m = tr > 0
+        if owned is not None:
+            m &= np.isin(tr, owned)
         if m.any():
             xy = to_frame(seq.points(scans[i]), seq.pose(scans[i]))[m, :2]
             for t, c, lb in track_extents(xy, tr[m], min_points):
@@ -265,7 +351,7 @@ def _track_counts(seq, scans: list[str], labels, min_points: int) -> dict[int, d
 
 
 def _write_database(
-    out_dir: Path, unit: str, scans: list[str], kept: dict[int, _Kept], spill, attrs: dict
+    out_dir: Path, seq_id: str, scans: list[str], kept: dict[int, _Kept], spill, attrs: dict
 ) -> list[int]:
     """The objects (ids 1.. in track order), their frames and the point pool, the points read back from
     the spill file object by object; returns the pool's per-frame point counts."""
@@ -281,17 +367,28 @@ def _write_database(
         for rel in np.split(points, np.cumsum(k.counts)[:-1]):
             pool.add(xyzi=rel)
         for f, (i, values) in enumerate(zip(k.scans, k.frames)):
-            row = {"sequence": unit, "object": object_id, "frame": f, "scan": scans[i], **values}
+            row = {"sequence": seq_id, "object": object_id, "frame": f, "scan": scans[i], **values}
             row["pool_index"] = pool_index
             pool_index += 1
             for key, v in row.items():
                 frame_rows[key].append(v)
-        for key, v in {"sequence": unit, "object": object_id, **k.row}.items():
+        for key, v in {"sequence": seq_id, "object": object_id, **k.row}.items():
             obj_rows[key].append(v)
     pool.close()
     write_table(out_dir / OBJECTS_TABLE, obj_rows, OBJECTS_SCHEMA)
     write_table(out_dir / FRAMES_TABLE, frame_rows, OBJECT_FRAMES_SCHEMA)
     return pool_counts
+
+
+def _shifted(table: pa.Table, **by: int) -> pa.Table:
+    """``table`` with each named integer column raised by its amount (its type and field kept)."""
+    import pyarrow.compute as pc
+
+    for name, amount in by.items():
+        i = table.schema.get_field_index(name)
+        field = table.schema.field(i)
+        table = table.set_column(i, field, pc.add(table.column(i), pa.scalar(int(amount), field.type)))
+    return table
 
 
 @dataclass
