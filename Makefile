@@ -142,7 +142,7 @@ test-scores: setup sim-test
 # The paper's tables (main, components, n_synthetic, fts, dwl, copy_paste, efficiency) and recipe at the tiny
 # scale: every variant × seed trained on data/sim, scored on data/sim_test (and the real scans), in the
 # store (a rerun resumes). Every run trains make train's steps (train.steps, 300 + 700); BUDGET=MINUTES
-# instead sets the steps from a time budget (see `sft3d experiment --help`). SEEDS: Tables I, IV and the
+# instead sets the steps from a time budget and the store's recorded step times (docs/guide/experiments.md). SEEDS: Tables I, IV and the
 # recipe (V–VIII fix 2). `make paper-tables DRY=1` only shows the plan. Tables: docs/results/paper/<experiment>/<experiment>.{md,parquet,…}.
 BUDGET ?=
 SEEDS ?= 3

@@ -928,12 +928,12 @@ def eval_(opts, pred_stage, pred_dir, pred_format, against_stage, against_dir, o
 )
 @click.option("--note", default="", help="A line about the data for the tables (e.g. the simulation seeds).")
 @click.option(
-    "--reuse-runs",
-    "reuse",
-    multiple=True,
+    "--from-runs",
+    "from_runs",
+    default=None,
     metavar="RECORD",
-    help="An earlier record (NAME.runs.parquet) whose rows stand in for the trained runs of the same "
-    "model fingerprint that the store does not hold (repeatable).",
+    help="Remake NAME's tables from its runs record (NAME.runs.parquet) alone, nothing run: for a table "
+    "whose store is gone.",
 )
 @click.option("--dry-run", is_flag=True, help="Only show the plan: steps per run, runs complete and to run.")
 @executor_options
@@ -952,7 +952,7 @@ def experiment(
     no_real,
     out_dir,
     note,
-    reuse,
+    from_runs,
     dry_run,
     spec,
     as_json,
@@ -961,13 +961,14 @@ def experiment(
 
     NAME is a shipped experiment (see --list), `all`, or a path to an experiment TOML file. Every
     step is a stage of the store: a killed experiment resumes and finished variants are reused.
-    Writes OUT/NAME.md, OUT/NAME.parquet (mean ± std over seeds) and OUT/NAME.runs.parquet.
+    Writes OUT/paper/NAME/ (a shipped experiment; else OUT/dev/NAME/): NAME.md, NAME.parquet (mean ± std
+    over seeds), NAME.runs.parquet and NAME.claims.parquet.
 
     \b
     Example:
         sft3d experiment --list
         sft3d experiment components --budget 30 --seeds 3 --train-root data/sim --test-root data/sim_test
-        sft3d experiment components --seeds 3 --reuse-runs docs/results/paper/components/components.runs.parquet
+        sft3d experiment components --from-runs docs/results/paper/components/components.runs.parquet --out /tmp/t
     """
     from .app import experiment as exp
 
@@ -992,7 +993,7 @@ def experiment(
         real_root=None if no_real else real_root,
         out=out_dir,
         note=note,
-        reuse=tuple(reuse),
+        from_runs=from_runs,
     )
     settings.command = exp.command_line(opts, name, settings)
     if dry_run:

@@ -1,6 +1,7 @@
 """``sft3d experiment`` end to end: a two-variant experiment at a minimal budget on tiny simulated data
 (train → infer on held-out sequences → eval, two seeds), its tables checked against ``sft3d eval`` on
-each run's predictions, resumed from the store (after a finished run and after kill -9); and the one-line errors of bad names and bad TOML."""
+each run's predictions, resumed from the store (after a finished run and after kill -9), a budget sized by the store's own
+step times, a table remade from its runs record alone; and the one-line errors of bad names and bad TOML."""
 
 from __future__ import annotations
 
@@ -69,12 +70,11 @@ def data(tmp_path_factory):
     return root
 
 
-def _budget_for(steps: int, runs: int, n_stage1: int, rules: int) -> float:
-    """Minutes that ``steps_for_budget`` maps to ``steps`` for ``runs`` runs, ``n_stage1`` distinct stage
-    1s among them, each run scored with ``rules`` id rules on TEST_SCANS test scans."""
-    fixed = runs * (exp.RUN_OVERHEAD_S + rules * TEST_SCANS * exp.INFER_SECONDS_PER_SCAN["tiny"])
-    single, pair = exp.STEP_SECONDS["tiny"]
-    step_s = n_stage1 * exp.STAGE1_FRACTION * single + runs * (1 - exp.STAGE1_FRACTION) * pair
+def _budget_for(steps: int, times: exp.StepTimes, runs: int, n_stage1: int, rules: int, fraction: float) -> float:
+    """Minutes that ``steps_for_budget`` maps to ``steps`` (by hand): ``runs`` runs, ``n_stage1``
+    distinct stage 1s among them, each run scored with ``rules`` id rules on TEST_SCANS test scans."""
+    fixed = runs * rules * TEST_SCANS * times.infer_scan
+    step_s = n_stage1 * fraction * times.single + runs * (1 - fraction) * times.pair
     return (fixed + (steps + 0.5) * step_s) / 60
 
 
@@ -96,18 +96,16 @@ def _args(data, *extra):
 
 @pytest.fixture(scope="module")
 def ran(data):
-    budget = _budget_for(STEPS, 2 * SEEDS, SEEDS, len(RULES))
-    assert exp.steps_for_budget(budget, [len(RULES) * TEST_SCANS] * (2 * SEEDS), n_stage1=SEEDS) == STEPS
-    res = CliRunner().invoke(main, _args(data, "--budget", f"{budget:.6f}"))
+    res = CliRunner().invoke(main, _args(data, "--steps", str(STEPS)))
     assert res.exit_code == 0, res.output
     return res
 
 
 def test_two_variant_experiment_tables_equal_sft3d_eval(data, ran):
     assert "note: the real test set is skipped: no SemanticKITTI scans at" in ran.output
-    # "plain" differs from "PCSS" in a stage-2 parameter only: the two variants of a seed share stage 1
-    assert f"{STEPS} steps for each of {2 * SEEDS} distinct training runs, which share {SEEDS} stage 1s" in ran.output
-    assert "two / plain / seed 0: train (2 steps); training run 1 of 4, ETA " in ran.output
+    assert f"experiments two: {STEPS} steps per run" in ran.output
+    # a fresh store has no step time recorded: the first run's ETA is unknown, later ones are measured
+    assert "two / plain / seed 0: train (2 steps); training run 1 of 4, ETA unknown (no step time" in ran.output
     assert "two / PCSS / seed 1: train (2 steps); training run 4 of 4, ETA " in ran.output
     assert "the mean of the runs finished" in ran.output  # after the first run, the ETA is measured
     runs = pq.read_table(data / "out" / "dev" / "two" / "two.runs.parquet").to_pylist()
@@ -157,7 +155,7 @@ def test_two_variant_experiment_tables_equal_sft3d_eval(data, ran):
             m, sd, n = mean_std([r[k] for r in mine])
             assert (s[f"{k}_mean"], s[f"{k}_std"], s[f"{k}_n"]) == (m, sd, n)
             assert cell == fmt_cell(m, sd) and "±" in cell
-    assert "- command: `sft3d experiment " in md and "--budget" in md
+    assert "- command: `sft3d experiment " in md and "--steps 2" in md
     assert "- commit " in md and str((data / "test").resolve()) in md and "(6 scans)" in md
     # one verdict per declared claim, test set and id rule: the paired per-seed differences of the runs
     claims = pq.read_table(data / "out" / "dev" / "two" / "two.claims.parquet").to_pylist()
@@ -193,6 +191,24 @@ def test_rerun_reuses_every_finished_run(data, ran):
     assert _synth_notes(data / "out" / "dev" / "two" / "two.md") == notes  # runs found in the store keep their notes
 
 
+def test_a_budget_is_sized_by_the_stores_recorded_step_times(data, ran, tmp_path):
+    """After the --steps run, the store has timed steps and inferences: the budget that buys STEPS steps
+    by hand plans the very runs --steps made (the same fingerprints: all complete). A store that timed
+    nothing cannot size a budget."""
+    times = exp.StepTimes.of_store(exp.Store(str(data / "store")), "tiny")
+    assert times.known() and times.single > 0 and times.pair > 0 and times.infer_scan > 0
+    # "plain" differs from "PCSS" in a stage-2 parameter only: the two variants of a seed share stage 1
+    budget = _budget_for(STEPS, times, 2 * SEEDS, SEEDS, len(RULES), 0.3)
+    res = CliRunner().invoke(main, _args(data, "--budget", f"{budget:.6f}", "--dry-run"))
+    assert res.exit_code == 0, res.output
+    assert f"→ {STEPS} steps for each of {2 * SEEDS} distinct training runs, which share {SEEDS} stage 1s" in res.output
+    assert "two: 4 training runs complete, 0 to run" in res.output
+    assert "is too small for 4 training runs" in _error(_args(data, "--budget", "0.0001", "--dry-run"))
+    fresh = _args(data, "--budget", "30", "--dry-run")
+    fresh[fresh.index("--store") + 1] = str(tmp_path / "fresh")
+    assert "a step's time is unknown" in _error(fresh)
+
+
 def _error(args):
     res = CliRunner().invoke(main, args)
     assert res.exit_code != 0
@@ -218,11 +234,17 @@ def test_bad_names_and_bad_toml_are_one_line_errors(data, tmp_path):
     bad.write_text(one + '[[claim]]\ntext = "a wins"\nbetter = "a"\nthan = ["c"]\n')
     assert "[[claim]] #1: unknown variant(s) c (variants: a, b)" in _error(["experiment", str(bad)])
     bad.write_text(one + '[[claim]]\nbetter = "a"\nthan = ["b"]\n')
-    assert "[[claim]] #1 has no text" in _error(["experiment", str(bad)])
+    assert "[[claim]] #1 text: Field required" in _error(["experiment", str(bad)])
     bad.write_text(one + '[[claim]]\ntext = "t"\nbetter = "a"\nthan = "b"\nmetric = "fps"\n')
-    assert "metric = 'fps' (choose from s_assoc_temp" in _error(["experiment", str(bad)])
+    assert "[[claim]] #1 metric: choose from s_assoc_temp" in _error(["experiment", str(bad)])
     bad.write_text('[experiment]\nid_rules = ["link", "hungarian"]\n' + one)
-    assert "id_rules = ['link', 'hungarian'] (a list of link, query, each once)" in _error(["experiment", str(bad)])
+    assert "[experiment] id_rules 1: Input should be 'link' or 'query' (got 'hungarian')" in _error(
+        ["experiment", str(bad)]
+    )
+    bad.write_text('[experiment]\nid_rules = ["link", "link"]\n' + one)
+    assert "[experiment] id_rules: each rule once" in _error(["experiment", str(bad)])
+    bad.write_text("[experiment]\nseeds = true\n" + one)  # strict: a bool is no count
+    assert "[experiment] seeds: Input should be a valid integer (got True)" in _error(["experiment", str(bad)])
     bad.write_text('[experiment]\nid_rules = ["link"]\n' + one + '[variant.infer]\nids = "query"\n')
     assert "no variant or [base] sets infer.ids (b does)" in _error(["experiment", str(bad)])
     bad.write_text('[[variant]]\nname = "x"\nmodel_stage = "retrain"\n')  # the second round is gone
@@ -249,7 +271,6 @@ def test_bad_names_and_bad_toml_are_one_line_errors(data, tmp_path):
     same[same.index("--test-root") + 1] = str(dev)
     line = _error(same)
     assert "holds the development split" in line and "make sim-test" in line
-    assert "is too small for 4 training runs" in _error(_args(data, "--budget", "0.01"))
 
 
 def test_shipped_experiments_load_and_list(data):
@@ -274,17 +295,17 @@ def test_shipped_experiments_load_and_list(data):
     p = exp.plan(
         exp.Options(store=str(data / "plan-store"), sets=SETS),
         ["all"],
-        exp.Settings(budget=120, train_root=str(data / "train"), test_root=str(data / "test"), real_root=None),
+        exp.Settings(train_root=str(data / "train"), test_root=str(data / "test"), real_root=None),
     )
     # distinct runs: components' 8 configurations × 3 seeds (UNIT = none; SFT3D = every table's full row,
     # recipe's model and efficiency's tiny), then 2 seeds each (V–VIII fix 2): n_synthetic's 5 (N_s=600 is
     # not SFT3D here: SETS' synth.n_objects=100 is, and a variant's own value wins), fts' 3, dwl's 2 and
-    # copy_paste's 1 besides SFT3D; efficiency's paper model fixes its steps and is not in the budget.
-    # Every configuration is in a table scored with both id rules: two inferences per run.
-    assert p.n_runs == 8 * 3 + (5 + 3 + 2 + 1) * 2
-    assert p.steps == exp.steps_for_budget(120, [2 * TEST_SCANS] * p.n_runs, n_stage1=p.n_stage1)
+    # copy_paste's 1 besides SFT3D, and efficiency's paper model.
+    assert len(p.training()) == 8 * 3 + (5 + 3 + 2 + 1) * 2 + 1
+    assert all(r.trained == (r.variant.trained and r.variant.runnable) for r in p.runs)
     # variants that differ only in stage-2 parameters (PCSS, FTS, the motion weights, …) share stage 1
-    assert 3 <= p.n_stage1 < p.n_runs
+    assert 3 <= len({r.pretrain_fp for r in p.training().values()}) < len(p.training())
+    assert not any(r.done for r in p.runs)  # nothing in that store
 
 
 EFFICIENCY = """
@@ -345,82 +366,29 @@ def test_efficiency_table_flags_timings_taken_beside_other_work(tmp_path):
     assert busy(3.01, 2) and not busy(3.0, 2) and not busy(None, 2) and not busy(9.0, None)
 
 
-def _with_meta(src: Path, dst: Path, key: str, change) -> Path:
-    t = pq.read_table(src)
-    meta = dict(t.schema.metadata)
-    meta[key.encode()] = json.dumps(change(json.loads(meta[key.encode()]))).encode()
-    pq.write_table(t.replace_schema_metadata(meta), dst)
-    return dst
-
-
-def test_a_record_stands_in_for_the_runs_a_fresh_store_lacks(data, ran, tmp_path):
-    """A store without the trained models (another machine): --reuse-runs takes seeds 0 and 1 from the
-    record by their models' fingerprints, trains only seed 2, and the tables say where rows came from."""
-    record = tmp_path / "record.runs.parquet"
-    shutil.copy(data / "out" / "dev" / "two" / "two.runs.parquet", record)
-    before = pq.read_table(record).to_pylist()
-    store = tmp_path / "store"
-    shutil.copytree(data / "store", store)
-    shutil.rmtree(store / "train")  # the pseudo-labels stay, every model is gone
-    args = _args(data, "--steps", str(STEPS), "--reuse-runs", str(record))
-    args[args.index("--store") + 1] = str(store)
-    args[args.index("--out") + 1] = str(tmp_path / "out")
-    args[args.index("--seeds") + 1] = "3"
+def test_a_table_whose_store_is_gone_is_remade_from_its_runs_record(data, ran, tmp_path):
+    """--from-runs: the four files again from NAME.runs.parquet alone (no store, no data), the same bytes
+    of Markdown and the same rows (the header and notes travel in the record's metadata)."""
+    out = data / "out" / "dev" / "two"
+    record = tmp_path / "two.runs.parquet"
+    shutil.copy(out / "two.runs.parquet", record)
+    args = ["experiment", str(data / "two.toml"), "--from-runs", str(record), "--out", str(tmp_path / "again")]
     dry = CliRunner().invoke(main, [*args, "--dry-run"])
-    assert dry.exit_code == 0, dry.output
-    assert "two: 4 training runs complete (in the store or a record given), 2 to run" in dry.output
-    res = CliRunner().invoke(main, args)
+    assert dry.exit_code == 0 and f"the tables remade from {record}, nothing run" in dry.output, dry.output
+    res = CliRunner().invoke(main, [*args, "--store", str(tmp_path / "no-store")])
     assert res.exit_code == 0, res.output
-    assert f"two / plain / seed 0: rows from {record} @ " in res.output
-    assert "seed 0: train (" not in res.output and "seed 1: train (" not in res.output
-    assert "two / plain / seed 2: train (" in res.output and "two / PCSS / seed 2: train (" in res.output
-    assert not [p for r in before for p in (store / "train").glob(f"{r['train_fp']}*")]  # none trained again
-    runs = pq.read_table(tmp_path / "out" / "dev" / "two" / "two.runs.parquet").to_pylist()
-    keys = ("variant", "seed", "ids", "train_fp", "pred_fp", *METRIC_KEYS)
-    taken = [r for r in runs if r["seed"] < 2]
-    assert [[r[k] for k in keys] for r in taken] == [[r[k] for k in keys] for r in before]
-    commit = pq.read_table(record).schema.metadata[b"commit"].decode()
-    assert {r["reused_from"] for r in taken} == {f"{record} @ {commit}"}
-    assert {r["reused_from"] for r in runs if r["seed"] == 2} == {""} and len(runs) == 3 * 4
-    md = (tmp_path / "out" / "dev" / "two" / "two.md").read_text()
-    assert f"- note: the rows of 4 trained run(s) come from {record} (commit {commit}, " in md
-    assert "--reuse-runs" in md  # the command that remakes the tables says so
-    claims = pq.read_table(tmp_path / "out" / "dev" / "two" / "two.claims.parquet").to_pylist()
-    assert {c["seeds"] for c in claims} == {"0,1,2"}
-    # a record that scored other test data, or with another inference code, cannot stand in
-    other = _with_meta(
-        record, tmp_path / "other.runs.parquet", "data", lambda d: {**d, "sim": {**d["sim"], "digest": "0" * 16}}
+    again = tmp_path / "again" / "dev" / "two"
+    assert (again / "two.md").read_text() == (out / "two.md").read_text()
+    for name in ("two.runs.parquet", "two.parquet", "two.claims.parquet"):
+        assert pq.read_table(again / name).to_pylist() == pq.read_table(out / name).to_pylist(), name
+    assert not (tmp_path / "no-store").exists()  # nothing was computed
+    assert "not a readable runs record" in _error([*args[:2], "--from-runs", str(tmp_path / "none.parquet")])
+    line = _error([*args[:2], "--from-runs", str(out / "two.parquet")])  # the summary: no seed column
+    assert "not an experiment's runs record" in line
+    (data / "three.toml").write_text(TWO)
+    assert "its rows are another experiment's, not three's" in _error(
+        ["experiment", str(data / "three.toml"), "--from-runs", str(record), "--out", str(tmp_path / "x")]
     )
-    line = _error([*args[:-2], "--reuse-runs", str(other), "--dry-run"])
-    assert f"{other}: its test set sim" in line and "other data" in line
-    older = _with_meta(record, tmp_path / "older.runs.parquet", "code_versions", lambda c: {**c, "infer": 0})
-    line = _error([*args[:-2], "--reuse-runs", str(older), "--dry-run"])
-    assert f"{older}: scored with infer code version 0" in line
-    # other inference parameters (the same models): not the record's rows; seed 2's models are stored
-    res = CliRunner().invoke(main, [*args, "--set", "infer.link_iou=0.45", "--dry-run"])
-    assert "two: 2 training runs complete (in the store or a record given), 4 to run" in res.output, res.output
-    # a record written before records carried their data: the data lines of the NAME.md beside it
-    t = pq.read_table(record)
-    meta = {k: v for k, v in t.schema.metadata.items() if k in (b"commit", b"date")}
-    old = tmp_path / "old" / "two.runs.parquet"
-    old.parent.mkdir()
-    pq.write_table(t.drop_columns(["infer_params"]).replace_schema_metadata(meta), old)
-    line = _error([*args[:-2], "--reuse-runs", str(old), "--dry-run"])
-    assert f"{old}: does not say which data it scored (no metadata, no two.md beside it)" in line
-    shutil.copy(data / "out" / "dev" / "two" / "two.md", old.parent / "two.md")
-    res = CliRunner().invoke(main, [*args[:-2], "--reuse-runs", str(old), "--dry-run"])
-    assert "two: 6 training runs complete (in the store or a record given), 0 to run" in res.output, res.output
-    # its rows' inference parameters: the infer.* settings of their eval commands
-    res = CliRunner().invoke(main, [*args[:-2], "--reuse-runs", str(old), "--set", "infer.link_iou=0.45", "--dry-run"])
-    assert "two: 2 training runs complete (in the store or a record given), 4 to run" in res.output, res.output
-    (old.parent / "two.md").write_text(
-        (data / "out" / "dev" / "two" / "two.md").read_text().replace("first-scan digest ", "first-scan digest 0")
-    )
-    assert "other data, its rows cannot stand in" in _error([*args[:-2], "--reuse-runs", str(old), "--dry-run"])
-    line = _error([*args[:-2], "--reuse-runs", str(tmp_path / "none.runs.parquet"), "--dry-run"])
-    assert "no such record" in line
-    line = _error([*args[:-2], "--reuse-runs", str(data / "out" / "dev" / "two" / "two.parquet"), "--dry-run"])
-    assert "not an experiment's runs table" in line
 
 
 def test_killed_experiment_resumes_where_it_stopped(data, ran, tmp_path):
@@ -535,17 +503,19 @@ def test_verdicts_from_paired_seeds_by_hand():
     assert partial[0]["seeds"] == "0,1"
 
 
-def test_eta_line_estimates_then_measures():
-    eta = exp.Eta(3, clock=lambda: 0.0)
-    first = eta.line(100)
-    assert first.startswith("training run 1 of 3, ETA ") and "estimated from the step cost" in first
-    # a run whose stage 1 is stored trains its stage-2 (pair) steps only: 700 × 0.76 s + 10 s = 9.03 min
-    assert "(3 × 9.0 min, estimated from the step cost, stage 1 stored)" in eta.line(1000, stage1_stored=300)
+def test_eta_line_from_the_stores_step_times_then_measured():
+    assert (
+        exp.Eta(3, clock=lambda: 0.0).line(300, 700).endswith("ETA unknown (no step time recorded in this store yet)")
+    )
+    eta = exp.Eta(3, exp.StepTimes(single=0.5, pair=0.8, infer_scan=0.3), clock=lambda: 0.0)
+    # 300 single-scan steps × 0.5 s + 700 pair steps × 0.8 s = 710 s = 11.8 min
+    assert "(3 × 11.8 min, this store's step times)" in eta.line(300, 700)
+    assert "(3 × 9.3 min, this store's step times)" in eta.line(0, 700)  # stage 1 stored: pairs only
     eta.started()
     eta.finished(600.0)
-    second = eta.line(100)
+    second = eta.line(300, 700)
     assert second.startswith("training run 2 of 3") and "(2 × 10.0 min, the mean of the runs finished)" in second
-    eta.finished(5.0)  # a reused run (not started by this command) does not count
+    eta.finished(5.0)  # a run found in the store (not started by this command) does not count
     assert eta.durations == [600.0]
 
 

@@ -177,25 +177,22 @@ def test_pandaset_timestamps_not_finite_or_backwards_are_refused(ps_root, tmp_pa
     assert _one_line(r) == f"error: {path}: {problem.format(*times)}"
 
 
-# --- --reuse-runs: a record's rows are checked before they are used -------------------------------
+# --- --from-runs: a record's rows are checked before a table is made of them -------------------------
 
 TOML = """
 [experiment]
 title = "One variant"
-about = "A record's rows stand in."
+about = "A table remade from its record."
 
 [[variant]]
 name = "plain"
 """
+IDENTITY = {"root": "test", "preset": "sim", "sequences": {"00": 4}, "digest": "0f" * 8}
 
 
 @pytest.fixture(scope="module")
 def exp_data(tmp_path_factory) -> Path:
-    from sft3d.sim.writer import simulate
-
     root = tmp_path_factory.mktemp("exp")
-    simulate(root / "train", n_sequences=1, n_scans=4, seed=5)
-    simulate(root / "test", n_sequences=1, n_scans=4, seed=7)
     (root / "one.toml").write_text(TOML)
     return root
 
@@ -220,7 +217,6 @@ def _record_row(**change) -> dict:
         "eval_command": "sft3d eval --pred-stage infer",
         "seconds": 1.5,
         "note": "",
-        "reused_from": "",
     }
     return {**row, **change}
 
@@ -228,22 +224,13 @@ def _record_row(**change) -> dict:
 def _write_record(path: Path, rows: list[dict], data: object = None) -> Path:
     """A runs record as ``sft3d experiment`` writes one: the rows, with the data in its metadata."""
     table = pa.Table.from_pylist(rows)
-    meta = {"commit": "abc", "date": "2025-01-01", "data": json.dumps(data or {"train": {"root": "train"}})}
+    meta = {"commit": "abc", "date": "2025-01-01", "data": json.dumps(data or {"sim": IDENTITY})}
     pq.write_table(table.replace_schema_metadata(meta), path)
     return path
 
 
 def _experiment(data: Path, record: Path, tmp_path: Path):
-    args: list[str | Path] = [
-        "experiment",
-        data / "one.toml",
-        "--train-root",
-        data / "train",
-        "--test-root",
-        data / "test",
-    ]
-    args += ["--real-root", data / "no-real", "--store", tmp_path / "store", "--out", tmp_path / "out"]
-    return _cli(*args, "--seeds", "1", "--steps", "2", "--reuse-runs", record, "--dry-run")
+    return _cli("experiment", data / "one.toml", "--from-runs", record, "--out", tmp_path / "out")
 
 
 @pytest.mark.parametrize(
@@ -251,10 +238,10 @@ def _experiment(data: Path, record: Path, tmp_path: Path):
     [
         ("steps", None, "column 'steps' is empty (expected a whole number of training steps)"),  # a TypeError
         ("steps", "2", "column 'steps' holds '2' (expected a whole number of training steps)"),
-        ("seed", None, "column 'seed' is empty (expected a seed: a whole number ≥ 0)"),
+        ("seed", None, "column 'seed' is empty (expected a seed: a whole number ≥ 0, or -1 for a baseline)"),
         ("test_root", None, "column 'test_root' is empty (expected text)"),
         ("ids", 3, "column 'ids' holds 3 (expected text)"),
-        ("train_fp", 7, "column 'train_fp' holds 7 (expected text)"),
+        ("train_fp", 7, "column 'train_fp' holds 7 (expected text or empty)"),
         ("s_assoc", "high", "column 's_assoc' holds 'high' (expected a finite number or empty)"),
         ("iou_star", float("inf"), "column 'iou_star' holds inf (expected a finite number or empty)"),
         ("seconds", "1 s", "column 'seconds' holds '1 s' (expected a finite number or empty)"),
@@ -262,37 +249,28 @@ def _experiment(data: Path, record: Path, tmp_path: Path):
     ],
 )
 def test_a_record_row_with_an_empty_or_foreign_value_is_refused(exp_data, tmp_path, column, value, problem):
-    # a Parquet column holds one type: the baseline row before (never checked: it never stands in) too
+    # a Parquet column holds one type: the baseline row before holds the value too, and every row of the
+    # record is checked (each becomes part of the table): row 1 is refused
     base = {**_record_row(kind="baseline", seed=-1, train_fp="", steps=0, ids=""), column: value}
-    rows = [base, _record_row(**{column: value})]
-    record = _write_record(tmp_path / "rec.runs.parquet", rows)
-    assert _one_line(_experiment(exp_data, record, tmp_path)) == f"error: {record}: row 2: {problem}"
+    record = _write_record(tmp_path / "rec.runs.parquet", [base, _record_row(**{column: value})])
+    assert _one_line(_experiment(exp_data, record, tmp_path)) == f"error: {record}: row 1: {problem}"
+    record = _write_record(tmp_path / "rec.runs.parquet", [_record_row(**{column: value})])
+    assert _one_line(_experiment(exp_data, record, tmp_path)) == f"error: {record}: row 1: {problem}"
 
 
-def test_a_record_row_whose_command_does_not_parse_is_refused(exp_data, tmp_path):
-    """Without its inference digest, a row's inference is read from its eval command: it must parse."""
-    row = _record_row(infer_params=None, eval_command="sft3d eval --set 'infer.link_iou=0.4")
-    record = _write_record(tmp_path / "rec.runs.parquet", [row])
-    assert _one_line(_experiment(exp_data, record, tmp_path)) == (
-        f"error: {record}: row 1: column 'eval_command' is not a command line (No closing quotation)"
-    )
-    # the same row with a command that parses, beside a baseline row (never checked): the record is taken
-    base = _record_row(kind="baseline", seed=-1, train_fp="", steps=0, ids="", infer_params=None)
-    row["eval_command"] += "'"
-    _write_record(record, [base, row], {"sim": {"root": "elsewhere"}})
+def test_a_good_record_makes_its_table(exp_data, tmp_path):
+    base = _record_row(kind="baseline", seed=-1, train_fp="", steps=0, ids="", infer_params="")
+    record = _write_record(tmp_path / "rec.runs.parquet", [base, _record_row()])
     r = _experiment(exp_data, record, tmp_path)
     assert r.exit_code == 0, r.output
+    md = (tmp_path / "out" / "dev" / "one" / "one.md").read_text()
+    assert "- commit abc, 2025-01-01" in md and "| plain | 1 | 50.0 |" in md
 
 
-@pytest.mark.parametrize(
-    "data, problem",
-    [
-        (["train"], "its metadata 'data' is not an object of data identities ({name: {root, …}})"),
-        ({"train": "data/sim"}, "its metadata 'data' is not an object of data identities ({name: {root, …}})"),
-    ],
-)
-def test_a_record_whose_metadata_is_not_data_identities_is_refused(exp_data, tmp_path, data, problem):
+@pytest.mark.parametrize("data", [["train"], {"sim": "data/sim"}, {"sim": {"root": "test"}}])
+def test_a_record_whose_metadata_is_not_data_identities_is_refused(exp_data, tmp_path, data):
     record = _write_record(tmp_path / "rec.runs.parquet", [_record_row()], data)
+    problem = "its metadata 'data' is not an object of data identities ({name: {root, …}})"
     assert _one_line(_experiment(exp_data, record, tmp_path)) == f"error: {record}: {problem}"
 
 

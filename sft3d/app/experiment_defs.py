@@ -1,4 +1,5 @@
-"""Experiment definitions (``sft3d/experiments/*.toml``): read, checked whole, turned into ``--set`` lists.
+"""Experiment definitions (``sft3d/experiments/*.toml``): validated whole by a pydantic model, turned
+into ``--set`` lists.
 
 Schema (every key but ``[[variant]]`` ``name`` is optional)::
 
@@ -37,7 +38,9 @@ from __future__ import annotations
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from ..config import stage_params
 from ..errors import ConfigError
@@ -46,17 +49,71 @@ from ..eval.rules import METRIC_KEYS
 from ..experiments import definition_paths
 from ..params import build
 
-EXPERIMENT_KEYS = {"title", "paper_table", "about", "kind", "seeds", "test_sets", "paper", "split", "id_rules"}
-SPLITS = ("test", "development")  # which declared simulated split an experiment scores on
-VARIANT_KEYS = {"name", "label", "baseline", "requires", "paper"}
-KINDS = ("accuracy", "efficiency")
-TEST_SETS = ("sim", "real")
-CLAIM_KEYS = {"text", "better", "than", "metric"}
 # the two id rules of `infer.ids`, as the tables name them
 ID_RULE_WORDS = {
     "link": "ids linked scan to scan (infer.ids = link, the default)",
     "query": "the paper's id rule: a query keeps its id (infer.ids = query)",
 }
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+class HeadDef(_Strict):
+    title: str = ""
+    paper_table: str = ""
+    about: str = ""
+    kind: Literal["accuracy", "efficiency"] = "accuracy"
+    seeds: int | None = Field(default=None, ge=1)
+    test_sets: list[Literal["sim", "real"]] = Field(default=["sim", "real"], min_length=1)
+    split: Literal["test", "development"] = "test"
+    id_rules: list[Literal["link", "query"]] = []
+    paper: dict[str, float] = {}
+
+    @field_validator("id_rules")
+    @classmethod
+    def _once(cls, v: list[str]) -> list[str]:
+        if len(set(v)) < len(v):
+            raise ValueError("each rule once")
+        return v
+
+
+class VariantDef(BaseModel):
+    """A variant: its own keys, and one table of overrides per stage (extra keys, checked by name)."""
+
+    model_config = ConfigDict(extra="allow", strict=True, frozen=True)
+    name: str = Field(min_length=1)
+    label: str | None = None
+    baseline: str | None = None
+    requires: list[str] = []
+    paper: dict[str, float] = {}
+
+
+class ClaimDef(_Strict):
+    text: str = Field(min_length=1)
+    better: str
+    than: list[str] = Field(min_length=1)
+    metric: list[str] = ["s_assoc_temp"]
+
+    @field_validator("than", "metric", mode="before")
+    @classmethod
+    def _listed(cls, v: Any) -> Any:
+        return [v] if isinstance(v, str) else v
+
+    @field_validator("metric")
+    @classmethod
+    def _metric(cls, v: list[str]) -> list[str]:
+        if not v or any(m not in METRIC_KEYS for m in v):
+            raise ValueError(f"choose from {', '.join(METRIC_KEYS)}")
+        return v
+
+
+class ExperimentFile(_Strict):
+    experiment: HeadDef = HeadDef()
+    base: dict[str, dict[str, Any]] = {}
+    variant: list[VariantDef] = Field(min_length=1)
+    claim: list[ClaimDef] = []
 
 
 @dataclass(frozen=True)
@@ -100,7 +157,7 @@ class Experiment:
     about: str = ""
     kind: str = "accuracy"
     seeds: int | None = None
-    test_sets: tuple[str, ...] = TEST_SETS
+    test_sets: tuple[str, ...] = ("sim", "real")
     split: str = "test"
     base_sets: tuple[str, ...] = ()
     variants: tuple[Variant, ...] = ()
@@ -121,180 +178,120 @@ def resolve_names(name: str) -> list[Path]:
     if name in known:
         return [known[name]]
     if name.endswith(".toml") or "/" in name:
-        p = Path(name)
-        if not p.is_file():
-            raise ConfigError(f"{p}: experiment file not found")
-        return [p]
+        if not Path(name).is_file():
+            raise ConfigError(f"{name}: experiment file not found")
+        return [Path(name)]
     raise ConfigError(f"unknown experiment {name!r} (known: all, {', '.join(known)}; or a path to a .toml file)")
 
 
+def _where(loc: tuple) -> str:
+    """A pydantic error location as the file's reader sees it: ``[[variant]] #2 name``, ``[experiment] seeds``."""
+    head, *rest = loc
+    if head in ("variant", "claim") and rest and isinstance(rest[0], int):
+        return " ".join([f"[[{head}]] #{rest[0] + 1}", *map(str, rest[1:])])
+    return " ".join([f"[{head}]", *map(str, rest)])
+
+
 def load(path: Path) -> Experiment:
-    """An experiment file, every variant's overrides validated against the stages' parameters."""
+    """An experiment file, validated whole: its schema, every variant's overrides against the stages'
+    parameters, and what its parts say of each other."""
     try:
-        doc = tomllib.loads(path.read_text())
+        doc = ExperimentFile.model_validate(tomllib.loads(path.read_text()))
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML ({e})") from None
-    unknown = set(doc) - {"experiment", "base", "variant", "claim"}
-    if unknown:
-        raise ConfigError(f"{path}: unknown section(s) {sorted(unknown)} (known: experiment, base, variant, claim)")
-    head = _table(doc.get("experiment", {}), path, "[experiment]")
-    _only(head, EXPERIMENT_KEYS, path, "[experiment]")
-    base_sets = _stage_sets(_table(doc.get("base", {}), path, "[base]"), path, "[base]")
-    variants = doc.get("variant", [])
-    if not isinstance(variants, list) or not variants:
-        raise ConfigError(f"{path}: no [[variant]] tables (an experiment needs at least one variant)")
-    out = [_variant(v, path, i) for i, v in enumerate(variants)]
-    names = [v.name for v in out]
-    twice = sorted({n for n in names if names.count(n) > 1})
-    if twice:
-        raise ConfigError(f"{path}: variant name(s) {', '.join(twice)} given more than once")
-    claims = doc.get("claim", [])
-    if not isinstance(claims, list):
-        raise ConfigError(f"{path}: claim must be a list of [[claim]] tables")
-    found = tuple(_claim(c, path, i, out) for i, c in enumerate(claims))
-    return _experiment(path, head, base_sets, tuple(out), found)
-
-
-def _claim(c: Any, path: Path, i: int, variants: list[Variant]) -> Claim:
-    where = f"[[claim]] #{i + 1}"
-    c = _table(c, path, where)
-    _only(c, CLAIM_KEYS, path, where)
-    text, better, than = c.get("text"), c.get("better"), c.get("than")
-    if isinstance(than, str):
-        than = [than]
-    if not isinstance(text, str) or not text.strip():
-        raise ConfigError(f"{path}: {where} has no text (the claim in words)")
-    if (
-        not isinstance(better, str)
-        or not isinstance(than, list)
-        or not than
-        or not all(isinstance(t, str) for t in than)
-    ):
-        raise ConfigError(f'{path}: {where}: give better = "VARIANT" and than = ["VARIANT", …]')
+    except ValidationError as e:
+        err = e.errors()[0]
+        if err["loc"] == ("variant",):
+            raise ConfigError(f"{path}: no [[variant]] tables (an experiment needs at least one variant)") from None
+        msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"].removeprefix("Value error, ")
+        got = "" if isinstance(err.get("input"), dict) else f" (got {err.get('input')!r})"
+        raise ConfigError(f"{path}: {_where(err['loc'])}: {msg}{got}") from None
+    head = doc.experiment
+    base_sets = _stage_sets(doc.base, path, "[base]")
+    variants = tuple(_variant(v, path) for v in doc.variant)
     names = [v.name for v in variants]
-    unknown = [n for n in (better, *than) if n not in names]
-    if unknown:
-        raise ConfigError(f"{path}: {where}: unknown variant(s) {', '.join(unknown)} (variants: {', '.join(names)})")
-    if better in than:
-        raise ConfigError(f"{path}: {where}: {better!r} is compared with itself")
-    metrics = c.get("metric", "s_assoc_temp")
-    metrics = [metrics] if isinstance(metrics, str) else metrics
-    if not isinstance(metrics, list) or not metrics or any(m not in METRIC_KEYS for m in metrics):
-        raise ConfigError(f"{path}: {where}: metric = {c.get('metric')!r} (choose from {', '.join(METRIC_KEYS)})")
-    return Claim(text.strip(), better, tuple(than), tuple(metrics))
-
-
-def _experiment(
-    path: Path, head: dict, base_sets: tuple[str, ...], variants: tuple[Variant, ...], claims: tuple[Claim, ...] = ()
-) -> Experiment:
-    kind = head.get("kind", "accuracy")
-    if kind not in KINDS:
-        raise ConfigError(f"{path}: [experiment] kind = {kind!r} (choose from {', '.join(KINDS)})")
-    seeds = head.get("seeds")
-    if seeds is not None and (not isinstance(seeds, int) or isinstance(seeds, bool) or seeds < 1):
-        raise ConfigError(f"{path}: [experiment] seeds = {seeds!r} (a whole number ≥ 1)")
-    test_sets = head.get("test_sets", list(TEST_SETS))
-    if not isinstance(test_sets, list) or not test_sets or any(t not in TEST_SETS for t in test_sets):
-        raise ConfigError(f"{path}: [experiment] test_sets = {test_sets!r} (a list of {', '.join(TEST_SETS)})")
-    split = head.get("split", "test")
-    if split not in SPLITS:
-        raise ConfigError(f"{path}: [experiment] split = {split!r} (choose from {', '.join(SPLITS)})")
-    if split == "development" and "real" in test_sets:
-        raise ConfigError(
-            f"{path}: a development experiment scores the development sequence only (the real scans are a test set)"
-        )
-    if kind == "efficiency" and any(not v.trained for v in variants):
-        raise ConfigError(f"{path}: an efficiency experiment measures trained models only (no baseline variants)")
-    id_rules = _id_rules(head.get("id_rules", []), path, kind, variants, base_sets)
-    if claims and kind == "efficiency":
-        raise ConfigError(f"{path}: an efficiency experiment has no claims (it measures cost, not scores)")
+    _check(path, len(set(names)) == len(names), f"a variant name given more than once ({', '.join(names)})")
+    claims = tuple(_claim(c, path, i, names) for i, c in enumerate(doc.claim))
+    efficiency = head.kind == "efficiency"
+    _check(
+        path,
+        not (head.split == "development" and "real" in head.test_sets),
+        "a development experiment scores the development sequence only (the real scans are a test set)",
+    )
+    _check(
+        path,
+        not (efficiency and any(not v.trained for v in variants)),
+        "an efficiency experiment measures trained models only (no baseline variants)",
+    )
+    _check(
+        path,
+        not (efficiency and (claims or head.id_rules)),
+        "an efficiency experiment has no claims and no id_rules (it measures cost, not scores)",
+    )
+    fixed = [v.name for v in variants if any(s.startswith("infer.ids=") for s in v.sets)]
+    fixed += ["[base]"] * any(s.startswith("infer.ids=") for s in base_sets)
+    _check(
+        path,
+        not (head.id_rules and fixed),
+        f"id_rules scores every model with each rule: no variant or [base] sets infer.ids ({', '.join(fixed)} does)",
+    )
     return Experiment(
         name=path.stem,
         path=path,
-        title=str(head.get("title", path.stem)),
-        paper_table=str(head.get("paper_table", "")),
-        about=str(head.get("about", "")),
-        kind=kind,
-        seeds=seeds,
-        test_sets=tuple(test_sets),
-        split=split,
+        title=head.title or path.stem,
+        paper_table=head.paper_table,
+        about=head.about,
+        kind=head.kind,
+        seeds=head.seeds,
+        test_sets=tuple(head.test_sets),
+        split=head.split,
         base_sets=base_sets,
         variants=variants,
-        paper=_numbers(head.get("paper", {}), path, "[experiment] paper"),
-        id_rules=tuple(id_rules),
+        paper=dict(head.paper),
+        id_rules=tuple(head.id_rules),
         claims=claims,
     )
 
 
-def _id_rules(
-    id_rules: Any, path: Path, kind: str, variants: tuple[Variant, ...], base_sets: tuple[str, ...]
-) -> list[str]:
-    if (
-        not isinstance(id_rules, list)
-        or not all(isinstance(r, str) and r in ID_RULE_WORDS for r in id_rules)
-        or len(set(id_rules)) < len(id_rules)
-    ):
-        raise ConfigError(
-            f"{path}: [experiment] id_rules = {id_rules!r} (a list of {', '.join(ID_RULE_WORDS)}, each once)"
-        )
-    if id_rules and kind == "efficiency":
-        raise ConfigError(f"{path}: an efficiency experiment takes no id_rules (it measures cost, not scores)")
-    fixed = [v.name for v in variants if any(s.startswith("infer.ids=") for s in v.sets)]
-    if id_rules and (fixed or any(s.startswith("infer.ids=") for s in base_sets)):
-        raise ConfigError(
-            f"{path}: id_rules scores every model with each rule: no variant or [base] sets infer.ids "
-            f"({', '.join(fixed) or '[base]'} does)"
-        )
-    return id_rules
+def _check(path: Path, ok: bool, problem: str) -> None:
+    if not ok:
+        raise ConfigError(f"{path}: {problem}")
 
 
-def _variant(v: Any, path: Path, i: int) -> Variant:
-    where = f"[[variant]] #{i + 1}"
-    v = _table(v, path, where)
-    name = v.get("name")
-    if not isinstance(name, str) or not name.strip():
-        raise ConfigError(f"{path}: {where} has no name")
-    where = f"variant {name!r}"
-    stages = set(stage_params())
-    _only(v, VARIANT_KEYS | stages, path, where)
-    requires = v.get("requires", [])
-    if not isinstance(requires, list) or not all(isinstance(r, str) and "." in r for r in requires):
-        raise ConfigError(f'{path}: {where}: requires = {requires!r} (a list like ["train.copy_paste"])')
-    missing = tuple(r for r in requires if not _has_parameter(r))
-    overrides = {k: val for k, val in v.items() if k in stages}
-    baseline = v.get("baseline")
-    if baseline is not None and baseline not in BASELINES:
-        raise ConfigError(f"{path}: {where}: unknown baseline {baseline!r} (choose from {', '.join(BASELINES)})")
-    if baseline is not None and not BASELINES[baseline].reproduced:
-        raise ConfigError(f"{path}: {where}: baseline {baseline!r} is {BASELINES[baseline].note}")
-    if baseline is not None and overrides:
-        raise ConfigError(f"{path}: {where}: a baseline variant takes no stage overrides (they are the baseline's)")
+def _claim(c: ClaimDef, path: Path, i: int, names: list[str]) -> Claim:
+    where = f"[[claim]] #{i + 1}"
+    unknown = [n for n in (c.better, *c.than) if n not in names]
+    _check(path, not unknown, f"{where}: unknown variant(s) {', '.join(unknown)} (variants: {', '.join(names)})")
+    _check(path, c.better not in c.than, f"{where}: {c.better!r} is compared with itself")
+    return Claim(c.text.strip(), c.better, tuple(c.than), tuple(c.metric))
+
+
+def _variant(v: VariantDef, path: Path) -> Variant:
+    where = f"variant {v.name!r}"
+    stages = stage_params()
+    overrides = dict(v.model_extra or {})
+    unknown = sorted(set(overrides) - set(stages))
+    _check(path, not unknown, f"{where}: unknown key(s) {', '.join(unknown)} (stages: {', '.join(stages)})")
+    _check(path, all("." in r for r in v.requires), f'{where}: requires = {v.requires!r} (like ["train.copy_paste"])')
+    missing = tuple(
+        r for r in v.requires if r.partition(".")[2] not in getattr(stages.get(r.partition(".")[0]), "model_fields", {})
+    )
+    if v.baseline is not None:
+        b = BASELINES.get(v.baseline)
+        _check(path, b is not None, f"{where}: unknown baseline {v.baseline!r} (choose from {', '.join(BASELINES)})")
+        _check(path, b is None or b.reproduced, f"{where}: baseline {v.baseline!r} is {b and b.note}")
+        _check(path, not overrides, f"{where}: a baseline variant takes no stage overrides (they are the baseline's)")
     # a variant that cannot run is not validated against parameters that do not exist
     sets = _stage_sets(overrides, path, where, validate=not missing)
-    return Variant(
-        name=name,
-        label=str(v.get("label", name)),
-        sets=sets,
-        baseline=baseline,
-        requires=tuple(requires),
-        missing=missing,
-        paper=_numbers(v.get("paper", {}), path, f"{where} paper"),
-    )
+    return Variant(v.name, v.label or v.name, sets, v.baseline, tuple(v.requires), missing, dict(v.paper))
 
 
-def _has_parameter(dotted: str) -> bool:
-    stage, _, param = dotted.partition(".")
-    cls = stage_params().get(stage)
-    return cls is not None and param in cls.model_fields
-
-
-def _stage_sets(tables: dict, path: Path, where: str, validate: bool = True) -> tuple[str, ...]:
+def _stage_sets(tables: dict[str, Any], path: Path, where: str, validate: bool = True) -> tuple[str, ...]:
     known = stage_params()
     sets = []
     for stage, values in tables.items():
-        if stage not in known:
-            raise ConfigError(f"{path}: {where}: unknown stage {stage!r} (stages: {', '.join(known)})")
-        values = _table(values, path, f"{where} [{stage}]")
+        _check(path, stage in known, f"{where}: unknown stage {stage!r} (stages: {', '.join(known)})")
+        _check(path, isinstance(values, dict), f"{where} [{stage}] must be a table")
         if validate:
             build(known[stage], None, values, stage, f"{path}: {where}")
         sets += [f"{stage}.{k}={_as_set_value(v)}" for k, v in values.items()]
@@ -307,23 +304,3 @@ def _as_set_value(v: Any) -> str:
     if isinstance(v, list):
         return ",".join(_as_set_value(x) for x in v)
     return str(v)
-
-
-def _table(v: Any, path: Path, where: str) -> dict:
-    if not isinstance(v, dict):
-        raise ConfigError(f"{path}: {where} must be a table")
-    return v
-
-
-def _only(table: dict, allowed: set[str], path: Path, where: str) -> None:
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise ConfigError(f"{path}: {where}: unknown key(s) {', '.join(unknown)} (known: {', '.join(sorted(allowed))})")
-
-
-def _numbers(v: Any, path: Path, where: str) -> dict[str, float]:
-    v = _table(v, path, where)
-    bad = [k for k, x in v.items() if not isinstance(x, int | float) or isinstance(x, bool)]
-    if bad:
-        raise ConfigError(f"{path}: {where}: {', '.join(bad)} must be numbers")
-    return {k: float(x) for k, x in v.items()}

@@ -10,10 +10,13 @@ command that gives its numbers) and, when the experiment declares claims,
 from __future__ import annotations
 
 import json
+import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..errors import ConfigError
 from ..eval.rules import METRIC_KEYS
 from ..experiments import definition_paths
 from ..pipeline import Pipeline
@@ -274,16 +277,15 @@ def results_folder(exp: Experiment) -> str:
 
 
 def write_tables(exp: Experiment, rows: list[dict], out: Path, header: dict, notes: list[str]) -> ExperimentTables:
-    """The four files of one experiment in ``out / results_folder(exp)``."""
+    """The four files of one experiment in ``out / results_folder(exp)``; each Parquet file carries the
+    header and the notes (what ``remake`` needs to write the same tables again)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     out = out / results_folder(exp)
     out.mkdir(parents=True, exist_ok=True)
     md = out / f"{exp.name}.md"
-    runs_path = out / f"{exp.name}.runs.parquet"
-    summary_path = out / f"{exp.name}.parquet"
-    claims_path = out / f"{exp.name}.claims.parquet"
+    paths = {k: out / f"{exp.name}{k}.parquet" for k in (".runs", "", ".claims")}
     claims: list[dict] = []
     if exp.kind == "efficiency":
         summary = rows
@@ -296,14 +298,89 @@ def write_tables(exp: Experiment, rows: list[dict], out: Path, header: dict, not
         b"command": header["command"].encode(),
         b"commit": header["commit"].encode(),
         b"date": header["date"].encode(),
-        # what --reuse-runs checks before a row of this record stands in for a run (experiment_reuse)
         b"data": json.dumps(header["data"]).encode(),
         b"code_versions": json.dumps(header.get("code_versions", {})).encode(),
+        b"header": json.dumps({k: header.get(k) for k in ("steps", "budget", "note")} | {"notes": notes}).encode(),
     }
-    tables = [(runs_path, rows), (summary_path, summary)] + ([(claims_path, claims)] if claims else [])
-    for path, table_rows in tables:
+    for key, table_rows in ((".runs", rows), ("", summary), (".claims", claims)):
+        if key == ".claims" and not claims:
+            paths[key].unlink(missing_ok=True)  # a table of an earlier definition's claims would be stale
+            continue
         table = pa.Table.from_pylist(table_rows) if table_rows else pa.table({})
-        pq.write_table(table.replace_schema_metadata(meta), path)
-    if not claims:
-        claims_path.unlink(missing_ok=True)  # a table of an earlier definition's claims would be stale
-    return ExperimentTables(md, summary_path, runs_path, summary, claims)
+        pq.write_table(table.replace_schema_metadata(meta), paths[key])
+    return ExperimentTables(md, paths[""], paths[".runs"], summary, claims)
+
+
+def remake(exp: Experiment, record: Path, out: Path) -> ExperimentTables:
+    """An experiment's tables written again from its runs record (``NAME.runs.parquet``) alone: the
+    rows as recorded, the header and notes from its metadata (a record older than the ``header``
+    key: no steps, budget or notes), the summary and the claims from the rows and the definition."""
+    import pyarrow.parquet as pq
+
+    try:
+        table = pq.read_table(record)
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"{record}: not a readable runs record ({e})") from None
+    meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items() if k != b"ARROW:schema"}
+    rows = table.to_pylist()
+    if "commit" not in meta or (rows and not {"variant", "seed"} <= set(rows[0])):
+        raise ConfigError(
+            f"{record}: not an experiment's runs record (no commit in its metadata, or no variant and seed columns)"
+        )
+    if rows and {r.get("experiment", exp.name) for r in rows} != {exp.name}:
+        raise ConfigError(f"{record}: its rows are another experiment's, not {exp.name}'s")
+    for n, row in enumerate(rows if exp.kind == "accuracy" else [], 1):
+        _check_row(record, n, row)
+    data = json.loads(meta.get("data", "{}"))
+    keys = {"root", "preset", "sequences", "digest"}
+    if not isinstance(data, dict) or not all(isinstance(d, dict) and keys <= set(d) for d in data.values()):
+        raise ConfigError(f"{record}: its metadata 'data' is not an object of data identities ({{name: {{root, …}}}})")
+    extra = json.loads(meta.get("header", "{}"))
+    header = {
+        "command": meta.get("command", ""),
+        "commit": meta["commit"],
+        "date": meta.get("date", ""),
+        "data": data,
+        "code_versions": json.loads(meta.get("code_versions", "{}")),
+        "steps": extra.get("steps"),
+        "budget": extra.get("budget"),
+        "note": extra.get("note") or "",
+    }
+    return write_tables(exp, rows, out, header, list(extra.get("notes", [])))
+
+
+def _is_text(v: object) -> bool:
+    return isinstance(v, str)
+
+
+def _is_text_or_empty(v: object) -> bool:
+    return v is None or isinstance(v, str)
+
+
+def _is_count(v: object, least: int = 0) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= least
+
+
+def _is_number_or_empty(v: object) -> bool:
+    """A score or a time as the tables hold them: empty (None, NaN) or a finite number."""
+    return v is None or (isinstance(v, int | float) and not isinstance(v, bool) and not math.isinf(v))
+
+
+ROW_COLUMNS: dict[str, tuple[Callable[[object], bool], str]] = {  # column → (check, what), where present
+    **dict.fromkeys(("experiment", "variant", "label", "kind", "test_set", "test_root", "ids"), (_is_text, "text")),
+    **dict.fromkeys(
+        ("train_fp", "pred_stage", "pred_fp", "infer_params", "eval_command", "note"),
+        (_is_text_or_empty, "text or empty"),
+    ),
+    "steps": (_is_count, "a whole number of training steps"),
+    "seed": (lambda v: _is_count(v, -1), "a seed: a whole number ≥ 0, or -1 for a baseline"),
+    **dict.fromkeys((*METRIC_KEYS, "n_gt", "seconds"), (_is_number_or_empty, "a finite number or empty")),
+}
+
+
+def _check_row(record: Path, n: int, row: dict) -> None:
+    """One line naming the record, the row (from 1) and the column of a value the tables cannot use."""
+    for col, (ok, what) in ROW_COLUMNS.items():
+        if col in row and not ok(row[col]):
+            held = "is empty" if row[col] is None else f"holds {repr(row[col])[:40]}"
+            raise ConfigError(f"{record}: row {n}: column {col!r} {held} (expected {what})")
