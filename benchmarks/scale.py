@@ -266,7 +266,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="120,1000,4541", help="sequence lengths; 4541 runs along KITTI 00")
     ap.add_argument("--work", type=Path, default=Path(os.environ.get("SFT3D_SCALE_WORK", "scale-work")))
-    ap.add_argument("--plot", type=Path, default=REPO / "docs" / "results" / "scale.png")
+    ap.add_argument("--plot", type=Path, default=REPO / "docs" / "results" / "notes" / "scale.png")
     ap.add_argument("--redo", action="store_true", help="measure the steps again")
     ap.add_argument("--steps", default=None, help="only these steps (comma-separated, e.g. objects,synth)")
     ap.add_argument("--report-only", action="store_true", help="print what scale.json holds, run nothing")
