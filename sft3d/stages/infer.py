@@ -1,9 +1,11 @@
 """Stage ``infer``: a trained model run online over every sequence of the dataset (scan t sees only
-scans ≤ t). Writes per sequence ``labels.zarr`` in the schema of ``link`` (ragged ``track`` (N,) int32:
-ground 0, instances ≥ 1, ids stable while a query's centroid does not jump), so ``eval``, ``export``,
-``view`` and ``compare`` read it like the pseudo-labels. The model comes from ``infer.model`` (a folder
-from ``sft3d export train``) or, by default, from this store's current ``train`` artifact; its digest
-is a parameter, so a new model is a new artifact."""
+scans ≤ t), a sequence in one unit or (``infer.chunk_scans``) in chunks of consecutive scans, each run
+after a warm-up (stages/online_labels.py). Writes per unit ``labels.zarr`` in the schema of ``link``
+(ragged ``track`` (N,) int32: ground 0, instances ≥ 1, ids stable while a query's centroid does not
+jump), so ``eval``, ``export``, ``view`` and ``compare`` read it like the pseudo-labels (a chunked
+sequence composed by the reader). The model comes from ``infer.model`` (a folder from ``sft3d export
+train``) or, by default, from this store's current ``train`` artifact; its digest is a parameter, so a
+new model is a new artifact."""
 
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ from typing import ClassVar
 
 from ..errors import PipelineError
 from ..pipeline.stage import Stage, StageContext
+from .common import sequence_units
 from .online_labels import LabelsReader, OnlineParams, label_sequence, labels_scan_values, summarize_labels
 
 
@@ -25,7 +28,7 @@ class InferParams(OnlineParams):
     model_digest: str = ""  # filled in from the model's files: a new model is a new artifact
 
 
-InferReader = LabelsReader  # per sequence: labels.zarr, as link's
+InferReader = LabelsReader  # per sequence: labels.zarr, as link's (a chunked one composed)
 
 
 class InferStage(Stage):
@@ -40,7 +43,13 @@ class InferStage(Stage):
     description = "a trained model's online instance labels"
 
     def units(self, ctx: StageContext) -> list[str]:
-        return list(ctx.dataset.sequence_ids)
+        chunk = ctx.params.chunk_scans
+        if not chunk:
+            return list(ctx.dataset.sequence_ids)
+        units: list[str] = []
+        for seq_id in ctx.dataset.sequence_ids:
+            units += sequence_units(seq_id, len(ctx.dataset.sequence(seq_id).scan_ids), chunk)
+        return units
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
         from ..train.modelfile import load_model
@@ -54,7 +63,7 @@ class InferStage(Stage):
         return label_sequence(ctx, p, model, unit, out_dir)
 
     def summarize(self, ctx, unit_stats):
-        return summarize_labels(unit_stats)
+        return summarize_labels(ctx.artifact, unit_stats)
 
     def scan_values(self, artifact, units):
         return labels_scan_values(artifact, units)
