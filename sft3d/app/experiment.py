@@ -1,24 +1,21 @@
 """``sft3d experiment``: the paper's tables as chains of ``train`` → ``infer`` → ``eval`` in the store.
 
 ``plan`` turns the experiments asked for into one typed list of ``Run``s (experiment, variant, seed,
-its ``--set``s, its model's fingerprint); running, the budget, the dry run and the tables iterate over
-it. Each trained run is a ``train`` on the training data (with its pseudo-labels and synthetic
-sequences), then ``infer --model`` on each test set per id rule, then ``eval``. Every step is a stage
-of the store — the only cache: a killed experiment resumes (training from its checkpoint), a finished
-run is never computed again (the same configuration in another experiment has the same fingerprint),
-and a rerun over a full store remakes the tables from it. ``train`` and ``infer`` run in a process of
-their own (``sft3d run STAGE``), so the peak memory their units record is theirs. A table whose
-store is gone is remade from its committed runs record (``--from-runs``, ``experiment_report.remake``).
+its ``--set``s, its model's fingerprint); the budget, the dry run, the running and the tables
+iterate over it. A trained run is ``train`` on the training data (pseudo-labels and synthetic
+sequences first), then ``infer --model`` per test set and id rule, then ``eval``; ``train`` and
+``infer`` run in processes of their own (``sft3d run STAGE``: the peak memory they record is theirs).
+The store is the only cache: a killed experiment resumes, a finished run is never computed again,
+and a rerun over a full store remakes the tables from it; a table whose store is gone is remade
+from its runs record (``--from-runs``, ``experiment_report.remake``).
 
-``--budget MINUTES`` sets the training steps of every trained run from the step and inference times
-this store recorded (its finished ``pretrain``, ``train`` and ``infer`` artifacts of the same preset)::
+``--budget MINUTES`` sets every trained run's steps from the times this store recorded
+(``StepTimes``: its finished ``pretrain``, ``train`` and ``infer`` artifacts of the preset)::
 
     steps = floor((60 · budget − Σ_runs test scans · infer s/scan)
                   / (stage 1s · stage1_fraction · single-scan step + runs · (1 − stage1_fraction) · pair step))
 
-over the distinct training runs (variants that differ only in stage-2 parameters share one stage 1).
-A store that recorded none cannot say: the budget is refused ("unknown") until a ``--steps`` run has
-been timed. Runs whose variant fixes ``train.steps`` and the baselines are not in the sum.
+over the distinct training runs; a store that timed nothing says "unknown" and refuses the budget.
 """
 
 from __future__ import annotations

@@ -19,8 +19,6 @@ import math
 
 from .experiment_defs import ID_RULE_WORDS, Claim, Experiment
 
-VERDICTS = ("reproduced", "reversed", "within the spread", "one seed: no verdict", "not run")
-
 
 def mean_std(values: list[float | None]) -> tuple[float | None, float | None, int]:
     """Mean and sample standard deviation (n − 1; None below 2 values) of the values that exist."""

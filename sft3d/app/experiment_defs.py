@@ -1,37 +1,7 @@
-"""Experiment definitions (``sft3d/experiments/*.toml``): validated whole by a pydantic model, turned
-into ``--set`` lists.
-
-Schema (every key but ``[[variant]]`` ``name`` is optional)::
-
-    [experiment]
-    title = "Components (Table IV)"      # the table's heading
-    paper_table = "IV"                   # which of the paper's tables it reproduces
-    about = "…"                          # one sentence under the heading
-    kind = "accuracy"                    # or "efficiency" (latency, FPS, training time, memory, size)
-    seeds = 1                            # fixes the number of seeds (else --seeds, default 3)
-    test_sets = ["sim", "real"]          # held-out simulated data, the real scans (optional set)
-    split = "test"                       # or "development": where a choice is made (sft3d/sim/splits.py)
-    id_rules = ["link", "query"]         # infer.ids values every trained model is scored with (else the config's)
-    paper = { s_per_scan = 0.49 }        # the paper's figures for the whole table (efficiency)
-
-    [base]                               # overrides for every variant: one table per stage
-    train = { consistency = true }
-
-    [[variant]]
-    name = "PCSS"                        # the row's name (unique)
-    label = "…"                          # shown instead of the name
-    baseline = "4D-Seg"                  # a `sft3d compare` baseline instead of a trained model
-    requires = ["train.copy_paste"]      # parameters it needs; missing → listed as not run
-    paper = { s_assoc_temp = 0.482 }     # the paper's numbers for this row
-    [variant.train]                      # overrides of stage `train` (any stage: synth, infer, …)
-    pcss = true
-
-    [[claim]]                            # one of the paper's claims, judged on paired seeds
-    text = "PCSS helps"                  # the claim in words
-    better = "PCSS"                      # the variant the paper says scores higher …
-    than = ["none"]                      # … than each of these (per seed: against the best of them)
-    metric = "s_assoc_temp"              # optional (default s_assoc_temp; any of eval's scores, or a list)
-"""
+"""Experiment definitions (``sft3d/experiments/*.toml``): validated whole by a pydantic model
+(``ExperimentFile``: ``[experiment]``, ``[base]``, ``[[variant]]``, ``[[claim]]``; the schema with a
+comment per key is in docs/architecture.md, "Experiments"), checked against the stages' parameters,
+turned into ``--set`` lists."""
 
 from __future__ import annotations
 
