@@ -335,3 +335,133 @@ def test_the_default_synthetic_mode_is_the_one_measured_better():
 
     assert SynthParams().mode == "scene"
     assert SynthParams(mode="paper").occlusion_on is False and SynthParams().occlusion_on is True
+
+
+# -- the placement strategies (sft3d.ops.synthesis), on arrays alone ----------------------------------
+
+
+def _pose(x: float, y: float, yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    pose = np.eye(4)
+    pose[:2, :2] = [[c, -s], [s, c]]
+    pose[:2, 3] = [x, y]
+    return pose
+
+
+def _valid_square(half: int, cell: float = 1.0):
+    """Every cell of [−half, half)² metres valid, ground at height 0."""
+    from sft3d.ops.validmap import ValidMapLookup
+
+    ij = np.arange(-int(half / cell), int(half / cell))
+    cells = np.stack(np.meshgrid(ij, ij), -1).reshape(-1, 2).astype(np.int32)
+    return ValidMapLookup(cells, np.zeros(len(cells), np.float32), cell)
+
+
+def _scan_points() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Four points (sensor frame): one ground point (label 0), two of segment 3, one of segment 5."""
+    pts = np.array(
+        [[0.1, 0.1, -1.7, 0.5], [0.2, 0.2, 0.0, 0.1], [0.3, 0.3, 0.5, 0.2], [1.1, -0.2, 0.3, 0.9]], np.float32
+    )
+    return pts, np.array([0, 3, 3, 5], np.int32), np.array([True, False, False, False])
+
+
+def test_paper_strategy_keeps_the_base_ground_only_labelled_ground():
+    from sft3d.ops.synthesis import PaperPlacement
+
+    pts, lab, ground = _scan_points()
+    b = PaperPlacement(n_objects=10, box_padding=0.1).base_scan(pts, lab, ground, _pose(10.0, 0.0, 0.0))
+    np.testing.assert_array_equal(b.points, pts[:1])
+    assert b.labels.dtype == np.int32 and b.labels.tolist() == [0]
+    assert b.obstacles.shape == (0, 2)  # nothing to keep clear of: the paper pastes onto ground only
+
+
+def test_scene_strategy_keeps_the_scene_and_rasterises_its_non_ground_points():
+    from sft3d.ops.synthesis import ScenePlacement
+
+    pts, lab, ground = _scan_points()
+    strategy = ScenePlacement(n_objects=10, scale_range=(1.0, 1.0), ego_clearance=0.0, obstacle_cell=0.5)
+    # a sensor at x = −10: ops.bev.unpack_cells decodes a cell of x ≥ 0 as x − 2³² (its shift carries
+    # the packed key's sign), which scene mode's obstacles inherit; that is left to its own change
+    b = strategy.base_scan(pts, lab, ground, _pose(-10.0, 0.0, 0.0))
+    np.testing.assert_array_equal(b.points, pts)
+    np.testing.assert_array_equal(b.labels, lab)
+    # in the sequence frame the non-ground points lie at (−9.8, 0.2), (−9.7, 0.3): cell (−20, 0), and
+    # (−8.9, −0.2): cell (−18, −1); the ground point (−9.9, 0.1) occupies nothing
+    np.testing.assert_allclose(sorted(b.obstacles.tolist()), [[-9.75, 0.25], [-8.75, -0.25]])
+
+
+def test_nothing_to_place_or_nowhere_to_place_it_says_so_and_draws_nothing():
+    from sft3d.ops.synthesis import ObjectSnippets, PaperPlacement, place_objects
+    from sft3d.ops.validmap import ValidMapLookup
+
+    pts, lab, ground = _scan_points()
+    strategy = PaperPlacement(n_objects=7, box_padding=0.1)
+    window = [strategy.base_scan(pts, lab, ground, np.eye(4))]
+    one = ObjectSnippets([np.zeros((1, 5))], [np.eye(4)[None]], [np.zeros(2)])
+    rng = np.random.default_rng(0)
+    empty = place_objects(strategy, ObjectSnippets([], [], []), window, [_valid_square(5)], rng, 1)
+    assert (empty.placements, empty.n_sampled) == ([], 0)
+    assert empty.notes == ["the object database is empty: no objects placed"]
+    no_ground = ValidMapLookup(np.zeros((0, 2), np.int32), np.zeros(0, np.float32), 1.0)
+    nowhere = place_objects(strategy, one, window, [no_ground], rng, 1)
+    assert nowhere.placements == [] and nowhere.n_sampled == 7 and nowhere.requested is None
+    assert nowhere.notes == ["no base scan of this window has valid ground: no objects placed"]
+    assert rng.integers(0, 2**32) == np.random.default_rng(0).integers(0, 2**32)  # the stream is untouched
+
+
+def test_paper_strategy_pastes_where_recorded_relative_to_the_sensor_and_counts_per_scan():
+    from sft3d.ops.synthesis import ObjectSnippets, PaperPlacement, place_objects
+
+    # an object recorded 10 m ahead of a sensor at (100, 0) heading +y, standing still for 3 frames
+    src = _pose(100.0, 0.0, np.pi / 2)
+    boxes = np.tile([100.0, 10.0, 4.0, 2.0, np.pi / 2], (3, 1))
+    objects = ObjectSnippets([boxes], [np.repeat(src[None], 3, 0)], [np.array([100.0, 10.0])])
+    pts, lab, ground = _scan_points()
+    for snippets, frames in ((True, 3), (False, 1)):
+        strategy = PaperPlacement(n_objects=1, box_padding=0.1, snippets=snippets)
+        window = [strategy.base_scan(pts, lab, ground, _pose(0.0, 0.0, 0.0)) for _ in range(3)]
+        placed = place_objects(strategy, objects, window, [_valid_square(50)] * 3, np.random.default_rng(1), 4)
+        assert placed.notes == []
+        first = placed.placements[0]
+        assert first.instance == 4 and len(first.boxes) == frames
+        # 10 m straight ahead of the base sensor (heading +x): the recorded place relative to the sensor
+        np.testing.assert_allclose(first.boxes[:, :2], np.tile([10.0, 0.0], (frames, 1)), atol=1e-9)
+        np.testing.assert_allclose(first.transform, np.eye(4) @ np.linalg.inv(src), atol=1e-12)
+        # one object in the database: tried once per scan it is not already in, accepted once
+        assert placed.n_sampled == int(placed.requested.sum())
+        assert placed.accepted.sum() == len(placed.placements)
+    many = PaperPlacement(n_objects=5, box_padding=0.1)
+    assert place_objects(many, objects, window, [_valid_square(50)] * 3, np.random.default_rng(1), 4).notes == [
+        "N_s = 5 objects per scan asked for, the database holds 1: every N_s ≥ 1 places the same objects"
+    ]
+
+
+def test_scene_strategy_lands_objects_on_valid_cells_clear_of_the_scene_and_samples_with_replacement():
+    from sft3d.ops.boxes import points_in_box
+    from sft3d.ops.synthesis import ObjectSnippets, ScenePlacement, place_objects
+
+    # two 1 × 1 m objects of 2 frames, in their object frame (the first frame's box centre at the origin)
+    boxes = [np.array([[0.0, 0.0, 1.0, 1.0, 0.0], [0.5, 0.0, 1.0, 1.0, 0.0]])] * 2
+    pts, lab, ground = _scan_points()
+    for snippets in (True, False):
+        strategy = ScenePlacement(
+            n_objects=30, scale_range=(0.9, 1.1), ego_clearance=2.0, obstacle_cell=0.5, snippets=snippets
+        )
+        # the sensor at (−4, 0): its scene's two occupied cells have centres (−3.75, 0.25), (−2.75, −0.25)
+        window = [strategy.base_scan(pts, lab, ground, _pose(-4.0, 0.0, 0.0)) for _ in range(4)]
+        np.testing.assert_allclose(sorted(window[0].obstacles.tolist()), [[-3.75, 0.25], [-2.75, -0.25]])
+        valid = [_valid_square(8)] * 4
+        placed = place_objects(strategy, ObjectSnippets(boxes), window, valid, np.random.default_rng(2), 9)
+        assert placed.notes == ["30 objects asked for, the database holds 2: sampled with replacement"]
+        assert placed.n_sampled == 30 and placed.requested is None
+        assert len(placed.placements) + sum(placed.reasons.values()) == 30
+        assert len(placed.placements) > 0
+        assert [pl.instance for pl in placed.placements] == list(range(9, 9 + len(placed.placements)))
+        for pl in placed.placements:
+            assert len(pl.boxes) == (2 if snippets else 1)
+            assert 0.9 <= pl.scale <= 1.1
+            for f in range(max(0, -pl.t0), min(len(pl.boxes), 4 - pl.t0)):
+                box = pl.boxes[f]
+                assert valid[0].query(box[None, :2])[0][0]
+                assert not points_in_box(np.array([[-4.0, 0.0]]), box, margin=2.0)[0]  # clear of the sensor
+                assert not points_in_box(window[0].obstacles, box, margin=0.25).any()  # clear of the scene

@@ -1,9 +1,11 @@
 """Stage ``synth``: synthetic sequences — database objects pasted, collision-free, into base windows.
 
 Paper mode: each scan is its base scan's ground points (label 0) plus objects at their recorded place
-relative to the sensor (``ops.pcss``); scene mode (the default since it trains the better model,
-docs/results/dev/synth_mode/synth_mode.md): the whole base scene with its pseudo-labels plus objects on random valid
-cells (``ops.placement``).
+relative to the sensor; scene mode (the default since it trains the better model,
+docs/results/dev/synth_mode/synth_mode.md): the whole base scene with its pseudo-labels plus objects on
+random valid cells. Each mode is one placement strategy (``ops.synthesis``); ``run_unit`` reads the base
+window and the object database, lets the strategy place, composes each scan alike in both modes
+(``ops.placement.compose_scan``) and writes.
 
 Per synthetic sequence ``s<k>``: ``scans.zarr`` (ragged over its scans: ``points`` (N, 4) float32
 sensor frame, ``label`` (N,) int32 — base labels (ground 0; scene mode: the base pseudo-labels), pasted
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -26,13 +29,20 @@ from ..data.synthetic import SCANS, SyntheticDataset
 from ..errors import PipelineError
 from ..io.ragged import RaggedGroup, offsets_from_counts, write_ragged
 from ..io.tables import PLACEMENTS_SCHEMA, read_table, write_table
-from ..ops.bev import pack_cells, unpack_cells
-from ..ops.pcss import RecordedSnippet, place_recorded
-from ..ops.placement import SceneFrame, compose_scan, place
+from ..ops.placement import ComposedScan, compose_scan
+from ..ops.synthesis import (
+    BaseScan,
+    ObjectSnippets,
+    PaperPlacement,
+    Placed,
+    PlacementStrategy,
+    ScenePlacement,
+    place_objects,
+)
 from ..params import StageParams
 from ..pipeline.safefs import check_name, mkdirs
 from ..pipeline.stage import Reader, Stage, StageContext
-from .common import ground_group, refuse_unless_it_fits, sequence_scans, to_frame
+from .common import ground_group, refuse_unless_it_fits, sequence_scans
 
 
 class SynthParams(StageParams):
@@ -133,166 +143,41 @@ class SynthStage(Stage):
     def units(self, ctx: StageContext) -> list[str]:
         return [f"s{k:03d}" for k in range(ctx.params.n_sequences)]
 
-    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:  # noqa: C901
+    def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
         p: SynthParams = ctx.params
+        strategy = placement_strategy(p)
         k = int(unit[1:])
         rng = np.random.default_rng([p.seed, k])
-        seqs = list(ctx.dataset.sequence_ids)
-        base_id = seqs[k % len(seqs)]
-        scans = sequence_scans(ctx, base_id)
-        length = min(p.length, len(scans))
-        start = int(rng.integers(0, len(scans) - length + 1))
-        seq = ctx.dataset.sequence(base_id)
-        labels = ctx.input("link").labels(base_id)
-        ground = ground_group(ctx, base_id)
-        valid_maps = ctx.input("validmap").maps(base_id)
+        window = _base_window(ctx, k, p.length, rng)
         t_start = time.perf_counter()
-
-        base = []
-        frames = []
-        for i in range(start, start + length):
-            pts = seq.points(scans[i])
-            lab = labels.scan("track", i)
-            pose = seq.pose(scans[i])
-            if p.mode == "paper":  # the base scan's ground points only, label 0 (ground)
-                keep = ground.scan("ground", i)
-                pts, lab = pts[keep], np.zeros(int(keep.sum()), np.int32)
-                occupied = np.zeros((0, 2), np.int64)
-            else:
-                xyz = to_frame(pts, pose)
-                occupied = unpack_cells(np.unique(pack_cells(np.floor(xyz[lab != 0, :2] / p.obstacle_cell))))
-            frames.append(
-                SceneFrame(
-                    valid_maps.lookup(i), (occupied + 0.5) * p.obstacle_cell, p.obstacle_cell, pose[:2, 3].copy()
-                )
-            )
-            base.append((pts, lab, pose))
-
-        db = ctx.input("objects").database(seqs)
-        notes = []
-        placements, reasons, per_scan = [], {}, None
-        # pasted ids start above every base pseudo-label id, in both modes
-        first_id = int(max(labels.scan("track", i).max(initial=0) for i in range(start, start + length))) + 1
-        if len(db) == 0:
-            notes.append("the object database is empty: no objects placed")
-        elif all(len(f.valid.keys) == 0 for f in frames):
-            notes.append("no base scan of this window has valid ground: no objects placed")
-        elif p.mode == "paper":
-            if p.n_objects > len(db):  # each object is tried at most once per scan
-                notes.append(
-                    f"N_s = {p.n_objects} objects per scan asked for, the database holds {len(db)}: "
-                    f"every N_s ≥ {len(db)} places the same objects"
-                )
-            snippets = []
-            sources = {q: ctx.dataset.sequence(q) for q in {key[0] for key in db.keys}}
-            for j in range(len(db)):
-                src = sources[db.keys[j][0]]
-                kept = [0] if not p.snippets else list(range(len(db.boxes[j])))
-                boxes = db.recorded_boxes(j)[kept]
-                poses = np.stack([src.pose(db.scans[j][f]) for f in kept])
-                snippets.append(RecordedSnippet(boxes, poses, db.origins[j]))
-            base_poses = np.stack([b[2] for b in base])
-            placements, reasons, per_scan = place_recorded(
-                snippets, base_poses, [f.valid for f in frames], p.n_objects, p.box_padding, rng, first_id
-            )
-        else:
-            replace = p.n_objects > len(db)
-            if replace:
-                notes.append(f"{p.n_objects} objects asked for, the database holds {len(db)}: sampled with replacement")
-            order = rng.choice(len(db), size=p.n_objects, replace=replace)
-            boxes = db.boxes if p.snippets else [b[:1] for b in db.boxes]
-            placements, reasons = place(
-                boxes, order, frames, rng, (p.scale_min, p.scale_max), p.ego_clearance, first_id
-            )
-        _check_sequence_memory(unit, p, db, placements, [len(b[0]) for b in base])
+        base, valid, first_id = _read_base(ctx, window, strategy)
+        db = ctx.input("objects").database(list(ctx.dataset.sequence_ids))
+        placed = place_objects(strategy, _object_snippets(ctx, db, strategy.recorded), base, valid, rng, first_id)
+        _check_sequence_memory(unit, p, db, placed.placements, [len(b.points) for b in base])
         # every frame pasted into the window, read in pool order (scan t pastes frame t − t0)
         db.prefetch(
-            (pl.source, f) for pl in placements for f in range(max(0, -pl.t0), min(len(pl.boxes), length - pl.t0))
+            (pl.source, f)
+            for pl in placed.placements
+            for f in range(max(0, -pl.t0), min(len(pl.boxes), window.length - pl.t0))
         )
-        object_points = db.recorded_points if p.mode == "paper" else db.points
+        object_points = db.recorded_points if strategy.recorded else db.points
+        scans = [compose_scan(*_compose_args(b, t, placed, object_points, valid[t], p)) for t, b in enumerate(base)]
+        rows = _placement_rows(unit, scans, placed.placements, db.keys)
+        _write(out_dir, scans, rows, self._attrs(ctx, window, base, placed.notes))
+        stats = _unit_stats(p, window, len(db), placed, scans, rows)
+        stats["timing"] = {"seconds_per_scan": (time.perf_counter() - t_start) / window.length}
+        return stats
 
-        rows = {f.name: [] for f in PLACEMENTS_SCHEMA}
-        out_pts, out_lab, out_syn, counts, n_pasted = [], [], [], [], []
-        hidden_base = hidden_pasted = 0
-        for t, (pts, lab, pose) in enumerate(base):
-            scan = compose_scan(
-                pts, lab, pose, t, placements, object_points, frames[t].valid, p.occlusion_on, p.occlusion_margin
-            )
-            hidden_base += scan.hidden_base
-            hidden_pasted += scan.hidden_pasted
-            for pl, f, ground_z in scan.pasted:
-                src_seq, src_obj = db.keys[pl.source]
-                b = pl.boxes[f]
-                values = {
-                    "synthetic_sequence": unit,
-                    "instance": pl.instance,
-                    "source_sequence": src_seq,
-                    "source_object": src_obj,
-                    "frame": f,
-                    "scan": t,
-                    "x": float(pl.position[0]),
-                    "y": float(pl.position[1]),
-                    "ground_z": ground_z,
-                    "yaw": pl.yaw,
-                    "scale": pl.scale,
-                    "box_x": float(b[0]),
-                    "box_y": float(b[1]),
-                    "box_length": float(b[2]),
-                    "box_width": float(b[3]),
-                    "box_yaw": float(b[4]),
-                    "n_points": int(scan.n_per_group[pl.instance - placements[0].instance + 1]),
-                }
-                for key, v in values.items():
-                    rows[key].append(v)
-            out_pts.append(scan.points)
-            out_lab.append(scan.labels)
-            out_syn.append(scan.synthetic)
-            counts.append(len(scan.points))
-            n_pasted.append(int(scan.synthetic.sum()))
-
-        if not counts:
-            raise PipelineError(f"{unit}: no base scans")
-        attrs = {
+    def _attrs(self, ctx: StageContext, window: BaseWindow, base: list[BaseScan], notes: list[str]) -> dict:
+        """The synthetic sequence's provenance (its Zarr group's attrs)."""
+        return {
             "stage": self.name,
-            "mode": p.mode,
-            "base_sequence": base_id,
-            "base_scans": scans[start : start + length],
-            "poses": [b[2].tolist() for b in base],
+            "mode": ctx.params.mode,
+            "base_sequence": window.sequence,
+            "base_scans": window.scans,
+            "poses": [b.pose.tolist() for b in base],
             "notes": notes,
             "fingerprint": ctx.artifact.fp,
-        }
-        write_ragged(
-            out_dir / SCANS,
-            {"points": np.concatenate(out_pts), "label": np.concatenate(out_lab), "synthetic": np.concatenate(out_syn)},
-            offsets_from_counts(counts),
-            attrs,
-        )
-        write_table(out_dir / PLACEMENTS_TABLE, rows, PLACEMENTS_SCHEMA)
-        present = np.bincount(np.asarray(rows["scan"], np.int64), minlength=length)
-        requested = per_scan.requested.tolist() if per_scan is not None else None
-        accepted = per_scan.accepted.tolist() if per_scan is not None else None
-        return {
-            "mode": p.mode,
-            "base_sequence": base_id,
-            "base_start": start,
-            "n_scans": length,
-            "n_database": len(db),
-            "n_sampled": (sum(requested) if requested is not None else p.n_objects) if len(db) else 0,
-            "n_accepted": len(placements),
-            "rejected": reasons,
-            "notes": notes,
-            "hidden_base_points": hidden_base,
-            "hidden_pasted_points": hidden_pasted,
-            "pasted_points": int(sum(n_pasted)),
-            "points": int(sum(counts)),
-            "per_scan": {
-                "requested": requested,  # paper mode: objects tried for entry at each scan
-                "accepted": accepted,  # paper mode: entries accepted at each scan
-                "objects": present.tolist(),  # objects in each scan (placed there, visible or not)
-                "pasted_points": n_pasted,
-                "points": counts,
-            },
-            "timing": {"seconds_per_scan": (time.perf_counter() - t_start) / length},
         }
 
     def summarize(self, ctx, unit_stats):
@@ -363,6 +248,162 @@ class SynthStage(Stage):
             write_file(out, d / name, data)
             n += name.endswith(".bin")
         return n
+
+
+def placement_strategy(p: SynthParams) -> PlacementStrategy:
+    """The mode's placement strategy with its parameters."""
+    if p.mode == "paper":
+        return PaperPlacement(p.n_objects, p.box_padding, p.snippets)
+    return ScenePlacement(p.n_objects, (p.scale_min, p.scale_max), p.ego_clearance, p.obstacle_cell, p.snippets)
+
+
+@dataclass(frozen=True)
+class BaseWindow:
+    """The base scans of synthetic sequence k: ``length`` scans of ``sequence`` from its ``start``-th
+    (``indices`` into the sequence's kept scans, ``scans`` their names)."""
+
+    sequence: str
+    start: int
+    scans: list[str]
+
+    @property
+    def length(self) -> int:
+        return len(self.scans)
+
+    @property
+    def indices(self) -> range:
+        return range(self.start, self.start + self.length)
+
+
+def _base_window(ctx: StageContext, k: int, length: int, rng: np.random.Generator) -> BaseWindow:
+    """Synthetic sequence k's base: the dataset's sequences in turn, a window at a random start."""
+    seqs = list(ctx.dataset.sequence_ids)
+    base_id = seqs[k % len(seqs)]
+    scans = sequence_scans(ctx, base_id)
+    length = min(length, len(scans))
+    start = int(rng.integers(0, len(scans) - length + 1))
+    if length == 0:
+        raise PipelineError(f"s{k:03d}: no base scans (sequence {base_id} has none)")
+    return BaseWindow(base_id, start, scans[start : start + length])
+
+
+def _read_base(ctx: StageContext, window: BaseWindow, strategy: PlacementStrategy) -> tuple[list[BaseScan], list, int]:
+    """What each base scan keeps (the strategy's choice), its ValidMap, and the first id free for pasted
+    objects: above every base pseudo-label id of the window, in both modes."""
+    seq = ctx.dataset.sequence(window.sequence)
+    labels = ctx.input("link").labels(window.sequence)
+    ground = ground_group(ctx, window.sequence)
+    valid_maps = ctx.input("validmap").maps(window.sequence)
+    base, valid, top = [], [], 0
+    for name, i in zip(window.scans, window.indices):
+        track = labels.scan("track", i)
+        top = max(top, int(track.max(initial=0)))
+        base.append(strategy.base_scan(seq.points(name), track, ground.scan("ground", i), seq.pose(name)))
+        valid.append(valid_maps.lookup(i))
+    return base, valid, top + 1
+
+
+def _object_snippets(ctx: StageContext, db, recorded: bool) -> ObjectSnippets:
+    """The database's snippets in the frame the strategy reads them: object frame, or where they were
+    recorded with the poses of the scans that saw them (read from their source sequences)."""
+    if not recorded:
+        return ObjectSnippets(db.boxes)
+    sources = {q: ctx.dataset.sequence(q) for q in {key[0] for key in db.keys}}
+    poses = [np.stack([sources[key[0]].pose(s) for s in scans]) for key, scans in zip(db.keys, db.scans)]
+    return ObjectSnippets([db.recorded_boxes(j) for j in range(len(db))], poses, db.origins)
+
+
+def _compose_args(base: BaseScan, t: int, placed: Placed, object_points, valid, p: SynthParams) -> tuple:
+    """``compose_scan``'s arguments for scan t: the base scan, every placement, the line-of-sight options."""
+    return (
+        base.points,
+        base.labels,
+        base.pose,
+        t,
+        placed.placements,
+        object_points,
+        valid,
+        p.occlusion_on,
+        p.occlusion_margin,
+    )
+
+
+def _placement_rows(unit: str, scans: list[ComposedScan], placements: list, keys: list) -> dict[str, list]:
+    """``placements.parquet``'s columns: one row per pasted object and scan it is in."""
+    rows: dict[str, list] = {f.name: [] for f in PLACEMENTS_SCHEMA}
+    for t, scan in enumerate(scans):
+        for pl, f, ground_z in scan.pasted:
+            src_seq, src_obj = keys[pl.source]
+            b = pl.boxes[f]
+            values = {
+                "synthetic_sequence": unit,
+                "instance": pl.instance,
+                "source_sequence": src_seq,
+                "source_object": src_obj,
+                "frame": f,
+                "scan": t,
+                "x": float(pl.position[0]),
+                "y": float(pl.position[1]),
+                "ground_z": ground_z,
+                "yaw": pl.yaw,
+                "scale": pl.scale,
+                "box_x": float(b[0]),
+                "box_y": float(b[1]),
+                "box_length": float(b[2]),
+                "box_width": float(b[3]),
+                "box_yaw": float(b[4]),
+                "n_points": int(scan.n_per_group[pl.instance - placements[0].instance + 1]),
+            }
+            for key, v in values.items():
+                rows[key].append(v)
+    return rows
+
+
+def _write(out_dir: Path, scans: list[ComposedScan], rows: dict[str, list], attrs: dict) -> None:
+    """``scans.zarr`` (the scans concatenated, ragged) and ``placements.parquet``."""
+    write_ragged(
+        out_dir / SCANS,
+        {
+            "points": np.concatenate([s.points for s in scans]),
+            "label": np.concatenate([s.labels for s in scans]),
+            "synthetic": np.concatenate([s.synthetic for s in scans]),
+        },
+        offsets_from_counts([len(s.points) for s in scans]),
+        attrs,
+    )
+    write_table(out_dir / PLACEMENTS_TABLE, rows, PLACEMENTS_SCHEMA)
+
+
+def _unit_stats(
+    p: SynthParams, window: BaseWindow, n_database: int, placed: Placed, scans: list[ComposedScan], rows: dict
+) -> dict:
+    """The unit record's stats: what was tried, accepted and rejected, and the counts per scan."""
+    counts = [len(s.points) for s in scans]
+    n_pasted = [int(s.synthetic.sum()) for s in scans]
+    present = np.bincount(np.asarray(rows["scan"], np.int64), minlength=window.length)
+    return {
+        "mode": p.mode,
+        "base_sequence": window.sequence,
+        "base_start": window.start,
+        "n_scans": window.length,
+        "n_database": n_database,
+        "n_sampled": placed.n_sampled,
+        "n_accepted": len(placed.placements),
+        "rejected": placed.reasons,
+        "notes": placed.notes,
+        "hidden_base_points": sum(s.hidden_base for s in scans),
+        "hidden_pasted_points": sum(s.hidden_pasted for s in scans),
+        "pasted_points": int(sum(n_pasted)),
+        "points": int(sum(counts)),
+        "per_scan": {
+            # paper mode: objects tried for entry at each scan, entries accepted at each scan
+            "requested": placed.requested.tolist() if placed.requested is not None else None,
+            "accepted": placed.accepted.tolist() if placed.accepted is not None else None,
+            "objects": present.tolist(),  # objects in each scan (placed there, visible or not)
+            "pasted_points": n_pasted,
+            "points": counts,
+        },
+    }
 
 
 TREE_ENTRIES = ("velodyne", "labels", "poses.txt", "calib.txt", "times.txt")  # what tree_files puts in a sequence
