@@ -46,6 +46,21 @@ class Path:
     def project(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Arc length and signed lateral offset (left positive) of (n, 2) points."""
         _, k = self._tree.query(xy)
+        return self._along(xy, k)
+
+    def project_near(self, xy: np.ndarray, s_hint: np.ndarray, window: float) -> tuple[np.ndarray, np.ndarray]:
+        """As :meth:`project`, with each point's nearest sample sought only within ``window`` metres
+        of arc length around its ``s_hint`` (n,): where the path comes back to a place it passed, the
+        pass the point belongs to, not whichever pass is nearest."""
+        xy = np.asarray(xy, dtype=np.float64)
+        w = int(np.ceil(window / SAMPLE_STEP))
+        centre = np.rint(np.asarray(s_hint, dtype=np.float64) / SAMPLE_STEP).astype(np.int64)
+        cand = np.clip(centre[:, None] + np.arange(-w, w + 1), 0, len(self.s) - 1)
+        d2 = ((self.xy[cand] - xy[:, None, :]) ** 2).sum(axis=-1)
+        return self._along(xy, cand[np.arange(len(xy)), np.argmin(d2, axis=1)])
+
+    def _along(self, xy: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Arc length and lateral offset of points ``xy`` (n, 2) from their samples ``k`` (n,)."""
         h = self.heading[k]
         rel = xy - self.xy[k]
         tx, ty = np.cos(h), np.sin(h)

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .ground import GroundRaster, StreetGround, StreetProfile
+from .passes import Footprint, Placement, Roads, one_street
 from .path import Path, generated_path
 
 BOX, CYLINDER, ELLIPSOID = 0, 1, 2
@@ -232,19 +233,62 @@ CAR_GAP = 8.0  # m along the lane between the ego's sensor and a car in its lane
 
 
 def street_line(track: np.ndarray, yaw0: float, step: float = 1.0) -> np.ndarray:
-    """The street's centre line under an ego track ((S, 2) metres): the track's points that advance at
-    least ``step`` along the way it is going. A real trajectory stands still with centimetres of
-    jitter and backs up at times; a line through every point would zig-zag and fold back on itself,
-    and the ego's arc length on it (``Path.project``) would jump, giving cars absurd speeds."""
-    kept = [track[0]]
+    """Indices of the track's points ((S, 2) metres) that make the street's centre line under it: those
+    that advance at least ``step`` along the way it is going. A real trajectory stands still with
+    centimetres of jitter and backs up at times; a line through every point would zig-zag and fold
+    back on itself, and the ego's arc length on it would jump, giving cars absurd speeds."""
+    kept = [0]
     heading = np.array([np.cos(yaw0), np.sin(yaw0)])
-    for p in track[1:]:
-        d = p - kept[-1]
+    for i in range(1, len(track)):
+        d = track[i] - track[kept[-1]]
         dist = float(np.hypot(*d))
         if dist >= step and float(d @ heading) > 0:
-            kept.append(p)
+            kept.append(i)
             heading = d / dist
     return np.array(kept)
+
+
+BEHIND = 30.0  # m of straight street before a given track's first point (and after its last)
+EGO_WINDOW = 60.0  # m of arc length around its place on the centre line where the ego is sought
+
+
+def ego_arc_length(path: Path, track: np.ndarray, kept: np.ndarray) -> np.ndarray:
+    """(S,) the ego's arc length along ``path`` (``BEHIND`` m, then the centre line through the track's
+    points ``kept``), each point sought near the line point it follows: where the track comes back to a
+    place it passed, the nearest sample would be another pass's (KITTI 00: jumps of 3,600 m in a scan,
+    which gave the cars of the ego's lane 36 km/s)."""
+    line = track[kept]
+    vertex_s = BEHIND + np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))])
+    follows = np.searchsorted(kept, np.arange(len(track)), side="right") - 1
+    return path.project_near(track, vertex_s[follows], EGO_WINDOW)[0]
+
+
+CLAIM_MARGIN = 1.0  # m around a placement where no other pass's may stand (crowns and gaps between trees)
+
+
+def _parked_footprint(car: Agent) -> Footprint:
+    """A parked car's shapes seen from above, where it stands (its pose at every time)."""
+    x, y, yaw = car.motion.pose(0.0)
+    c, s = np.cos(yaw), np.sin(yaw)
+    return Footprint.of(
+        [
+            (
+                np.array([x + c * sh.center[0] - s * sh.center[1], y + s * sh.center[0] + c * sh.center[1]]),
+                sh.size[:2] / 2,
+                yaw + sh.yaw,
+                True,
+            )
+            for sh in car.shapes
+        ]
+    )
+
+
+def footprint(shapes: list[Shape]) -> Footprint:
+    """The shapes seen from above: a box its rectangle, a cylinder its circle, an ellipsoid its
+    horizontal ellipse."""
+    return Footprint.of(
+        [(sh.center, sh.size[:2] / 2 if sh.kind == BOX else sh.size[:2], sh.yaw, sh.kind == BOX) for sh in shapes]
+    )
 
 
 def _speed_to_stay_ahead(s_ego: np.ndarray, dt: float, s0: float) -> float:
@@ -279,12 +323,13 @@ def street_scene(  # noqa: C901
         ego_yaw = path.heading_at(s_ego)
     else:
         track = np.asarray(ego_track, dtype=np.float64)
-        line = street_line(track, float(ego_yaw[0]))
+        kept = street_line(track, float(ego_yaw[0]))
+        line = track[kept]
         out = line[-1] - line[-2] if len(line) > 1 else np.array([np.cos(ego_yaw[-1]), np.sin(ego_yaw[-1])])
-        ahead = line[-1] + 30 * out / np.linalg.norm(out)
-        behind = line[0] - 30 * np.array([np.cos(ego_yaw[0]), np.sin(ego_yaw[0])])
+        ahead = line[-1] + BEHIND * out / np.linalg.norm(out)
+        behind = line[0] - BEHIND * np.array([np.cos(ego_yaw[0]), np.sin(ego_yaw[0])])
         path = Path(np.vstack([behind, line, ahead]))
-        ego_xy, s_ego = track, path.project(track)[0]
+        ego_xy, s_ego = track, ego_arc_length(path, track, kept)
     profile = StreetProfile(
         sidewalk_left=rng.uniform(1.8, 3.2),
         sidewalk_right=rng.uniform(1.8, 3.0),
@@ -302,11 +347,14 @@ def street_scene(  # noqa: C901
         s += span + rng.uniform(10, 40)
     ground = StreetGround(path, center, profile, np.array(parking).reshape(-1, 2), rng)
     ids = iter(range(1, 1 << 15))
-    static: list[Shape] = []
-    agents: list[Agent] = []
+    laid: list[tuple[Placement, list[Shape]]] = []  # static things, in the order they are drawn
+    parked: list[tuple[Placement, Agent]] = []
 
     def gz(xy):
         return float(np.nan_to_num(ground.height_at(np.array([xy[0]]), np.array([xy[1]]))[0]))
+
+    def lay(s: float, shapes: list[Shape], base: list[Shape] | None = None) -> None:
+        laid.append((Placement(float(s), footprint(shapes), footprint(base or shapes)), shapes))
 
     for side in (-1, 1):
         walk = profile.sidewalk_left if side > 0 else profile.sidewalk_right
@@ -321,47 +369,44 @@ def street_scene(  # noqa: C901
             lat = center + side * (edge + setback + depth / 2)
             xy = path.offset(np.array([mid]), lat)[0]
             yaw = float(path.heading_at(np.array([mid]))[0])
-            static.append(
-                Shape(
-                    BOX,
-                    np.array([*xy, gz(xy) + height / 2 - 0.3]),
-                    np.array([length, depth, height]),
-                    yaw,
-                    BUILDING,
-                    0,
-                    rng.uniform(0.2, 0.5),
-                )
+            facade = Shape(
+                BOX,
+                np.array([*xy, gz(xy) + height / 2 - 0.3]),
+                np.array([length, depth, height]),
+                yaw,
+                BUILDING,
+                0,
+                rng.uniform(0.2, 0.5),
             )
+            lay(mid, [facade])
             front = rng.random()
             if front < 0.25:  # a fence in front of some buildings
                 fxy = path.offset(np.array([mid]), center + side * (edge + 0.3))[0]
-                static.append(
-                    Shape(
-                        BOX,
-                        np.array([*fxy, gz(fxy) + 0.6]),
-                        np.array([length, 0.08, 1.2]),
-                        yaw,
-                        FENCE,
-                        0,
-                        0.3,
-                        porosity=0.3,
-                    )
+                fence = Shape(
+                    BOX,
+                    np.array([*fxy, gz(fxy) + 0.6]),
+                    np.array([length, 0.08, 1.2]),
+                    yaw,
+                    FENCE,
+                    0,
+                    0.3,
+                    porosity=0.3,
                 )
+                lay(mid, [fence])
             elif front < 0.55:  # or a hedge
                 hh = rng.uniform(0.8, 2.2)
                 hxy = path.offset(np.array([mid]), center + side * (edge + 0.6))[0]
-                static.append(
-                    Shape(
-                        BOX,
-                        np.array([*hxy, gz(hxy) + hh / 2]),
-                        np.array([length * rng.uniform(0.6, 1.0), 0.9, hh]),
-                        yaw,
-                        VEGETATION,
-                        0,
-                        rng.uniform(0.3, 0.6),
-                        porosity=0.15,
-                    )
+                hedge = Shape(
+                    BOX,
+                    np.array([*hxy, gz(hxy) + hh / 2]),
+                    np.array([length * rng.uniform(0.6, 1.0), 0.9, hh]),
+                    yaw,
+                    VEGETATION,
+                    0,
+                    rng.uniform(0.3, 0.6),
+                    porosity=0.15,
                 )
+                lay(mid, [hedge])
             s += length + (rng.uniform(1, 5) if rng.random() < 0.85 else rng.uniform(8, 20))
         # a second row of buildings behind the first: what a real street shows through its gaps
         s = s_lo + rng.uniform(0, 10)
@@ -371,17 +416,16 @@ def street_scene(  # noqa: C901
             lat = center + side * (edge + rng.uniform(20, 32) + depth / 2)
             xy = path.offset(np.array([mid]), lat)[0]
             yaw = float(path.heading_at(np.array([mid]))[0])
-            static.append(
-                Shape(
-                    BOX,
-                    np.array([*xy, gz(xy) + height / 2 - 0.5]),
-                    np.array([length, depth, height]),
-                    yaw,
-                    BUILDING,
-                    0,
-                    rng.uniform(0.2, 0.5),
-                )
+            back = Shape(
+                BOX,
+                np.array([*xy, gz(xy) + height / 2 - 0.5]),
+                np.array([length, depth, height]),
+                yaw,
+                BUILDING,
+                0,
+                rng.uniform(0.2, 0.5),
             )
+            lay(mid, [back])
             s += length + rng.uniform(1, 8)
         # trees and bushes on the terrain strip, poles and signs at the curb
         s = s_lo + rng.uniform(0, 8)
@@ -391,13 +435,14 @@ def street_scene(  # noqa: C901
             z = gz(xy)
             if rng.random() < 0.75:
                 trunk_h, r = rng.uniform(1.8, 3.5), rng.uniform(0.12, 0.3)
-                static.append(
-                    Shape(CYLINDER, np.array([*xy, z + trunk_h / 2]), np.array([r, r, trunk_h]), 0.0, TRUNK, 0, 0.35)
+                trunk = Shape(
+                    CYLINDER, np.array([*xy, z + trunk_h / 2]), np.array([r, r, trunk_h]), 0.0, TRUNK, 0, 0.35
                 )
+                crowns = []
                 for _ in range(rng.integers(2, 6)):
                     rad = rng.uniform(1.2, 3.2)
                     off = rng.normal(0, 0.8, 2)
-                    static.append(
+                    crowns.append(
                         Shape(
                             ELLIPSOID,
                             np.array([xy[0] + off[0], xy[1] + off[1], z + trunk_h + rad * 0.7]),
@@ -409,39 +454,33 @@ def street_scene(  # noqa: C901
                             porosity=0.25,
                         )
                     )
+                lay(s, [trunk, *crowns], base=[trunk])  # a crown may hang over a road
             else:
                 rad = rng.uniform(0.5, 1.4)
-                static.append(
-                    Shape(
-                        ELLIPSOID,
-                        np.array([*xy, z + rad * 0.6]),
-                        np.array([rad * 1.4, rad * 1.4, rad]),
-                        0.0,
-                        VEGETATION,
-                        0,
-                        rng.uniform(0.3, 0.6),
-                        porosity=0.2,
-                    )
+                bush = Shape(
+                    ELLIPSOID,
+                    np.array([*xy, z + rad * 0.6]),
+                    np.array([rad * 1.4, rad * 1.4, rad]),
+                    0.0,
+                    VEGETATION,
+                    0,
+                    rng.uniform(0.3, 0.6),
+                    porosity=0.2,
                 )
+                lay(s, [bush])
             s += rng.uniform(3, 9)
         s = s_lo + rng.uniform(0, 20)
         while s < s_hi:
             xy = path.offset(np.array([s]), center + side * (profile.curb + 0.4))[0]
             z = gz(xy)
             h = rng.uniform(4, 8)
-            static.append(Shape(CYLINDER, np.array([*xy, z + h / 2]), np.array([0.1, 0.1, h]), 0.0, POLE, 0, 0.5))
+            pole = [Shape(CYLINDER, np.array([*xy, z + h / 2]), np.array([0.1, 0.1, h]), 0.0, POLE, 0, 0.5)]
             if rng.random() < 0.3:
-                static.append(
-                    Shape(
-                        BOX,
-                        np.array([*xy, z + h + 0.35]),
-                        np.array([0.05, 0.7, 0.7]),
-                        float(path.heading_at(np.array([s]))[0]),
-                        SIGN,
-                        0,
-                        0.9,
-                    )
+                heading = float(path.heading_at(np.array([s]))[0])
+                pole.append(
+                    Shape(BOX, np.array([*xy, z + h + 0.35]), np.array([0.05, 0.7, 0.7]), heading, SIGN, 0, 0.9)
                 )
+            lay(s, pole)
             s += rng.uniform(15, 40)
         # parked cars along the parking strips
         for s0, s1 in parking:
@@ -451,8 +490,14 @@ def street_scene(  # noqa: C901
                 length = shapes[0].size[0]
                 if rng.random() < 0.65:
                     lat = center + side * (profile.road_half_width + profile.strip_width / 2)
-                    agents.append(Agent(next(ids), CAR, shapes, Motion(path, s + length / 2, lat, 0.0)))
+                    car = Agent(next(ids), CAR, shapes, Motion(path, s + length / 2, lat, 0.0))
+                    where = _parked_footprint(car)
+                    parked.append((Placement(s + length / 2, where, where, parked=True), car))
                 s += length + rng.uniform(0.6, 5)
+    roads = Roads(path, center, profile.road_half_width, profile.curb)
+    keep = one_street([p for p, _ in laid] + [p for p, _ in parked], roads, CLAIM_MARGIN)
+    static = [sh for (_, shapes), k in zip(laid, keep[: len(laid)], strict=True) if k for sh in shapes]
+    agents = [car for (_, car), k in zip(parked, keep[len(laid) :], strict=True) if k]
 
     t_end = dt * n_scans
     ego_speed = np.diff(s_ego) / dt if len(s_ego) > 1 else np.array([0.0])
