@@ -75,7 +75,21 @@ def importance_points(
     uniformly (with replacement) among ``valid_voxels`` (m,), the round(``importance`` × K) where
     query n's logit is nearest 0 (uncertainty −|logit|, read without gradient), then K − that many
     drawn uniformly. K' = K; when K ≥ m, K' = m: every valid voxel once, in order, for every query."""
-    m, n, k = len(valid_voxels), len(queries), ps.points
+    return importance_points_of(rng, query_rows(logits.detach(), queries), valid_voxels, ps)
+
+
+def query_rows(logits: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
+    """(N, M) the logits (M, Q) of ``queries`` (N,) as contiguous rows: the samplers' gathers then
+    read along one row each (measured: random reads across the (M, Q) array, by 2-D indexing or one
+    flat gather, are several times slower on a CPU)."""
+    return logits.t().index_select(0, queries).contiguous()
+
+
+def importance_points_of(
+    rng: np.random.Generator, rows: torch.Tensor, valid_voxels: torch.Tensor, ps: PointSampling
+) -> torch.Tensor:
+    """:func:`importance_points` on the queries' rows (N, M) (:func:`query_rows`, without gradient)."""
+    m, n, k = len(valid_voxels), rows.shape[0], ps.points
     dev = valid_voxels.device
     if k >= m:
         return valid_voxels[None, :].expand(n, m)
@@ -83,11 +97,11 @@ def importance_points(
     n_cand = max(int(round(ps.oversample * k)), n_imp)
     parts = []
     if n_imp > 0:
-        cand = valid_voxels[torch.as_tensor(rng.integers(0, m, size=(n, n_cand)), device=dev)]
-        uncertainty = -logits.detach()[cand, queries[:, None]].abs()
+        cand = valid_voxels.take(torch.as_tensor(rng.integers(0, m, size=(n, n_cand)), device=dev))
+        uncertainty = -rows.gather(1, cand).abs()
         parts.append(cand.gather(1, uncertainty.topk(n_imp, dim=1, sorted=False).indices))
     if k - n_imp > 0:
-        parts.append(valid_voxels[torch.as_tensor(rng.integers(0, m, size=(n, k - n_imp)), device=dev)])
+        parts.append(valid_voxels.take(torch.as_tensor(rng.integers(0, m, size=(n, k - n_imp)), device=dev)))
     return torch.cat(parts, dim=1)
 
 
@@ -96,8 +110,8 @@ def sampled_cost(logits: torch.Tensor, masks: torch.Tensor, points: torch.Tensor
     by m / K (``m`` the valid voxels); without gradient. Equals ``losses.pairwise_cost`` over the
     valid voxels when ``points`` are all of them."""
     with torch.no_grad():
-        x = logits.detach()[points]  # (K, Q)
-        y = masks[:, points]  # (I, K)
+        x = logits.detach().index_select(0, points)  # (K, Q)
+        y = masks.index_select(1, points)  # (I, K)
         k = max(len(points), 1)
         scale = m / k
         bce = (F.softplus(-x).T @ y.T + F.softplus(x).T @ (1.0 - y).T) / k
@@ -117,15 +131,18 @@ def sampled_mask_losses(
     cls: bool,
     alpha: float,
     eps: float,
+    query_logits: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(Dice, BCE) per matched pair j (query ``q_idx[j]``, instance ``k_idx[j]``), each (N,), on that
     pair's voxels ``points[j]`` (N, K): BCE = Σ w·bce / K, Dice = 1 − (2s·Σ w·p·y + 1) / (s·Σp + s·Σy + 1),
     s = m / K, w the CLS weights (max(ε, 1 − α(1 − sg(p))) on positives, 1 elsewhere; all 1 without
-    CLS), as ``losses.matched_mask_losses``."""
+    CLS), as ``losses.matched_mask_losses``. ``query_logits``: :func:`query_rows` of ``q_idx``,
+    with gradient, when the caller has them."""
     k = max(points.shape[1], 1)
     scale = m / k
-    x = logits[points, q_idx[:, None]]  # (N, K): only these entries get a gradient
-    y = masks[k_idx[:, None], points]
+    rows = query_rows(logits, q_idx) if query_logits is None else query_logits
+    x = rows.gather(1, points)  # (N, K): only these entries get a gradient
+    y = masks.index_select(0, k_idx).gather(1, points)
     prob = x.sigmoid()
     if cls:
         w = torch.where(y > 0.5, torch.clamp(1.0 - alpha * (1.0 - prob.detach()), min=eps), torch.ones_like(y))

@@ -34,7 +34,8 @@ from .loss_sampling import (
     BCE_COST,
     DICE_COST,
     PointSampling,
-    importance_points,
+    importance_points_of,
+    query_rows,
     sampled_cost,
     sampled_mask_losses,
     uniform_points,
@@ -385,8 +386,9 @@ def sampled_scan_loss(
             n = min(logits.shape[1], k_inst)
             qi = torch.as_tensor(q_idx, device=logits.device)
             ki = torch.as_tensor(k_idx, device=logits.device)
-            points = importance_points(rng, logits, qi, valid_voxels, ps)
-            dice, bce = sampled_mask_losses(logits, tgt.masks, qi, ki, points, m, sw.cls, sw.alpha, sw.eps)
+            rows = query_rows(logits, qi)  # (N, M), with gradient: both samplers read along rows
+            points = importance_points_of(rng, rows.detach(), valid_voxels, ps)
+            dice, bce = sampled_mask_losses(logits, tgt.masks, qi, ki, points, m, sw.cls, sw.alpha, sw.eps, rows)
             total = total + (a_norm[ki] * (dice + bce)).sum() / n
             total = total + unmatched_bce(logits, tgt.valid, q_idx, sw.unmatched) / n
             dice_sum += float(dice.detach().mean())
