@@ -112,8 +112,8 @@ class TrainParams(StageParams):
     # mask_points voxels, mask_importance of them the least certain of mask_oversample × as many drawn
     # uniformly, the rest uniform. 0: every voxel (the full loss, the default)
     mask_points: int = Field(0, ge=0, le=10_000_000)
-    mask_oversample: float = Field(3.0, ge=1, le=100)
-    mask_importance: float = Field(0.75, ge=0, le=1)
+    mask_oversample: float = Field(3.0, ge=1, le=100)  # candidates per point of the importance draw (Mask2Former's 3)
+    mask_importance: float = Field(0.75, ge=0, le=1)  # share of the points that are the least certain candidates
     cls: bool = True  # DWL confidence weights
     mwdo: bool = True  # DWL motion weights
     consistency: bool = True  # time-consistency KL
