@@ -31,15 +31,13 @@ sys.path.insert(0, str(HERE))
 
 def _worker(kind: str, root: str, store: str, out: str) -> None:
     from sft3d.app.project import Options, open_pipeline
-    from sft3d.io.ragged import RaggedGroup
 
     pipe = open_pipeline(Options(store=store, root=root))
     t0 = time.perf_counter()
     digest_s = 0.0
     if kind == "sft3d":
         pipe.run("cluster")
-        g = RaggedGroup(pipe.artifact("cluster").unit_dir("00/w0000") / "segments.zarr")
-        labels = g["segment"]
+        labels = pipe.reader("cluster").segments("00/w0000")["segment"]
         # what the digests of the units it wrote cost (hashed at commit, recorded in each unit)
         for stage in ("aggregate", "cluster"):
             units = pipe.artifact(stage).manifest()["units"].values()
@@ -49,7 +47,7 @@ def _worker(kind: str, root: str, store: str, out: str) -> None:
 
         ds = pipe.dataset.open()
         seq = ds.sequence("00")
-        gg = RaggedGroup(pipe.artifact("ground").unit_dir("00") / "ground.zarr")
+        gg = pipe.reader("ground").group("00")  # the masks composed from the stage's units (chunked or not)
         scans = gg.attrs["scans"]
         pts = [np.fromfile(seq.scan_file(s), dtype=np.float32).reshape(-1, 4) for s in scans]
         labels = reference_window(pts, [seq.pose(s) for s in scans], gg.split("ground"), approx=(kind == "reference"))

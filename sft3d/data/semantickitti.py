@@ -267,14 +267,16 @@ class SemanticKitti(Dataset):
 RULES = EvalRules(ignore_classes=(0, 1, 52, 99), no_instance=(0, -1))
 
 # "sim": the simulator writes this layout with exact labels; the parameters are SemanticKITTI's, but
-# for ground's units: SemanticKITTI's sequences (271–4,661 scans) run in chunks of ≤ 250 scans (00–10:
-# 100 units; F1 and S_assoc^temp within 0.0003 of whole sequences, docs/results/notes/ground_chunks.md),
-# while simulated sequences stay one unit each (a chunk_scans in their fingerprints would change every
-# recorded model's fingerprint for sequences ≤ 250 scans that no chunk would split).
+# for the units: SemanticKITTI's sequences (271–4,661 scans) run ground, validmap and objects in chunks
+# of ≤ 250 scans (00–10: 100 units each; ground's F1 and S_assoc^temp within 0.0003 of whole
+# sequences, docs/results/notes/ground_chunks.md; validmap's and objects' values equal to whole
+# sequences', docs/results/notes/chunked_units.md), while simulated sequences stay one unit each (a
+# chunk_scans in their fingerprints would change every recorded model's fingerprint for sequences
+# ≤ 250 scans that no chunk would split).
 ADAPTER = Adapter(
     name="semantickitti",
     dataset=SemanticKitti,
-    presets={"semantickitti": {"ground": {"chunk_scans": 250}}, "sim": {}},
+    presets={"semantickitti": {stage: {"chunk_scans": 250} for stage in ("ground", "validmap", "objects")}, "sim": {}},
     rules={"*": RULES},
     description="SemanticKITTI / KITTI odometry folders (and the simulator's output)",
 )
