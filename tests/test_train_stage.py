@@ -195,6 +195,7 @@ def test_online_causality(trained, sim8, carry, ids, merge, join):
     """Changing the scans after t leaves every label of scans ≤ t unchanged (the trained tiny model
     for "chain", a learned-query model for "hop"; ids by query or linked scan to scan; queries that
     claim each other merged or not; segments on one previous id joined or not)."""
+    from sft3d.ops.tracking import OnlineOptions
     from sft3d.train.modelfile import load_model
     from sft3d.train.online import segment_sequence
 
@@ -203,13 +204,14 @@ def test_online_causality(trained, sim8, carry, ids, merge, join):
     seq = pipe.dataset.open().sequence("00")
     scans = [(seq.points(s), seq.pose(s)) for s in seq.scan_ids]
     split = 1.0 if ids == "link" else 0.0  # masks split into their connected parts, linked
-    a = list(segment_sequence(model, scans, 10.0, carry=carry, ids=ids, split=split, merge=merge, join=join))
+    opts = OnlineOptions(jump=10.0, carry=carry, ids=ids, split=split, merge=merge, join=join)
+    a = list(segment_sequence(model, scans, opts))
     rng = np.random.default_rng(0)
     t = 3
     changed = scans[: t + 1] + [
         (np.asarray(p[rng.permutation(len(p))][: len(p) // 2]), pose) for p, pose in scans[t + 1 :]
     ]
-    b = list(segment_sequence(model, changed, 10.0, carry=carry, ids=ids, split=split, merge=merge, join=join))
+    b = list(segment_sequence(model, changed, opts))
     for i in range(t + 1):
         assert np.array_equal(a[i], b[i])
     assert any(len(a[i]) != len(b[i]) for i in range(t + 1, len(scans)))
@@ -219,6 +221,7 @@ def test_merge_only_joins_segments(trained):
     """Ids linked (each id one segment of a scan): merged, every scan has at most as many segments,
     each a union of unmerged ones (every unmerged segment inside one merged segment); with the
     paper's id rule, merge changes nothing (like split, it is sft3d's rule's)."""
+    from sft3d.ops.tracking import OnlineOptions
     from sft3d.train.modelfile import load_model
     from sft3d.train.online import segment_sequence
 
@@ -226,9 +229,9 @@ def test_merge_only_joins_segments(trained):
     model = load_model(pipe.reader("train").model_dir())
     seq = pipe.dataset.open().sequence("00")
     scans = [(seq.points(s), seq.pose(s)) for s in seq.scan_ids]
-    plain = list(segment_sequence(model, scans, 10.0, ids="link", merge=0.0, join=0.0))
+    plain = list(segment_sequence(model, scans, OnlineOptions(merge=0.0, join=0.0)))
     # the fixture's model trained a few steps: its masks claim little of each other's segments
-    merged = list(segment_sequence(model, scans, 10.0, ids="link", merge=0.05, join=0.0))
+    merged = list(segment_sequence(model, scans, OnlineOptions(merge=0.05, join=0.0)))
     fewer = 0
     for p, m in zip(plain, merged):
         assert len(np.unique(m)) <= len(np.unique(p))
@@ -236,7 +239,7 @@ def test_merge_only_joins_segments(trained):
         pairs = np.unique(np.stack([p, m], 1), axis=0)
         assert len(np.unique(pairs[:, 0])) == len(pairs)  # each unmerged segment in one merged segment
     assert fewer > 0  # the trained model's queries do claim each other somewhere
-    by_query = [list(segment_sequence(model, scans, 10.0, ids="query", merge=m)) for m in (0.0, 0.05)]
+    by_query = [list(segment_sequence(model, scans, OnlineOptions(ids="query", merge=m))) for m in (0.0, 0.05)]
     assert all(np.array_equal(a, b) for a, b in zip(*by_query))
 
 
@@ -246,6 +249,7 @@ def test_hop_and_chain_hand_over(trained):
     queries, so the labels may differ."""
     import torch
 
+    from sft3d.ops.tracking import OnlineOptions
     from sft3d.train.data import make_input
     from sft3d.train.online import segment_sequence
 
@@ -253,8 +257,8 @@ def test_hop_and_chain_hand_over(trained):
     model = _unit_model()
     seq = pipe.dataset.open().sequence("00")
     scans = [(seq.points(s), seq.pose(s)) for s in seq.scan_ids[:4]]
-    chain = list(segment_sequence(model, scans, 10.0, carry="chain", ids="query"))
-    hop = list(segment_sequence(model, scans, 10.0, carry="hop", ids="query"))
+    chain = list(segment_sequence(model, scans, OnlineOptions(carry="chain", ids="query")))
+    hop = list(segment_sequence(model, scans, OnlineOptions(carry="hop", ids="query")))
     assert np.array_equal(chain[0], hop[0]) and np.array_equal(chain[1], hop[1])
     # hop on scan 2 is exactly the pair (scan 1 from the learned queries → scan 2)
     with torch.no_grad():
@@ -271,13 +275,14 @@ def test_hop_and_chain_hand_over(trained):
 def test_hop_needs_learned_queries(trained):
     """With FPS-seeded queries a slot means another place on every scan: "hop" would renumber every
     object on every scan, so it is refused in one line."""
+    from sft3d.ops.tracking import OnlineOptions
     from sft3d.train.modelfile import load_model
     from sft3d.train.online import segment_sequence
 
     pipe, _ = trained
     model = load_model(pipe.reader("train").model_dir())
     with pytest.raises(ValueError, match="carry 'hop' needs learned queries"):
-        next(segment_sequence(model, [], 10.0, carry="hop"))
+        next(segment_sequence(model, [], OnlineOptions(carry="hop")))
 
 
 def test_infer_without_model_and_with_a_bad_model(sim8, tmp_path):

@@ -22,6 +22,7 @@ from pydantic import Field
 from ..errors import PipelineError
 from ..io.ragged import RaggedGroup, RaggedParts, RaggedWriter, offsets_from_counts
 from ..ops.chunk_ids import chunk_id_map
+from ..ops.tracking import OnlineOptions
 from ..params import StageParams
 from ..pipeline.stage import Reader, StageContext
 from .common import chunk_bounds, parse_unit, units_on_disk
@@ -85,6 +86,22 @@ class OnlineParams(StageParams):
     # chunk is new). The first chunk has none before it. docs/results/notes/infer_chunks.md: how near
     # the whole sequence's scores chunks come.
     warmup_scans: int = Field(20, ge=0, le=100_000)
+
+    def options(self) -> OnlineOptions:
+        """The online run's options (the model's hand-over and the tracker's), as the kernels take them."""
+        return OnlineOptions(
+            jump=self.jump,
+            carry=self.carry,
+            reseed=self.reseed,
+            ids=self.ids,
+            link_iou=self.link_iou,
+            link_radius=self.link_radius,
+            link_memory=self.link_memory,
+            split=self.split,
+            merge=self.merge,
+            join=self.link_join,
+            join_cell=self.link_join_cell,
+        )
 
 
 class LabelsReader(Reader):
@@ -232,7 +249,7 @@ def label_sequence(ctx: StageContext, p: OnlineParams, model: Any, unit: str, ou
     born, seconds = 0, {"warmup": 0.0, "own": 0.0}
     own_set = set(own)
     t0 = time.perf_counter()
-    for i, labels in enumerate(segment_sequence(model, stream(), *_segment_args(p))):
+    for i, labels in enumerate(segment_sequence(model, stream(), p.options(), p.device)):
         if names[i] in own_set:
             ids.update(np.unique(labels[labels > 0]).tolist())
             writer.add(track=labels)
@@ -269,24 +286,6 @@ def label_sequence(ctx: StageContext, p: OnlineParams, model: Any, unit: str, ou
         stats["chunk"] = chunk
         stats["timing"]["warmup_s"] = round(seconds["warmup"], 3)
     return stats
-
-
-def _segment_args(p: OnlineParams) -> tuple:
-    """``segment_sequence``'s options after the model and the scans, from the parameters."""
-    return (
-        p.jump,
-        p.device,
-        p.carry,
-        p.reseed,
-        p.ids,
-        p.link_iou,
-        p.link_radius,
-        p.link_memory,
-        p.split,
-        p.merge,
-        p.link_join,
-        p.link_join_cell,
-    )
 
 
 def _write_shared(path: Path, shared: list[tuple[str, np.ndarray]], attrs: dict) -> None:

@@ -30,7 +30,7 @@ from ..pipeline.store import redo_hint
 from .data import ScanInput, ScanSource, VoxelTargets, make_input, voxel_targets
 from .losses import LossSwitches, NonFiniteLoss, ScanTargets, displacements, pair_consistency, scan_loss
 from .model import ModelConfig, OnlineSegmenter, VoxelBatch, build_model
-from .online import HandOver
+from .online import HandOver, forward_handing_over
 from .sampler import FtsConfig, Sample, draw_step, step_rng
 from .scan_cache import ScanCache
 
@@ -264,11 +264,7 @@ class Trainer:
 
     def _run(self, prep: Prepared, hand: list[HandOver] | None = None):
         """:meth:`_forward` on a prepared batch."""
-        vb, poses = prep.vb, prep.poses
-        feats = self.model.encode(vb)
-        preds = self.model.decode(vb, feats, [h.inputs(pose) for h, pose in zip(hand, poses)] if hand else None)
-        for b, h in enumerate(hand or ()):
-            h.update(preds[b].layers[-1], preds[b].queries, poses[b], vb.point_to_voxel[b])
+        preds = forward_handing_over(self.model, prep.vb, hand, prep.poses)
         targets = [target_tensors(vt, self.device) for vt in prep.targets]
         return preds, targets
 
