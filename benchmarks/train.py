@@ -72,6 +72,12 @@ def _targets(seq):
     return out
 
 
+def _threads() -> int:
+    """Torch's threads in a measurement: 2 (this machine's cores), or SFT3D_BENCH_THREADS (e.g. 1 when
+    another job holds a core: two spinning OpenMP threads on one free core cost several times more)."""
+    return int(os.environ.get("SFT3D_BENCH_THREADS", min(2, os.cpu_count() or 1)))
+
+
 def bar14_unit() -> float:
     """Seconds of 20 dense 512² float32 matmuls, the fastest of 15 timings (the bar-14 unit)."""
     import torch
@@ -159,7 +165,7 @@ def make_trainer(a, workload: str, pairs: bool, steps: int, mask_points: int):
 def measure_train(a, workload: str, pairs: bool, mask_points: int, queue) -> None:
     import torch
 
-    torch.set_num_threads(min(2, os.cpu_count() or 1))
+    torch.set_num_threads(_threads())
     unit = bar14_unit()
     tr = make_trainer(a, workload, pairs, a.steps + 2, mask_points)
     tr.train_step()
@@ -190,7 +196,7 @@ def measure_infer(root: str, preset: str, device: str, ids: str, queue) -> None:
     from sft3d.train.model import MODEL_PRESETS, build_model, n_parameters
     from sft3d.train.online import segment_sequence
 
-    torch.set_num_threads(min(2, os.cpu_count() or 1))
+    torch.set_num_threads(_threads())
     scans, _ = _scans(Path(root))
     torch.manual_seed(0)
     model = build_model(MODEL_PRESETS[preset]).to(device).eval()
@@ -287,7 +293,9 @@ def against(a) -> None:
                     print(f"# round {r + 1}/{a.rounds} {what} {name}: {v:.3f} s{extra}", flush=True)
     from sft3d.train import cpu_kernels
 
-    print(f"\nhere: {cpu_kernels.describe()}; {time.strftime('%Y-%m-%d %H:%M')}, load {os.getloadavg()[0]:.1f}")
+    print(
+        f"\nhere: {cpu_kernels.describe()}; {time.strftime('%Y-%m-%d %H:%M')}, load {os.getloadavg()[0]:.1f}, {_threads()} threads"
+    )
     names = [n for n, _, _ in arms]
     head = " | ".join(names)
     ratios = " | ".join(f"{a.against} / {n}" for n in names[1:])
@@ -315,7 +323,7 @@ def profile(a) -> None:
 
     from sft3d.train import loop
 
-    torch.set_num_threads(min(2, os.cpu_count() or 1))
+    torch.set_num_threads(_threads())
     unit = bar14_unit()
     print(f"bar-14 unit {unit * 1e3:.1f} ms; mask_points {a.mask_points}; load {os.getloadavg()[0]:.1f}")
     print(
