@@ -141,7 +141,7 @@ def sampled_mask_losses(
     k = max(points.shape[1], 1)
     scale = m / k
     rows = query_rows(logits, q_idx) if query_logits is None else query_logits
-    x = rows.gather(1, points)  # (N, K): only these entries get a gradient
+    x = rows.gather(1, points)  # (N, K); the gradient goes back through the (N, M) rows
     y = masks.index_select(0, k_idx).gather(1, points)
     prob = x.sigmoid()
     if cls:
