@@ -227,6 +227,15 @@ def _run(fn, *args):
     return out
 
 
+def _in_child(fn, *args) -> None:
+    """``fn(*args)`` in a fresh (spawned) process; a failure stops the benchmark."""
+    p = mp.get_context("spawn").Process(target=fn, args=args)
+    p.start()
+    p.join()
+    if p.exitcode:
+        raise SystemExit(f"{fn.__name__} failed (exit code {p.exitcode})")
+
+
 MEASURES = {
     "real-single": lambda a, q: measure_train(a, "real", False, a.mask_points, q),
     "real-pair": lambda a, q: measure_train(a, "real", True, a.mask_points, q),
@@ -422,7 +431,9 @@ def main() -> None:
         MEASURES[a.measure](a, _Put())
         return
     if "sim" in a.workloads:
-        prepare_sim(Path(a.sim_root), Path(a.sim_store))
+        # in a child: a process's peak RSS starts from its parent's at the fork, and the pipeline's
+        # would otherwise be every later measurement's floor
+        _in_child(prepare_sim, Path(a.sim_root), Path(a.sim_store))
     if a.profile:
         profile(a)
         return
