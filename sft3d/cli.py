@@ -81,17 +81,50 @@ def _global_options(f):
     return f
 
 
+class ConfigOption(click.Option):
+    """A command's option for one configuration parameter (``config_param``, e.g. ``synth.mode``). It has
+    no default of its own: given, it is one more ``--set`` (after the command's ``--set``s, so it wins);
+    not given, the configuration decides (stage default → dataset preset → ``--config`` → ``--set``),
+    as it does for every other command that reads that parameter."""
+
+    def __init__(self, param_decls, *, config_param: str, **attrs):
+        if attrs.get("default") is not None:
+            raise TypeError(f"{config_param}: a configuration option has no default of its own")
+        help_text = attrs.pop("help", "")
+        attrs["help"] = f"{help_text} [default: the configuration's {config_param}]".strip()
+        super().__init__(param_decls, default=None, **attrs)
+        self.config_param = config_param
+
+
+def config_option(*param_decls: str, param: str, **attrs):
+    """``@click.option`` for configuration parameter ``param`` (see :class:`ConfigOption`)."""
+    return click.option(*param_decls, cls=ConfigOption, config_param=param, **attrs)
+
+
+def _config_sets(ctx: click.Context, kwargs: dict) -> tuple[str, ...]:
+    """The ``--set``s of the command's configuration options that were given (taken out of ``kwargs``)."""
+    sets = []
+    for p in ctx.command.params:
+        if isinstance(p, ConfigOption) and p.name is not None:
+            value = kwargs.pop(p.name)
+            if value is not None:
+                sets.append(f"{p.config_param}={value}")
+    return tuple(sets)
+
+
 def with_options(f):
     """Collect the global options of a command into one ``Options`` passed as ``opts`` (command-level
-    values over those given before the command name)."""
+    values over those given before the command name; the command's configuration options as ``--set``s
+    after them)."""
 
     @_global_options
     @click.pass_context
     @functools.wraps(f)
     def wrapper(ctx, store, dataset, root, sequences, config_file, sets, **kwargs):
         on_bad = kwargs.pop("on_bad_scan", "fail")
+        own = _config_sets(ctx, kwargs)
         mine = Options(store, dataset, root, sequences, config_file, tuple(sets), on_bad)
-        return f(mine.merged(ctx.obj or Options()), **kwargs)
+        return f(mine.merged(ctx.obj or Options()).with_sets(own), **kwargs)
 
     return wrapper
 
@@ -489,24 +522,22 @@ def pseudolabels(opts, out_dir, fmt, force, spec, as_json):
 
 
 @main.command()
-@click.option(
+@config_option(
     "--mode",
+    param="synth.mode",
     type=click.Choice(["paper", "scene"]),
-    default="paper",
-    show_default=True,
     help="paper: base ground + objects at their recorded place (SFT3D's PCSS); scene: whole base scene, "
     "objects on random valid cells with random yaw and scale (sft3d's extension).",
 )
-@click.option(
+@config_option(
     "--n-objects",
+    param="synth.n_objects",
     type=int,
-    default=600,
-    show_default=True,
     help="paper mode: at most this many objects per scan (N_s); scene mode: objects tried per sequence.",
 )
-@click.option("--n-sequences", "n_synth", type=int, default=1, show_default=True, help="Synthetic sequences to build.")
-@click.option("--length", type=int, default=40, show_default=True, help="Scans per synthetic sequence.")
-@click.option("--seed", type=int, default=0, show_default=True)
+@config_option("--n-sequences", param="synth.n_sequences", type=int, help="Synthetic sequences to build.")
+@config_option("--length", param="synth.length", type=int, help="Scans per synthetic sequence.")
+@config_option("--seed", param="synth.seed", type=int, help="Same seed, same sequences.")
 @click.option(
     "--out",
     "out_dir",
@@ -517,21 +548,24 @@ def pseudolabels(opts, out_dir, fmt, force, spec, as_json):
 @executor_options
 @json_option
 @with_options
-def synth(opts, mode, n_objects, n_synth, length, seed, out_dir, spec, as_json):
+def synth(opts, out_dir, spec, as_json):
     """Build synthetic sequences: database objects pasted collision-free into base windows.
 
-    --sequences picks the base dataset's sequences, as for every command.
+    Without options they are the configuration's (synth.*: the ones `sft3d train` trains on, scene mode
+    by default); each option, like --set synth.PARAM=VALUE, changes one parameter. --sequences picks
+    the base dataset's sequences, as for every command.
 
     \b
     Example:
+        sft3d synth --root data/sim
         sft3d synth --n-objects 600 --n-sequences 2 --length 40 --seed 0 --root data/sim
-        sft3d synth --mode scene --n-objects 600 --root data/sim
+        sft3d synth --mode paper --n-objects 600 --root data/sim
     """
     from .app.synth import synth as run_synth
     from .pipeline.progress import progress_for
 
     with progress_for(as_json) as progress:
-        summary = run_synth(opts, n_objects, n_synth, length, seed, spec, progress, out_dir, mode)
+        summary = run_synth(opts, spec, progress, out_dir)
     if as_json:
         click.echo(json.dumps(summary, indent=2))
         return
@@ -721,23 +755,20 @@ def view(opts, stage, sequence, scans, out_path, beside_gt, show_validmap, show_
 
 
 @main.command()
-@click.option(
+@config_option(
     "--preset",
+    param="train.preset",
     type=click.Choice(["tiny", "paper"]),
-    default=None,
-    help="Model size: tiny (CPU, 0.3 m voxels) or paper (GPU, 0.15 m) [default: train.preset, tiny].",
+    help="Model size: tiny (CPU, 0.3 m voxels) or paper (GPU, 0.15 m).",
 )
-@click.option(
-    "--steps",
-    type=click.IntRange(min=1),
-    default=None,
-    help="Optimisation steps over both stages, at least 1 [default: train.steps].",
+@config_option(
+    "--steps", param="train.steps", type=click.IntRange(min=1), help="Optimisation steps over both stages, at least 1."
 )
-@click.option("--device", default=None, help="cpu or cuda [default: train.device, cpu].")
+@config_option("--device", param="train.device", help="cpu or cuda.")
 @executor_options
 @json_option
 @with_options
-def train(opts, preset, steps, device, spec, as_json):
+def train(opts, spec, as_json):
     """Train the online segmenter on the pseudo-labels (and synthetic sequences), resumably.
 
     Runs whatever is missing upstream (ground … link, validmap, objects, synth) first, with -j workers;
@@ -751,11 +782,8 @@ def train(opts, preset, steps, device, spec, as_json):
     from .app.training import train as run_train
     from .pipeline.progress import progress_for
 
-    sets = tuple(
-        f"train.{k}={v}" for k, v in (("preset", preset), ("steps", steps), ("device", device)) if v is not None
-    )
     with progress_for(as_json) as progress:
-        summary = run_train(opts.with_sets(sets), progress, spec)
+        summary = run_train(opts, progress, spec)
     if as_json:
         click.echo(json.dumps(summary, indent=2))
         return
@@ -775,11 +803,11 @@ def train(opts, preset, steps, device, spec, as_json):
     default=None,
     help="A model folder from `sft3d export train` [default: this store's trained model].",
 )
-@click.option("--device", default=None, help="cpu or cuda [default: infer.device, cpu].")
+@config_option("--device", param="infer.device", help="cpu or cuda.")
 @executor_options
 @json_option
 @with_options
-def infer(opts, model_dir, device, spec, as_json):
+def infer(opts, model_dir, spec, as_json):
     """Run a trained model online over every sequence (scan t sees only scans up to t) and score it.
 
     Writes labels in the schema of `link`, so eval, export, view and compare read them the same way.
@@ -792,7 +820,7 @@ def infer(opts, model_dir, device, spec, as_json):
     from .pipeline.progress import progress_for
 
     model = str(Path(model_dir).resolve()) if model_dir else None
-    sets = tuple(f"infer.{k}={v}" for k, v in (("model", model), ("device", device)) if v)
+    sets = (f"infer.model={model}",) if model else ()
     with progress_for(as_json) as progress:
         res = run_infer(opts.with_sets(sets), progress, spec)
     if res.note:

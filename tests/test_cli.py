@@ -309,3 +309,116 @@ def test_eval_oracle_ids_scores_the_same_segments_with_perfect_association(cli, 
     assert c["pred"]["s_assoc_temp"] >= c["against"]["s_assoc_temp"] - 1e-12
     r = cli("eval", "--pred-stage", "link", "--oracle-ids", "--against", "link", expect=2)
     assert "no --against" in r.output
+
+
+# -- a command's options default to the configuration (issue 45, item 7) ------------------------------
+
+
+def _synth_store(sim6_pipeline, tmp_path):
+    """A copy of the shared finished sim6 store (its synth: conftest.SIM6_SETS, paper mode)."""
+    import shutil
+
+    store = tmp_path / "store"
+    shutil.copytree(sim6_pipeline.store.root, store)
+    return store
+
+
+def test_synth_without_options_builds_what_train_trains_on(sim6, sim6_pipeline, tmp_path):
+    from sft3d.app.project import Options, open_pipeline
+
+    store = _synth_store(sim6_pipeline, tmp_path)
+    agg = ("aggregate.window=3", "aggregate.stride=3")
+    r = CliRunner().invoke(
+        main, ["synth", "--root", str(sim6), "--store", str(store), "--json", "--set", agg[0], "--set", agg[1]]
+    )
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.output)
+    train = open_pipeline(Options(store=str(store), root=str(sim6), sets=agg))
+    assert "synth" in train.closure("train")
+    # the configuration's synth (scene mode, one sequence), not literals of the command's own
+    assert summary["mode"] == train.params["synth"].mode == "scene"
+    assert summary["n_sequences"] == train.params["synth"].n_sequences == 1
+    assert summary["path"] == str(train.artifact("synth").path) and train.artifact("synth").is_complete()
+
+
+def test_a_synth_table_in_the_config_file_holds_unless_an_option_says_otherwise(sim6, sim6_pipeline, tmp_path):
+    from sft3d.app.project import Options, open_pipeline
+
+    store = _synth_store(sim6_pipeline, tmp_path)
+    cfg = tmp_path / "run.toml"
+    # conftest.SIM6_SETS as a file: the shared store's synth artifact, already built
+    cfg.write_text(
+        '[aggregate]\nwindow = 3\nstride = 3\n\n[synth]\nmode = "paper"\nn_objects = 150\nlength = 6\nn_sequences = 2\n'
+    )
+    base = ["--root", str(sim6), "--store", str(store), "--config", str(cfg), "--json"]
+    r = CliRunner().invoke(main, ["synth", *base])
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.output)
+    assert (summary["mode"], summary["n_sequences"]) == ("paper", 2)
+    assert summary["path"].endswith(sim6_pipeline.fingerprint("synth")[:12])
+    # an explicit option wins over the file (and over --set, given before it): one sequence, the rest the file's
+    r = CliRunner().invoke(main, ["synth", *base, "--set", "synth.n_sequences=2", "--n-sequences", "1"])
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.output)
+    assert (summary["mode"], summary["n_sequences"]) == ("paper", 1)
+    expected = open_pipeline(Options(store=str(store), root=str(sim6), config=str(cfg), sets=("synth.n_sequences=1",)))
+    assert expected.params["synth"].n_objects == 150 and expected.params["synth"].length == 6
+    assert summary["path"] == str(expected.artifact("synth").path)
+
+
+_OPENED: list[str] = []
+
+
+def _count_opens(event: str, args: tuple) -> None:
+    if event == "open" and isinstance(args[0], str):
+        _OPENED.append(args[0])
+
+
+def test_the_config_file_is_read_once_per_command(sim6, sim6_pipeline, tmp_path):
+    import sys
+
+    store = _synth_store(sim6_pipeline, tmp_path)
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(
+        '[aggregate]\nwindow = 3\nstride = 3\n\n[synth]\nmode = "paper"\nn_objects = 150\nlength = 6\nn_sequences = 2\n'
+    )
+    base = ["--root", str(sim6), "--store", str(store), "--config", str(cfg)]
+    sys.addaudithook(_count_opens)  # every open() of the process, as the interpreter reports it
+    for args in (["synth", *base, "--out", str(tmp_path / "out")], ["run", "synth", "-q", *base], ["status", *base]):
+        _OPENED.clear()
+        r = CliRunner().invoke(main, args)
+        assert r.exit_code == 0, r.output
+        assert _OPENED.count(str(cfg)) == 1, (args[0], _OPENED.count(str(cfg)))
+    _OPENED.clear()
+
+
+def test_no_command_option_has_a_default_that_shadows_the_configuration():
+    import click
+
+    from sft3d.cli import ConfigOption
+    from sft3d.config import stage_params
+
+    params = stage_params()
+    names = {f for cls in params.values() for f in cls.model_fields}
+    config_options = 0
+    for name, command in main.commands.items():
+        if not any(p.name == "sets" for p in command.params):
+            continue  # takes no configuration (simulate writes a dataset)
+        for p in command.params:
+            if isinstance(p, ConfigOption):
+                stage, _, field = p.config_param.partition(".")
+                assert field in params[stage].model_fields, f"sft3d {name} {p.opts[0]}: no parameter {p.config_param}"
+                assert p.default is None, f"sft3d {name} {p.opts[0]}"
+                config_options += 1
+            elif isinstance(p, click.Option):
+                spelled = {o.lstrip("-").replace("-", "_") for o in p.opts} | {p.name}
+                if spelled & names:  # an option named like a parameter must leave it to the configuration
+                    assert p.default is None, (
+                        f"sft3d {name} {p.opts[0]} defaults to {p.default!r}: make it a config_option "
+                        f"of {sorted(spelled & names)}"
+                    )
+    assert (
+        config_options == 9
+    )  # synth: mode, n_objects, n_sequences, length, seed; train: preset, steps, device; infer: device
+    with pytest.raises(TypeError, match="no default of its own"):
+        ConfigOption(["--mode"], config_param="synth.mode", default="paper")

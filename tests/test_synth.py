@@ -164,6 +164,8 @@ def test_synth_command_and_export(sim6, synth_pipe, tmp_path):
             str(sim6),
             "--store",
             store,
+            "--mode",
+            "paper",
             "--n-objects",
             "150",
             "--n-sequences",
@@ -268,7 +270,7 @@ def test_synthetic_sequences_read_through_the_dataset_interface(synth_pipe, tmp_
 def test_what_synth_built_is_what_export_view_inspect_and_eval_read_without_repeating_options(
     sim6, synth_pipe, tmp_path
 ):
-    """The README's flow: `sft3d synth --n-objects N …` then `sft3d export synth --out DIR` with only
+    """The README's flow: `sft3d synth --mode paper --n-objects N …` then `sft3d export synth --out DIR` with only
     the dataset options: the export is the synth just built (and says so), not the default one."""
     import shutil
 
@@ -278,7 +280,8 @@ def test_what_synth_built_is_what_export_view_inspect_and_eval_read_without_repe
     sets = [a for s in SETS[:2] for a in ("--set", s)]
     runner = CliRunner()
     out1 = tmp_path / "direct"
-    args = ["synth", *base, "--n-objects", "150", "--n-sequences", "2", "--length", "6", "--out", str(out1), *sets]
+    args = ["synth", *base, "--mode", "paper", "--n-objects", "150", "--n-sequences", "2", "--length", "6"]
+    args += ["--out", str(out1), *sets]
     r = runner.invoke(main, args)
     assert r.exit_code == 0, r.output
     assert f"exported 12 .seg files and 12 tree scans under {out1}" in r.output

@@ -29,8 +29,8 @@ from ..stages.synth import TREE_ENTRIES, tree_files
 from ..stages.training import SequenceSource, synthetic_sources
 from .common import point_values, require_complete
 from .export_dir import claim, export_source, writing_into
-from .last import with_last
-from .project import Options, open_pipeline
+from .last import Chosen, with_last
+from .project import Options, RunConfig, open_pipeline
 
 
 @dataclass
@@ -40,13 +40,14 @@ class ExportResult:
     note: str = ""  # which artifact, when it is the last run's rather than the default configuration's
 
 
-def export(opts: Options, stage: str, out_dir: Path, fmt: str = "seg", force: bool = False) -> ExportResult:
+def export(opts: Options | RunConfig, stage: str, out_dir: Path, fmt: str = "seg", force: bool = False) -> ExportResult:
     """``fmt`` "unit": see ``export_unit``. Export the artifact of the given options, or (given no --set / --config) of the last run, into
-    ``out_dir`` (empty, or holding an export of the same stage and dataset, unless ``force``)."""
+    ``out_dir`` (empty, or holding an export of the same stage and dataset, unless ``force``); given a
+    run configuration (a workflow exporting what it just built), that configuration's."""
     if fmt == "unit":
-        return export_unit(opts, stage, out_dir, force)
-    chosen = with_last(opts, stage)
-    pipe = open_pipeline(chosen.opts)
+        return export_unit(opts.options if isinstance(opts, RunConfig) else opts, stage, out_dir, force)
+    chosen = with_last(opts, stage) if isinstance(opts, Options) else Chosen(opts.options)
+    pipe = open_pipeline(opts if isinstance(opts, RunConfig) else chosen.opts)
     require_complete(pipe, stage)
     claim(Path(out_dir), export_source(pipe, stage), force)
     st = pipe.stages[stage]

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from ..pipeline.safefs import check_name, mkdirs
 from ..pipeline.store import write_json_atomic
-from .project import Options, store_path
+from .project import Options, RunConfig, store_path
 
 LAST_DIR = ".last"
 
@@ -24,8 +24,8 @@ class Chosen:
     note: str = ""
 
 
-def _record_path(opts: Options, stage: str) -> Path:
-    return store_path(opts) / LAST_DIR / f"{check_name(stage, 'stage')}.json"
+def _record_path(store: Path, stage: str) -> Path:
+    return store / LAST_DIR / f"{check_name(stage, 'stage')}.json"
 
 
 def _where(opts: Options) -> dict:
@@ -37,15 +37,15 @@ def _where(opts: Options) -> dict:
     }
 
 
-def record_last(opts: Options, stages: tuple[str, ...]) -> None:
-    """After a successful run: these options built ``stages`` (a read-only store records nothing)."""
+def record_last(run: RunConfig, stages: tuple[str, ...]) -> None:
+    """After a successful run: its options built ``stages`` (a read-only store records nothing)."""
+    opts = run.options
     doc = {**_where(opts), "sets": list(opts.sets), "config": opts.config}
+    root = run.store.resolve()
     for stage in stages:
-        path = _record_path(opts, stage)
         try:
-            root = Path(store_path(opts)).resolve()
             mkdirs(root, root / LAST_DIR)
-            write_json_atomic(path, doc)
+            write_json_atomic(_record_path(root, stage), doc)
         except OSError:
             return
 
@@ -56,7 +56,7 @@ def with_last(opts: Options, stage: str, what: str | None = None) -> Chosen:
     if opts.sets or opts.config:
         return Chosen(opts)
     try:
-        doc = json.loads(_record_path(opts, stage).read_text())
+        doc = json.loads(_record_path(store_path(opts), stage).read_text())
     except (OSError, ValueError):
         return Chosen(opts)
     if {k: doc.get(k) for k in ("dataset", "root", "sequences")} != _where(opts):

@@ -1,17 +1,23 @@
-"""Assemble a Pipeline from user-facing options (CLI, scripts, benchmarks all come through here)."""
+"""Assemble a Pipeline from user-facing options (CLI, scripts, benchmarks all come through here):
+:func:`resolve_run` turns the options, the ``--config`` file and the presets into one immutable
+:class:`RunConfig` (the file read once), :func:`open_pipeline` builds the Pipeline from it."""
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
+from types import MappingProxyType
 
 from ..config import DATASET_KEYS, FileConfig, load_config_file, parse_set, resolve_params
-from ..data import preset_ref
+from ..data import Preset, dataset_ref, preset
 from ..errors import ConfigError, InputError
+from ..params import StageParams
 from ..pipeline import Pipeline, Store
+from ..pipeline.stage import DatasetRef
 from ..stages import all_stages
 
 DEFAULT_STORE = "artifacts"
@@ -20,9 +26,10 @@ DEFAULT_DATASET = "semantickitti"
 KEY_LIBRARIES = ("sft3d", "numpy", "scipy", "zarr", "pyarrow", "pypatchworkpp", "hdbscan", "fast-hdbscan", "joblib")
 
 
-@dataclass
+@dataclass(frozen=True)
 class Options:
-    """The global options every command takes; None means "not given" (config file, then default)."""
+    """The global options every command takes, as given; None means "not given" (config file, then
+    default). :func:`resolve_run` turns them into a run's configuration."""
 
     store: str | None = None
     dataset: str | None = None
@@ -64,17 +71,47 @@ def library_versions() -> dict[str, str]:
 
 
 def store_path(opts: Options, cfg: FileConfig | None = None) -> Path:
+    """The store these options name (``--store``, else the ``--config`` file's ``store``, else
+    ./artifacts), for commands that open a store without a dataset."""
     cfg = cfg or load_config_file(opts.config)
     return Path(opts.store or cfg.store or DEFAULT_STORE)
 
 
-def open_pipeline(opts: Options) -> Pipeline:
-    """Resolve dataset, parameters and store into a Pipeline; raises Sft3dError on bad options."""
+@dataclass(frozen=True)
+class RunConfig:
+    """One run's whole configuration, resolved once by :func:`resolve_run` from the command's options,
+    the ``--config`` file and the dataset preset, and validated: what a workflow and its pipeline
+    receive. ``options`` are the options as given (what ``.last`` records and reads back)."""
+
+    options: Options
+    store: Path
+    dataset: DatasetRef
+    params: Mapping[str, StageParams]  # every stage's (read-only; each StageParams is frozen)
+
+
+def resolve_run(opts: Options | RunConfig) -> RunConfig:
+    """The run configuration of ``opts`` (a RunConfig is returned as it is). Later wins: each stage's
+    defaults → the dataset preset → the ``--config`` file (read here, once) → ``--set`` (a command's
+    own options come in as ``--set``s); raises one line (Sft3dError) on a bad value."""
+    if isinstance(opts, RunConfig):
+        return opts
     cfg = load_config_file(opts.config)
-    dataset = opts.dataset or cfg.dataset.get("name") or DEFAULT_DATASET
+    name = opts.dataset or cfg.dataset.get("name") or DEFAULT_DATASET
     root = opts.root or cfg.dataset.get("root")
     if root is None:
         raise ConfigError("no dataset root: pass --root PATH or set [dataset] root in a --config file")
+    sequences = _sequences(opts, cfg)
+    sets = parse_set(opts.sets)
+    chosen = preset(name)
+    params = resolve_params(chosen, cfg, {k: v for k, v in sets.items() if k != "dataset"})
+    ref = dataset_ref(
+        chosen.adapter.name, root, sequences, opts.on_bad_scan, preset=name, options=dataset_options(chosen, cfg, sets)
+    )
+    return RunConfig(opts, store_path(opts, cfg), ref, MappingProxyType(params))
+
+
+def _sequences(opts: Options, cfg: FileConfig) -> list[str] | None:
+    """``--sequences`` (comma-separated), else the config file's ``[dataset] sequences``; None: all."""
     if opts.sequences:
         sequences = [s.strip() for s in opts.sequences.split(",") if s.strip()]
     else:
@@ -83,20 +120,23 @@ def open_pipeline(opts: Options) -> Pipeline:
     twice = sorted({s for s in sequences or () if sequences.count(s) > 1})
     if twice:
         raise ConfigError(f"--sequences {','.join(sequences)}: sequence {', '.join(twice)} given more than once")
-    sets = parse_set(opts.sets)
-    params = resolve_params(dataset, cfg, {k: v for k, v in sets.items() if k != "dataset"})
-    ref = preset_ref(dataset, root, sequences, opts.on_bad_scan, dataset_options(dataset, cfg, sets))
-    pipe = Pipeline(Store(store_path(opts, cfg)), all_stages(), params, ref, versions=dict(library_versions()))
+    return sequences
+
+
+def open_pipeline(opts: Options | RunConfig) -> Pipeline:
+    """The Pipeline of a run configuration (options are resolved first); raises Sft3dError on bad options."""
+    run = resolve_run(opts)
+    pipe = Pipeline(Store(run.store), all_stages(), dict(run.params), run.dataset, versions=dict(library_versions()))
     return with_infer_model(pipe)
 
 
-def dataset_options(dataset: str, cfg: FileConfig, sets: dict[str, dict[str, str]]) -> dict:
+def dataset_options(chosen: Preset, cfg: FileConfig, sets: dict[str, dict[str, str]]) -> dict:
     """The reader's options as given: ``[dataset]`` keys of the config file other than
     name/root/sequences, then ``--set dataset.NAME=VALUE`` (which win). Each source is checked against
     the adapter's options here, so that a bad value names where it came from."""
-    from ..data import preset, reader_options
+    from ..data import reader_options
 
-    a = preset(dataset).adapter
+    a = chosen.adapter
     from_file = {k: v for k, v in cfg.dataset.items() if k not in DATASET_KEYS}
     from_sets = dict(sets.get("dataset", {}))
     if from_file:

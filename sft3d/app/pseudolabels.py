@@ -12,7 +12,7 @@ from .common import point_values
 from .evaluation import evaluate_stage
 from .export_dir import claim, export_source, writing_into
 from .last import record_last
-from .project import Options, open_pipeline
+from .project import Options, open_pipeline, resolve_run
 
 
 def pseudolabels(
@@ -25,10 +25,11 @@ def pseudolabels(
 ) -> dict:
     """Run the pseudo-label stages, export ``link`` to ``out_dir`` and return the run's summary
     (with scores when the dataset has labels)."""
-    pipe = open_pipeline(opts)
+    run = resolve_run(opts)
+    pipe = open_pipeline(run)
     claim(Path(out_dir), export_source(pipe, "link"), force)  # before the run: a refusal costs nothing
     pipe.run("link", spec, None, progress or NullProgress())
-    record_last(opts, tuple(pipe.closure("link")))
+    record_last(run, tuple(pipe.closure("link")))
     with writing_into(Path(out_dir)):
         n = export_scans(point_values(pipe, "link"), Path(out_dir), fmt)
     scores = None

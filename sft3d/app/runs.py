@@ -10,7 +10,7 @@ from ..pipeline.progress import NullProgress, Progress
 from ..pipeline.runner import GcItem, StageStatus
 from ..pipeline.verify import ArtifactCheck
 from .last import record_last, with_last
-from .project import Options, open_pipeline, store_path
+from .project import Options, open_pipeline, resolve_run, store_path
 
 
 @dataclass
@@ -30,10 +30,11 @@ def run(
 ) -> list[Outcome]:
     """Run ``stage`` and whatever it needs upstream (resuming finished units; ``redo``: finished units
     of ``stage`` to compute again, e.g. the damaged ones ``verify`` named)."""
-    pipe = open_pipeline(opts)
+    config = resolve_run(opts)
+    pipe = open_pipeline(config)
     outcomes = pipe.run(stage, spec, Shard.parse(shard) if shard else None, progress or NullProgress(), redo)
     if pipe.artifact(stage).is_complete():
-        record_last(opts, tuple(pipe.closure(stage)))
+        record_last(config, tuple(pipe.closure(stage)))
     return [Outcome(name, o, pipe.artifact(name).path) for name, o in outcomes.items()]
 
 

@@ -14,18 +14,19 @@ from ..stages.training import UNIT as TRAIN_UNIT
 from .common import require_complete
 from .export_dir import writing_into
 from .last import Chosen, record_last, with_last
-from .project import Options, open_pipeline
+from .project import Options, open_pipeline, resolve_run
 
 
 def train(opts: Options, progress: Progress, spec: ExecutorSpec = ExecutorSpec()) -> dict:
     """Run ``train`` (and whatever it needs: pseudo-labels, synthetic sequences); its summary, once
     the model it reports is checked byte for byte against what was written."""
-    pipe = open_pipeline(opts)
+    run = resolve_run(opts)
+    pipe = open_pipeline(run)
     check_can_train(pipe)
     pipe.run("train", spec, None, progress)
     art = pipe.artifact("train")
     art.check_unit(TRAIN_UNIT)
-    record_last(opts, tuple(pipe.closure("train")))
+    record_last(run, tuple(pipe.closure("train")))
     summary = dict(art.manifest()["summary"])
     summary["model"] = str(pipe.reader("train").model_dir())
     summary["artifact"] = str(art.path)
@@ -107,8 +108,8 @@ def infer(opts: Options, progress: Progress, spec: ExecutorSpec = ExecutorSpec()
     last `sft3d train` on this data built (the note says so); the options that ran are recorded, so
     that ``eval --pred-stage infer``, ``view infer`` and ``export infer`` read these labels."""
     chosen = last_model(opts)
-    opts = chosen.opts
-    pipe = open_pipeline(opts)
+    run = resolve_run(chosen.opts)
+    pipe = open_pipeline(run)
     p = pipe.params["infer"]
     if not p.model:
         raise PipelineError("no trained model: run `sft3d train` first (same store and data) or give --model DIR")
@@ -124,7 +125,7 @@ def infer(opts: Options, progress: Progress, spec: ExecutorSpec = ExecutorSpec()
             f"infer.carry=hop needs a model with learned queries (train.decoder=unit); {p.model} seeds them by FPS"
         )
     pipe.run("infer", spec, None, progress)
-    record_last(opts, ("infer",))
+    record_last(run, ("infer",))
     art = pipe.artifact("infer")
     summary = dict(art.manifest()["summary"])
     summary.update({"model": p.model, "artifact": str(art.path)})

@@ -13,10 +13,13 @@ import dataclasses
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..errors import ConfigError
 from ..params import StageParams, build
+
+if TYPE_CHECKING:
+    from ..data.registry import Preset
 
 
 def stage_params() -> dict[str, type[StageParams]]:
@@ -110,11 +113,13 @@ def load_config_file(path: str | Path | None) -> FileConfig:
     return cfg
 
 
-def resolve_params(dataset: str, file_cfg: FileConfig, overrides: dict[str, dict[str, Any]]) -> dict[str, Any]:
-    """Every stage's parameters for one run of dataset preset ``dataset`` (declared by its adapter)."""
+def resolve_params(dataset: str | Preset, file_cfg: FileConfig, overrides: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Every stage's parameters for one run of dataset preset ``dataset`` (declared by its adapter; its
+    name, or the preset itself when the caller has looked it up)."""
     from ..data.registry import preset
 
-    preset_params = preset(dataset).params
+    chosen = preset(dataset) if isinstance(dataset, str) else dataset
+    preset_params = chosen.params
     known = stage_params()
     derived = derived_params()
     for stage in overrides:
@@ -124,7 +129,7 @@ def resolve_params(dataset: str, file_cfg: FileConfig, overrides: dict[str, dict
     resolved = {}
     for stage, cls in known.items():
         p = cls()
-        p = apply_overrides(p, preset_params.get(stage, {}), stage, f"preset {dataset}")
+        p = apply_overrides(p, preset_params.get(stage, {}), stage, f"preset {chosen.name}")
         p = apply_overrides(p, file_cfg.stages.get(stage, {}), stage, str(file_cfg.path))
         p = apply_overrides(p, overrides.get(stage, {}), stage, "--set")
         resolved[stage] = p
