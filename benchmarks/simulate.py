@@ -18,8 +18,8 @@ import numpy as np  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from sft3d.sim.scene import street_scene  # noqa: E402
 from sft3d.sim.sensor import SensorModel  # noqa: E402
+from sft3d.sim.street import street_scene  # noqa: E402
 from sft3d.sim.writer import DT, render_sequence, write_sequence  # noqa: E402
 
 

@@ -7,11 +7,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sft3d.sim import passes, scene
+from sft3d.sim import passes, street
 from sft3d.sim.ground import PARKING, ROAD
 from sft3d.sim.passes import PASS_GAP, Footprint, Placement, Roads, one_street
 from sft3d.sim.path import Path
-from sft3d.sim.scene import BOX, CYLINDER, street_scene
+from sft3d.sim.scene import BOX, CYLINDER
+from sft3d.sim.street import street_scene
 from sft3d.sim.writer import DT, make_scene, read_kitti_trajectory
 
 KITTI00 = "/work/shared/data/semkitti-seq00-0to5/sequences/00"
@@ -96,7 +97,7 @@ def test_a_street_that_never_comes_back_keeps_every_shape(seed, n_scans, monkeyp
     """A generated street (the training, development and test splits: seeds 0, 100, 200) never comes
     back: the same shapes, in the same order, as with no pass rule at all."""
     kept = street_scene(np.random.default_rng([seed, 0, 0]), n_scans, DT)
-    monkeypatch.setattr(scene, "one_street", _keep_all)
+    monkeypatch.setattr(street, "one_street", _keep_all)
     every = street_scene(np.random.default_rng([seed, 0, 0]), n_scans, DT)
     assert _same_world(kept, every)
 
@@ -122,7 +123,7 @@ def test_driving_a_street_twice_lays_it_once(monkeypatch):
 
     alone = near(out)
     once = near(track) / alone
-    monkeypatch.setattr(scene, "one_street", _keep_all)
+    monkeypatch.setattr(street, "one_street", _keep_all)
     twice = near(track) / alone
     assert once <= 1.2 and twice >= 1.5, (once, twice)
 
@@ -138,7 +139,7 @@ def kitti00():
         return keep
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(scene, "one_street", spy)
+        mp.setattr(street, "one_street", spy)
         traj = read_kitti_trajectory(f"{KITTI00}/poses_full.txt", f"{KITTI00}/calib.txt", 0, 4541)
         sc = make_scene(300, 0, 4541, DT, traj)
     return sc, caught
@@ -193,6 +194,6 @@ def test_kitti00_shapes_near_the_sensor_and_the_ego_on_its_own_pass(kitti00):
     )
     ratio = _near(sc, range(0, 4541, 227)).mean() / _near(first, range(0, 120, 6)).mean()
     assert ratio <= 1.7, ratio
-    own = scene.ego_arc_length(sc.path, sc.ego.xy, scene.street_line(sc.ego.xy, float(sc.ego.yaw[0])))
+    own = street.ego_arc_length(sc.path, sc.ego.xy, street.street_line(sc.ego.xy, float(sc.ego.yaw[0])))
     assert np.max(np.abs(np.diff(own))) < 3.0  # m a scan: < 30 m/s
     assert max(abs(a.motion.speed) for a in sc.agents) < 20

@@ -10,8 +10,9 @@ from sft3d.cli import main
 from sft3d.data.semantickitti import SemanticKitti
 from sft3d.sim.ground import GroundRaster
 from sft3d.sim.render import GROUND_ID, OUTLIER_ID, Renderer
-from sft3d.sim.scene import BOX, CAR, CYLINDER, ELLIPSOID, Agent, Motion, Scene, Shape, car_shapes, street_scene
+from sft3d.sim.scene import BOX, CAR, CYLINDER, ELLIPSOID, Agent, Motion, Scene, Shape, car_shapes
 from sft3d.sim.sensor import SensorModel
+from sft3d.sim.street import street_scene
 from sft3d.sim.writer import render_sequence, simulate
 
 GROUND_CLASSES = [40, 44, 48, 49, 60, 72]
@@ -207,7 +208,7 @@ def test_a_trajectory_that_stops_jitters_and_reverses_keeps_every_car_out_of_the
     < 0' from a negative slowest speed, and a centre line through every jittering point folded back
     on itself, giving cars in the ego's lane 250 m/s), no car in the ego's lane comes within a car's
     gap of the ego at any scan, and every car drives at a street's speeds."""
-    from sft3d.sim.scene import CAR_GAP, EGO_LATERAL
+    from sft3d.sim.street import CAR_GAP, EGO_LATERAL
 
     rng = np.random.default_rng(4)
     forward = np.arange(300) * 0.5  # 5 m/s

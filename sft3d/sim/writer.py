@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 
 from .render import Renderer, ScanResult
-from .scene import Scene, street_scene
+from .scene import Scene
 from .sensor import SensorModel
+from .street import street_scene
 
 DT = 0.1  # seconds between scans (10 Hz)
 # velodyne → camera 0, as in KITTI: x_cam = −y_velo, y_cam = −z_velo, z_cam = x_velo, plus an offset
