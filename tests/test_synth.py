@@ -383,14 +383,26 @@ def test_scene_strategy_keeps_the_scene_and_rasterises_its_non_ground_points():
 
     pts, lab, ground = _scan_points()
     strategy = ScenePlacement(n_objects=10, scale_range=(1.0, 1.0), ego_clearance=0.0, obstacle_cell=0.5)
-    # a sensor at x = −10: ops.bev.unpack_cells decodes a cell of x ≥ 0 as x − 2³² (its shift carries
-    # the packed key's sign), which scene mode's obstacles inherit; that is left to its own change
+    # a sensor at x = −10: the points' cells have x < 0 (the case below has x ≥ 0)
     b = strategy.base_scan(pts, lab, ground, _pose(-10.0, 0.0, 0.0))
     np.testing.assert_array_equal(b.points, pts)
     np.testing.assert_array_equal(b.labels, lab)
     # in the sequence frame the non-ground points lie at (−9.8, 0.2), (−9.7, 0.3): cell (−20, 0), and
     # (−8.9, −0.2): cell (−18, −1); the ground point (−9.9, 0.1) occupies nothing
     np.testing.assert_allclose(sorted(b.obstacles.tolist()), [[-9.75, 0.25], [-8.75, -0.25]])
+    # a sensor at x = +10: non-ground points at (10.2, 0.2), (10.3, 0.3): cell (20, 0), and (11.1, −0.2):
+    # cell (22, −1) — until synth's code version 3 these came back 2³² cells away (x − 2³²)
+    b = strategy.base_scan(pts, lab, ground, _pose(10.0, 0.0, 0.0))
+    np.testing.assert_allclose(sorted(b.obstacles.tolist()), [[10.25, 0.25], [11.25, -0.25]])
+
+
+def test_bev_cell_keys_round_trip_in_every_quadrant():
+    from sft3d.ops.bev import pack_cells, unpack_cells
+
+    ij = np.array([[0, 0], [5, -3], [-5, 3], [-7, -9], [2**31 - 1, 2**31 - 1], [-(2**31), -(2**31)], [1, 0]])
+    keys = pack_cells(ij)
+    assert len(np.unique(keys)) == len(ij)
+    np.testing.assert_array_equal(unpack_cells(keys), ij)
 
 
 def test_nothing_to_place_or_nowhere_to_place_it_says_so_and_draws_nothing():

@@ -15,7 +15,8 @@ def pack_cells(ij: np.ndarray) -> np.ndarray:
 
 def unpack_cells(keys: np.ndarray) -> np.ndarray:
     """(N, 2) int64 cell indices of packed keys."""
-    return np.stack([(keys >> 32) - _CELL_OFFSET, (keys & 0xFFFFFFFF) - _CELL_OFFSET], 1)
+    # a cell of i ≥ 0 packs into the key's sign bit, which the arithmetic shift carries down: mask it off
+    return np.stack([((keys >> 32) & 0xFFFFFFFF) - _CELL_OFFSET, (keys & 0xFFFFFFFF) - _CELL_OFFSET], 1)
 
 
 def convex_hull(xy: np.ndarray) -> np.ndarray:

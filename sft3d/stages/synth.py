@@ -135,7 +135,10 @@ class SynthReader(Reader):
 class SynthStage(Stage):
     name = "synth"
     upstream = ("objects", "validmap", "link")
-    code_version = 2  # 2: paper mode (the default), long snippets cut at the window's ends in scene mode
+    # 2: paper mode (the default), long snippets cut at the window's ends in scene mode; 3: scene mode's
+    # obstacle cells of x ≥ 0 (sequence frame) were decoded 2³² cells away (ops.bev.unpack_cells), so
+    # pasted objects were kept clear of the base scene only where x < 0
+    code_version = 3
     Params = SynthParams
     Reader = SynthReader
     description = "synthetic sequences with pasted objects"
