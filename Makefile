@@ -61,7 +61,7 @@ format: setup
 # (tests/test_docs.py checks that the committed files are what the code generates now).
 docs: setup
 	$(BIN)/sft3d config --markdown > docs/guide/parameters.md.tmp && mv docs/guide/parameters.md.tmp docs/guide/parameters.md
-	$(BIN)/python -m sft3d.report.results_index docs/results > docs/results/README.md.tmp && mv docs/results/README.md.tmp docs/results/README.md
+	$(BIN)/python -m sft3d.report.results_index docs/results > $(VENV)/results-index.md.tmp && mv $(VENV)/results-index.md.tmp docs/results/README.md
 
 # The main job: pseudo-labels for the simulated training split (3 × 120 scans, written first if missing), or
 # `make pseudolabels DATASET=semantickitti ROOT=/path/to/dataset` (nuscenes, pandaset: the same;
