@@ -93,6 +93,15 @@ def chunk_units(ctx: StageContext, chunk_scans: int) -> list[str]:
     return units
 
 
+def dataset_chunk_units(ctx: StageContext, chunk_scans: int) -> list[str]:
+    """Every sequence's units over the dataset's scans (for the stages that read scans, not ground's
+    masks: ground itself, infer); one unit per sequence when ``chunk_scans`` is 0."""
+    units: list[str] = []
+    for seq_id in ctx.dataset.sequence_ids:
+        units += sequence_units(seq_id, len(ctx.dataset.sequence(seq_id).scan_ids), chunk_scans)
+    return units
+
+
 def chunk_range(unit: str, n_scans: int, chunk_scans: int) -> tuple[int, int, dict]:
     """[start, end) of a unit in its sequence's ``n_scans`` kept scans, and the attrs that say which
     chunk it is (``{"chunk": {"index", "of", "start"}}``; empty for a whole-sequence unit)."""

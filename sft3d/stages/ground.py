@@ -29,7 +29,13 @@ from ..ops.ground import UNSCORED_CLASSES, ground_confusion, make_segmenter, prf
 from ..ops.labels import GROUND_CLASSES
 from ..params import StageParams
 from ..pipeline.stage import Reader, Stage, StageContext
-from .common import chunk_bounds, chunk_unit, parse_unit, sequence_units  # shared with validmap, objects
+from .common import (  # sequence_units re-exported (tests import it from here)
+    chunk_bounds,
+    chunk_unit,
+    dataset_chunk_units,
+    parse_unit,
+    sequence_units,  # noqa: F401
+)
 
 Sectors = Annotated[int, Field(ge=1, le=1000)]
 Rings = Annotated[int, Field(ge=1, le=100)]
@@ -169,13 +175,7 @@ class GroundStage(Stage):
     description = "Patchwork++ ground segmentation per scan, in the sensor frame"
 
     def units(self, ctx: StageContext) -> list[str]:
-        chunk = ctx.params.chunk_scans
-        if not chunk:
-            return list(ctx.dataset.sequence_ids)
-        units: list[str] = []
-        for seq_id in ctx.dataset.sequence_ids:
-            units += sequence_units(seq_id, len(ctx.dataset.sequence(seq_id).scan_ids), chunk)
-        return units
+        return dataset_chunk_units(ctx, ctx.params.chunk_scans)
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:  # noqa: C901
         params: GroundParams = ctx.params

@@ -14,7 +14,7 @@ from typing import ClassVar
 
 from ..errors import PipelineError
 from ..pipeline.stage import Stage, StageContext
-from .common import sequence_units
+from .common import dataset_chunk_units
 from .online_labels import LabelsReader, OnlineParams, label_sequence, labels_scan_values, summarize_labels
 
 
@@ -43,13 +43,7 @@ class InferStage(Stage):
     description = "a trained model's online instance labels"
 
     def units(self, ctx: StageContext) -> list[str]:
-        chunk = ctx.params.chunk_scans
-        if not chunk:
-            return list(ctx.dataset.sequence_ids)
-        units: list[str] = []
-        for seq_id in ctx.dataset.sequence_ids:
-            units += sequence_units(seq_id, len(ctx.dataset.sequence(seq_id).scan_ids), chunk)
-        return units
+        return dataset_chunk_units(ctx, ctx.params.chunk_scans)
 
     def run_unit(self, ctx: StageContext, unit: str, out_dir: Path) -> dict:
         from ..train.modelfile import load_model
