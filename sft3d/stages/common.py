@@ -8,6 +8,7 @@ import re
 import resource
 from collections.abc import Callable
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
@@ -15,7 +16,7 @@ from ..errors import ConfigError
 from ..io.ragged import RaggedGroup, RaggedParts
 from ..ops.frames import to_frame  # noqa: F401  (re-exported for the stages)
 from ..ops.windows import window_bounds
-from ..pipeline.stage import StageContext
+from ..pipeline.stage import Reader, StageContext
 
 
 def ground_group(ctx: StageContext, seq_id: str) -> RaggedGroup:
@@ -122,6 +123,23 @@ def units_on_disk(unit_dir: Callable[[str], Path], seq_id: str, group: str) -> l
     if (unit_dir(seq_id) / group).exists() or not first.exists():
         return [seq_id]
     return [chunk_unit(seq_id, k) for k in range(int(RaggedGroup(first).attrs["chunk"]["of"]))]
+
+
+class ChunkedReader(Reader):
+    """A reader of a stage whose units are whole sequences or their chunks: ``UNIT_FILE`` is the group
+    every unit writes (its chunk attrs say how many chunks there are)."""
+
+    UNIT_FILE: ClassVar[str]
+
+    def units_of(self, seq_id: str) -> list[str]:
+        """The units that hold a sequence, in scan order (read from disk)."""
+        return units_on_disk(self.unit_dir, seq_id, self.UNIT_FILE)
+
+    def has_unit(self, unit: str) -> bool:
+        """A unit is done; a sequence is done when its unit or every one of its chunks is."""
+        if parse_unit(unit)[1] is not None:
+            return super().has_unit(unit)
+        return all(self.artifact.is_unit_done(u) for u in self.units_of(unit))
 
 
 def ragged_sequence(paths: list[Path], concat_attrs: tuple[str, ...] = ("scans",)) -> RaggedGroup | RaggedParts:

@@ -28,10 +28,10 @@ from ..io.tables import SCANS_SCHEMA, read_table, write_table
 from ..ops.ground import UNSCORED_CLASSES, ground_confusion, make_segmenter, prf
 from ..ops.labels import GROUND_CLASSES
 from ..params import StageParams
-from ..pipeline.stage import Reader, Stage, StageContext
-from .common import (  # sequence_units re-exported (tests import it from here)
+from ..pipeline.stage import Stage, StageContext
+from .common import (
+    ChunkedReader,  # sequence_units re-exported (tests import it from here)
     chunk_bounds,
-    chunk_unit,
     dataset_chunk_units,
     parse_unit,
     sequence_units,  # noqa: F401
@@ -123,25 +123,13 @@ GROUP = "ground.zarr"
 SCANS_TABLE = "scans.parquet"
 
 
-class GroundReader(Reader):
+class GroundReader(ChunkedReader):
     """Per unit: ``ground.zarr`` (``ground`` (N,) bool, ragged over the kept scans; attrs ``scans``,
     ``skipped``, a chunk's ``chunk``) and ``scans.parquet`` (one row per scan: points, ground points,
     confusion counts). ``group``, ``scans`` and ``scans_table`` read a whole sequence, whether it is
     one unit or several chunks."""
 
-    def units_of(self, seq_id: str) -> list[str]:
-        """The units that hold a sequence's masks, in scan order (read from disk: the first chunk
-        says how many there are)."""
-        first = self.unit_dir(chunk_unit(seq_id, 0)) / GROUP
-        if (self.unit_dir(seq_id) / GROUP).exists() or not first.exists():
-            return [seq_id]
-        return [chunk_unit(seq_id, k) for k in range(int(RaggedGroup(first).attrs["chunk"]["of"]))]
-
-    def has_unit(self, unit: str) -> bool:
-        """A unit is done; a sequence is done when its unit or every one of its chunks is."""
-        if parse_unit(unit)[1] is not None:
-            return super().has_unit(unit)
-        return all(self.artifact.is_unit_done(u) for u in self.units_of(unit))
+    UNIT_FILE = GROUP
 
     def group(self, seq_id: str) -> RaggedGroup | RaggedParts:
         """A sequence's masks over its kept scans (a chunked sequence's units composed in order)."""

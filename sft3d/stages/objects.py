@@ -29,8 +29,9 @@ from ..io.tables import OBJECT_FRAMES_SCHEMA, OBJECTS_SCHEMA, read_table, write_
 from ..ops.snippets import build_snippet, choose_spans, group_labels, track_extents
 from ..ops.windows import window_bounds
 from ..params import StageParams
-from ..pipeline.stage import Reader, Stage, StageContext
+from ..pipeline.stage import Stage, StageContext
 from .common import (
+    ChunkedReader,
     chunk_range,
     chunk_units,
     parse_unit,
@@ -38,7 +39,6 @@ from .common import (
     sequence_scans,
     size_histogram,
     to_frame,
-    units_on_disk,
 )
 
 
@@ -70,22 +70,14 @@ OBJECTS_TABLE = "objects.parquet"
 FRAMES_TABLE = "object_frames.parquet"
 
 
-class ObjectsReader(Reader):
+class ObjectsReader(ChunkedReader):
     """Per unit: ``objects.parquet`` (one row per object snippet), ``object_frames.parquet`` (one row
     per frame of a snippet: boxes, counts, ``pool_index``) and ``points.zarr`` (``xyzi`` (N, 4) float32
     points in the object frame, one ragged row per snippet frame; a chunk's attrs ``chunk``).
     ``objects``, ``frames`` and ``pool`` read a whole sequence, whether it is one unit or several
     chunks (ids 1..n and pool rows over the sequence, as its whole-sequence unit numbers them)."""
 
-    def units_of(self, seq_id: str) -> list[str]:
-        """The units that hold a sequence's objects, in scan order (read from disk)."""
-        return units_on_disk(self.unit_dir, seq_id, POOL)
-
-    def has_unit(self, unit: str) -> bool:
-        """A unit is done; a sequence is done when its unit or every one of its chunks is."""
-        if parse_unit(unit)[1] is not None:
-            return super().has_unit(unit)
-        return all(self.artifact.is_unit_done(u) for u in self.units_of(unit))
+    UNIT_FILE = POOL
 
     def unit_objects(self, unit: str) -> pa.Table:
         """One unit's objects table as written (a chunk's ids count from 1)."""

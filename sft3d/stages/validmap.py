@@ -19,8 +19,16 @@ from pydantic import Field
 from ..io.ragged import RaggedGroup, RaggedParts, RaggedWriter
 from ..ops.validmap import ValidMapLookup, ground_cells
 from ..params import StageParams
-from ..pipeline.stage import Reader, Stage, StageContext
-from .common import chunk_range, chunk_units, ground_group, parse_unit, ragged_sequence, to_frame, units_on_disk
+from ..pipeline.stage import Stage, StageContext
+from .common import (
+    ChunkedReader,
+    chunk_range,
+    chunk_units,
+    ground_group,
+    parse_unit,
+    ragged_sequence,
+    to_frame,
+)
 
 
 class ValidMapParams(StageParams):
@@ -43,20 +51,12 @@ class ValidMapParams(StageParams):
 GROUP = "validmap.zarr"
 
 
-class ValidMapReader(Reader):
+class ValidMapReader(ChunkedReader):
     """Per unit: ``validmap.zarr`` (``cell`` (M, 2) int32 valid BEV cells and ``height`` (M,) float32
     mean ground height, ragged over the unit's scans; attrs ``scans``, ``cell`` (metres), a chunk's
     ``chunk``). ``group`` and ``maps`` read a whole sequence, whether it is one unit or several chunks."""
 
-    def units_of(self, seq_id: str) -> list[str]:
-        """The units that hold a sequence's maps, in scan order (read from disk)."""
-        return units_on_disk(self.unit_dir, seq_id, GROUP)
-
-    def has_unit(self, unit: str) -> bool:
-        """A unit is done; a sequence is done when its unit or every one of its chunks is."""
-        if parse_unit(unit)[1] is not None:
-            return super().has_unit(unit)
-        return all(self.artifact.is_unit_done(u) for u in self.units_of(unit))
+    UNIT_FILE = GROUP
 
     def group(self, seq_id: str) -> RaggedGroup | RaggedParts:
         """A sequence's maps over its kept scans (a chunked sequence's units composed in order)."""
